@@ -1,0 +1,76 @@
+"""Fixed-step integration of the rover model.
+
+Classical fourth-order Runge-Kutta at the controller's step (0.01 s by default), with the inputs
+held constant over the step (zero-order hold, as the controller and Genisa both assume).  The
+fastest motor pole is about -32 1/s, so ``32 * 0.01 = 0.32`` sits well inside RK4's stability
+region; the test suite measures the order (4) against ``scipy.integrate.solve_ivp``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from .model import N_STATES, _batch_inputs, state_derivative_row
+
+# Rows of the per-rover scratch array that rk4_step_row needs: four slopes and one stage state.
+RK4_SCRATCH_ROWS = 5
+
+
+@njit(cache=True)
+def rk4_step_row(
+    state, side_voltage, torque_gain, torque_offset, disturbance, parameters, dt, scratch, state_out
+) -> None:
+    """Advance one rover by ``dt`` seconds; ``scratch`` is a ``(5, 20)`` work array.
+
+    ``state_out`` may not alias ``state``.
+    """
+    k1, k2, k3, k4, stage = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4]
+    state_derivative_row(state, side_voltage, torque_gain, torque_offset, disturbance, parameters, k1)
+    for i in range(N_STATES):
+        stage[i] = state[i] + 0.5 * dt * k1[i]
+    state_derivative_row(stage, side_voltage, torque_gain, torque_offset, disturbance, parameters, k2)
+    for i in range(N_STATES):
+        stage[i] = state[i] + 0.5 * dt * k2[i]
+    state_derivative_row(stage, side_voltage, torque_gain, torque_offset, disturbance, parameters, k3)
+    for i in range(N_STATES):
+        stage[i] = state[i] + dt * k3[i]
+    state_derivative_row(stage, side_voltage, torque_gain, torque_offset, disturbance, parameters, k4)
+    for i in range(N_STATES):
+        state_out[i] = state[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+
+@njit(cache=True, parallel=True)
+def _rk4_step_batch(states, side_voltages, torque_gain, torque_offset, disturbance, params, dt):
+    next_states = np.empty_like(states)
+    for env in prange(states.shape[0]):
+        scratch = np.empty((RK4_SCRATCH_ROWS, N_STATES))
+        rk4_step_row(
+            states[env],
+            side_voltages[env],
+            torque_gain[env],
+            torque_offset[env],
+            disturbance[env],
+            params[env],
+            dt,
+            scratch,
+            next_states[env],
+        )
+    return next_states
+
+
+def rk4_step(
+    states: np.ndarray,
+    side_voltages: np.ndarray,
+    parameters: np.ndarray,
+    dt: float,
+    torque_gain: np.ndarray | None = None,
+    torque_offset: np.ndarray | None = None,
+    disturbance: np.ndarray | None = None,
+) -> np.ndarray:
+    """One RK4 step of ``dt`` seconds for a batch of states ``(N, 20)`` and voltages ``(N, 2)``."""
+    args = _batch_inputs(states, side_voltages, parameters, torque_gain, torque_offset, disturbance)
+    states, side_voltages, parameters, torque_gain, torque_offset, disturbance = args
+    return _rk4_step_batch(
+        states, side_voltages, torque_gain, torque_offset, disturbance, parameters, float(dt)
+    )

@@ -1,0 +1,380 @@
+"""The rover's equations of motion and sensors (paper eqs 9-22), written once for numba.
+
+State vector (20 entries, SI units), in this order::
+
+    position_x, position_y, position_z        world frame W, z down                  [m]
+    roll, pitch, yaw                          Euler angles of body B in W            [rad]
+    surge_velocity, sway_velocity, heave_velocity   body-frame velocity v            [m/s]
+    roll_rate, pitch_rate, yaw_rate           body-frame angular velocity omega      [rad/s]
+    motor_current_1 .. motor_current_4        armature currents                      [A]
+    motor_speed_1 .. motor_speed_4            motor (wheel) speeds                   [rad/s]
+
+Motors are numbered clockwise from the rear-left (1 rear-left, 2 front-left, 3 front-right,
+4 rear-right); the left pair gets the left voltage and the right pair the right voltage.
+Yaw is positive from x toward y, i.e. a right turn with z pointing down.
+
+The rigid body is the full 6-DOF Newton-Euler model; it is held on the horizontal plane by the
+ground contact, whose reaction cancels the heave, roll and pitch accelerations (see
+:func:`state_derivative_row`).  The motors are not loaded by the body (the paper's model): the
+motor subsystem is linear and independent of the rigid body, the body is driven by the motor
+torques.
+
+Each ``*_row`` function works on one rover and writes into preallocated arrays, so the compiled
+batch kernels (``rollout.py``) can call them without allocating; the public batched functions
+(:func:`state_derivative`, :func:`sensor_outputs`) loop them over a leading batch axis.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from .parameters import (
+    AIR_DENSITY,
+    AREA_X,
+    AREA_Y,
+    BACK_EMF_CONSTANT,
+    BASE_FRICTION,
+    DRAG_COEFFICIENT,
+    EFFICIENCY_OFFSET,
+    EFFICIENCY_SLOPE,
+    FRICTION_HEAVE,
+    FRICTION_PITCH,
+    FRICTION_ROLL,
+    FRICTION_SURGE,
+    FRICTION_SWAY,
+    FRICTION_YAW,
+    GRAVITY,
+    INDUCTANCE,
+    INERTIA_XX,
+    INERTIA_YY,
+    INERTIA_ZZ,
+    MASS,
+    MOTOR_INERTIA,
+    RESISTANCE,
+    TORQUE_CONSTANT,
+    VISCOUS_FRICTION,
+    WHEEL_MOMENT_ARM,
+    WHEEL_RADIUS,
+)
+
+STATE_NAMES: tuple[str, ...] = (
+    "position_x",
+    "position_y",
+    "position_z",
+    "roll",
+    "pitch",
+    "yaw",
+    "surge_velocity",
+    "sway_velocity",
+    "heave_velocity",
+    "roll_rate",
+    "pitch_rate",
+    "yaw_rate",
+    "motor_current_1",
+    "motor_current_2",
+    "motor_current_3",
+    "motor_current_4",
+    "motor_speed_1",
+    "motor_speed_2",
+    "motor_speed_3",
+    "motor_speed_4",
+)
+N_STATES = len(STATE_NAMES)
+OUTPUT_NAMES: tuple[str, ...] = (
+    "position_x",
+    "position_y",
+    "position_z",
+    "roll",
+    "pitch",
+    "yaw",
+    "accel_x",
+    "accel_y",
+    "accel_z",
+    "gyro_x",
+    "gyro_y",
+    "gyro_z",
+    "encoder_1",
+    "encoder_2",
+    "encoder_3",
+    "encoder_4",
+)
+N_OUTPUTS = len(OUTPUT_NAMES)
+INPUT_NAMES: tuple[str, ...] = ("voltage_left", "voltage_right")
+PROCESS_NAMES: tuple[str, ...] = ("torque_1", "torque_2", "torque_3", "torque_4")
+N_MOTORS = 4
+
+# State indices used by the kernels.
+POSITION = 0  # x, y, z at 0, 1, 2
+ATTITUDE = 3  # roll, pitch, yaw at 3, 4, 5
+YAW = 5
+VELOCITY = 6  # surge, sway, heave at 6, 7, 8
+SURGE = 6
+SWAY = 7
+RATE = 9  # roll, pitch, yaw rates at 9, 10, 11
+YAW_RATE = 11
+CURRENT = 12  # motor currents at 12..15
+SPEED = 16  # motor speeds at 16..19
+# Output indices used by the kernels.
+ACCEL = 6
+ACCEL_X = 6
+GYRO = 9
+GYRO_Z = 11
+ENCODER = 12
+
+# Side of each motor for the yaw moment: +1 left (pushes the nose right), -1 right.
+MOTOR_SIDE = np.array([1.0, 1.0, -1.0, -1.0])
+# Below this speed [m/s] the slip angle (eq 15) is undefined and taken as zero.
+SLIP_SPEED_THRESHOLD = 1e-6
+
+
+@njit(cache=True)
+def motor_torque(current: float, parameters: np.ndarray) -> float:
+    """Shaft torque [N m] of one motor from its current [A] (eq 18, efficiency on signed current)."""
+    efficiency = parameters[EFFICIENCY_SLOPE] * current + parameters[EFFICIENCY_OFFSET]
+    return parameters[TORQUE_CONSTANT] * current * efficiency
+
+
+@njit(cache=True)
+def wheel_torque(state, motor: int, torque_gain, torque_offset, parameters) -> float:
+    """Torque [N m] of one wheel with process faults applied: ``tau * (1 + gain) + offset``."""
+    nominal = motor_torque(state[CURRENT + motor], parameters)
+    return nominal * (1.0 + torque_gain[motor]) + torque_offset[motor]
+
+
+@njit(cache=True)
+def process_torques_row(state, torque_gain, torque_offset, parameters, torque_out) -> None:
+    """The four wheel torques [N m] (the paper's process variables p, eq 25)."""
+    for motor in range(N_MOTORS):
+        torque_out[motor] = wheel_torque(state, motor, torque_gain, torque_offset, parameters)
+
+
+@njit(cache=True)
+def body_force_moment(state, torque_gain, torque_offset, disturbance, parameters):
+    """Net body-frame force [N] and moment [N m] (eqs 13-15) plus an external disturbance.
+
+    Returns ``(Fx, Fy, Fz, Mx, My, Mz)``.  ``disturbance`` holds a body-frame force (3) then
+    moment (3), e.g. soft soil or wind; it is not a fault.  Drag is written as
+    ``-1/2 rho Cd |v| (Ax u, Ay v)``, which equals eq 13's ``-1/2 rho Cd |v|^2 (Ax cos beta,
+    Ay sin beta)`` in forward motion and still opposes the motion in reverse.
+    """
+    u = state[VELOCITY]
+    v = state[VELOCITY + 1]
+    w = state[VELOCITY + 2]
+    speed = math.sqrt(u * u + v * v + w * w)
+    if speed > SLIP_SPEED_THRESHOLD:
+        sin_slip = v / speed
+        cos_slip = math.sqrt(max(0.0, 1.0 - sin_slip * sin_slip))
+    else:
+        sin_slip = 0.0
+        cos_slip = 1.0
+
+    total_torque = 0.0
+    yaw_torque = 0.0
+    for motor in range(N_MOTORS):
+        torque = wheel_torque(state, motor, torque_gain, torque_offset, parameters)
+        total_torque += torque
+        yaw_torque += MOTOR_SIDE[motor] * torque
+
+    weight = parameters[MASS] * parameters[GRAVITY]
+    wheel_radius = parameters[WHEEL_RADIUS]
+    moment_arm = parameters[WHEEL_MOMENT_ARM]
+    drag = 0.5 * parameters[AIR_DENSITY] * parameters[DRAG_COEFFICIENT] * speed
+    propulsion = total_torque / wheel_radius
+    angular_friction = weight * moment_arm
+
+    force_x = (
+        propulsion * cos_slip
+        - drag * parameters[AREA_X] * u
+        - weight * parameters[FRICTION_SURGE] * u
+        + disturbance[0]
+    )
+    force_y = (
+        propulsion * sin_slip
+        - drag * parameters[AREA_Y] * v
+        - weight * parameters[FRICTION_SWAY] * v
+        + disturbance[1]
+    )
+    force_z = -weight * parameters[FRICTION_HEAVE] * w + disturbance[2]
+    moment_x = -angular_friction * parameters[FRICTION_ROLL] * state[RATE] + disturbance[3]
+    moment_y = -angular_friction * parameters[FRICTION_PITCH] * state[RATE + 1] + disturbance[4]
+    moment_z = (
+        moment_arm * yaw_torque / wheel_radius
+        - angular_friction * parameters[FRICTION_YAW] * state[RATE + 2]
+        + disturbance[5]
+    )
+    return force_x, force_y, force_z, moment_x, moment_y, moment_z
+
+
+@njit(cache=True)
+def motor_derivative_row(state, side_voltage, parameters, derivative_out) -> None:
+    """Current and speed rates of the four DC motors (eqs 16-17); linear, unloaded by the body.
+
+    ``side_voltage`` is (left, right) [V]: motors 1 and 2 take the left, 3 and 4 the right.
+    """
+    resistance = parameters[RESISTANCE]
+    inductance = parameters[INDUCTANCE]
+    back_emf = parameters[BACK_EMF_CONSTANT]
+    torque_constant = parameters[TORQUE_CONSTANT]
+    damping = parameters[VISCOUS_FRICTION] + parameters[BASE_FRICTION]
+    inertia = parameters[MOTOR_INERTIA]
+    for motor in range(N_MOTORS):
+        current = state[CURRENT + motor]
+        speed = state[SPEED + motor]
+        derivative_out[CURRENT + motor] = (
+            side_voltage[motor // 2] - resistance * current - back_emf * speed
+        ) / inductance
+        derivative_out[SPEED + motor] = (torque_constant * current - damping * speed) / inertia
+
+
+@njit(cache=True)
+def state_derivative_row(
+    state, side_voltage, torque_gain, torque_offset, disturbance, parameters, derivative_out
+) -> None:
+    """d(state)/dt of one rover (eqs 9-18) for the (left, right) voltages [V]."""
+    force_x, force_y, force_z, moment_x, moment_y, moment_z = body_force_moment(
+        state, torque_gain, torque_offset, disturbance, parameters
+    )
+    roll, pitch, yaw = state[ATTITUDE], state[ATTITUDE + 1], state[ATTITUDE + 2]
+    u, v, w = state[VELOCITY], state[VELOCITY + 1], state[VELOCITY + 2]
+    p, q, r = state[RATE], state[RATE + 1], state[RATE + 2]
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+
+    # Translational kinematics, r' = R_WB v (eqs 9-10).
+    derivative_out[0] = cp * cy * u + (sr * sp * cy - cr * sy) * v + (cr * sp * cy + sr * sy) * w
+    derivative_out[1] = cp * sy * u + (sr * sp * sy + cr * cy) * v + (cr * sp * sy - sr * cy) * w
+    derivative_out[2] = -sp * u + sr * cp * v + cr * cp * w
+    # Rotational kinematics, eta' = R_eta omega (eq 11).
+    derivative_out[3] = p + (sr * q + cr * r) * math.tan(pitch)
+    derivative_out[4] = cr * q - sr * r
+    derivative_out[5] = (sr * q + cr * r) / cp
+
+    # Newton-Euler (eq 12): v' = F/m - omega x v, omega' = I^-1 (M - omega x I omega).
+    mass = parameters[MASS]
+    ixx, iyy, izz = parameters[INERTIA_XX], parameters[INERTIA_YY], parameters[INERTIA_ZZ]
+    derivative_out[6] = force_x / mass - (q * w - r * v)
+    derivative_out[7] = force_y / mass - (r * u - p * w)
+    derivative_out[8] = force_z / mass - (p * v - q * u)
+    derivative_out[9] = (moment_x - (izz - iyy) * q * r) / ixx
+    derivative_out[10] = (moment_y - (ixx - izz) * r * p) / iyy
+    derivative_out[11] = (moment_z - (iyy - ixx) * p * q) / izz
+    # Ground contact: its reaction holds the body on the plane (no heave, roll or pitch motion).
+    derivative_out[8] = 0.0
+    derivative_out[9] = 0.0
+    derivative_out[10] = 0.0
+
+    motor_derivative_row(state, side_voltage, parameters, derivative_out)
+
+
+@njit(cache=True)
+def sensor_outputs_row(state, torque_gain, torque_offset, disturbance, parameters, output_out):
+    """The 16 fault-free, noise-free sensor readings of one rover (eqs 19-22).
+
+    The accelerometer gives specific force ``F/m - g R_BW z_W`` (not dv/dt); at rest on the plane
+    it reads (0, 0, -g) with z down.  Gyros give body rates, encoders the motor speeds.
+    """
+    force_x, force_y, force_z, _, _, _ = body_force_moment(
+        state, torque_gain, torque_offset, disturbance, parameters
+    )
+    roll, pitch = state[ATTITUDE], state[ATTITUDE + 1]
+    gravity = parameters[GRAVITY]
+    mass = parameters[MASS]
+    for axis in range(6):
+        output_out[axis] = state[POSITION + axis]
+    output_out[ACCEL] = force_x / mass + gravity * math.sin(pitch)
+    output_out[ACCEL + 1] = force_y / mass - gravity * math.sin(roll) * math.cos(pitch)
+    output_out[ACCEL + 2] = force_z / mass - gravity * math.cos(roll) * math.cos(pitch)
+    for axis in range(3):
+        output_out[GYRO + axis] = state[RATE + axis]
+    for motor in range(N_MOTORS):
+        output_out[ENCODER + motor] = state[SPEED + motor]
+
+
+def _batch_inputs(states, side_voltages, parameters, torque_gain, torque_offset, disturbance):
+    states = np.ascontiguousarray(np.atleast_2d(states), dtype=np.float64)
+    n = states.shape[0]
+    side_voltages = np.ascontiguousarray(
+        np.broadcast_to(side_voltages, (n, 2)), dtype=np.float64
+    )
+    parameters = np.ascontiguousarray(
+        np.broadcast_to(parameters, (n, parameters.shape[-1])), dtype=np.float64
+    )
+    zeros4 = np.zeros((n, N_MOTORS))
+    torque_gain = zeros4 if torque_gain is None else np.broadcast_to(torque_gain, (n, N_MOTORS))
+    torque_offset = (
+        zeros4 if torque_offset is None else np.broadcast_to(torque_offset, (n, N_MOTORS))
+    )
+    disturbance = np.zeros((n, 6)) if disturbance is None else np.broadcast_to(disturbance, (n, 6))
+    return (
+        states,
+        side_voltages,
+        parameters,
+        np.ascontiguousarray(torque_gain, dtype=np.float64),
+        np.ascontiguousarray(torque_offset, dtype=np.float64),
+        np.ascontiguousarray(disturbance, dtype=np.float64),
+    )
+
+
+@njit(cache=True, parallel=True)
+def _state_derivative_batch(states, side_voltages, torque_gain, torque_offset, disturbance, params):
+    derivatives = np.empty_like(states)
+    for env in prange(states.shape[0]):
+        state_derivative_row(
+            states[env],
+            side_voltages[env],
+            torque_gain[env],
+            torque_offset[env],
+            disturbance[env],
+            params[env],
+            derivatives[env],
+        )
+    return derivatives
+
+
+@njit(cache=True, parallel=True)
+def _sensor_outputs_batch(states, torque_gain, torque_offset, disturbance, params):
+    outputs = np.empty((states.shape[0], N_OUTPUTS))
+    for env in prange(states.shape[0]):
+        sensor_outputs_row(
+            states[env], torque_gain[env], torque_offset[env], disturbance[env], params[env],
+            outputs[env],
+        )
+    return outputs
+
+
+def state_derivative(
+    states: np.ndarray,
+    side_voltages: np.ndarray,
+    parameters: np.ndarray,
+    torque_gain: np.ndarray | None = None,
+    torque_offset: np.ndarray | None = None,
+    disturbance: np.ndarray | None = None,
+) -> np.ndarray:
+    """d(state)/dt for a batch: states ``(N, 20)``, side voltages ``(N, 2)`` [V] -> ``(N, 20)``.
+
+    ``parameters`` is ``RoverParameters.to_vector()`` or one such row per rover.  Process faults
+    (``torque_gain``, ``torque_offset``, ``(N, 4)``) and a body-frame ``disturbance`` ``(N, 6)``
+    default to none.
+    """
+    args = _batch_inputs(states, side_voltages, parameters, torque_gain, torque_offset, disturbance)
+    states, side_voltages, parameters, torque_gain, torque_offset, disturbance = args
+    return _state_derivative_batch(
+        states, side_voltages, torque_gain, torque_offset, disturbance, parameters
+    )
+
+
+def sensor_outputs(
+    states: np.ndarray,
+    parameters: np.ndarray,
+    torque_gain: np.ndarray | None = None,
+    torque_offset: np.ndarray | None = None,
+    disturbance: np.ndarray | None = None,
+) -> np.ndarray:
+    """Noise-free, fault-free sensor readings ``(N, 16)`` of a batch of states ``(N, 20)``."""
+    args = _batch_inputs(states, np.zeros(2), parameters, torque_gain, torque_offset, disturbance)
+    states, _, parameters, torque_gain, torque_offset, disturbance = args
+    return _sensor_outputs_batch(states, torque_gain, torque_offset, disturbance, parameters)

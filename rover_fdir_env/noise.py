@@ -1,0 +1,96 @@
+"""Sensor noise, biases and quantisation (all off by default).
+
+``SensorNoise.realistic()`` gives figures for the sensors of the Glasgow lab rover:
+
+* motion capture (OptiTrack): 0.2 mm position and 0.05 deg attitude white noise, OptiTrack's
+  typical sub-millimetre marker accuracy;
+* accelerometer (MEMS, MPU-6050 class): noise density 400 ug/sqrt(Hz) over a 50 Hz bandwidth,
+  about 0.028 m/s^2, and a residual bias of 0.02 m/s^2 (1 sigma) after calibration;
+* gyroscope (same class): 0.005 deg/s/sqrt(Hz) over 50 Hz, about 6e-4 rad/s, bias 1e-3 rad/s;
+* encoders: quadrature encoders of 100 counts per revolution (x4 decoding) on a 30:1 gearbox,
+  counted over 10 ms, quantise speed to 2 pi / 12000 / 0.01 = 0.052 rad/s.
+
+Biases are drawn once per run from N(0, bias_std); white noise at every sample.  The measured
+value is ``quantise(true + bias + noise)``, and faults act on that.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from .model import N_OUTPUTS
+
+# Channel groups of the 16 outputs: position 0-2, attitude 3-5, accel 6-8, gyro 9-11, encoders 12-15.
+_GROUPS = {"position": slice(0, 3), "attitude": slice(3, 6), "accel": slice(6, 9),
+           "gyro": slice(9, 12), "encoder": slice(12, 16)}
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """White-noise and bias standard deviations per sensor group, and the encoder quantum."""
+
+    position_std: float = 0.0  # m
+    attitude_std: float = 0.0  # rad
+    accel_std: float = 0.0  # m/s^2
+    gyro_std: float = 0.0  # rad/s
+    encoder_std: float = 0.0  # rad/s
+    position_bias_std: float = 0.0  # m
+    attitude_bias_std: float = 0.0  # rad
+    accel_bias_std: float = 0.0  # m/s^2
+    gyro_bias_std: float = 0.0  # rad/s
+    encoder_bias_std: float = 0.0  # rad/s
+    encoder_resolution: float = 0.0  # rad/s, 0 = no quantisation
+
+    def __post_init__(self) -> None:
+        for field in fields(self):
+            value = getattr(self, field.name)
+            if not math.isfinite(value) or value < 0.0:
+                raise ValueError(f"SensorNoise.{field.name} must be finite and >= 0, got {value!r}")
+
+    @classmethod
+    def realistic(cls) -> SensorNoise:
+        """The figures in the module docstring."""
+        return cls(
+            position_std=2e-4,
+            attitude_std=math.radians(0.05),
+            accel_std=0.028,
+            gyro_std=6e-4,
+            encoder_std=0.0,
+            accel_bias_std=0.02,
+            gyro_bias_std=1e-3,
+            encoder_resolution=2.0 * math.pi / 12000.0 / 0.01,
+        )
+
+    def scaled(self, factor: float) -> SensorNoise:
+        """Every figure multiplied by ``factor`` (e.g. 2 for the benchmark's twice-the-noise set)."""
+        if not math.isfinite(factor) or factor < 0.0:
+            raise ValueError(f"noise scale factor must be finite and >= 0, got {factor!r}")
+        return replace(self, **{f.name: getattr(self, f.name) * factor for f in fields(self)})
+
+    @property
+    def is_silent(self) -> bool:
+        """True when measurements are exact."""
+        return all(getattr(self, f.name) == 0.0 for f in fields(self))
+
+    def std_vector(self) -> np.ndarray:
+        """White-noise standard deviation of each of the 16 outputs."""
+        return self._per_channel("_std")
+
+    def bias_std_vector(self) -> np.ndarray:
+        """Bias standard deviation of each of the 16 outputs."""
+        return self._per_channel("_bias_std")
+
+    def quantum_vector(self) -> np.ndarray:
+        """Quantisation step of each output (0 where not quantised)."""
+        quantum = np.zeros(N_OUTPUTS)
+        quantum[_GROUPS["encoder"]] = self.encoder_resolution
+        return quantum
+
+    def _per_channel(self, suffix: str) -> np.ndarray:
+        vector = np.zeros(N_OUTPUTS)
+        for group, channels in _GROUPS.items():
+            vector[channels] = getattr(self, group + suffix)
+        return vector

@@ -1,0 +1,247 @@
+"""The true rover in closed loop: scenarios in, measurements out.
+
+Each step ``k`` (time ``t_k = k dt``) the controller turns the latest measurement ``y_k`` into the
+commanded voltages ``u_k`` (what the rover logs as its input), input faults corrupt what reaches
+the motors, the faulted rover is integrated to ``x_{k+1}`` under process faults and disturbances,
+and the sensors read ``y_{k+1}`` (noise, bias, quantisation, then output faults).  A step emits
+``(u_k, y_{k+1}, dy/dt_{k+1})``: the exact output rates are what the noise-free paper cases feed
+Genisa (accelerometer rates are not provided and read NaN).
+
+:class:`RoverBatch` holds any number of rovers, each with its own scenario, as arrays; the work is
+one compiled kernel over the batch (``advance_rovers``), so one rover and a thousand share code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from .disturbances import N_DISTURBANCE_FIELDS, disturbance_row
+from .faults import (
+    FIRST_INPUT_SLOT,
+    N_FAULT_COLUMNS,
+    SLOT,
+    apply_fault_rates_row,
+    apply_faults_row,
+    compile_faults,
+    torque_fault_row,
+)
+from .guidance import (
+    N_CONTROLLER_STATES,
+    controller_step_row,
+    reset_controller_row,
+)
+from .integrators import RK4_SCRATCH_ROWS, rk4_step_row
+from .model import (
+    ATTITUDE,
+    N_MOTORS,
+    N_OUTPUTS,
+    N_STATES,
+    POSITION,
+    YAW,
+    sensor_outputs_row,
+    state_derivative_row,
+)
+from .scenarios import Scenario
+
+# Output channel -> index of the state whose derivative is that channel's rate (-1: none).
+OUTPUT_RATE_STATE = np.array([0, 1, 2, 3, 4, 5, -1, -1, -1, 9, 10, 11, 16, 17, 18, 19])
+
+
+@njit(cache=True)
+def measure_row(
+    state, time, faults, held, parameters, disturbance_spec, noise_std, noise_bias, quantum,
+    noise_draw, work4a, work4b, load, output_out,
+) -> None:
+    """What the sensors read at ``time``: truth, then bias + noise, quantisation, output faults."""
+    torque_fault_row(faults, time, work4a, work4b)
+    disturbance_row(disturbance_spec, state[YAW], time, load)
+    sensor_outputs_row(state, work4a, work4b, load, parameters, output_out)
+    if noise_draw.shape[0] > 0:
+        for channel in range(N_OUTPUTS):
+            value = output_out[channel] + noise_bias[channel] + noise_std[channel] * noise_draw[channel]
+            if quantum[channel] > 0.0:
+                value = np.round(value / quantum[channel]) * quantum[channel]
+            output_out[channel] = value
+    apply_faults_row(faults, held, time, output_out, 0)
+
+
+@njit(cache=True, parallel=True)
+def reset_rovers(
+    start_poses, faults, held, parameters, disturbances, noise_std, noise_bias, quantum,
+    noise_draws, states_out, controller_states_out, measured_outputs_out,
+):
+    """Put every rover at rest at its start pose and take its first measurement (t = 0)."""
+    for env in prange(states_out.shape[0]):
+        work4a = np.empty(N_MOTORS)
+        work4b = np.empty(N_MOTORS)
+        load = np.empty(6)
+        state = states_out[env]
+        state[:] = 0.0
+        state[POSITION] = start_poses[env, 0]
+        state[POSITION + 1] = start_poses[env, 1]
+        state[ATTITUDE + 2] = start_poses[env, 2]
+        held[env, :] = np.nan
+        reset_controller_row(start_poses[env, 2], controller_states_out[env])
+        measure_row(
+            state, 0.0, faults[env], held[env], parameters[env], disturbances[env],
+            noise_std[env], noise_bias[env], quantum[env], noise_draws[env],
+            work4a, work4b, load, measured_outputs_out[env],
+        )
+
+
+@njit(cache=True, parallel=True)
+def advance_rovers(
+    step_index, states, measured_outputs, controller_states, faults, held, parameters,
+    controller_gains, waypoints, n_waypoints, disturbances, noise_std, noise_bias, quantum,
+    noise_draws, dt, inputs_out, outputs_out, rates_out, true_states_out,
+):
+    """Advance every rover by ``inputs_out.shape[1]`` steps, writing what each step emits.
+
+    ``noise_draws`` is ``(N, K, 16)`` standard normals, or ``(N, K, 0)`` for exact sensors.
+    ``step_index``, ``states``, ``measured_outputs``, ``controller_states`` and ``held`` are
+    updated in place so the next call carries on.
+    """
+    n_steps = inputs_out.shape[1]
+    for env in prange(states.shape[0]):
+        scratch = np.empty((RK4_SCRATCH_ROWS, N_STATES))
+        next_state = np.empty(N_STATES)
+        derivative = np.empty(N_STATES)
+        applied = np.empty(2)
+        torque_gain = np.empty(N_MOTORS)
+        torque_offset = np.empty(N_MOTORS)
+        load = np.empty(6)
+        state = states[env]
+        for step in range(n_steps):
+            time = step_index[env] * dt
+            command = inputs_out[env, step]
+            controller_step_row(
+                measured_outputs[env], waypoints[env], n_waypoints[env], controller_gains[env],
+                parameters[env], dt, controller_states[env], command,
+            )
+            applied[0] = command[0]
+            applied[1] = command[1]
+            apply_faults_row(faults[env], held[env], time, applied, FIRST_INPUT_SLOT)
+            torque_fault_row(faults[env], time, torque_gain, torque_offset)
+            disturbance_row(disturbances[env], state[YAW], time, load)
+            rk4_step_row(
+                state, applied, torque_gain, torque_offset, load, parameters[env], dt, scratch,
+                next_state,
+            )
+            state[:] = next_state
+            step_index[env] += 1
+            time = step_index[env] * dt
+            measure_row(
+                state, time, faults[env], held[env], parameters[env], disturbances[env],
+                noise_std[env], noise_bias[env], quantum[env], noise_draws[env, step],
+                torque_gain, torque_offset, load, measured_outputs[env],
+            )
+            outputs_out[env, step] = measured_outputs[env]
+            true_states_out[env, step] = state
+            # Exact output rates of the true system (faults and disturbance at t_{k+1}).
+            torque_fault_row(faults[env], time, torque_gain, torque_offset)
+            disturbance_row(disturbances[env], state[YAW], time, load)
+            state_derivative_row(
+                state, applied, torque_gain, torque_offset, load, parameters[env], derivative
+            )
+            rates = rates_out[env, step]
+            for channel in range(N_OUTPUTS):
+                source = OUTPUT_RATE_STATE[channel]
+                rates[channel] = derivative[source] if source >= 0 else np.nan
+            apply_fault_rates_row(faults[env], time, rates, 0)
+
+
+@dataclass
+class Measurements:
+    """What ``K`` steps of ``N`` rovers emitted; arrays are ``(N, K, ...)``."""
+
+    inputs: np.ndarray  # commanded (measured) side voltages u_k [V]
+    outputs: np.ndarray  # sensor readings y_{k+1}
+    rates: np.ndarray  # exact d(y)/dt at t_{k+1} (NaN for the accelerometer)
+    true_states: np.ndarray  # x_{k+1} of the true rover
+
+
+def _pad_rows(arrays: list[np.ndarray], width: int, fill: float) -> np.ndarray:
+    n_rows = max([len(a) for a in arrays] + [1])
+    out = np.full((len(arrays), n_rows, width), fill)
+    for env, array in enumerate(arrays):
+        out[env, : len(array)] = array
+    return out
+
+
+class RoverBatch:
+    """``N`` faulted rovers in closed loop, one :class:`Scenario` each."""
+
+    def __init__(self, scenarios: list[Scenario], dt: float = 0.01) -> None:
+        if not scenarios:
+            raise ValueError("RoverBatch needs at least one scenario")
+        if not np.isfinite(dt) or dt <= 0.0:
+            raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        self.dt = float(dt)
+        self.scenarios = list(scenarios)
+        n = len(scenarios)
+        self.n_envs = n
+        fault_tables = [compile_faults(s.faults) for s in scenarios]
+        self.faults = _pad_rows(fault_tables, N_FAULT_COLUMNS, 0.0)
+        for env, table in enumerate(fault_tables):
+            self.faults[env, len(table) :, SLOT] = -1.0  # padding rows act on no slot
+        self.held = np.full(self.faults.shape[:2], np.nan)
+        self.parameters = np.stack([s.true_parameters.to_vector() for s in scenarios])
+        self.controller_gains = np.stack([s.controller.to_vector() for s in scenarios])
+        self.waypoints = _pad_rows([np.asarray(s.waypoints, float) for s in scenarios], 2, 0.0)
+        self.n_waypoints = np.array([len(s.waypoints) for s in scenarios], dtype=np.int64)
+        self.disturbances = np.stack([s.disturbance.to_vector() for s in scenarios])
+        assert self.disturbances.shape[1] == N_DISTURBANCE_FIELDS
+        self.start_poses = np.array([s.start_pose for s in scenarios], dtype=np.float64)
+        self.noise_std = np.stack([s.noise.std_vector() for s in scenarios])
+        self.quantum = np.stack([s.noise.quantum_vector() for s in scenarios])
+        self.noisy = not all(s.noise.is_silent for s in scenarios)
+        self.states = np.zeros((n, N_STATES))
+        self.controller_states = np.zeros((n, N_CONTROLLER_STATES))
+        self.measured_outputs = np.zeros((n, N_OUTPUTS))
+        self.step_index = np.zeros(n, dtype=np.int64)
+        self.noise_bias = np.zeros((n, N_OUTPUTS))
+        self._noise_rngs: list[np.random.Generator] = []
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to t = 0 with fresh, seed-determined noise streams and biases."""
+        self._noise_rngs = []
+        for env, scenario in enumerate(self.scenarios):
+            bias_seed, noise_seed = np.random.SeedSequence(scenario.seed).spawn(2)
+            bias_rng = np.random.default_rng(bias_seed)
+            self.noise_bias[env] = scenario.noise.bias_std_vector() * bias_rng.standard_normal(
+                N_OUTPUTS
+            )
+            self._noise_rngs.append(np.random.default_rng(noise_seed))
+        self.step_index[:] = 0
+        reset_rovers(
+            self.start_poses, self.faults, self.held, self.parameters, self.disturbances,
+            self.noise_std, self.noise_bias, self.quantum, self._draw_noise(1)[:, 0],
+            self.states, self.controller_states, self.measured_outputs,
+        )
+
+    def _draw_noise(self, n_steps: int) -> np.ndarray:
+        if not self.noisy:
+            return np.zeros((self.n_envs, n_steps, 0))
+        return np.stack([rng.standard_normal((n_steps, N_OUTPUTS)) for rng in self._noise_rngs])
+
+    def advance(self, n_steps: int) -> Measurements:
+        """Run every rover ``n_steps`` control periods further."""
+        n = self.n_envs
+        out = Measurements(
+            inputs=np.empty((n, n_steps, 2)),
+            outputs=np.empty((n, n_steps, N_OUTPUTS)),
+            rates=np.empty((n, n_steps, N_OUTPUTS)),
+            true_states=np.empty((n, n_steps, N_STATES)),
+        )
+        advance_rovers(
+            self.step_index, self.states, self.measured_outputs, self.controller_states,
+            self.faults, self.held, self.parameters, self.controller_gains, self.waypoints,
+            self.n_waypoints, self.disturbances, self.noise_std, self.noise_bias, self.quantum,
+            self._draw_noise(n_steps), self.dt, out.inputs, out.outputs, out.rates,
+            out.true_states,
+        )
+        return out
