@@ -1,0 +1,310 @@
+"""Genisa inverse simulation (paper section 3, Fig. 3), batched and compiled.
+
+At each step, from the module's accepted state ``x_k``, Newton-Raphson finds the side voltages
+``u_k`` (held over the step) whose one-step RK4 integration makes the module's two *driving
+quantities* at ``t_{k+1}`` match the measured ones; ``x_{k+1}`` is then accepted.
+
+A driving quantity is an output channel of *order* 0 (the output itself, e.g. ``accel_x``, which
+has relative degree 1 from the voltages) or of order 1 (its time derivative plus a small feedback
+of the output itself, ``dy/dt + k y``, for channels of relative degree 2 such as ``gyro_z`` and the
+encoders).  Matching a degree-2 output directly makes the solution ring (a sampling zero near -1
+becomes a pole of the inverse); the ``k y`` term, k about 2 1/s, stops the integral drifting
+(``model.md``).  Order-1 channels must be states of the model (pose, gyros, encoders).
+
+Newton uses a forward-difference Jacobian (2 extra RK4 steps), kept for the step's iterations
+(a chord method; refreshed when an iteration fails to reduce the mismatch), solves the 2x2 system
+in closed form, damps each update to ``max_step`` volts, bounds the voltages to
+``+-input_bound`` and stops on the size of the update (the Jacobian is small, so an output
+tolerance would mislead).  A step that cannot match (an accelerometer bias asks for more torque
+than the motors' 0.237 N m peak) ends unconverged after ``max_iterations`` with finite values:
+non-convergence is a symptom, reported per step, never a crash or a NaN.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from .integrators import RK4_SCRATCH_ROWS, rk4_step, rk4_step_row
+from .model import N_MOTORS, N_OUTPUTS, N_STATES, OUTPUT_NAMES, sensor_outputs_row, state_derivative_row
+
+# Output channel -> state index whose derivative is that channel's rate (-1: not a state).
+OUTPUT_RATE_STATE = np.array([0, 1, 2, 3, 4, 5, -1, -1, -1, 9, 10, 11, 16, 17, 18, 19])
+
+# Layout of a compiled module row and of the Newton settings vector.
+CHANNEL_0, CHANNEL_1, ORDER_0, ORDER_1, GAIN_0, GAIN_1 = range(6)
+N_MODULE_FIELDS = 6
+TOLERANCE, MAX_ITERATIONS, MAX_STEP, INPUT_BOUND, DIFFERENCE_STEP = range(5)
+# Per-step diagnostics of each module.
+DIAGNOSTIC_NAMES = ("iterations", "converged", "mismatch")
+N_DIAGNOSTICS = 3
+# Rows of the (rows, 20) scratch array genisa_step_row needs.
+N_GENISA_WORK_ROWS = 11
+
+
+@dataclass(frozen=True)
+class InvSimModule:
+    """An InvSim module: its name (the estimator name in residuals) and its two driving channels.
+
+    ``orders[j]`` is 0 (match the output) or 1 (match ``d/dt y + feedback_gains[j] * y``).
+    """
+
+    name: str
+    channels: tuple[str, str]
+    orders: tuple[int, int]
+    feedback_gains: tuple[float, float] = (2.0, 2.0)
+
+    def __post_init__(self) -> None:
+        if not self.name.startswith("invsim_") or not self.name.replace("_", "").isalnum():
+            raise ValueError(f"InvSimModule.name must look like 'invsim_<word>', got {self.name!r}")
+        if len(self.channels) != 2 or len(set(self.channels)) != 2:
+            raise ValueError(f"InvSimModule.channels must be two different outputs, got {self.channels!r}")
+        for channel, order, gain in zip(self.channels, self.orders, self.feedback_gains, strict=True):
+            if channel not in OUTPUT_NAMES:
+                raise ValueError(
+                    f"InvSimModule.channels: {channel!r} is not an output; allowed: {', '.join(OUTPUT_NAMES)}"
+                )
+            if order not in (0, 1):
+                raise ValueError(f"InvSimModule.orders must be 0 or 1, got {order!r} for {channel}")
+            if order == 1 and OUTPUT_RATE_STATE[OUTPUT_NAMES.index(channel)] < 0:
+                raise ValueError(
+                    f"InvSimModule.orders: {channel} has no model rate, so its order must be 0"
+                )
+            if not math.isfinite(gain) or gain < 0.0:
+                raise ValueError(f"InvSimModule.feedback_gains must be finite and >= 0, got {gain!r}")
+
+    def to_vector(self) -> np.ndarray:
+        """The compiled row: channel indices, orders, feedback gains."""
+        return np.array(
+            [OUTPUT_NAMES.index(c) for c in self.channels] + list(self.orders) + list(self.feedback_gains),
+            dtype=np.float64,
+        )
+
+
+IMU_MODULE = InvSimModule("invsim_imu", ("accel_x", "gyro_z"), (0, 1), (0.0, 2.0))
+"""Driven by the IMU: forward specific force and the rate of the yaw rate (model.md defaults)."""
+ENCODER_MODULE = InvSimModule("invsim_encoder", ("encoder_1", "encoder_4"), (1, 1), (2.0, 2.0))
+"""Driven by the rates of the rear-left and rear-right encoders."""
+
+
+@dataclass(frozen=True)
+class NewtonSettings:
+    """Damped, bounded Newton-Raphson: tolerance and damping in volts."""
+
+    tolerance: float = 1e-9  # V, on the size of the update
+    max_iterations: int = 12
+    max_step: float = 2.0  # V per iteration
+    input_bound: float = 24.0  # V, twice the supply limit
+    difference_step: float = 1e-6  # V, finite-difference Jacobian
+
+    def __post_init__(self) -> None:
+        for name in ("tolerance", "max_step", "input_bound", "difference_step"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value <= 0.0:
+                raise ValueError(f"NewtonSettings.{name} must be positive, got {value!r}")
+        if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
+            raise ValueError(f"NewtonSettings.max_iterations must be an integer >= 1, got {self.max_iterations!r}")
+
+    def to_vector(self) -> np.ndarray:
+        """The settings vector :func:`genisa_step_row` reads."""
+        return np.array(
+            [self.tolerance, self.max_iterations, self.max_step, self.input_bound, self.difference_step]
+        )
+
+
+@njit(cache=True)
+def driving_quantities_row(state, side_voltage, module, parameters, zeros4, zeros6, work, quantities_out):
+    """The module's two driving quantities of the nominal model at ``state``."""
+    outputs = work[0, :N_OUTPUTS]
+    derivative = work[1]
+    sensor_outputs_row(state, zeros4, zeros4, zeros6, parameters, outputs)
+    if module[ORDER_0] + module[ORDER_1] > 0:
+        state_derivative_row(state, side_voltage, zeros4, zeros4, zeros6, parameters, derivative)
+    for j in range(2):
+        channel = int(module[CHANNEL_0 + j])
+        if module[ORDER_0 + j] == 0:
+            quantities_out[j] = outputs[channel]
+        else:
+            quantities_out[j] = (
+                derivative[OUTPUT_RATE_STATE[channel]] + module[GAIN_0 + j] * outputs[channel]
+            )
+
+
+@njit(cache=True)
+def measured_quantities_row(module, measured_output, measured_rate, quantities_out) -> None:
+    """The same two quantities from the measurements (rate = measured or filtered derivative)."""
+    for j in range(2):
+        channel = int(module[CHANNEL_0 + j])
+        if module[ORDER_0 + j] == 0:
+            quantities_out[j] = measured_output[channel]
+        else:
+            quantities_out[j] = measured_rate[channel] + module[GAIN_0 + j] * measured_output[channel]
+
+
+@njit(cache=True)
+def _mismatch(state, side_voltage, module, parameters, dt, target, zeros4, zeros6, scratch, work,
+              next_state_out, mismatch_out) -> None:
+    """One RK4 step from ``state`` under ``side_voltage``; mismatch of the driving quantities."""
+    rk4_step_row(state, side_voltage, zeros4, zeros4, zeros6, parameters, dt, scratch, next_state_out)
+    driving_quantities_row(next_state_out, side_voltage, module, parameters, zeros4, zeros6, work,
+                           mismatch_out)
+    mismatch_out[0] -= target[0]
+    mismatch_out[1] -= target[1]
+
+
+@njit(cache=True)
+def _jacobian(state, side_voltage, module, parameters, dt, target, base_mismatch, step, zeros4,
+              zeros6, scratch, work, probe_state, probe_voltage, probe_mismatch, jacobian_out):
+    for j in range(2):
+        probe_voltage[0] = side_voltage[0]
+        probe_voltage[1] = side_voltage[1]
+        probe_voltage[j] += step
+        _mismatch(state, probe_voltage, module, parameters, dt, target, zeros4, zeros6, scratch,
+                  work, probe_state, probe_mismatch)
+        jacobian_out[0, j] = (probe_mismatch[0] - base_mismatch[0]) / step
+        jacobian_out[1, j] = (probe_mismatch[1] - base_mismatch[1]) / step
+
+
+@njit(cache=True)
+def genisa_step_row(state, guess, target, module, parameters, settings, dt, work, next_state_out,
+                    voltage_out):
+    """Solve one Genisa step in place: ``voltage_out`` and ``next_state_out`` get the solution.
+
+    ``work`` is a ``(N_GENISA_WORK_ROWS, 20)`` scratch array.  Returns ``(iterations, converged, mismatch)`` with
+    the mismatch as the larger absolute error of the two driving quantities.
+    """
+    scratch = work[0:RK4_SCRATCH_ROWS]
+    quantity_work = work[RK4_SCRATCH_ROWS : RK4_SCRATCH_ROWS + 2]
+    probe_state = work[7]
+    zeros4 = work[8, :N_MOTORS]
+    zeros6 = work[8, N_MOTORS : N_MOTORS + 6]
+    small = work[9]  # voltages, mismatches and the Jacobian live here
+    zeros4[:] = 0.0
+    zeros6[:] = 0.0
+    mismatch = small[0:2]
+    probe_voltage = small[2:4]
+    probe_mismatch = small[4:6]
+    jacobian = work[10, :4].reshape((2, 2))
+
+    tolerance = settings[TOLERANCE]
+    max_iterations = int(settings[MAX_ITERATIONS])
+    max_step = settings[MAX_STEP]
+    bound = settings[INPUT_BOUND]
+    step = settings[DIFFERENCE_STEP]
+
+    voltage_out[0] = min(max(guess[0], -bound), bound)
+    voltage_out[1] = min(max(guess[1], -bound), bound)
+    _mismatch(state, voltage_out, module, parameters, dt, target, zeros4, zeros6, scratch,
+              quantity_work, next_state_out, mismatch)
+    error = max(abs(mismatch[0]), abs(mismatch[1]))
+    refresh = True
+    converged = False
+    iterations = 0
+    while iterations < max_iterations:
+        iterations += 1
+        if refresh:
+            _jacobian(state, voltage_out, module, parameters, dt, target, mismatch, step, zeros4,
+                      zeros6, scratch, quantity_work, probe_state, probe_voltage, probe_mismatch,
+                      jacobian)
+            refresh = False
+        determinant = jacobian[0, 0] * jacobian[1, 1] - jacobian[0, 1] * jacobian[1, 0]
+        if not abs(determinant) > 1e-300:
+            break  # singular (or NaN): no direction to move in
+        delta_0 = (jacobian[1, 1] * mismatch[0] - jacobian[0, 1] * mismatch[1]) / determinant
+        delta_1 = (jacobian[0, 0] * mismatch[1] - jacobian[1, 0] * mismatch[0]) / determinant
+        size = max(abs(delta_0), abs(delta_1))
+        if size > max_step:
+            delta_0 *= max_step / size
+            delta_1 *= max_step / size
+        new_0 = min(max(voltage_out[0] - delta_0, -bound), bound)
+        new_1 = min(max(voltage_out[1] - delta_1, -bound), bound)
+        moved = max(abs(new_0 - voltage_out[0]), abs(new_1 - voltage_out[1]))
+        voltage_out[0] = new_0
+        voltage_out[1] = new_1
+        _mismatch(state, voltage_out, module, parameters, dt, target, zeros4, zeros6, scratch,
+                  quantity_work, next_state_out, mismatch)
+        new_error = max(abs(mismatch[0]), abs(mismatch[1]))
+        if size <= tolerance:
+            converged = True
+            error = new_error
+            break
+        if moved == 0.0:
+            error = new_error
+            break  # pinned at the bound
+        if new_error >= error:
+            refresh = True  # the chord direction stopped helping: new Jacobian
+        error = new_error
+    return iterations, converged, error
+
+
+
+@njit(cache=True, parallel=True)
+def _genisa_step_batch(states, guesses, targets, module, parameters, settings, dt):
+    n = states.shape[0]
+    next_states = np.empty_like(states)
+    voltages = np.empty((n, 2))
+    diagnostics = np.empty((n, N_DIAGNOSTICS))
+    for env in prange(n):
+        work = np.empty((N_GENISA_WORK_ROWS, N_STATES))
+        iterations, converged, mismatch = genisa_step_row(
+            states[env], guesses[env], targets[env], module, parameters[env], settings, dt, work,
+            next_states[env], voltages[env],
+        )
+        diagnostics[env, 0] = iterations
+        diagnostics[env, 1] = 1.0 if converged else 0.0
+        diagnostics[env, 2] = mismatch
+    return voltages, next_states, diagnostics
+
+
+@njit(cache=True, parallel=True)
+def _driving_quantities_batch(states, voltages, module, parameters):
+    n = states.shape[0]
+    quantities = np.empty((n, 2))
+    for env in prange(n):
+        work = np.empty((2, N_STATES))
+        zeros4 = np.zeros(N_MOTORS)
+        zeros6 = np.zeros(6)
+        driving_quantities_row(states[env], voltages[env], module, parameters[env], zeros4, zeros6,
+                               work, quantities[env])
+    return quantities
+
+
+def genisa_step(
+    states: np.ndarray,
+    guesses: np.ndarray,
+    targets: np.ndarray,
+    module: InvSimModule,
+    parameters: np.ndarray,
+    dt: float = 0.01,
+    settings: NewtonSettings | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One Genisa step for a batch: states ``(N, 20)``, guesses and targets ``(N, 2)``.
+
+    Returns the voltages ``(N, 2)``, the accepted next states ``(N, 20)`` and the diagnostics
+    ``(N, 3)`` (iterations, converged, mismatch).
+    """
+    states = np.ascontiguousarray(np.atleast_2d(states), dtype=np.float64)
+    n = states.shape[0]
+    return _genisa_step_batch(
+        states,
+        np.ascontiguousarray(np.broadcast_to(guesses, (n, 2)), dtype=np.float64),
+        np.ascontiguousarray(np.broadcast_to(targets, (n, 2)), dtype=np.float64),
+        module.to_vector(),
+        np.ascontiguousarray(np.broadcast_to(parameters, (n, parameters.shape[-1])), dtype=np.float64),
+        (settings or NewtonSettings()).to_vector(),
+        float(dt),
+    )
+
+
+def one_step_driving_quantities(
+    states: np.ndarray, voltages: np.ndarray, module: InvSimModule, parameters: np.ndarray, dt: float = 0.01
+) -> np.ndarray:
+    """The map Newton inverts: voltages held over one RK4 step -> driving quantities at its end."""
+    states = np.atleast_2d(states)
+    voltages = np.ascontiguousarray(np.broadcast_to(voltages, (states.shape[0], 2)), dtype=np.float64)
+    next_states = rk4_step(states, voltages, parameters, dt)
+    params = np.ascontiguousarray(np.broadcast_to(parameters, (states.shape[0], parameters.shape[-1])))
+    return _driving_quantities_batch(next_states, voltages, module.to_vector(), params)

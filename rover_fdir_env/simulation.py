@@ -1,0 +1,166 @@
+"""``simulate()``: scenarios through the true rover and the residual suite, whole runs at once."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .disturbances import Disturbance
+from .faults import Fault
+from .guidance import DEFAULT_PATH
+from .invsim import DIAGNOSTIC_NAMES
+from .model import N_OUTPUTS, N_STATES
+from .noise import SensorNoise
+from .residuals import ResidualSuite, SuiteConfig, VARIABLE_NAMES
+from .rover import RoverBatch
+from .scenarios import Scenario
+
+CHUNK_STEPS = 500  # steps per kernel call: bounds memory for large batches
+
+
+@dataclass(frozen=True)
+class Run:
+    """One simulated episode: residuals and the signals behind them, one row per step.
+
+    Row ``k`` is time ``t = (k + 1) dt``; its input entries are the voltages held over the step
+    that ends there.
+    """
+
+    scenario: Scenario
+    time: np.ndarray  # (T,) s
+    names: tuple[str, ...]  # residual names
+    residuals: np.ndarray  # (T, R)
+    module_names: tuple[str, ...]
+    diagnostics: np.ndarray  # (T, modules, 3): iterations, converged, mismatch
+    inputs: np.ndarray  # (T, 2) commanded voltages [V]
+    outputs: np.ndarray  # (T, 16) measurements
+    true_states: np.ndarray  # (T, 20)
+    estimator_names: tuple[str, ...]
+    estimates: np.ndarray | None  # (T, estimators, 42) when recorded
+
+    def residual(self, name: str) -> np.ndarray:
+        """One residual's time series ``(T,)``."""
+        try:
+            return self.residuals[:, self.names.index(name)]
+        except ValueError:
+            raise ValueError(f"no residual named {name!r}; see Run.names") from None
+
+    def estimate(self, estimator: str, variable: str) -> np.ndarray:
+        """One estimator's value of one variable over time, e.g. ``("invsim_imu", "torque_1")``."""
+        if self.estimates is None:
+            raise ValueError("this run did not record estimates; simulate(..., record_estimates=True)")
+        if estimator not in self.estimator_names or variable not in VARIABLE_NAMES:
+            raise ValueError(
+                f"unknown estimator {estimator!r} or variable {variable!r}; estimators: "
+                f"{', '.join(self.estimator_names)}"
+            )
+        return self.estimates[:, self.estimator_names.index(estimator), VARIABLE_NAMES.index(variable)]
+
+    def diagnostic(self, module: str, name: str) -> np.ndarray:
+        """A module's per-step InvSim diagnostic: ``iterations``, ``converged`` or ``mismatch``."""
+        if module not in self.module_names or name not in DIAGNOSTIC_NAMES:
+            raise ValueError(
+                f"modules: {', '.join(self.module_names)}; diagnostics: {', '.join(DIAGNOSTIC_NAMES)}"
+            )
+        return self.diagnostics[:, self.module_names.index(module), DIAGNOSTIC_NAMES.index(name)]
+
+    def fault_signal(self, fault_index: int = 0) -> np.ndarray:
+        """The additive value of one of the scenario's faults at each row's time."""
+        return self.scenario.faults[fault_index].value(self.time)
+
+
+def suite_config_for(scenario: Scenario, config: SuiteConfig | None = None) -> SuiteConfig:
+    """The suite settings a scenario needs: exact rates without noise, the filter with it."""
+    if config is not None:
+        return config
+    derivatives = "exact" if scenario.noise.is_silent else "filter"
+    return SuiteConfig(parameters=scenario.parameters, derivatives=derivatives)
+
+
+def simulate_batch(
+    scenarios: Sequence[Scenario],
+    suite_config: SuiteConfig | None = None,
+    record_estimates: bool = False,
+    dt: float = 0.01,
+) -> list[Run]:
+    """Simulate several scenarios in one batch (they must share a duration)."""
+    durations = {s.duration for s in scenarios}
+    if len(durations) != 1:
+        raise ValueError(f"simulate_batch needs scenarios of one duration, got {sorted(durations)}")
+    config = suite_config_for(scenarios[0], suite_config)
+    if suite_config is None and len({s.noise.is_silent for s in scenarios}) > 1:
+        raise ValueError("mixing noisy and exact scenarios needs an explicit suite_config")
+    config = replace(config, dt=dt)
+    n_steps = int(round(durations.pop() / dt))
+    rovers = RoverBatch(list(scenarios), dt=dt)
+    suite = ResidualSuite(config, n_envs=len(scenarios))
+    suite.reset(
+        rovers.states,
+        rovers.measured_outputs,
+        parameters=np.stack([s.parameters.to_vector() for s in scenarios]),
+    )
+    n = len(scenarios)
+    residuals = np.empty((n, n_steps, suite.n_residuals))
+    diagnostics = np.empty((n, n_steps, len(suite.module_names), len(DIAGNOSTIC_NAMES)))
+    inputs = np.empty((n, n_steps, 2))
+    outputs = np.empty((n, n_steps, N_OUTPUTS))
+    true_states = np.empty((n, n_steps, N_STATES))
+    estimates = np.empty((n, n_steps, len(suite.estimator_names), len(VARIABLE_NAMES))) if record_estimates else None
+    for start in range(0, n_steps, CHUNK_STEPS):
+        stop = min(start + CHUNK_STEPS, n_steps)
+        measured = rovers.advance(stop - start)
+        result = suite.advance(measured.inputs, measured.outputs, measured.rates, record_estimates)
+        residuals[:, start:stop] = result.residuals
+        diagnostics[:, start:stop] = result.diagnostics
+        inputs[:, start:stop] = measured.inputs
+        outputs[:, start:stop] = measured.outputs
+        true_states[:, start:stop] = measured.true_states
+        if estimates is not None:
+            estimates[:, start:stop] = result.estimates
+    time = np.arange(1, n_steps + 1) * dt
+    return [
+        Run(
+            scenario=scenario,
+            time=time,
+            names=suite.names,
+            residuals=residuals[env],
+            module_names=suite.module_names,
+            diagnostics=diagnostics[env],
+            inputs=inputs[env],
+            outputs=outputs[env],
+            true_states=true_states[env],
+            estimator_names=suite.estimator_names,
+            estimates=None if estimates is None else estimates[env],
+        )
+        for env, scenario in enumerate(scenarios)
+    ]
+
+
+def simulate(
+    faults: Sequence[Fault] = (),
+    duration: float = 30.0,
+    seed: int = 0,
+    noise: SensorNoise | None = None,
+    parameter_mismatch: dict[str, float] | None = None,
+    disturbance: Disturbance | None = None,
+    waypoints: Sequence[tuple[float, float]] = DEFAULT_PATH,
+    suite_config: SuiteConfig | None = None,
+    record_estimates: bool = False,
+    dt: float = 0.01,
+) -> Run:
+    """Simulate one episode and its full residual suite.
+
+    With no ``noise`` argument the run is the paper's: exact model, exact sensors.
+    """
+    scenario = Scenario(
+        faults=tuple(faults),
+        duration=duration,
+        seed=seed,
+        noise=noise or SensorNoise(),
+        parameter_mismatch=dict(parameter_mismatch or {}),
+        disturbance=disturbance or Disturbance(),
+        waypoints=tuple(map(tuple, waypoints)),
+    )
+    return simulate_batch([scenario], suite_config, record_estimates, dt)[0]
