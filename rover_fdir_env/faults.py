@@ -79,7 +79,7 @@ class Fault:
         allowed = CHANNELS[self.location]
         if self.channel not in allowed:
             raise ValueError(
-                f"Fault.channel {self.channel!r} is not a {self.location} channel; "
+                f"Fault.channel {self.channel!r} is not a channel of location {self.location!r}; "
                 f"allowed: {', '.join(allowed)}"
             )
         if self.profile not in PROFILES:

@@ -1,0 +1,117 @@
+"""Figures: the paper's Figs 8-11 redrawn from runs.  Matplotlib stays out of the hot paths."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from .simulation import Run  # noqa: E402
+from .storage import atomic_path  # noqa: E402
+
+
+def _save(figure: plt.Figure, path: Path) -> Path:
+    figure.tight_layout()
+    with atomic_path(path) as temporary:
+        figure.savefig(temporary, format="png", dpi=120)
+    plt.close(figure)
+    return path
+
+
+def figure_8(run: Run, path: Path) -> Path:
+    """Output fault in accel_x: (a) measured vs model output, (b) fault vs residual."""
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    top.plot(run.time, run.estimate("measured", "accel_x"), label="System")
+    top.plot(run.time, run.estimate("forward", "accel_x"), "--", label="Model")
+    top.set_ylabel("a_x [m/s²]")
+    top.set_title("(a) System and estimated outputs")
+    bottom.plot(run.time, run.fault_signal(), label="Fault")
+    bottom.plot(run.time, run.residual("output.accel_x:measured-forward"), "--", label="Residual")
+    bottom.set_ylabel("f_ax, r_ax [m/s²]")
+    bottom.set_xlabel("Time [s]")
+    bottom.set_title("(b) Output fault and residual")
+    for axis in (top, bottom):
+        axis.legend(loc="best")
+        axis.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def figure_9(run: Run, path: Path) -> Path:
+    """Input fault in the left voltage: the fault and the forward-model output residuals."""
+    fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
+    axes[0, 0].plot(run.time, run.fault_signal())
+    axes[0, 0].set_ylabel("f_Vl [V]")
+    axes[0, 0].set_title("(a) Input fault in the left voltage")
+    for channel in ("accel_x", "accel_y"):
+        axes[0, 1].plot(run.time, run.residual(f"output.{channel}:measured-forward"), label=f"r_{channel}")
+    axes[0, 1].set_ylabel("r_ax, r_ay [m/s²]")
+    axes[0, 1].set_title("(b) Accelerometer residuals")
+    axes[1, 0].plot(run.time, run.residual("output.gyro_z:measured-forward"))
+    axes[1, 0].set_ylabel("r_gz [rad/s]")
+    axes[1, 0].set_title("(c) Yaw-rate residual")
+    for motor in range(1, 5):
+        axes[1, 1].plot(run.time, run.residual(f"output.encoder_{motor}:measured-forward"), label=f"r_e{motor}")
+    axes[1, 1].set_ylabel("r_e [rad/s]")
+    axes[1, 1].set_title("(d) Encoder residuals (motors clockwise from rear-left)")
+    for axis in axes.ravel():
+        axis.grid(alpha=0.3)
+        if axis.get_legend_handles_labels()[0]:
+            axis.legend(loc="best")
+    for axis in axes[1]:
+        axis.set_xlabel("Time [s]")
+    return _save(fig, path)
+
+
+def figure_10(run: Run, path: Path) -> Path:
+    """Input fault: (a) measured vs InvSim voltages, (b) fault vs InvSim input residuals."""
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    top.plot(run.time, run.estimate("measured", "voltage_left"), label="System")
+    top.plot(run.time, run.estimate("invsim_imu", "voltage_left"), "--", label="InvSim (IMU)")
+    top.plot(run.time, run.estimate("invsim_encoder", "voltage_left"), ":", label="InvSim (Encoder)")
+    top.set_ylabel("V_l [V]")
+    top.set_title("(a) System and estimated inputs")
+    bottom.plot(run.time, run.fault_signal(), label="Fault")
+    bottom.plot(run.time, run.residual("input.voltage_left:invsim_imu-measured"), "--", label="Residual (IMU)")
+    bottom.plot(run.time, run.residual("input.voltage_left:invsim_encoder-measured"), ":", label="Residual (Encoder)")
+    bottom.set_ylabel("f_Vl, r_Vl [V]")
+    bottom.set_xlabel("Time [s]")
+    bottom.set_title("(b) Input fault and residual")
+    for axis in (top, bottom):
+        axis.legend(loc="best")
+        axis.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def figure_11(run: Run, path: Path) -> Path:
+    """Process fault in the left torques: (a) torque estimates, (b) fault vs process residuals."""
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    top.plot(run.time, run.estimate("forward", "torque_1"), label="Forward sim")
+    top.plot(run.time, run.estimate("invsim_imu", "torque_1"), "--", label="InvSim (IMU)")
+    top.plot(run.time, run.estimate("invsim_encoder", "torque_1"), ":", label="InvSim (Encoder)")
+    top.set_ylabel("τ_1 = τ_2 [N m]")
+    top.set_title("(a) System and estimated process variables")
+    bottom.plot(run.time, run.fault_signal(), label="Fault")
+    for torque, style in (("torque_1", "--"), ("torque_2", "-.")):
+        bottom.plot(run.time, run.residual(f"process.{torque}:invsim_imu-forward"), style, label=f"Residual {torque} (IMU)")
+    bottom.plot(run.time, run.residual("process.torque_1:invsim_encoder-forward"), ":", label="Residual (Encoder)")
+    bottom.set_ylabel("f_τ, r_τ [N m]")
+    bottom.set_xlabel("Time [s]")
+    bottom.set_title("(b) Process fault and residual")
+    for axis in (top, bottom):
+        axis.legend(loc="best")
+        axis.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def paper_figures(runs: dict[str, Run], out_dir: str | Path) -> list[Path]:
+    """Draw Figs 8-11 from the paper-case runs into ``out_dir``; returns the files."""
+    out = Path(out_dir)
+    return [
+        figure_8(runs["case1"], out / "fig08_output_fault.png"),
+        figure_9(runs["case2"], out / "fig09_input_fault_output_residuals.png"),
+        figure_10(runs["case2"], out / "fig10_input_residuals.png"),
+        figure_11(runs["case3"], out / "fig11_process_residuals.png"),
+    ]
