@@ -1,0 +1,166 @@
+"""Train the torch classifiers on residual datasets, with early stopping on whole episodes.
+
+Training minimises the per-step cross-entropy between the model's logits and the step labels
+(class 0 before onset and on fault-free episodes).  The validation split is made of whole
+episodes, never of steps of a training episode; the epoch with the lowest validation loss is
+kept.  Checkpoints hold only tensors and plain values and load with ``weights_only=True``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+from classifiers.networks import MODEL_KINDS, build_model
+from rover_fdir_env.storage import atomic_path
+from training.datasets import EpisodeArrays
+
+
+@dataclass(frozen=True)
+class SupervisedConfig:
+    """Hyper-parameters of supervised training."""
+
+    model: str = "cnn"
+    epochs: int = 40
+    batch_size: int = 16
+    learning_rate: float = 3e-3
+    weight_decay: float = 1e-4
+    patience: int = 6  # epochs without validation improvement before stopping
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.model not in MODEL_KINDS:
+            raise ValueError(f"SupervisedConfig.model must be one of {', '.join(MODEL_KINDS)}; got {self.model!r}")
+        for name in ("epochs", "batch_size", "patience"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"SupervisedConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+        for name in ("learning_rate", "weight_decay"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0:
+                raise ValueError(f"SupervisedConfig.{name} must be finite and >= 0, got {value!r}")
+
+
+@dataclass
+class TrainedClassifier:
+    """A trained model with what it needs to be used and judged."""
+
+    model: nn.Module
+    config: SupervisedConfig
+    residual_names: tuple[str, ...]
+    class_names: tuple[str, ...]
+    history: list[dict]
+
+    @torch.no_grad()
+    def probabilities(self, residuals: np.ndarray) -> np.ndarray:
+        """Class probabilities ``(E, T, C)`` for residuals ``(E, T, R)``."""
+        self.model.eval()
+        logits = self.model(torch.as_tensor(residuals, dtype=torch.float32))
+        return torch.softmax(logits, dim=-1).numpy()
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the checkpoint atomically."""
+        payload = {
+            "state_dict": self.model.state_dict(),
+            "config": asdict(self.config),
+            "residual_names": list(self.residual_names),
+            "class_names": list(self.class_names),
+            "history": self.history,
+        }
+        with atomic_path(path) as temporary:
+            torch.save(payload, temporary)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> TrainedClassifier:
+        """Read a checkpoint without unpickling arbitrary objects."""
+        try:
+            payload = torch.load(path, weights_only=True)
+            config = SupervisedConfig(**payload["config"])
+            names, classes = tuple(payload["residual_names"]), tuple(payload["class_names"])
+            model = build_model(config.model, len(names), len(classes))
+            model.load_state_dict(payload["state_dict"])
+        except (KeyError, TypeError, RuntimeError) as error:
+            raise ValueError(f"{path} is not a rover-fdir classifier checkpoint ({error})") from None
+        return cls(model, config, names, classes, list(payload.get("history", [])))
+
+
+def _class_weights(labels: np.ndarray, n_classes: int) -> torch.Tensor:
+    """Inverse-square-root frequency weights, so rare classes are not drowned by no_fault."""
+    counts = np.bincount(labels.ravel(), minlength=n_classes).astype(np.float64)
+    weights = np.where(counts > 0, 1.0 / np.sqrt(np.maximum(counts, 1.0)), 0.0)
+    return torch.as_tensor(weights / weights[counts > 0].mean(), dtype=torch.float32)
+
+
+def train_classifier(
+    train: EpisodeArrays,
+    validation: EpisodeArrays,
+    config: SupervisedConfig,
+    log_dir: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> TrainedClassifier:
+    """Train one classifier; the best validation epoch is returned (early stopping)."""
+    if train.residual_names != validation.residual_names:
+        raise ValueError("train and validation sets have different residual names")
+    torch.manual_seed(config.seed)
+    generator = np.random.default_rng(config.seed)
+    n_classes = len(train.class_names)
+    model = build_model(config.model, train.residuals.shape[-1], n_classes)
+    model.scaler.fit(train.residuals)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate,
+                                  weight_decay=config.weight_decay)
+    loss_function = nn.CrossEntropyLoss(weight=_class_weights(train.labels, n_classes))
+    x_train = torch.as_tensor(train.residuals, dtype=torch.float32)
+    y_train = torch.as_tensor(train.labels, dtype=torch.long)
+    x_val = torch.as_tensor(validation.residuals, dtype=torch.float32)
+    y_val = torch.as_tensor(validation.labels, dtype=torch.long)
+    writer = SummaryWriter(str(log_dir)) if log_dir is not None else None
+    best_loss, best_state, stale, history = math.inf, None, 0, []
+    epochs = tqdm(range(config.epochs), desc=f"train {config.model}", unit="epoch", disable=not progress)
+    for epoch in epochs:
+        model.train()
+        order = generator.permutation(len(x_train))
+        total = 0.0
+        for start in range(0, len(order), config.batch_size):
+            batch = torch.as_tensor(order[start : start + config.batch_size])
+            logits = model(x_train[batch])
+            loss = loss_function(logits.reshape(-1, n_classes), y_train[batch].reshape(-1))
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            total += float(loss) * len(batch)
+        model.eval()
+        with torch.no_grad():
+            val_logits = model(x_val)
+            val_loss = float(loss_function(val_logits.reshape(-1, n_classes), y_val.reshape(-1)))
+            val_accuracy = float((val_logits.argmax(-1) == y_val).float().mean())
+        record = {"epoch": epoch, "train_loss": total / len(order), "validation_loss": val_loss,
+                  "validation_step_accuracy": val_accuracy}
+        history.append(record)
+        if writer is not None:
+            for key, value in record.items():
+                if key != "epoch":
+                    writer.add_scalar(key, value, epoch)
+        epochs.set_postfix(val_loss=f"{val_loss:.3f}", val_acc=f"{val_accuracy:.3f}")
+        if val_loss < best_loss - 1e-6:
+            best_loss, stale = val_loss, 0
+            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        else:
+            stale += 1
+            if stale >= config.patience:
+                break
+    if writer is not None:
+        writer.close()
+    model.load_state_dict(best_state)
+    return TrainedClassifier(model, config, train.residual_names, train.class_names, history)
+
+
+def save_checkpoint_path(out_dir: str | os.PathLike[str], kind: str) -> Path:
+    """Where a classifier of ``kind`` is checkpointed under ``out_dir``."""
+    return Path(out_dir) / f"classifier-{kind}.pt"
