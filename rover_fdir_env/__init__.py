@@ -4,6 +4,7 @@ The rover model, its closed loop, faults, and a residual suite of forward and Ge
 simulation (Ireland et al., ESA GNC 2017), wrapped for Gymnasium and for learned isolation.
 """
 
+from . import envs  # registers RoverFDIR-v0 with gymnasium
 from .disturbances import Disturbance
 from .faults import Fault
 from .guidance import ControllerConfig
@@ -11,7 +12,7 @@ from .invsim import ENCODER_MODULE, IMU_MODULE, InvSimModule, NewtonSettings
 from .noise import SensorNoise
 from .parameters import RoverParameters
 from .residuals import ResidualSuite, SuiteConfig
-from .scenarios import Scenario
+from .scenarios import SamplerConfig, Scenario, ScenarioSampler
 from .simulation import Run, simulate, simulate_batch
 
 __version__ = "0.1.0"
@@ -27,9 +28,12 @@ __all__ = [
     "ResidualSuite",
     "RoverParameters",
     "Run",
+    "SamplerConfig",
     "Scenario",
+    "ScenarioSampler",
     "SensorNoise",
     "SuiteConfig",
+    "envs",
     "simulate",
     "simulate_batch",
 ]

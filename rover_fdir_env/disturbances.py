@@ -12,7 +12,8 @@ import math
 from dataclasses import dataclass, fields
 
 import numpy as np
-from numba import njit
+
+from .jit import inline_kernel
 
 N_DISTURBANCE_FIELDS = 6
 WORLD_FORCE_X, WORLD_FORCE_Y, BODY_FORCE_X, YAW_MOMENT, VARIATION, VARIATION_PERIOD = range(6)
@@ -58,7 +59,7 @@ class Disturbance:
         )
 
 
-@njit(cache=True)
+@inline_kernel
 def disturbance_row(spec, yaw: float, time: float, body_load_out) -> None:
     """Body-frame force (3) and moment (3) of the disturbance at ``time`` for heading ``yaw``."""
     scale = 1.0 + spec[VARIATION] * math.sin(2.0 * math.pi * time / spec[VARIATION_PERIOD])

@@ -24,8 +24,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
+from .jit import inline_kernel, kernel
 from .model import INPUT_NAMES, N_OUTPUTS, OUTPUT_NAMES, PROCESS_NAMES
 
 LOCATIONS = ("output", "input", "process")
@@ -172,7 +172,7 @@ def compile_faults(faults: list[Fault] | tuple[Fault, ...]) -> np.ndarray:
     return np.array(rows, dtype=np.float64).reshape(len(rows), N_FAULT_COLUMNS)
 
 
-@njit(cache=True)
+@inline_kernel
 def _is_active(row, time: float) -> bool:
     if time < row[ONSET] or time >= row[END]:
         return False
@@ -182,7 +182,7 @@ def _is_active(row, time: float) -> bool:
     return True
 
 
-@njit(cache=True)
+@inline_kernel
 def _profile_offset(row, time: float) -> float:
     """Additive value of one fault row at ``time`` (its magnitude for gain/stuck rows)."""
     if not _is_active(row, time):
@@ -192,7 +192,7 @@ def _profile_offset(row, time: float) -> float:
     return row[MAGNITUDE]
 
 
-@njit(cache=True)
+@kernel
 def apply_faults_row(faults, held, time, values, first_slot) -> None:
     """Apply the faults on slots ``first_slot .. first_slot + len(values)`` to ``values`` in place.
 
@@ -214,7 +214,7 @@ def apply_faults_row(faults, held, time, values, first_slot) -> None:
             values[channel] += _profile_offset(row, time)
 
 
-@njit(cache=True)
+@kernel
 def apply_fault_rates_row(faults, time, rates, first_slot) -> None:
     """Apply the faults' effect on the time derivatives of the signals in ``rates`` (in place)."""
     for row_index in range(faults.shape[0]):
@@ -231,7 +231,7 @@ def apply_fault_rates_row(faults, time, rates, first_slot) -> None:
             rates[channel] += row[MAGNITUDE] / row[RAMP_TIME]
 
 
-@njit(cache=True)
+@kernel
 def torque_fault_row(faults, time, torque_gain, torque_offset) -> None:
     """Process faults as the affine map ``tau -> tau * (1 + gain) + offset`` per wheel."""
     torque_gain[:] = 0.0

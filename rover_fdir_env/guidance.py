@@ -20,8 +20,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
+from .jit import inline_kernel, kernel
 from .model import ENCODER, GYRO_Z, N_MOTORS, YAW
 from .parameters import (
     AIR_DENSITY,
@@ -116,13 +116,13 @@ WAYPOINT_INDEX, HEADING_REF, HEADING_REF_RATE, HEADING_INTEGRAL, SPEED_REF, SPEE
 )
 
 
-@njit(cache=True)
+@inline_kernel
 def wrap_angle(angle: float) -> float:
     """Angle wrapped to [-pi, pi)."""
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
-@njit(cache=True)
+@inline_kernel
 def encoder_ground_speed(mean_motor_speed: float, parameters) -> float:
     """Forward speed [m/s] at which the model is in steady state for a mean motor speed [rad/s].
 
@@ -142,14 +142,14 @@ def encoder_ground_speed(mean_motor_speed: float, parameters) -> float:
     return speed if propulsion >= 0.0 else -speed
 
 
-@njit(cache=True)
+@kernel
 def reset_controller_row(initial_yaw: float, controller_state) -> None:
     """Controller state at the start of a run: first waypoint, reference on the current heading."""
     controller_state[:] = 0.0
     controller_state[HEADING_REF] = initial_yaw
 
 
-@njit(cache=True)
+@kernel
 def controller_step_row(
     measured_output, waypoints, n_waypoints, gains, parameters, dt, controller_state, voltage_out
 ) -> None:

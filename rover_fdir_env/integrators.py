@@ -9,15 +9,16 @@ region; the test suite measures the order (4) against ``scipy.integrate.solve_iv
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
+from .jit import kernel
 from .model import N_STATES, _batch_inputs, state_derivative_row
 
 # Rows of the per-rover scratch array that rk4_step_row needs: four slopes and one stage state.
 RK4_SCRATCH_ROWS = 5
 
 
-@njit(cache=True)
+@kernel
 def rk4_step_row(
     state, side_voltage, torque_gain, torque_offset, disturbance, parameters, dt, scratch, state_out
 ) -> None:
@@ -40,7 +41,7 @@ def rk4_step_row(
         state_out[i] = state[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
-@njit(cache=True, parallel=True)
+@kernel(parallel=True)
 def _rk4_step_batch(states, side_voltages, torque_gain, torque_offset, disturbance, params, dt):
     next_states = np.empty_like(states)
     for env in prange(states.shape[0]):

@@ -11,10 +11,11 @@ encoders).  Matching a degree-2 output directly makes the solution ring (a sampl
 becomes a pole of the inverse); the ``k y`` term, k about 2 1/s, stops the integral drifting
 (``model.md``).  Order-1 channels must be states of the model (pose, gyros, encoders).
 
-Newton uses a forward-difference Jacobian (2 extra RK4 steps), kept for the step's iterations
-(a chord method; refreshed when an iteration fails to reduce the mismatch), solves the 2x2 system
+Newton uses a forward-difference Jacobian (2 extra RK4 steps) kept from step to step and
+corrected by Broyden's rank-one update after every iteration (recomputed when an iteration fails
+to cut the mismatch fourfold), solves the 2x2 system
 in closed form, damps each update to ``max_step`` volts, bounds the voltages to
-``+-input_bound`` and stops on the size of the update (the Jacobian is small, so an output
+``+-input_bound`` and stops on the size of the proposed update (the Jacobian is small, so an output
 tolerance would mislead).  A step that cannot match (an accelerometer bias asks for more torque
 than the motors' 0.237 N m peak) ends unconverged after ``max_iterations`` with finite values:
 non-convergence is a symptom, reported per step, never a crash or a NaN.
@@ -26,10 +27,18 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
 from .integrators import RK4_SCRATCH_ROWS, rk4_step, rk4_step_row
-from .model import N_MOTORS, N_OUTPUTS, N_STATES, OUTPUT_NAMES, sensor_outputs_row, state_derivative_row
+from .jit import inline_kernel, kernel
+from .model import (
+    N_MOTORS,
+    N_OUTPUTS,
+    N_STATES,
+    OUTPUT_NAMES,
+    sensor_outputs_row,
+    state_derivative_row,
+)
 
 # Output channel -> state index whose derivative is that channel's rate (-1: not a state).
 OUTPUT_RATE_STATE = np.array([0, 1, 2, 3, 4, 5, -1, -1, -1, 9, 10, 11, 16, 17, 18, 19])
@@ -42,7 +51,9 @@ TOLERANCE, MAX_ITERATIONS, MAX_STEP, INPUT_BOUND, DIFFERENCE_STEP = range(5)
 DIAGNOSTIC_NAMES = ("iterations", "converged", "mismatch")
 N_DIAGNOSTICS = 3
 # Rows of the (rows, 20) scratch array genisa_step_row needs.
-N_GENISA_WORK_ROWS = 11
+N_GENISA_WORK_ROWS = 10
+# A chord iteration must cut the mismatch at least this much, or the Jacobian is recomputed.
+CONTRACTION = 0.25
 
 
 @dataclass(frozen=True)
@@ -94,7 +105,7 @@ ENCODER_MODULE = InvSimModule("invsim_encoder", ("encoder_1", "encoder_4"), (1, 
 class NewtonSettings:
     """Damped, bounded Newton-Raphson: tolerance and damping in volts."""
 
-    tolerance: float = 1e-9  # V, on the size of the update
+    tolerance: float = 1e-8  # V, on the size of the proposed update
     max_iterations: int = 12
     max_step: float = 2.0  # V per iteration
     input_bound: float = 24.0  # V, twice the supply limit
@@ -115,7 +126,7 @@ class NewtonSettings:
         )
 
 
-@njit(cache=True)
+@inline_kernel
 def driving_quantities_row(state, side_voltage, module, parameters, zeros4, zeros6, work, quantities_out):
     """The module's two driving quantities of the nominal model at ``state``."""
     outputs = work[0, :N_OUTPUTS]
@@ -133,7 +144,7 @@ def driving_quantities_row(state, side_voltage, module, parameters, zeros4, zero
             )
 
 
-@njit(cache=True)
+@inline_kernel
 def measured_quantities_row(module, measured_output, measured_rate, quantities_out) -> None:
     """The same two quantities from the measurements (rate = measured or filtered derivative)."""
     for j in range(2):
@@ -144,7 +155,7 @@ def measured_quantities_row(module, measured_output, measured_rate, quantities_o
             quantities_out[j] = measured_rate[channel] + module[GAIN_0 + j] * measured_output[channel]
 
 
-@njit(cache=True)
+@kernel
 def _mismatch(state, side_voltage, module, parameters, dt, target, zeros4, zeros6, scratch, work,
               next_state_out, mismatch_out) -> None:
     """One RK4 step from ``state`` under ``side_voltage``; mismatch of the driving quantities."""
@@ -155,7 +166,7 @@ def _mismatch(state, side_voltage, module, parameters, dt, target, zeros4, zeros
     mismatch_out[1] -= target[1]
 
 
-@njit(cache=True)
+@kernel
 def _jacobian(state, side_voltage, module, parameters, dt, target, base_mismatch, step, zeros4,
               zeros6, scratch, work, probe_state, probe_voltage, probe_mismatch, jacobian_out):
     for j in range(2):
@@ -168,26 +179,29 @@ def _jacobian(state, side_voltage, module, parameters, dt, target, base_mismatch
         jacobian_out[1, j] = (probe_mismatch[1] - base_mismatch[1]) / step
 
 
-@njit(cache=True)
-def genisa_step_row(state, guess, target, module, parameters, settings, dt, work, next_state_out,
-                    voltage_out):
+@kernel
+def genisa_step_row(state, guess, target, module, parameters, settings, dt, work, jacobian,
+                    next_state_out, voltage_out):
     """Solve one Genisa step in place: ``voltage_out`` and ``next_state_out`` get the solution.
 
-    ``work`` is a ``(N_GENISA_WORK_ROWS, 20)`` scratch array.  Returns ``(iterations, converged, mismatch)`` with
-    the mismatch as the larger absolute error of the two driving quantities.
+    ``work`` is a ``(N_GENISA_WORK_ROWS, 20)`` scratch array.  ``jacobian`` (2 x 2) carries the
+    chord Jacobian from step to step (NaN in ``[0, 0]``: compute one now); it is refreshed when an
+    iteration contracts the mismatch by less than ``CONTRACTION``.  Newton stops when the update it
+    proposes is below the tolerance, so a converged step costs no extra integration.  Returns
+    ``(iterations, converged, mismatch)``: updates made, whether the last proposal was below the
+    tolerance, and the larger absolute error of the two driving quantities.
     """
     scratch = work[0:RK4_SCRATCH_ROWS]
     quantity_work = work[RK4_SCRATCH_ROWS : RK4_SCRATCH_ROWS + 2]
     probe_state = work[7]
     zeros4 = work[8, :N_MOTORS]
     zeros6 = work[8, N_MOTORS : N_MOTORS + 6]
-    small = work[9]  # voltages, mismatches and the Jacobian live here
+    small = work[9]
     zeros4[:] = 0.0
     zeros6[:] = 0.0
     mismatch = small[0:2]
     probe_voltage = small[2:4]
     probe_mismatch = small[4:6]
-    jacobian = work[10, :4].reshape((2, 2))
 
     tolerance = settings[TOLERANCE]
     max_iterations = int(settings[MAX_ITERATIONS])
@@ -200,48 +214,69 @@ def genisa_step_row(state, guess, target, module, parameters, settings, dt, work
     _mismatch(state, voltage_out, module, parameters, dt, target, zeros4, zeros6, scratch,
               quantity_work, next_state_out, mismatch)
     error = max(abs(mismatch[0]), abs(mismatch[1]))
-    refresh = True
+    fresh = False
+    if math.isnan(jacobian[0, 0]):
+        _jacobian(state, voltage_out, module, parameters, dt, target, mismatch, step, zeros4,
+                  zeros6, scratch, quantity_work, probe_state, probe_voltage, probe_mismatch,
+                  jacobian)
+        fresh = True
     converged = False
     iterations = 0
-    while iterations < max_iterations:
-        iterations += 1
-        if refresh:
+    while True:
+        determinant = jacobian[0, 0] * jacobian[1, 1] - jacobian[0, 1] * jacobian[1, 0]
+        if not abs(determinant) > 1e-300:
+            if fresh:
+                break  # singular (or NaN) even when fresh: no direction to move in
             _jacobian(state, voltage_out, module, parameters, dt, target, mismatch, step, zeros4,
                       zeros6, scratch, quantity_work, probe_state, probe_voltage, probe_mismatch,
                       jacobian)
-            refresh = False
-        determinant = jacobian[0, 0] * jacobian[1, 1] - jacobian[0, 1] * jacobian[1, 0]
-        if not abs(determinant) > 1e-300:
-            break  # singular (or NaN): no direction to move in
+            fresh = True
+            continue
         delta_0 = (jacobian[1, 1] * mismatch[0] - jacobian[0, 1] * mismatch[1]) / determinant
         delta_1 = (jacobian[0, 0] * mismatch[1] - jacobian[1, 0] * mismatch[0]) / determinant
         size = max(abs(delta_0), abs(delta_1))
+        if size <= tolerance:
+            converged = True
+            break
+        if iterations == max_iterations:
+            break
         if size > max_step:
             delta_0 *= max_step / size
             delta_1 *= max_step / size
         new_0 = min(max(voltage_out[0] - delta_0, -bound), bound)
         new_1 = min(max(voltage_out[1] - delta_1, -bound), bound)
-        moved = max(abs(new_0 - voltage_out[0]), abs(new_1 - voltage_out[1]))
+        if new_0 == voltage_out[0] and new_1 == voltage_out[1]:
+            break  # pinned at the bound
+        moved_0 = new_0 - voltage_out[0]
+        moved_1 = new_1 - voltage_out[1]
         voltage_out[0] = new_0
         voltage_out[1] = new_1
+        iterations += 1
+        previous_0 = mismatch[0]
+        previous_1 = mismatch[1]
         _mismatch(state, voltage_out, module, parameters, dt, target, zeros4, zeros6, scratch,
                   quantity_work, next_state_out, mismatch)
         new_error = max(abs(mismatch[0]), abs(mismatch[1]))
-        if size <= tolerance:
-            converged = True
-            error = new_error
-            break
-        if moved == 0.0:
-            error = new_error
-            break  # pinned at the bound
-        if new_error >= error:
-            refresh = True  # the chord direction stopped helping: new Jacobian
+        fresh = False
+        if new_error > CONTRACTION * error:  # the chord direction stopped helping
+            _jacobian(state, voltage_out, module, parameters, dt, target, mismatch, step, zeros4,
+                      zeros6, scratch, quantity_work, probe_state, probe_voltage, probe_mismatch,
+                      jacobian)
+            fresh = True
+        else:  # Broyden's rank-one update keeps the chord Jacobian current at no cost
+            moved_squared = moved_0 * moved_0 + moved_1 * moved_1
+            surprise_0 = mismatch[0] - previous_0 - (jacobian[0, 0] * moved_0 + jacobian[0, 1] * moved_1)
+            surprise_1 = mismatch[1] - previous_1 - (jacobian[1, 0] * moved_0 + jacobian[1, 1] * moved_1)
+            jacobian[0, 0] += surprise_0 * moved_0 / moved_squared
+            jacobian[0, 1] += surprise_0 * moved_1 / moved_squared
+            jacobian[1, 0] += surprise_1 * moved_0 / moved_squared
+            jacobian[1, 1] += surprise_1 * moved_1 / moved_squared
         error = new_error
     return iterations, converged, error
 
 
 
-@njit(cache=True, parallel=True)
+@kernel(parallel=True)
 def _genisa_step_batch(states, guesses, targets, module, parameters, settings, dt):
     n = states.shape[0]
     next_states = np.empty_like(states)
@@ -249,9 +284,10 @@ def _genisa_step_batch(states, guesses, targets, module, parameters, settings, d
     diagnostics = np.empty((n, N_DIAGNOSTICS))
     for env in prange(n):
         work = np.empty((N_GENISA_WORK_ROWS, N_STATES))
+        jacobian = np.full((2, 2), np.nan)
         iterations, converged, mismatch = genisa_step_row(
             states[env], guesses[env], targets[env], module, parameters[env], settings, dt, work,
-            next_states[env], voltages[env],
+            jacobian, next_states[env], voltages[env],
         )
         diagnostics[env, 0] = iterations
         diagnostics[env, 1] = 1.0 if converged else 0.0
@@ -259,7 +295,7 @@ def _genisa_step_batch(states, guesses, targets, module, parameters, settings, d
     return voltages, next_states, diagnostics
 
 
-@njit(cache=True, parallel=True)
+@kernel(parallel=True)
 def _driving_quantities_batch(states, voltages, module, parameters):
     n = states.shape[0]
     quantities = np.empty((n, 2))

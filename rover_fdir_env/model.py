@@ -29,8 +29,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
+from .jit import inline_kernel, kernel
 from .parameters import (
     AIR_DENSITY,
     AREA_X,
@@ -130,28 +131,36 @@ MOTOR_SIDE = np.array([1.0, 1.0, -1.0, -1.0])
 SLIP_SPEED_THRESHOLD = 1e-6
 
 
-@njit(cache=True)
+@inline_kernel
+def _cos_sin(angle: float) -> tuple[float, float]:
+    """``(cos, sin)`` of an angle; exact and free for 0, the roll and pitch of a planar rover."""
+    if angle == 0.0:
+        return 1.0, 0.0
+    return math.cos(angle), math.sin(angle)
+
+
+@inline_kernel
 def motor_torque(current: float, parameters: np.ndarray) -> float:
     """Shaft torque [N m] of one motor from its current [A] (eq 18, efficiency on signed current)."""
     efficiency = parameters[EFFICIENCY_SLOPE] * current + parameters[EFFICIENCY_OFFSET]
     return parameters[TORQUE_CONSTANT] * current * efficiency
 
 
-@njit(cache=True)
+@inline_kernel
 def wheel_torque(state, motor: int, torque_gain, torque_offset, parameters) -> float:
     """Torque [N m] of one wheel with process faults applied: ``tau * (1 + gain) + offset``."""
     nominal = motor_torque(state[CURRENT + motor], parameters)
     return nominal * (1.0 + torque_gain[motor]) + torque_offset[motor]
 
 
-@njit(cache=True)
+@inline_kernel
 def process_torques_row(state, torque_gain, torque_offset, parameters, torque_out) -> None:
     """The four wheel torques [N m] (the paper's process variables p, eq 25)."""
     for motor in range(N_MOTORS):
         torque_out[motor] = wheel_torque(state, motor, torque_gain, torque_offset, parameters)
 
 
-@njit(cache=True)
+@inline_kernel
 def body_force_moment(state, torque_gain, torque_offset, disturbance, parameters):
     """Net body-frame force [N] and moment [N m] (eqs 13-15) plus an external disturbance.
 
@@ -208,7 +217,7 @@ def body_force_moment(state, torque_gain, torque_offset, disturbance, parameters
     return force_x, force_y, force_z, moment_x, moment_y, moment_z
 
 
-@njit(cache=True)
+@inline_kernel
 def motor_derivative_row(state, side_voltage, parameters, derivative_out) -> None:
     """Current and speed rates of the four DC motors (eqs 16-17); linear, unloaded by the body.
 
@@ -229,7 +238,7 @@ def motor_derivative_row(state, side_voltage, parameters, derivative_out) -> Non
         derivative_out[SPEED + motor] = (torque_constant * current - damping * speed) / inertia
 
 
-@njit(cache=True)
+@inline_kernel
 def state_derivative_row(
     state, side_voltage, torque_gain, torque_offset, disturbance, parameters, derivative_out
 ) -> None:
@@ -240,16 +249,16 @@ def state_derivative_row(
     roll, pitch, yaw = state[ATTITUDE], state[ATTITUDE + 1], state[ATTITUDE + 2]
     u, v, w = state[VELOCITY], state[VELOCITY + 1], state[VELOCITY + 2]
     p, q, r = state[RATE], state[RATE + 1], state[RATE + 2]
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
+    cr, sr = _cos_sin(roll)
+    cp, sp = _cos_sin(pitch)
+    cy, sy = _cos_sin(yaw)
 
     # Translational kinematics, r' = R_WB v (eqs 9-10).
     derivative_out[0] = cp * cy * u + (sr * sp * cy - cr * sy) * v + (cr * sp * cy + sr * sy) * w
     derivative_out[1] = cp * sy * u + (sr * sp * sy + cr * cy) * v + (cr * sp * sy - sr * cy) * w
     derivative_out[2] = -sp * u + sr * cp * v + cr * cp * w
     # Rotational kinematics, eta' = R_eta omega (eq 11).
-    derivative_out[3] = p + (sr * q + cr * r) * math.tan(pitch)
+    derivative_out[3] = p + (sr * q + cr * r) * sp / cp
     derivative_out[4] = cr * q - sr * r
     derivative_out[5] = (sr * q + cr * r) / cp
 
@@ -270,7 +279,7 @@ def state_derivative_row(
     motor_derivative_row(state, side_voltage, parameters, derivative_out)
 
 
-@njit(cache=True)
+@inline_kernel
 def sensor_outputs_row(state, torque_gain, torque_offset, disturbance, parameters, output_out):
     """The 16 fault-free, noise-free sensor readings of one rover (eqs 19-22).
 
@@ -285,9 +294,11 @@ def sensor_outputs_row(state, torque_gain, torque_offset, disturbance, parameter
     mass = parameters[MASS]
     for axis in range(6):
         output_out[axis] = state[POSITION + axis]
-    output_out[ACCEL] = force_x / mass + gravity * math.sin(pitch)
-    output_out[ACCEL + 1] = force_y / mass - gravity * math.sin(roll) * math.cos(pitch)
-    output_out[ACCEL + 2] = force_z / mass - gravity * math.cos(roll) * math.cos(pitch)
+    cos_roll, sin_roll = _cos_sin(roll)
+    cos_pitch, sin_pitch = _cos_sin(pitch)
+    output_out[ACCEL] = force_x / mass + gravity * sin_pitch
+    output_out[ACCEL + 1] = force_y / mass - gravity * sin_roll * cos_pitch
+    output_out[ACCEL + 2] = force_z / mass - gravity * cos_roll * cos_pitch
     for axis in range(3):
         output_out[GYRO + axis] = state[RATE + axis]
     for motor in range(N_MOTORS):
@@ -319,7 +330,7 @@ def _batch_inputs(states, side_voltages, parameters, torque_gain, torque_offset,
     )
 
 
-@njit(cache=True, parallel=True)
+@kernel(parallel=True)
 def _state_derivative_batch(states, side_voltages, torque_gain, torque_offset, disturbance, params):
     derivatives = np.empty_like(states)
     for env in prange(states.shape[0]):
@@ -335,7 +346,7 @@ def _state_derivative_batch(states, side_voltages, torque_gain, torque_offset, d
     return derivatives
 
 
-@njit(cache=True, parallel=True)
+@kernel(parallel=True)
 def _sensor_outputs_batch(states, torque_gain, torque_offset, disturbance, params):
     outputs = np.empty((states.shape[0], N_OUTPUTS))
     for env in prange(states.shape[0]):

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
-from numba import njit, prange
+from numba import prange
 
 from .integrators import RK4_SCRATCH_ROWS, rk4_step_row
 from .invsim import (
@@ -47,6 +47,7 @@ from .invsim import (
     genisa_step_row,
     measured_quantities_row,
 )
+from .jit import kernel
 from .model import (
     INPUT_NAMES,
     N_MOTORS,
@@ -156,7 +157,7 @@ def derivative_filter_matrices(bandwidth: float, dt: float) -> np.ndarray:
     return np.concatenate([discrete[:2, :2].ravel(), discrete[:2, 2]])
 
 
-@njit(cache=True)
+@kernel
 def _fill_model_variables(state, side_voltage, parameters, zeros4, zeros6, values) -> None:
     sensor_outputs_row(state, zeros4, zeros4, zeros6, parameters, values[:N_OUTPUTS])
     values[FIRST_INPUT_VARIABLE] = side_voltage[0]
@@ -166,9 +167,11 @@ def _fill_model_variables(state, side_voltage, parameters, zeros4, zeros6, value
     values[FIRST_STATE_VARIABLE:] = state
 
 
-@njit(cache=True, parallel=True)
+@kernel(parallel=True)
 def advance_suite(
-    inputs, outputs, rates, forward_states, module_states, module_voltages, filter_states,
+    inputs, outputs, rates, forward_states, module_states, module_voltages, module_voltage_steps,
+    module_jacobians,
+    filter_states,
     parameters, modules, settings, filter_matrices, use_filter, dt, table, residuals_out,
     diagnostics_out, estimates_out,
 ):
@@ -188,6 +191,8 @@ def advance_suite(
         zeros4 = np.zeros(N_MOTORS)
         zeros6 = np.zeros(6)
         target = np.empty(2)
+        guess = np.empty(2)
+        previous = np.empty(2)
         filtered_value = np.empty(N_OUTPUTS)
         filtered_rate = np.empty(N_OUTPUTS)
         for step in range(n_steps):
@@ -224,11 +229,20 @@ def advance_suite(
                     measured_quantities_row(modules[module], filtered_value, filtered_rate, target)
                 else:
                     measured_quantities_row(modules[module], measured, rates[env, step], target)
+                # Initial guess: the last solution carried on by its last change.
+                voltage = module_voltages[env, module]
+                voltage_step = module_voltage_steps[env, module]
+                guess[0] = voltage[0] + voltage_step[0]
+                guess[1] = voltage[1] + voltage_step[1]
+                previous[0] = voltage[0]
+                previous[1] = voltage[1]
                 iterations, converged, mismatch = genisa_step_row(
-                    module_states[env, module], module_voltages[env, module], target,
-                    modules[module], parameters[env], settings, dt, work, next_state,
-                    module_voltages[env, module],
+                    module_states[env, module], guess, target,
+                    modules[module], parameters[env], settings, dt, work,
+                    module_jacobians[env, module], next_state, voltage,
                 )
+                voltage_step[0] = voltage[0] - previous[0]
+                voltage_step[1] = voltage[1] - previous[1]
                 module_states[env, module] = next_state
                 diagnostics_out[env, step, module, 0] = iterations
                 diagnostics_out[env, step, module, 1] = 1.0 if converged else 0.0
@@ -276,6 +290,8 @@ class ResidualSuite:
         self.forward_states = np.zeros((n, N_STATES))
         self.module_states = np.zeros((n, m, N_STATES))
         self.module_voltages = np.zeros((n, m, 2))
+        self.module_voltage_steps = np.zeros((n, m, 2))
+        self.module_jacobians = np.full((n, m, 2, 2), np.nan)  # NaN: compute at the next step
         self.filter_states = np.zeros((n, N_OUTPUTS, 2))
         self.last_diagnostics = np.zeros((n, m, N_DIAGNOSTICS))
         self._is_reset = False
@@ -303,19 +319,33 @@ class ResidualSuite:
         ``initial_outputs`` ``(N, 16)`` seeds the derivative filter; ``parameters`` optionally
         gives each env its own nominal model row.
         """
-        n = self.n_envs
-        initial_states = np.broadcast_to(np.asarray(initial_states, dtype=np.float64), (n, N_STATES))
-        initial_outputs = np.broadcast_to(np.asarray(initial_outputs, dtype=np.float64), (n, N_OUTPUTS))
+        self.reset_envs(np.arange(self.n_envs), initial_states, initial_outputs, parameters)
+
+    def reset_envs(
+        self,
+        envs: np.ndarray,
+        initial_states: np.ndarray,
+        initial_outputs: np.ndarray,
+        parameters: np.ndarray | None = None,
+    ) -> None:
+        """Restart the estimators of ``envs`` only (as :meth:`reset`, arrays ``(len(envs), ...)``).
+
+        The other envs carry on; a vector env uses this to autoreset one episode.
+        """
+        envs = np.asarray(envs, dtype=np.int64).reshape(-1)
+        n = len(envs)
+        initial_states = np.broadcast_to(np.asarray(initial_states, np.float64), (n, N_STATES))
+        initial_outputs = np.broadcast_to(np.asarray(initial_outputs, np.float64), (n, N_OUTPUTS))
         if parameters is not None:
-            self.parameters = np.ascontiguousarray(
-                np.broadcast_to(parameters, self.parameters.shape), dtype=np.float64
-            )
-        self.forward_states[:] = initial_states
-        self.module_states[:] = initial_states[:, None, :]
-        self.module_voltages[:] = 0.0
-        self.filter_states[:, :, 0] = initial_outputs
-        self.filter_states[:, :, 1] = 0.0
-        self.last_diagnostics[:] = 0.0
+            self.parameters[envs] = np.broadcast_to(parameters, (n, self.parameters.shape[1]))
+        self.forward_states[envs] = initial_states
+        self.module_states[envs] = initial_states[:, None, :]
+        self.module_voltages[envs] = 0.0
+        self.module_voltage_steps[envs] = 0.0
+        self.module_jacobians[envs] = np.nan
+        self.filter_states[envs, :, 0] = initial_outputs
+        self.filter_states[envs, :, 1] = 0.0
+        self.last_diagnostics[envs] = 0.0
         self._is_reset = True
 
     def advance(
@@ -348,7 +378,8 @@ class ResidualSuite:
         estimates = np.empty((n, k if record_estimates else 0, n_estimators, N_VARIABLES))
         advance_suite(
             inputs, outputs, rates, self.forward_states, self.module_states, self.module_voltages,
-            self.filter_states, self.parameters, self._modules, self._settings, self._filter,
+            self.module_voltage_steps, self.module_jacobians, self.filter_states, self.parameters,
+            self._modules, self._settings, self._filter,
             use_filter, self.config.dt, self._table, residuals, diagnostics, estimates,
         )
         if k:

@@ -13,10 +13,11 @@ one compiled kernel over the batch (``advance_rovers``), so one rover and a thou
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
 from .disturbances import N_DISTURBANCE_FIELDS, disturbance_row
 from .faults import (
@@ -34,6 +35,7 @@ from .guidance import (
     reset_controller_row,
 )
 from .integrators import RK4_SCRATCH_ROWS, rk4_step_row
+from .jit import kernel
 from .model import (
     ATTITUDE,
     N_MOTORS,
@@ -44,13 +46,14 @@ from .model import (
     sensor_outputs_row,
     state_derivative_row,
 )
+from .parameters import N_PARAMETERS
 from .scenarios import Scenario
 
 # Output channel -> index of the state whose derivative is that channel's rate (-1: none).
 OUTPUT_RATE_STATE = np.array([0, 1, 2, 3, 4, 5, -1, -1, -1, 9, 10, 11, 16, 17, 18, 19])
 
 
-@njit(cache=True)
+@kernel
 def measure_row(
     state, time, faults, held, parameters, disturbance_spec, noise_std, noise_bias, quantum,
     noise_draw, work4a, work4b, load, output_out,
@@ -68,7 +71,7 @@ def measure_row(
     apply_faults_row(faults, held, time, output_out, 0)
 
 
-@njit(cache=True, parallel=True)
+@kernel(parallel=True)
 def reset_rovers(
     start_poses, faults, held, parameters, disturbances, noise_std, noise_bias, quantum,
     noise_draws, states_out, controller_states_out, measured_outputs_out,
@@ -92,7 +95,7 @@ def reset_rovers(
         )
 
 
-@njit(cache=True, parallel=True)
+@kernel(parallel=True)
 def advance_rovers(
     step_index, states, measured_outputs, controller_states, faults, held, parameters,
     controller_gains, waypoints, n_waypoints, disturbances, noise_std, noise_bias, quantum,
@@ -163,70 +166,127 @@ class Measurements:
     true_states: np.ndarray  # x_{k+1} of the true rover
 
 
-def _pad_rows(arrays: list[np.ndarray], width: int, fill: float) -> np.ndarray:
-    n_rows = max([len(a) for a in arrays] + [1])
-    out = np.full((len(arrays), n_rows, width), fill)
-    for env, array in enumerate(arrays):
-        out[env, : len(array)] = array
-    return out
+def _grow_rows(array: np.ndarray, n_rows: int, fill: float | np.ndarray) -> np.ndarray:
+    """``array`` ``(N, rows, ...)`` padded with ``fill`` (a value or a row) to ``n_rows`` rows."""
+    if array.shape[1] >= n_rows:
+        return array
+    grown = np.empty((array.shape[0], n_rows, *array.shape[2:]))
+    grown[:] = fill
+    grown[:, : array.shape[1]] = array
+    return grown
+
+
+# A fault-table padding row: acts on no slot.
+_NO_FAULT_ROW = np.zeros(N_FAULT_COLUMNS)
+_NO_FAULT_ROW[SLOT] = -1.0
 
 
 class RoverBatch:
-    """``N`` faulted rovers in closed loop, one :class:`Scenario` each."""
+    """``N`` faulted rovers in closed loop, one :class:`Scenario` each.
 
-    def __init__(self, scenarios: list[Scenario], dt: float = 0.01) -> None:
+    :meth:`reset_envs` restarts some rovers (optionally on new scenarios) while the others carry
+    on, so a vector env can autoreset one episode without rebuilding the batch.
+    """
+
+    def __init__(self, scenarios: Sequence[Scenario], dt: float = 0.01) -> None:
         if not scenarios:
             raise ValueError("RoverBatch needs at least one scenario")
         if not np.isfinite(dt) or dt <= 0.0:
             raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
         self.dt = float(dt)
-        self.scenarios = list(scenarios)
         n = len(scenarios)
         self.n_envs = n
-        fault_tables = [compile_faults(s.faults) for s in scenarios]
-        self.faults = _pad_rows(fault_tables, N_FAULT_COLUMNS, 0.0)
-        for env, table in enumerate(fault_tables):
-            self.faults[env, len(table) :, SLOT] = -1.0  # padding rows act on no slot
-        self.held = np.full(self.faults.shape[:2], np.nan)
-        self.parameters = np.stack([s.true_parameters.to_vector() for s in scenarios])
-        self.controller_gains = np.stack([s.controller.to_vector() for s in scenarios])
-        self.waypoints = _pad_rows([np.asarray(s.waypoints, float) for s in scenarios], 2, 0.0)
-        self.n_waypoints = np.array([len(s.waypoints) for s in scenarios], dtype=np.int64)
-        self.disturbances = np.stack([s.disturbance.to_vector() for s in scenarios])
-        assert self.disturbances.shape[1] == N_DISTURBANCE_FIELDS
-        self.start_poses = np.array([s.start_pose for s in scenarios], dtype=np.float64)
-        self.noise_std = np.stack([s.noise.std_vector() for s in scenarios])
-        self.quantum = np.stack([s.noise.quantum_vector() for s in scenarios])
-        self.noisy = not all(s.noise.is_silent for s in scenarios)
+        self.scenarios = list(scenarios)
+        # Per-env tables; fault rows and waypoints are padded to the longest scenario's.
+        self.faults = np.tile(_NO_FAULT_ROW, (n, 1, 1))
+        self.held = np.full((n, 1), np.nan)
+        self.waypoints = np.zeros((n, 1, 2))
+        self.n_waypoints = np.zeros(n, dtype=np.int64)
+        self.parameters = np.zeros((n, N_PARAMETERS))
+        self.controller_gains = np.zeros((n, len(scenarios[0].controller.to_vector())))
+        self.disturbances = np.zeros((n, N_DISTURBANCE_FIELDS))
+        self.start_poses = np.zeros((n, 3))
+        self.noise_std = np.zeros((n, N_OUTPUTS))
+        self.quantum = np.zeros((n, N_OUTPUTS))
+        self.noisy = False
         self.states = np.zeros((n, N_STATES))
         self.controller_states = np.zeros((n, N_CONTROLLER_STATES))
         self.measured_outputs = np.zeros((n, N_OUTPUTS))
         self.step_index = np.zeros(n, dtype=np.int64)
         self.noise_bias = np.zeros((n, N_OUTPUTS))
-        self._noise_rngs: list[np.random.Generator] = []
-        self.reset()
+        self._noise_rngs: list[np.random.Generator | None] = [None] * n
+        self.reset_envs(np.arange(n), self.scenarios)
 
     def reset(self) -> None:
         """Back to t = 0 with fresh, seed-determined noise streams and biases."""
-        self._noise_rngs = []
-        for env, scenario in enumerate(self.scenarios):
+        self.reset_envs(np.arange(self.n_envs))
+
+    def reset_envs(
+        self, envs: Sequence[int] | np.ndarray, scenarios: Sequence[Scenario] | None = None
+    ) -> None:
+        """Put the rovers ``envs`` back to t = 0, on new ``scenarios`` (one each) if given.
+
+        The other rovers carry on untouched; each restarted rover gets the fresh noise stream and
+        biases of its scenario's seed, exactly as a batch built from that scenario would.
+        """
+        envs = np.asarray(envs, dtype=np.int64).reshape(-1)
+        if scenarios is not None:
+            self._load_scenarios(envs, list(scenarios))
+        for env in envs:
+            scenario = self.scenarios[env]
             bias_seed, noise_seed = np.random.SeedSequence(scenario.seed).spawn(2)
             bias_rng = np.random.default_rng(bias_seed)
             self.noise_bias[env] = scenario.noise.bias_std_vector() * bias_rng.standard_normal(
                 N_OUTPUTS
             )
-            self._noise_rngs.append(np.random.default_rng(noise_seed))
-        self.step_index[:] = 0
+            self._noise_rngs[env] = np.random.default_rng(noise_seed)
+        self.step_index[envs] = 0
+        held = self.held[envs]
+        states = self.states[envs]
+        controller_states = self.controller_states[envs]
+        measured_outputs = self.measured_outputs[envs]
         reset_rovers(
-            self.start_poses, self.faults, self.held, self.parameters, self.disturbances,
-            self.noise_std, self.noise_bias, self.quantum, self._draw_noise(1)[:, 0],
-            self.states, self.controller_states, self.measured_outputs,
+            self.start_poses[envs], self.faults[envs], held, self.parameters[envs],
+            self.disturbances[envs], self.noise_std[envs], self.noise_bias[envs],
+            self.quantum[envs], self._draw_noise(1, envs)[:, 0], states, controller_states,
+            measured_outputs,
         )
+        self.held[envs] = held
+        self.states[envs] = states
+        self.controller_states[envs] = controller_states
+        self.measured_outputs[envs] = measured_outputs
 
-    def _draw_noise(self, n_steps: int) -> np.ndarray:
+    def _load_scenarios(self, envs: np.ndarray, scenarios: list[Scenario]) -> None:
+        """Write the scenarios' tables into rows ``envs``, growing the padded tables if needed."""
+        if len(scenarios) != len(envs):
+            raise ValueError(
+                f"need one scenario per env: {len(envs)} envs, {len(scenarios)} scenarios"
+            )
+        tables = [compile_faults(s.faults) for s in scenarios]
+        self.faults = _grow_rows(self.faults, max(len(t) for t in tables), _NO_FAULT_ROW)
+        self.held = _grow_rows(self.held, self.faults.shape[1], np.nan)
+        self.waypoints = _grow_rows(self.waypoints, max(len(s.waypoints) for s in scenarios), 0.0)
+        for env, scenario, table in zip(envs, scenarios, tables, strict=True):
+            self.scenarios[env] = scenario
+            self.faults[env] = _NO_FAULT_ROW
+            self.faults[env, : len(table)] = table
+            self.waypoints[env] = 0.0
+            self.waypoints[env, : len(scenario.waypoints)] = scenario.waypoints
+            self.n_waypoints[env] = len(scenario.waypoints)
+            self.parameters[env] = scenario.true_parameters.to_vector()
+            self.controller_gains[env] = scenario.controller.to_vector()
+            self.disturbances[env] = scenario.disturbance.to_vector()
+            self.start_poses[env] = scenario.start_pose
+            self.noise_std[env] = scenario.noise.std_vector()
+            self.quantum[env] = scenario.noise.quantum_vector()
+        self.noisy = not all(s.noise.is_silent for s in self.scenarios)
+
+    def _draw_noise(self, n_steps: int, envs: np.ndarray | None = None) -> np.ndarray:
+        """Standard normals ``(len(envs), n_steps, 16)`` from each env's stream (default: all)."""
+        envs = np.arange(self.n_envs) if envs is None else envs
         if not self.noisy:
-            return np.zeros((self.n_envs, n_steps, 0))
-        return np.stack([rng.standard_normal((n_steps, N_OUTPUTS)) for rng in self._noise_rngs])
+            return np.zeros((len(envs), n_steps, 0))
+        return np.stack([self._noise_rngs[e].standard_normal((n_steps, N_OUTPUTS)) for e in envs])
 
     def advance(self, n_steps: int) -> Measurements:
         """Run every rover ``n_steps`` control periods further."""

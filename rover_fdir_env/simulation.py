@@ -13,7 +13,7 @@ from .guidance import DEFAULT_PATH
 from .invsim import DIAGNOSTIC_NAMES
 from .model import N_OUTPUTS, N_STATES
 from .noise import SensorNoise
-from .residuals import ResidualSuite, SuiteConfig, VARIABLE_NAMES
+from .residuals import VARIABLE_NAMES, ResidualSuite, SuiteConfig
 from .rover import RoverBatch
 from .scenarios import Scenario
 

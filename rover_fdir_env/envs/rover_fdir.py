@@ -1,0 +1,201 @@
+"""RoverFDIR-v0: detect and isolate a fault of a skid-steer rover from its residuals.
+
+## Description
+
+A Lynxmotion 4WD3 rover drives a waypoint path in closed loop (``rover_fdir_env.rover``) while a
+residual suite of forward and Genisa inverse simulation (``rover_fdir_env.residuals``, paper
+Fig. 12) compares what it measures with what the nominal model expects.  Each episode is a
+:class:`~rover_fdir_env.scenarios.Scenario` drawn by a
+:class:`~rover_fdir_env.scenarios.ScenarioSampler`: with probability ``no_fault_probability``
+fault-free, otherwise one fault (sensor, supply voltage or wheel torque; step, ramp,
+intermittent, stuck or gain) that starts after a fault-free stretch, under sensor noise,
+parameter mismatch and external disturbances that are not faults.  The agent watches the
+residuals and may, once, declare which fault class it sees.
+
+## Action Space
+
+``Discrete(1 + len(FAULT_CLASSES))`` (21): ``0`` keeps watching; ``i >= 1`` declares
+``FAULT_CLASSES[i - 1]`` (``rover_fdir_env.fault_classes``: the 16 sensors ``output.<channel>``,
+``input.voltage_left``, ``input.voltage_right``, ``process.torque_left``,
+``process.torque_right``) and ends the episode.
+
+## Observation Space
+
+``Box(-1000, 1000, (window * R,), float32)`` with ``R = 84`` residuals of the default suite:
+the residual vector at the end of the latest decision period, or with ``window > 1`` the last
+``window`` of them, oldest first (zeros before the first step).  ``env.unwrapped.residual_names``
+names every entry (``output.accel_x:measured-forward``; with a window,
+``output.accel_x:measured-forward@-2`` is two decision steps old).  Units are the residual's own
+(m, rad, m/s^2, rad/s, V, N m, A).  An entry that is not finite, or beyond the bound, is clipped to
+``+-OBSERVATION_BOUND`` = 1000 (NaN reads +1000) and counted in ``info``.
+
+## Rewards
+
+With weights from :class:`RewardConfig` (defaults in brackets), at the step that ends the episode
+(every other step gives 0):
+
+=============================================  ===============================================
+declares the true class at ``t >= onset``       ``correct_bonus - delay_penalty * (t - onset)``
+                                                [1 - 0.02 / s of delay]
+declares another class at ``t >= onset``        ``-wrong_class_penalty`` [-0.5]
+declares before onset, or on a fault-free run   ``-false_alarm_penalty`` [-1]
+reaches the horizon with a fault present        ``-missed_fault_penalty`` [-1]
+reaches the horizon on a fault-free run         0
+=============================================  ===============================================
+
+``t`` is the time of the latest observation, so a fault is declarable from the first observation
+that contains it.  With several faults (forced scenarios only) any started fault's class counts
+as true and the delay runs from the first onset.
+
+## Starting State
+
+The rover at rest at the origin heading +x; the estimators start at the true initial state.  The
+scenario comes from the sampler, seeded from ``self.np_random`` (``reset(seed=...)``), or is
+forced with ``reset(options={"scenario": scenario})``.
+
+## Episode End
+
+*Terminated*: the agent declares a class.  *Truncated*: the scenario's duration (30 s by default)
+is reached, after ``duration / decision_period`` steps.
+
+## Info
+
+``fault_class`` (true class, or ``"no_fault"``), ``fault_onset`` [s] (``inf`` when fault-free:
+``nan`` would make the info of two identical steps compare unequal), ``fault_profile`` (``"none"``
+when fault-free), ``time`` [s] of the observation, ``outcome`` (``watching``, ``correct``,
+``wrong_class``, ``false_alarm``, ``missed``, ``no_alarm``), ``non_finite`` and ``clipped``
+(entries of this observation that were sanitised).
+
+## Arguments
+
+```python
+gymnasium.make("RoverFDIR-v0", sampler=SamplerConfig(...), decision_period=0.1, window=1,
+               reward=RewardConfig(...), suite_config=None, render_mode=None, **fields)
+```
+
+``sampler`` is a ``SamplerConfig`` or a mapping of its fields, ``reward`` likewise; any field of
+either may also be given by name (``noise_level=0.0``, ``false_alarm_penalty=2.0``).
+``decision_period`` [s] must be a multiple of the 0.01 s kernel step.  ``suite_config`` defaults
+to the suite with exact derivatives when ``noise_level == 0``, the derivative filter otherwise.
+``render_mode="rgb_array"`` draws the path and the residuals so far.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from ..fault_classes import FAULT_CLASSES
+from ..residuals import SuiteConfig
+from ..scenarios import SamplerConfig, Scenario
+from .episodes import (
+    OBSERVATION_BOUND,
+    EpisodeBatch,
+    RewardConfig,
+    resolve_configs,
+)
+
+RENDER_MODES = ("rgb_array",)
+
+
+def check_render_mode(render_mode: str | None) -> None:
+    """Refuse render modes the envs cannot draw."""
+    if render_mode is not None and render_mode not in RENDER_MODES:
+        raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}")
+
+
+def observation_space(batch: EpisodeBatch) -> spaces.Box:
+    """The single-episode observation space of a batch."""
+    size = len(batch.observation_names)
+    return spaces.Box(-OBSERVATION_BOUND, OBSERVATION_BOUND, shape=(size,), dtype=np.float32)
+
+
+class RoverFDIREnv(gym.Env[np.ndarray, np.int64]):
+    """Fault detection and isolation on a rover's residuals (see the module docstring)."""
+
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10}
+
+    def __init__(
+        self,
+        sampler: SamplerConfig | Mapping[str, Any] | None = None,
+        decision_period: float = 0.1,
+        window: int = 1,
+        reward: RewardConfig | Mapping[str, Any] | None = None,
+        suite_config: SuiteConfig | None = None,
+        render_mode: str | None = None,
+        **fields: Any,
+    ) -> None:
+        check_render_mode(render_mode)
+        sampler_config, reward_config = resolve_configs(sampler, reward, fields)
+        self._batch = EpisodeBatch(
+            1,
+            sampler_config,
+            decision_period,
+            window,
+            reward_config,
+            suite_config,
+            record_history=render_mode is not None,
+        )
+        self.sampler_config = sampler_config
+        self.reward_config = reward_config
+        self.decision_period = self._batch.decision_period
+        self.window = self._batch.window
+        self.residual_names: tuple[str, ...] = self._batch.observation_names
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": 1.0 / self.decision_period}
+        self.observation_space = observation_space(self._batch)
+        self.action_space = spaces.Discrete(1 + len(FAULT_CLASSES))
+
+    @property
+    def scenario(self) -> Scenario:
+        """The scenario of the current episode."""
+        return self._batch.scenarios[0]
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        options = options or {}
+        unknown = sorted(set(options) - {"scenario"})
+        if unknown:
+            raise ValueError(f"unknown reset options {unknown}; allowed: scenario")
+        scenario = options.get("scenario")
+        if scenario is None:
+            scenario = self._batch.sample(self.np_random)
+        self._batch.start([0], [scenario])
+        return self._batch.observations()[0], self._batch.info(0)
+
+    def step(self, action: int | np.integer) -> tuple[np.ndarray, float, bool, bool, dict]:
+        if not self.action_space.contains(action):
+            raise ValueError(
+                f"action must be an integer in [0, {self.action_space.n}), got {action!r}"
+            )
+        result = self._batch.step(np.array([action]))
+        info = self._batch.info(0, result.outcomes[0], result.non_finite[0], result.clipped[0])
+        return (
+            result.observations[0],
+            float(result.rewards[0]),
+            bool(result.terminated[0]),
+            bool(result.truncated[0]),
+            info,
+        )
+
+    def render(self) -> np.ndarray | None:
+        """The current frame as ``(H, W, 3)`` uint8 with ``render_mode="rgb_array"``."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+            return None
+        from .rendering import render_frame
+
+        batch = self._batch
+        return render_frame(
+            self.scenario,
+            batch.histories[0],
+            batch.step_names,
+            str(batch.labels[0]),
+            float(batch.times(0)),
+        )

@@ -1,0 +1,214 @@
+"""The natively batched RoverFDIR-v0 vector env: every sub-env in one RoverBatch / ResidualSuite.
+
+``gymnasium.make_vec("RoverFDIR-v0", num_envs=N, vectorization_mode="vector_entry_point")``
+builds it.  Sub-env ``i`` is the single :class:`~rover_fdir_env.envs.rover_fdir.RoverFDIREnv`
+with its own ``np_random`` (``reset(seed=s)`` seeds sub-env ``i`` with ``s + i``, as
+``SyncVectorEnv`` does), so N single envs under the same seeds give the same episodes, bit for
+bit; one compiled kernel call advances all N rovers.
+
+Autoreset: ``AutoresetMode.SAME_STEP``.  A sub-env whose episode ends is reset within the same
+``step()``: the returned observation and the top-level ``info`` entries are the new episode's,
+and ``info["final_obs"]`` / ``info["final_info"]`` (masked by ``info["_final_obs"]``) hold the
+ended episode's last observation and info, exactly as ``SyncVectorEnv(...,
+autoreset_mode=SAME_STEP)`` lays them out.  No step is spent on a reset, and stable-baselines3's
+``VecEnv`` convention maps onto it directly (:mod:`rover_fdir_env.envs.sb3`).
+
+Reset options: ``scenario`` (one Scenario for every sub-env), ``scenarios`` (one per sub-env,
+``None`` entries sampled), ``reset_mask`` (bool ``(N,)``: reset only those sub-envs).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from ..fault_classes import FAULT_CLASSES
+from ..residuals import SuiteConfig
+from ..scenarios import SamplerConfig, Scenario
+from .episodes import WATCHING, EpisodeBatch, RewardConfig, resolve_configs
+from .rover_fdir import RENDER_MODES, check_render_mode, observation_space
+
+
+class RoverFDIRVectorEnv(VectorEnv):
+    """``num_envs`` RoverFDIR-v0 episodes stepped as one batch (see the module docstring)."""
+
+    metadata = {
+        "render_modes": list(RENDER_MODES),
+        "render_fps": 10,
+        "autoreset_mode": AutoresetMode.SAME_STEP,
+    }
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        sampler: SamplerConfig | Mapping[str, Any] | None = None,
+        decision_period: float = 0.1,
+        window: int = 1,
+        reward: RewardConfig | Mapping[str, Any] | None = None,
+        suite_config: SuiteConfig | None = None,
+        render_mode: str | None = None,
+        **fields: Any,
+    ) -> None:
+        check_render_mode(render_mode)
+        sampler_config, reward_config = resolve_configs(sampler, reward, fields)
+        self._batch = EpisodeBatch(
+            num_envs,
+            sampler_config,
+            decision_period,
+            window,
+            reward_config,
+            suite_config,
+            record_history=render_mode is not None,
+        )
+        self.num_envs = self._batch.n_envs
+        self.sampler_config = sampler_config
+        self.reward_config = reward_config
+        self.decision_period = self._batch.decision_period
+        self.window = self._batch.window
+        self.residual_names: tuple[str, ...] = self._batch.observation_names
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": 1.0 / self.decision_period}
+        self.single_observation_space = observation_space(self._batch)
+        self.single_action_space = spaces.Discrete(1 + len(FAULT_CLASSES))
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
+
+    @property
+    def scenarios(self) -> list[Scenario]:
+        """The scenario each sub-env runs."""
+        return self._batch.scenarios
+
+    def reset(
+        self,
+        *,
+        seed: int | Sequence[int | None] | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        n = self.num_envs
+        options = dict(options or {})
+        unknown = sorted(set(options) - {"scenario", "scenarios", "reset_mask"})
+        if unknown:
+            raise ValueError(
+                f"unknown reset options {unknown}; allowed: scenario, scenarios, reset_mask"
+            )
+        mask = np.asarray(options.get("reset_mask", np.ones(n, dtype=bool)))
+        if mask.shape != (n,) or mask.dtype != np.bool_ or not mask.any():
+            raise ValueError(f"reset_mask must be a bool array of shape ({n},) with a True entry")
+        seeds = _seed_list(seed, n)
+        forced = _forced_scenarios(options, n)
+        envs = np.flatnonzero(mask)
+        for env in envs:
+            if seeds[env] is not None or self._rngs[env] is None:
+                self._rngs[env], _ = seeding.np_random(seeds[env])
+        scenarios = [
+            forced[env] if forced[env] is not None else self._batch.sample(self._rngs[env])
+            for env in envs
+        ]
+        self._batch.start(envs, scenarios)
+        return self._batch.observations(), _masked(self._batch.infos(np.arange(n)), mask)
+
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if self._rngs[0] is None:
+            raise RuntimeError("call reset() before step()")
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_envs,) or not self.action_space.contains(
+            actions.astype(self.action_space.dtype)
+        ):
+            raise ValueError(
+                f"actions must be {self.num_envs} integers in [0, {self.single_action_space.n}), "
+                f"got {actions!r}"
+            )
+        result = self._batch.step(actions)
+        everyone = np.arange(self.num_envs)
+        done = result.terminated | result.truncated
+        infos: dict[str, Any] = {}
+        if done.any():
+            final_info = self._batch.infos(
+                everyone, result.outcomes, result.non_finite, result.clipped
+            )
+            ended = np.flatnonzero(done)
+            self._batch.start(ended, [self._batch.sample(self._rngs[env]) for env in ended])
+            final_obs = np.full(self.num_envs, None, dtype=object)
+            for env in ended:
+                final_obs[env] = result.observations[env]
+            infos = {
+                "final_obs": final_obs,
+                "_final_obs": done.copy(),
+                "final_info": _masked(final_info, done),
+                "_final_info": done.copy(),
+            }
+        outcomes = np.where(done, WATCHING, result.outcomes)
+        infos.update(
+            _masked(
+                self._batch.infos(
+                    everyone,
+                    outcomes,
+                    np.where(done, 0, result.non_finite),
+                    np.where(done, 0, result.clipped),
+                ),
+                np.ones(self.num_envs, dtype=bool),
+            )
+        )
+        observations = self._batch.observations() if done.any() else result.observations
+        return observations, result.rewards, result.terminated, result.truncated, infos
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        """One ``(H, W, 3)`` uint8 frame per sub-env with ``render_mode="rgb_array"``."""
+        if self.render_mode is None:
+            return None
+        from .rendering import render_frame
+
+        batch = self._batch
+        return tuple(
+            render_frame(
+                batch.scenarios[env],
+                batch.histories[env],
+                batch.step_names,
+                str(batch.labels[env]),
+                float(batch.times(env)),
+            )
+            for env in range(self.num_envs)
+        )
+
+
+def _seed_list(seed: int | Sequence[int | None] | None, n: int) -> list[int | None]:
+    if seed is None:
+        return [None] * n
+    if isinstance(seed, int | np.integer):
+        return [int(seed) + i for i in range(n)]
+    seeds = list(seed)
+    if len(seeds) != n:
+        raise ValueError(f"a list of seeds needs one per sub-env ({n}), got {len(seeds)}")
+    return seeds
+
+
+def _forced_scenarios(options: Mapping[str, Any], n: int) -> list[Scenario | None]:
+    if "scenario" in options and "scenarios" in options:
+        raise ValueError("give reset option 'scenario' (all sub-envs) or 'scenarios', not both")
+    if "scenario" in options:
+        return [options["scenario"]] * n
+    scenarios = list(options.get("scenarios", [None] * n))
+    if len(scenarios) != n:
+        raise ValueError(f"reset option 'scenarios' needs one entry per sub-env ({n})")
+    return scenarios
+
+
+def _masked(values: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarray]:
+    """Vector-info layout: each key's array (defaults where ``mask`` is False) and its ``_key``."""
+    infos: dict[str, np.ndarray] = {}
+    for key, array in values.items():
+        if not mask.all():
+            default = None if array.dtype == object else 0
+            array = np.where(mask, array, default).astype(array.dtype)
+        infos[key] = array
+        infos[f"_{key}"] = mask.copy()
+    return infos
