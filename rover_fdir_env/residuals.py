@@ -170,10 +170,8 @@ def _fill_model_variables(state, side_voltage, parameters, zeros4, zeros6, value
 @kernel(parallel=True)
 def advance_suite(
     inputs, outputs, rates, forward_states, module_states, module_voltages, module_voltage_steps,
-    module_jacobians,
-    filter_states,
-    parameters, modules, settings, filter_matrices, use_filter, dt, table, residuals_out,
-    diagnostics_out, estimates_out,
+    module_jacobians, filter_states, parameters, modules, settings, filter_matrices, use_filter,
+    dt, table, residuals_out, diagnostics_out, estimates_out,
 ):
     """Run the suite over ``K = inputs.shape[1]`` steps for every env, updating states in place.
 
@@ -184,77 +182,103 @@ def advance_suite(
     n_modules = modules.shape[0]
     record = estimates_out.shape[1] > 0
     for env in prange(inputs.shape[0]):
+        # Thread-local copies: views into the shared batch arrays would make both cores bump the
+        # same reference count at every step.
+        env_parameters = parameters[env].copy()
+        module_table = modules.copy()
+        env_settings = settings.copy()
+        residual_table = table.copy()
+        forward_state = forward_states[env].copy()
+        states = module_states[env].copy()
+        voltages = module_voltages[env].copy()
+        voltage_steps = module_voltage_steps[env].copy()
+        jacobians = module_jacobians[env].copy()
+        filter_state = filter_states[env].copy()
         scratch = np.empty((RK4_SCRATCH_ROWS, N_STATES))
         work = np.empty((N_GENISA_WORK_ROWS, N_STATES))
         next_state = np.empty(N_STATES)
         values = np.full((2 + n_modules, N_VARIABLES), np.nan)
         zeros4 = np.zeros(N_MOTORS)
         zeros6 = np.zeros(6)
+        side_voltage = np.empty(2)
+        measured = np.empty(N_OUTPUTS)
+        measured_rate = np.empty(N_OUTPUTS)
         target = np.empty(2)
         guess = np.empty(2)
         previous = np.empty(2)
         filtered_value = np.empty(N_OUTPUTS)
         filtered_rate = np.empty(N_OUTPUTS)
         for step in range(n_steps):
-            side_voltage = inputs[env, step]
-            measured = outputs[env, step]
-            # Measured signals.
+            side_voltage[0] = inputs[env, step, 0]
+            side_voltage[1] = inputs[env, step, 1]
+            for channel in range(N_OUTPUTS):
+                measured[channel] = outputs[env, step, channel]
+                measured_rate[channel] = rates[env, step, channel]
             values[MEASURED, :N_OUTPUTS] = measured
             values[MEASURED, FIRST_INPUT_VARIABLE] = side_voltage[0]
             values[MEASURED, FIRST_INPUT_VARIABLE + 1] = side_voltage[1]
             # Forward model driven by the measured inputs.
-            rk4_step_row(forward_states[env], side_voltage, zeros4, zeros4, zeros6, parameters[env],
-                         dt, scratch, next_state)
-            forward_states[env] = next_state
-            _fill_model_variables(next_state, side_voltage, parameters[env], zeros4, zeros6,
+            rk4_step_row(forward_state, side_voltage, zeros4, zeros4, zeros6, env_parameters, dt,
+                         scratch, next_state)
+            forward_state[:] = next_state
+            _fill_model_variables(forward_state, side_voltage, env_parameters, zeros4, zeros6,
                                   values[FORWARD])
             # Measured driving quantities: exact rates, or the causal derivative filter.
             if use_filter:
                 for channel in range(N_OUTPUTS):
-                    value = filter_states[env, channel, 0]
-                    rate = filter_states[env, channel, 1]
-                    filter_states[env, channel, 0] = (
+                    value = filter_state[channel, 0]
+                    rate = filter_state[channel, 1]
+                    filter_state[channel, 0] = (
                         filter_matrices[0] * value + filter_matrices[1] * rate
                         + filter_matrices[4] * measured[channel]
                     )
-                    filter_states[env, channel, 1] = (
+                    filter_state[channel, 1] = (
                         filter_matrices[2] * value + filter_matrices[3] * rate
                         + filter_matrices[5] * measured[channel]
                     )
-                    filtered_value[channel] = filter_states[env, channel, 0]
-                    filtered_rate[channel] = filter_states[env, channel, 1]
+                    filtered_value[channel] = filter_state[channel, 0]
+                    filtered_rate[channel] = filter_state[channel, 1]
             # Each InvSim module: Genisa from its own accepted state.
             for module in range(n_modules):
+                row = module_table[module]
                 if use_filter:
-                    measured_quantities_row(modules[module], filtered_value, filtered_rate, target)
+                    measured_quantities_row(row, filtered_value, filtered_rate, target)
                 else:
-                    measured_quantities_row(modules[module], measured, rates[env, step], target)
+                    measured_quantities_row(row, measured, measured_rate, target)
                 # Initial guess: the last solution carried on by its last change.
-                voltage = module_voltages[env, module]
-                voltage_step = module_voltage_steps[env, module]
+                voltage = voltages[module]
+                voltage_step = voltage_steps[module]
                 guess[0] = voltage[0] + voltage_step[0]
                 guess[1] = voltage[1] + voltage_step[1]
                 previous[0] = voltage[0]
                 previous[1] = voltage[1]
                 iterations, converged, mismatch = genisa_step_row(
-                    module_states[env, module], guess, target,
-                    modules[module], parameters[env], settings, dt, work,
-                    module_jacobians[env, module], next_state, voltage,
+                    states[module], guess, target, row, env_parameters, env_settings, dt, work,
+                    jacobians[module], next_state, voltage,
                 )
                 voltage_step[0] = voltage[0] - previous[0]
                 voltage_step[1] = voltage[1] - previous[1]
-                module_states[env, module] = next_state
+                states[module] = next_state
                 diagnostics_out[env, step, module, 0] = iterations
                 diagnostics_out[env, step, module, 1] = 1.0 if converged else 0.0
                 diagnostics_out[env, step, module, 2] = mismatch
-                _fill_model_variables(next_state, module_voltages[env, module], parameters[env],
-                                      zeros4, zeros6, values[2 + module])
-            for row in range(table.shape[0]):
-                residuals_out[env, step, row] = (
-                    values[table[row, 0], table[row, 2]] - values[table[row, 1], table[row, 2]]
+                _fill_model_variables(next_state, voltage, env_parameters, zeros4, zeros6,
+                                      values[2 + module])
+            for row in range(residual_table.shape[0]):
+                estimate, reference, variable = (
+                    residual_table[row, 0], residual_table[row, 1], residual_table[row, 2]
                 )
+                residuals_out[env, step, row] = values[estimate, variable] - values[reference, variable]
             if record:
-                estimates_out[env, step] = values
+                for estimator in range(2 + n_modules):
+                    for variable in range(N_VARIABLES):
+                        estimates_out[env, step, estimator, variable] = values[estimator, variable]
+        forward_states[env] = forward_state
+        module_states[env] = states
+        module_voltages[env] = voltages
+        module_voltage_steps[env] = voltage_steps
+        module_jacobians[env] = jacobians
+        filter_states[env] = filter_state
 
 
 @dataclass

@@ -108,52 +108,76 @@ def advance_rovers(
     updated in place so the next call carries on.
     """
     n_steps = inputs_out.shape[1]
+    noisy = noise_draws.shape[2] > 0
     for env in prange(states.shape[0]):
+        # Thread-local copies: views into the shared batch arrays would make both cores bump the
+        # same reference count at every step.
+        state = states[env].copy()
+        measured = measured_outputs[env].copy()
+        control = controller_states[env].copy()
+        env_faults = faults[env].copy()
+        env_held = held[env].copy()
+        env_parameters = parameters[env].copy()
+        gains = controller_gains[env].copy()
+        path = waypoints[env].copy()
+        disturbance = disturbances[env].copy()
+        std = noise_std[env].copy()
+        bias = noise_bias[env].copy()
+        env_quantum = quantum[env].copy()
+        draw = np.zeros(N_OUTPUTS if noisy else 0)
         scratch = np.empty((RK4_SCRATCH_ROWS, N_STATES))
         next_state = np.empty(N_STATES)
         derivative = np.empty(N_STATES)
+        command = np.empty(2)
         applied = np.empty(2)
+        rates = np.empty(N_OUTPUTS)
         torque_gain = np.empty(N_MOTORS)
         torque_offset = np.empty(N_MOTORS)
         load = np.empty(6)
-        state = states[env]
         for step in range(n_steps):
             time = step_index[env] * dt
-            command = inputs_out[env, step]
             controller_step_row(
-                measured_outputs[env], waypoints[env], n_waypoints[env], controller_gains[env],
-                parameters[env], dt, controller_states[env], command,
+                measured, path, n_waypoints[env], gains, env_parameters, dt, control, command
             )
             applied[0] = command[0]
             applied[1] = command[1]
-            apply_faults_row(faults[env], held[env], time, applied, FIRST_INPUT_SLOT)
-            torque_fault_row(faults[env], time, torque_gain, torque_offset)
-            disturbance_row(disturbances[env], state[YAW], time, load)
+            apply_faults_row(env_faults, env_held, time, applied, FIRST_INPUT_SLOT)
+            torque_fault_row(env_faults, time, torque_gain, torque_offset)
+            disturbance_row(disturbance, state[YAW], time, load)
             rk4_step_row(
-                state, applied, torque_gain, torque_offset, load, parameters[env], dt, scratch,
+                state, applied, torque_gain, torque_offset, load, env_parameters, dt, scratch,
                 next_state,
             )
             state[:] = next_state
             step_index[env] += 1
             time = step_index[env] * dt
+            for channel in range(draw.shape[0]):
+                draw[channel] = noise_draws[env, step, channel]
             measure_row(
-                state, time, faults[env], held[env], parameters[env], disturbances[env],
-                noise_std[env], noise_bias[env], quantum[env], noise_draws[env, step],
-                torque_gain, torque_offset, load, measured_outputs[env],
+                state, time, env_faults, env_held, env_parameters, disturbance, std, bias,
+                env_quantum, draw, torque_gain, torque_offset, load, measured,
             )
-            outputs_out[env, step] = measured_outputs[env]
-            true_states_out[env, step] = state
             # Exact output rates of the true system (faults and disturbance at t_{k+1}).
-            torque_fault_row(faults[env], time, torque_gain, torque_offset)
-            disturbance_row(disturbances[env], state[YAW], time, load)
+            torque_fault_row(env_faults, time, torque_gain, torque_offset)
+            disturbance_row(disturbance, state[YAW], time, load)
             state_derivative_row(
-                state, applied, torque_gain, torque_offset, load, parameters[env], derivative
+                state, applied, torque_gain, torque_offset, load, env_parameters, derivative
             )
-            rates = rates_out[env, step]
             for channel in range(N_OUTPUTS):
                 source = OUTPUT_RATE_STATE[channel]
                 rates[channel] = derivative[source] if source >= 0 else np.nan
-            apply_fault_rates_row(faults[env], time, rates, 0)
+            apply_fault_rates_row(env_faults, time, rates, 0)
+            inputs_out[env, step, 0] = command[0]
+            inputs_out[env, step, 1] = command[1]
+            for channel in range(N_OUTPUTS):
+                outputs_out[env, step, channel] = measured[channel]
+                rates_out[env, step, channel] = rates[channel]
+            for index in range(N_STATES):
+                true_states_out[env, step, index] = state[index]
+        states[env] = state
+        measured_outputs[env] = measured
+        controller_states[env] = control
+        held[env] = env_held
 
 
 @dataclass
