@@ -39,6 +39,7 @@ import torch
 from tqdm import tqdm
 
 import rover_fdir_env
+from classifiers.signatures import structural_signature
 from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, NO_FAULT, fault_class
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
 from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
@@ -101,7 +102,7 @@ def episode_scenario(config: DatasetConfig, episode: int) -> Scenario:
 
 def suite_config(config: DatasetConfig) -> SuiteConfig:
     """The residual suite a dataset is made with (the derivative filter once noise is on)."""
-    noisy = config.sampler.noise_scale > 0.0
+    noisy = config.sampler.noise_level > 0.0
     return SuiteConfig(derivatives="filter" if noisy else "exact")
 
 
@@ -206,10 +207,8 @@ def _write_shard(task: tuple[dict, str, int]) -> int:
 
 
 def _manifest(config: DatasetConfig) -> dict:
-    from classifiers.signatures import structural_signature_matrix
-
     names = ResidualSuite(suite_config(config)).names
-    signature = structural_signature_matrix(names)
+    signature = structural_signature(names)
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -222,7 +221,7 @@ def _manifest(config: DatasetConfig) -> dict:
         "class_names": list(CLASSES_WITH_NO_FAULT),
         "parameters": dataclasses.asdict(rover_fdir_env.RoverParameters()),
         "signature_matrix": {
-            "fault_modes": list(signature.fault_modes),
+            "modes": list(signature.modes),
             "residuals": list(signature.residual_names),
             "matrix": signature.matrix.astype(int).tolist(),
         },
