@@ -1,0 +1,184 @@
+"""Train stable-baselines3 policies on RoverFDIR-v0 through the natively batched env.
+
+The agent learns when to declare and what: PPO (default) or DQN (the action space is discrete).
+An untrained policy that picks among 21 actions uniformly declares at the first step of nearly
+every episode, so it would never see a fault.  The policy therefore starts with a prior of
+watching: the logit of action 0 is raised by ``wait_logit`` (8: P(wait) about 0.99 per step,
+so a first declaration lands anywhere in a 30 s episode), and learning moves it from there.
+Observations are normalised by SB3's ``VecNormalize`` (residuals span many orders of magnitude);
+its statistics travel with the checkpoint.  Checkpoints hold only the policy's tensors and plain
+values (``policy.pt``, loaded with ``weights_only=True``) beside a JSON config, so loading one
+never unpickles code; SB3's own ``.zip`` format would.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecNormalize
+from tqdm import tqdm
+
+from classifiers.policies import ALGORITHMS, ObservationNormaliser, PolicyIsolator
+from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
+from rover_fdir_env.scenarios import SamplerConfig
+from rover_fdir_env.storage import atomic_path, write_text
+
+OBSERVATION_CLIP = 10.0
+
+
+@dataclass(frozen=True)
+class RLConfig:
+    """Hyper-parameters of RL training (SB3 names where they exist)."""
+
+    algorithm: str = "ppo"
+    total_timesteps: int = 100_000
+    num_envs: int = 32
+    decision_period: float = 0.1  # s
+    learning_rate: float = 3e-4
+    n_steps: int = 128  # PPO rollout length per env
+    batch_size: int = 256
+    n_epochs: int = 5
+    gamma: float = 0.99
+    ent_coef: float = 0.01
+    net_arch: tuple[int, ...] = (128, 128)
+    wait_logit: float = 8.0  # initial log-odds bonus of "keep watching" (PPO)
+    checkpoint_every: int = 50_000  # timesteps
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"RLConfig.algorithm must be one of {', '.join(ALGORITHMS)}; got {self.algorithm!r}")
+        for name in ("total_timesteps", "num_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"RLConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+        for name in ("learning_rate", "gamma", "ent_coef", "decision_period", "wait_logit"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0:
+                raise ValueError(f"RLConfig.{name} must be finite and >= 0, got {value!r}")
+
+
+@dataclass
+class TrainedPolicy:
+    """A trained policy, its observation statistics and where it was saved."""
+
+    isolator: PolicyIsolator
+    config: RLConfig
+    sampler: SamplerConfig
+    residual_names: tuple[str, ...]
+    checkpoint: Path | None = None
+    episode_rewards: list[float] = field(default_factory=list)
+
+
+class _Progress(BaseCallback):
+    """tqdm bar over timesteps, episode returns, and periodic atomic checkpoints."""
+
+    def __init__(self, total: int, every: int, save, show: bool) -> None:
+        super().__init__()
+        self.bar = tqdm(total=total, unit="step", desc="train rl", disable=not show)
+        self.every, self.save, self.next_save = every, save, every
+        self.episode_rewards: list[float] = []
+        self._returns: np.ndarray | None = None
+
+    def _on_step(self) -> bool:
+        rewards, dones = self.locals["rewards"], self.locals["dones"]
+        if self._returns is None:
+            self._returns = np.zeros(len(rewards))
+        self._returns += rewards
+        self.episode_rewards.extend(self._returns[dones].tolist())
+        self._returns[dones] = 0.0
+        self.bar.update(len(rewards))
+        if self.num_timesteps >= self.next_save:
+            self.save()
+            self.next_save += self.every
+        return True
+
+    def _on_training_end(self) -> None:
+        self.bar.close()
+
+
+def _build(config: RLConfig, venv):
+    algorithm = ALGORITHMS[config.algorithm]
+    common = dict(learning_rate=config.learning_rate, gamma=config.gamma, seed=config.seed,
+                  policy_kwargs={"net_arch": list(config.net_arch)}, device="cpu", verbose=0)
+    if config.algorithm == "ppo":
+        model = algorithm("MlpPolicy", venv, n_steps=config.n_steps,
+                          batch_size=min(config.batch_size, config.n_steps * venv.num_envs),
+                          n_epochs=config.n_epochs, ent_coef=config.ent_coef, **common)
+        with torch.no_grad():
+            model.policy.action_net.bias[0] += config.wait_logit
+        return model
+    return algorithm("MlpPolicy", venv, batch_size=config.batch_size,
+                     learning_starts=min(5_000, config.total_timesteps // 10), **common)
+
+
+def save_policy(path: Path, model, normaliser: ObservationNormaliser, config: RLConfig,
+                sampler: SamplerConfig, residual_names: tuple[str, ...]) -> None:
+    """Write ``policy.pt`` (tensors) and ``policy.json`` (config) atomically."""
+    path.mkdir(parents=True, exist_ok=True)
+    tensors = {
+        "policy": model.policy.state_dict(),
+        "obs_mean": torch.as_tensor(normaliser.mean),
+        "obs_var": torch.as_tensor(normaliser.var),
+    }
+    with atomic_path(path / "policy.pt") as temporary:
+        torch.save(tensors, temporary)
+    description = {"config": asdict(config), "sampler": json.loads(json.dumps(asdict(sampler), default=list)),
+                   "residual_names": list(residual_names), "observation_clip": normaliser.clip}
+    write_text(path / "policy.json", json.dumps(description, indent=1) + "\n")
+
+
+def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
+    """Rebuild a policy saved by :func:`save_policy` (no unpickling)."""
+    path = Path(path)
+    try:
+        description = json.loads((path / "policy.json").read_text())
+        tensors = torch.load(path / "policy.pt", weights_only=True)
+        config = RLConfig(**{**description["config"], "net_arch": tuple(description["config"]["net_arch"])})
+        sampler = SamplerConfig.from_mapping(description["sampler"])
+    except (FileNotFoundError, KeyError, TypeError, json.JSONDecodeError, RuntimeError) as error:
+        raise ValueError(f"{path} is not a rover-fdir policy checkpoint ({error})") from None
+    venv = RoverFDIRSB3VecEnv(num_envs=1, sampler=sampler, decision_period=config.decision_period)
+    model = _build(config, venv)
+    model.policy.load_state_dict(tensors["policy"])
+    normaliser = ObservationNormaliser(tensors["obs_mean"].numpy(), tensors["obs_var"].numpy(),
+                                       description["observation_clip"])
+    return TrainedPolicy(PolicyIsolator(model, normaliser), config, sampler,
+                         tuple(description["residual_names"]), path)
+
+
+def train_policy(
+    sampler: SamplerConfig,
+    config: RLConfig,
+    out_dir: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> TrainedPolicy:
+    """Train a policy on episodes from ``sampler``; checkpoints and TensorBoard logs in ``out_dir``."""
+    out = Path(out_dir) if out_dir is not None else None
+    base = RoverFDIRSB3VecEnv(num_envs=config.num_envs, sampler=sampler,
+                              decision_period=config.decision_period)
+    base.seed(config.seed)
+    venv = VecNormalize(base, norm_obs=True, norm_reward=False, clip_obs=OBSERVATION_CLIP)
+    model = _build(config, venv)
+    if out is not None:
+        model.tensorboard_log = str(out / "tensorboard")
+    names = tuple(base.env.residual_names)
+
+    def save() -> None:
+        if out is not None:
+            normaliser = ObservationNormaliser.from_running(venv.obs_rms, OBSERVATION_CLIP)
+            save_policy(out / "policy", model, normaliser, config, sampler, names)
+
+    callback = _Progress(config.total_timesteps, config.checkpoint_every, save, progress)
+    model.learn(config.total_timesteps, callback=callback, tb_log_name=config.algorithm)
+    save()
+    normaliser = ObservationNormaliser.from_running(venv.obs_rms, OBSERVATION_CLIP)
+    venv.close()
+    return TrainedPolicy(PolicyIsolator(model, normaliser), config, sampler, names,
+                         None if out is None else out / "policy", callback.episode_rewards)
