@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/rover-fdir paper --out out/paper
+	$(BIN)/rover-fdir benchmark --quick --out out/benchmark
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadfile -q

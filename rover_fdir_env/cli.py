@@ -66,9 +66,76 @@ def _paper(args: argparse.Namespace) -> None:
         raise SystemExit(1)
 
 
+def _sampler(path: Path | None):
+    from .scenarios import SamplerConfig
+
+    if path is None:
+        return SamplerConfig()
+    import tomllib
+
+    try:
+        with open(path, "rb") as file:
+            return SamplerConfig.from_mapping(tomllib.load(file))
+    except tomllib.TOMLDecodeError as error:
+        raise ValueError(f"{path} is not valid TOML: {error}") from None
+
+
+def _generate(args: argparse.Namespace) -> None:
+    from training.datasets import DatasetConfig, generate_dataset
+
+    config = DatasetConfig(sampler=_sampler(args.sampler), n_episodes=args.episodes, seed=args.seed,
+                           stride=args.stride, shard_size=args.shard_size,
+                           scenarios_only=args.scenarios_only)
+    folder = generate_dataset(args.out, config, workers=args.workers)
+    print(f"dataset in {folder}: {config.n_episodes} episodes in {config.n_shards} shards"
+          + (" (scenarios only)" if config.scenarios_only else ""))
+
+
+def _train_supervised(args: argparse.Namespace) -> None:
+    from training.datasets import load_dataset
+    from training.supervised import SupervisedConfig, train_classifier
+
+    train, validation = load_dataset(args.train), load_dataset(args.validation)
+    config = SupervisedConfig(model=args.model, epochs=args.epochs, seed=args.seed)
+    classifier = train_classifier(train, validation, config, log_dir=args.out / "tensorboard")
+    path = args.out / f"classifier-{config.model}.pt"
+    classifier.save(path)
+    best = min(classifier.history, key=lambda h: h["validation_loss"])
+    print(f"wrote {path}: best validation loss {best['validation_loss']:.4f} at epoch {best['epoch']}")
+
+
+def _train_rl(args: argparse.Namespace) -> None:
+    from training.reinforcement import RLConfig, train_policy
+
+    config = RLConfig(algorithm=args.algorithm, total_timesteps=args.timesteps,
+                      num_envs=args.num_envs, seed=args.seed)
+    policy = train_policy(_sampler(args.sampler), config, args.out)
+    rewards = policy.episode_rewards[-200:]
+    mean = sum(rewards) / len(rewards) if rewards else float("nan")
+    print(f"wrote {policy.checkpoint}: mean return of the last {len(rewards)} episodes {mean:.3f}")
+
+
+def _benchmark(args: argparse.Namespace) -> None:
+    from training.benchmark import BenchmarkConfig, read_scenarios_file, run_benchmark
+
+    changes = read_scenarios_file(args.scenarios) if args.scenarios else {}
+    config = BenchmarkConfig.quick(**changes) if args.quick else BenchmarkConfig(**changes)
+    results = run_benchmark(args.out, config, workers=args.workers)
+    for method, metrics in results["methods"].items():
+        print(f"{method:<11} isolation accuracy {metrics['isolation_accuracy']:.3f}  "
+              f"false alarms {metrics['false_alarm_rate']:.3f}  "
+              f"missed {metrics['missed_detection_rate']:.3f}")
+    print(f"wrote {args.out / 'metrics.json'} and {args.out / 'report.md'} "
+          f"({results['test_episodes']} test episodes, {results['timings_s']['total']:.0f} s)")
+
+
 COMMANDS: dict[str, tuple[str, Callable[[argparse.Namespace], None]]] = {
     "simulate": ("simulate one episode and write its residuals (.npz)", _simulate),
     "paper": ("redraw the paper's Figs 8-11 and print each case's figures of merit", _paper),
+    "generate": ("generate a dataset of residual episodes (Parquet shards, resumable)", _generate),
+    "train-supervised": ("train a torch classifier on two datasets", _train_supervised),
+    "train-rl": ("train an SB3 policy on RoverFDIR-v0", _train_rl),
+    "benchmark": ("analytic vs supervised vs RL on the same held-out episodes", _benchmark),
 }
 
 
@@ -92,6 +159,39 @@ def build_parser() -> argparse.ArgumentParser:
 
     paper = commands.add_parser("paper", help=COMMANDS["paper"][0])
     paper.add_argument("--out", type=Path, default=Path("out/paper"), help="folder for the PNGs")
+
+    generate = commands.add_parser("generate", help=COMMANDS["generate"][0])
+    generate.add_argument("--out", type=Path, required=True, help="dataset folder")
+    generate.add_argument("--episodes", type=int, default=256)
+    generate.add_argument("--seed", type=int, default=0)
+    generate.add_argument("--sampler", type=Path, help="TOML file of SamplerConfig fields")
+    generate.add_argument("--stride", type=int, default=10, help="store every N-th 0.01 s step")
+    generate.add_argument("--shard-size", type=int, default=32, help="episodes per shard")
+    generate.add_argument("--workers", type=int, help="processes (default: all cores)")
+    generate.add_argument("--scenarios-only", action="store_true",
+                          help="store only the manifest; episodes are regenerated on the fly")
+
+    supervised = commands.add_parser("train-supervised", help=COMMANDS["train-supervised"][0])
+    supervised.add_argument("--train", type=Path, required=True, help="training dataset folder")
+    supervised.add_argument("--validation", type=Path, required=True, help="validation dataset folder")
+    supervised.add_argument("--model", choices=("cnn", "gru"), default="cnn")
+    supervised.add_argument("--epochs", type=int, default=40)
+    supervised.add_argument("--seed", type=int, default=0)
+    supervised.add_argument("--out", type=Path, required=True, help="folder for checkpoint and logs")
+
+    rl = commands.add_parser("train-rl", help=COMMANDS["train-rl"][0])
+    rl.add_argument("--algorithm", choices=("ppo", "dqn"), default="ppo")
+    rl.add_argument("--timesteps", type=int, default=100_000)
+    rl.add_argument("--num-envs", type=int, default=32)
+    rl.add_argument("--seed", type=int, default=0)
+    rl.add_argument("--sampler", type=Path, help="TOML file of SamplerConfig fields")
+    rl.add_argument("--out", type=Path, required=True, help="folder for checkpoints and logs")
+
+    benchmark = commands.add_parser("benchmark", help=COMMANDS["benchmark"][0])
+    benchmark.add_argument("--quick", action="store_true", help="the small default (< 10 min)")
+    benchmark.add_argument("--scenarios", type=Path, help="TOML: [train] and [test.NAME] tables")
+    benchmark.add_argument("--workers", type=int, help="dataset processes (default: all cores)")
+    benchmark.add_argument("--out", type=Path, required=True, help="folder for the results")
     return parser
 
 
