@@ -70,7 +70,7 @@ class Scenario:
                     f"Scenario.parameter_mismatch[{name!r}] must be a finite relative change > -1, "
                     f"got {change!r}"
                 )
-        self.true_parameters  # validates the names
+        self.true_parameters  # noqa: B018 (validates the names)
 
     @property
     def true_parameters(self) -> RoverParameters:
@@ -416,7 +416,7 @@ class ScenarioSampler:
     def _disturbance(self, rng: np.random.Generator) -> Disturbance:
         config = self.config
         if config.disturbance_level == 0.0 or rng.random() >= config.disturbance_probability:
-            return Disturbance()
+            return _NO_DISTURBANCE
         level = config.disturbance_level
         pull = level * rng.random()
         direction = rng.uniform(-math.pi, math.pi)
@@ -441,6 +441,9 @@ class ScenarioSampler:
             y += length * math.sin(heading)
             waypoints.append((float(x), float(y)))
         return tuple(waypoints)
+
+
+_NO_DISTURBANCE = Disturbance()
 
 
 def _log_uniform(rng: np.random.Generator, span: tuple[float, float]) -> float:

@@ -62,11 +62,14 @@ class EpisodeRecord:
         if unknown:
             raise ValueError(f"EpisodeRecord.decisions holds unknown labels {sorted(unknown)}")
         if set(self.true_classes) - set(FAULT_CLASSES):
-            raise ValueError(f"EpisodeRecord.true_classes must be FAULT_CLASSES names, got {self.true_classes}")
+            raise ValueError(
+                f"EpisodeRecord.true_classes must be FAULT_CLASSES names, got {self.true_classes}"
+            )
         if bool(self.true_classes) != (self.onset is not None):
             raise ValueError("EpisodeRecord.onset is needed exactly when there is a true fault")
         if self.diagnosed_sets is not None and np.shape(self.diagnosed_sets) != (
-            len(self.time), len(FAULT_CLASSES)
+            len(self.time),
+            len(FAULT_CLASSES),
         ):
             raise ValueError(f"EpisodeRecord.diagnosed_sets must be (T, {len(FAULT_CLASSES)})")
 
@@ -183,14 +186,20 @@ def evaluate(records: Sequence[EpisodeRecord]) -> dict:
         "n_faulty": n_faulty,
         "false_alarm_rate": float(np.mean([s.false_alarm for s in scores])),
         "false_alarms_per_hour": (
-            None if fault_free_hours == 0 else sum(s.false_alarm_events for s in scores) / fault_free_hours
+            None
+            if fault_free_hours == 0
+            else sum(s.false_alarm_events for s in scores) / fault_free_hours
         ),
         "fault_free_hours": fault_free_hours,
-        "missed_detection_rate": None if not n_faulty else float(np.mean([not s.detected for s in faulty])),
+        "missed_detection_rate": None
+        if not n_faulty
+        else float(np.mean([not s.detected for s in faulty])),
         "n_missed_detections": sum(1 for s in faulty if not s.detected),
         "n_delay_undefined": sum(1 for s in faulty if s.detected and s.detection_delay_s is None),
         **_summary(detection, "detection_delay"),
-        "isolation_accuracy": None if not n_faulty else float(np.mean([s.isolated for s in faulty])),
+        "isolation_accuracy": None
+        if not n_faulty
+        else float(np.mean([s.isolated for s in faulty])),
         "n_not_isolated": sum(1 for s in faulty if not s.isolated),
         **_summary(isolation, "isolation_delay"),
         "classification_accuracy": float(np.mean(correct)),

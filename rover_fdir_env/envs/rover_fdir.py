@@ -142,13 +142,21 @@ class RoverFDIREnv(gym.Env[np.ndarray, np.int64]):
         )
         self.sampler_config = sampler_config
         self.reward_config = reward_config
-        self.decision_period = self._batch.decision_period
-        self.window = self._batch.window
         self.residual_names: tuple[str, ...] = self._batch.observation_names
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.decision_period}
         self.observation_space = observation_space(self._batch)
         self.action_space = spaces.Discrete(1 + len(FAULT_CLASSES))
+
+    @property
+    def decision_period(self) -> float:
+        """Seconds the rover advances per step (a multiple of the 0.01 s kernel step)."""
+        return self._batch.decision_period
+
+    @property
+    def window(self) -> int:
+        """Decision steps stacked in an observation."""
+        return self._batch.window
 
     @property
     def scenario(self) -> Scenario:

@@ -69,8 +69,6 @@ class RoverFDIRVectorEnv(VectorEnv):
         self.num_envs = self._batch.n_envs
         self.sampler_config = sampler_config
         self.reward_config = reward_config
-        self.decision_period = self._batch.decision_period
-        self.window = self._batch.window
         self.residual_names: tuple[str, ...] = self._batch.observation_names
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.decision_period}
@@ -79,6 +77,16 @@ class RoverFDIRVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
+
+    @property
+    def decision_period(self) -> float:
+        """Seconds the rover advances per step (a multiple of the 0.01 s kernel step)."""
+        return self._batch.decision_period
+
+    @property
+    def window(self) -> int:
+        """Decision steps stacked in an observation."""
+        return self._batch.window
 
     @property
     def scenarios(self) -> list[Scenario]:

@@ -1,0 +1,289 @@
+"""RoverFDIR-v0, the single env: API checks, determinism, rewards, sanitising, pickling, render."""
+
+from __future__ import annotations
+
+import math
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import rover_fdir_env  # noqa: F401  (registers RoverFDIR-v0)
+from rover_fdir_env import Fault, Scenario, SensorNoise
+from rover_fdir_env.envs import OBSERVATION_BOUND, RewardConfig, RoverFDIREnv
+from rover_fdir_env.envs.episodes import sanitise
+from rover_fdir_env.fault_classes import FAULT_CLASSES
+from rover_fdir_env.scenarios import SamplerConfig
+
+SHORT = {"duration": 4.0, "onset": (1.0, 3.0)}
+
+
+def declare(name: str) -> int:
+    """The action that declares a fault class."""
+    return 1 + FAULT_CLASSES.index(name)
+
+
+def rollout(env: gym.Env, seed: int, n_steps: int, action_seed: int = 0) -> list:
+    """Observations, rewards, flags and infos of ``n_steps`` mostly-watching random steps."""
+    rng = np.random.default_rng(action_seed)
+    obs, info = env.reset(seed=seed)
+    record = [(obs, info)]
+    for _ in range(n_steps):
+        action = 0 if rng.random() < 0.97 else int(rng.integers(1, env.action_space.n))
+        obs, reward, terminated, truncated, info = env.step(action)
+        record.append((obs, reward, terminated, truncated, info))
+        if terminated or truncated:
+            obs, info = env.reset()
+            record.append((obs, info))
+    return record
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{}, {"window": 3, "noise_level": 0.0}, {"decision_period": 0.5, **SHORT}]
+)
+def test_gymnasium_env_checker_passes_without_warnings(kwargs: dict, recwarn) -> None:
+    check_env(gym.make("RoverFDIR-v0", **kwargs).unwrapped)
+    assert [str(w.message) for w in recwarn] == []
+
+
+def test_sb3_env_checker_passes_without_warnings(recwarn) -> None:
+    sb3_check_env(RoverFDIREnv(), warn=True)
+    assert [str(w.message) for w in recwarn] == []
+
+
+def test_spaces_names_and_make_kwargs(recwarn) -> None:
+    env = gym.make(
+        "RoverFDIR-v0",
+        sampler={"noise_level": 0.0},
+        decision_period=0.2,
+        window=2,
+        mismatch_level=0.0,
+        false_alarm_penalty=3.0,
+    )
+    base = env.unwrapped
+    assert base.decision_period == 0.2 and base.window == 2
+    assert base.sampler_config == SamplerConfig(noise_level=0.0, mismatch_level=0.0)
+    assert base.reward_config == RewardConfig(false_alarm_penalty=3.0)
+    assert env.action_space == gym.spaces.Discrete(1 + len(FAULT_CLASSES))
+    assert env.observation_space.shape == (len(base.residual_names),) == (2 * 84,)
+    assert env.observation_space.dtype == np.float32
+    assert base.residual_names[84] == "output.position_x:measured-forward@-0"
+    assert base.residual_names[0] == "output.position_x:measured-forward@-1"
+    single = gym.make("RoverFDIR-v0").unwrapped
+    assert single.residual_names == rover_fdir_env.ResidualSuite().names
+    obs, _ = env.reset(seed=0)
+    for _ in range(5):
+        obs, *_ = env.step(0)  # through the passive checker
+    assert obs.dtype == np.float32
+    assert [str(w.message) for w in recwarn] == []
+    config = SamplerConfig(noise_level=0.5)
+    assert gym.make("RoverFDIR-v0", sampler=config, duration=40.0).unwrapped.sampler_config == (
+        SamplerConfig(noise_level=0.5, duration=40.0)
+    )
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"profiles": ("step", "spike")}, "SamplerConfig.profiles"),
+        ({"decision_period": -0.1}, "decision_period"),
+        ({"decision_period": 0.015}, "decision_period"),
+        ({"decision_period": 0.3, "duration": 1.0, "onset": (1.0, 0.5)}, "onset"),
+        ({"decision_period": 0.7}, "multiple of the decision period"),
+        ({"no_fault_probability": 1.2}, "no_fault_probability"),
+        ({"disturbance_probability": -0.5}, "disturbance_probability"),
+        ({"window": 0}, "window"),
+        ({"wrong_class_penalty": -1.0}, "RewardConfig.wrong_class_penalty"),
+        ({"reward": {"bonus": 1.0}}, "RewardConfig keys"),
+        ({"sampler": {"noise": 1.0}}, "SamplerConfig keys"),
+        ({"noise": 1.0}, "unknown RoverFDIR options"),
+    ],
+)
+def test_bad_kwargs_are_refused_at_construction(kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        gym.make("RoverFDIR-v0", **kwargs)
+
+
+def test_unknown_render_mode_is_refused() -> None:
+    with pytest.raises(ValueError, match="render_mode"):
+        RoverFDIREnv(render_mode="human")
+
+
+def test_same_seed_same_rollout_bit_for_bit() -> None:
+    kwargs = {"decision_period": 0.2, **SHORT}
+    first = rollout(gym.make("RoverFDIR-v0", **kwargs), seed=5, n_steps=80)
+    again = rollout(gym.make("RoverFDIR-v0", **kwargs), seed=5, n_steps=80)
+    other = rollout(gym.make("RoverFDIR-v0", **kwargs), seed=6, n_steps=80)
+    assert len(first) == len(again)
+    for a, b in zip(first, again, strict=True):
+        np.testing.assert_array_equal(a[0], b[0])
+        assert a[1:] == b[1:]
+    assert any(not np.array_equal(a[0], b[0]) for a, b in zip(first, other, strict=False))
+    assert first[0][1] != other[0][1] or first[1][0].tobytes() != other[1][0].tobytes()
+
+
+def test_info_carries_the_label() -> None:
+    env = RoverFDIREnv(**SHORT)
+    fault = Fault("input", "voltage_left", 1.0, onset=2.0, profile="ramp")
+    _, info = env.reset(options={"scenario": Scenario(faults=(fault,), duration=4.0)})
+    assert info == {
+        "fault_class": "input.voltage_left",
+        "fault_onset": 2.0,
+        "fault_profile": "ramp",
+        "time": 0.0,
+        "outcome": "watching",
+        "non_finite": 0,
+        "clipped": 0,
+    }
+    _, info = env.reset(options={"scenario": Scenario(duration=4.0)})
+    assert info["fault_class"] == "no_fault" and info["fault_profile"] == "none"
+    assert info["fault_onset"] == math.inf
+    paired = Fault("process", "torque_2", 0.05, onset=1.0)
+    _, info = env.reset(options={"scenario": Scenario(faults=(paired,), duration=4.0)})
+    assert info["fault_class"] == "process.torque_left"  # merged mode
+
+
+def run_to(env: RoverFDIREnv, time: float) -> None:
+    for _ in range(round(time / env.decision_period)):
+        _, reward, terminated, truncated, _ = env.step(0)
+        assert reward == 0.0 and not terminated and not truncated
+
+
+def test_rewards_and_episode_end() -> None:
+    weights = RewardConfig()
+    env = RoverFDIREnv(decision_period=0.5, duration=6.0, onset=(1.0, 5.0), noise_level=0.0)
+    faulty = Scenario(faults=(Fault("output", "accel_x", 0.5, onset=2.0),), duration=6.0)
+
+    env.reset(options={"scenario": faulty})
+    run_to(env, 3.0)
+    _, reward, terminated, truncated, info = env.step(declare("output.accel_x"))
+    assert terminated and not truncated and info["outcome"] == "correct"
+    assert reward == pytest.approx(weights.correct_bonus - weights.delay_penalty * 1.0)
+    assert info["time"] == pytest.approx(3.0)
+
+    env.reset(options={"scenario": faulty})
+    run_to(env, 2.0)  # the observation at t = 2 s already holds the fault
+    *_, reward, terminated, _, info = env.step(declare("output.accel_x"))
+    assert info["outcome"] == "correct" and reward == pytest.approx(weights.correct_bonus)
+
+    env.reset(options={"scenario": faulty})
+    run_to(env, 1.5)
+    _, reward, terminated, _, info = env.step(declare("output.accel_x"))
+    assert terminated and info["outcome"] == "false_alarm"
+    assert reward == -weights.false_alarm_penalty
+
+    env.reset(options={"scenario": faulty})
+    run_to(env, 4.0)
+    _, reward, _, _, info = env.step(declare("input.voltage_right"))
+    assert info["outcome"] == "wrong_class" and reward == -weights.wrong_class_penalty
+
+    env.reset(options={"scenario": faulty})
+    run_to(env, 5.5)
+    _, reward, terminated, truncated, info = env.step(0)
+    assert truncated and not terminated and info["outcome"] == "missed"
+    assert reward == -weights.missed_fault_penalty and info["time"] == pytest.approx(6.0)
+
+    clean = Scenario(duration=6.0)
+    env.reset(options={"scenario": clean})
+    run_to(env, 5.5)
+    _, reward, _, truncated, info = env.step(0)
+    assert truncated and info["outcome"] == "no_alarm" and reward == 0.0
+    env.reset(options={"scenario": clean})
+    _, reward, _, _, info = env.step(declare("output.yaw"))
+    assert info["outcome"] == "false_alarm" and reward == -weights.false_alarm_penalty
+
+
+def test_reward_weights_are_kwargs() -> None:
+    env = gym.make(
+        "RoverFDIR-v0",
+        decision_period=0.5,
+        duration=6.0,
+        onset=(1.0, 5.0),
+        reward=RewardConfig(correct_bonus=2.0, delay_penalty=0.5),
+    )
+    faulty = Scenario(faults=(Fault("input", "voltage_left", 1.0, onset=2.0),), duration=6.0)
+    env.reset(options={"scenario": faulty})
+    for _ in range(6):
+        env.step(0)
+    *_, reward, _, _, _ = env.step(declare("input.voltage_left"))
+    assert reward == pytest.approx(2.0 - 0.5 * 1.0)  # declared at t = 3 s, onset 2 s
+
+
+def test_forced_scenarios_are_checked() -> None:
+    env = RoverFDIREnv(decision_period=0.5, **SHORT)
+    with pytest.raises(ValueError, match="multiple of the decision period"):
+        env.reset(options={"scenario": Scenario(duration=4.2)})
+    with pytest.raises(ValueError, match="unknown reset options"):
+        env.reset(options={"scenery": Scenario()})
+    with pytest.raises(ValueError, match="Scenario"):
+        env.reset(options={"scenario": "paper case 1"})
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(21)
+
+
+def test_sanitise_clips_and_counts() -> None:
+    raw = np.array([[0.5, np.nan, np.inf, -np.inf, 2e3, -5e4, -3.0]])
+    values, non_finite, clipped = sanitise(raw)
+    bound = OBSERVATION_BOUND
+    np.testing.assert_array_equal(values[0], [0.5, bound, bound, -bound, bound, -bound, -3.0])
+    assert values.dtype == np.float32 and non_finite[0] == 3 and clipped[0] == 2
+
+
+def test_infeasible_invsim_stays_finite_and_flags_clipping() -> None:
+    """A 10 m/s^2 accel_x bias asks InvSim for more torque than the motors have."""
+    env = RoverFDIREnv(noise_level=1.0, decision_period=0.5, duration=10.0, onset=(1.0, 5.0))
+    bias = Fault("output", "accel_x", 10.0, onset=1.0)
+    env.reset(
+        options={"scenario": Scenario(faults=(bias,), duration=10.0, noise=SensorNoise.realistic())}
+    )
+    converged = []
+    for _ in range(20):
+        obs, reward, *_, info = env.step(0)
+        assert np.all(np.isfinite(obs)) and np.all(np.abs(obs) <= OBSERVATION_BOUND)
+        assert math.isfinite(reward) and info["non_finite"] == 0
+        converged.append(env._batch.suite.last_diagnostics[0, 0, 1])
+    assert min(converged) == 0.0  # the IMU InvSim said it could not match
+
+
+def test_env_pickles_and_carries_on_identically() -> None:
+    env = RoverFDIREnv(decision_period=0.2, **SHORT)
+    env.reset(seed=11)
+    for _ in range(5):
+        env.step(0)
+    clone = pickle.loads(pickle.dumps(env))
+    for _ in range(12):
+        a = env.step(0)
+        b = clone.step(0)
+        np.testing.assert_array_equal(a[0], b[0])
+        assert a[1:] == b[1:]
+        if a[2] or a[3]:
+            break
+    np.testing.assert_array_equal(env.reset()[0], clone.reset()[0])
+    assert env.scenario == clone.scenario
+
+
+def test_window_stacks_the_latest_observations() -> None:
+    single = RoverFDIREnv(decision_period=0.2, noise_level=0.0, **SHORT)
+    stacked = RoverFDIREnv(decision_period=0.2, noise_level=0.0, window=3, **SHORT)
+    history = [single.reset(seed=2)[0]] * 3
+    obs, _ = stacked.reset(seed=2)
+    np.testing.assert_array_equal(obs, np.zeros(3 * 84, dtype=np.float32))
+    for _ in range(6):
+        history.append(single.step(0)[0])
+        obs = stacked.step(0)[0]
+        np.testing.assert_array_equal(obs, np.concatenate(history[-3:]))
+
+
+def test_rgb_array_render() -> None:
+    env = gym.make("RoverFDIR-v0", render_mode="rgb_array", decision_period=0.5, **SHORT)
+    env.reset(seed=0)
+    for _ in range(4):
+        env.step(0)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+    assert frame.shape[0] > 200 and frame.shape[1] > 400 and frame.std() > 10.0
+    assert pickle.loads(pickle.dumps(env.unwrapped)).render().shape == frame.shape

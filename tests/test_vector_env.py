@@ -1,0 +1,274 @@
+"""The natively batched vector env, the row-wise resets under it, and the SB3 adapter."""
+
+from __future__ import annotations
+
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import data_equivalence
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import VecNormalize
+
+import rover_fdir_env  # noqa: F401  (registers RoverFDIR-v0)
+from rover_fdir_env import Fault, ResidualSuite, Scenario, SensorNoise, SuiteConfig
+from rover_fdir_env.envs import OBSERVATION_BOUND, RoverFDIREnv, RoverFDIRVectorEnv
+from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
+from rover_fdir_env.rover import RoverBatch
+from rover_fdir_env.scenarios import ScenarioSampler
+
+SHORT = {"duration": 3.0, "onset": (1.0, 2.5), "decision_period": 0.1}
+
+
+def mostly_watching(rng: np.random.Generator, n: int, p_declare: float = 0.03) -> np.ndarray:
+    return np.where(rng.random(n) < p_declare, rng.integers(1, 21, n), 0)
+
+
+def make_vec(n: int, **kwargs) -> gym.vector.VectorEnv:
+    return gym.make_vec(
+        "RoverFDIR-v0", num_envs=n, vectorization_mode="vector_entry_point", **kwargs
+    )
+
+
+def test_make_vec_builds_the_native_env(recwarn) -> None:
+    envs = make_vec(4, decision_period=0.2, noise_level=0.5)
+    assert isinstance(envs, RoverFDIRVectorEnv)
+    assert envs.metadata["autoreset_mode"] is AutoresetMode.SAME_STEP
+    assert envs.decision_period == 0.2 and envs.num_envs == 4
+    assert envs.sampler_config.noise_level == 0.5
+    assert envs.observation_space.shape == (4, 84) and envs.observation_space.dtype == np.float32
+    assert envs.action_space == gym.spaces.MultiDiscrete([21] * 4)
+    assert envs.unwrapped.residual_names == RoverFDIREnv().residual_names
+    assert [str(w.message) for w in recwarn] == []
+    with pytest.raises(ValueError, match="num_envs"):
+        make_vec(0)
+    with pytest.raises(ValueError, match="SamplerConfig.profiles"):
+        make_vec(2, profiles=("sawtooth",))
+
+
+def test_equals_n_single_envs_under_the_same_seeds() -> None:
+    """Bit for bit against SyncVectorEnv of single envs (same-step autoreset), with noise."""
+    n = 5
+    native = make_vec(n, **SHORT)
+    singles = SyncVectorEnv(
+        [lambda: gym.make("RoverFDIR-v0", **SHORT).unwrapped for _ in range(n)],
+        autoreset_mode=AutoresetMode.SAME_STEP,
+    )
+    assert data_equivalence(native.reset(seed=42), singles.reset(seed=42), exact=True)
+    rng = np.random.default_rng(1)
+    ended = 0
+    for _ in range(150):
+        actions = mostly_watching(rng, n)
+        a, b = native.step(actions), singles.step(actions)
+        assert data_equivalence(a, b, exact=True)
+        ended += int(np.sum(a[2] | a[3]))
+    assert ended > 2 * n  # both declarations and horizons autoreset along the way
+    mask = np.array([True, False, True, False, False])
+    assert data_equivalence(
+        native.reset(seed=7, options={"reset_mask": mask}),
+        singles.reset(seed=7, options={"reset_mask": mask.copy()}),
+        exact=True,
+    )
+    for _ in range(20):
+        actions = mostly_watching(rng, n)
+        assert data_equivalence(native.step(actions), singles.step(actions), exact=True)
+
+
+def test_same_seed_same_rollout_and_different_seeds_differ() -> None:
+    def run(seed: int) -> list:
+        envs = make_vec(4, **SHORT)
+        rng = np.random.default_rng(0)
+        record = [envs.reset(seed=seed)]
+        record += [envs.step(mostly_watching(rng, 4)) for _ in range(60)]
+        return record
+
+    first = run(3)
+    assert data_equivalence(first, run(3), exact=True)
+    other = run(4)
+    assert not np.array_equal(first[-1][0], other[-1][0])
+    assert list(first[0][1]["fault_onset"]) != list(other[0][1]["fault_onset"])
+
+
+def test_reset_options_and_step_checks() -> None:
+    envs = RoverFDIRVectorEnv(3, **SHORT)
+    fault = Fault("output", "gyro_z", 0.02, onset=1.0)
+    forced = Scenario(faults=(fault,), duration=3.0)
+    _, infos = envs.reset(seed=0, options={"scenario": forced})
+    assert list(infos["fault_class"]) == ["output.gyro_z"] * 3
+    _, infos = envs.reset(options={"scenarios": [None, forced, None]})
+    assert infos["fault_class"][1] == "output.gyro_z" and envs.scenarios[1] == forced
+    with pytest.raises(ValueError, match="unknown reset options"):
+        envs.reset(options={"scenery": forced})
+    with pytest.raises(ValueError, match="reset_mask"):
+        envs.reset(options={"reset_mask": np.zeros(3, dtype=bool)})
+    with pytest.raises(ValueError, match="actions"):
+        envs.step(np.array([0, 0]))
+    with pytest.raises(RuntimeError, match="reset"):
+        RoverFDIRVectorEnv(2).step(np.zeros(2, dtype=np.int64))
+
+
+def test_row_resets_match_fresh_batches() -> None:
+    """RoverBatch.reset_envs / ResidualSuite.reset_envs restart one row as a new batch would."""
+    sampler = ScenarioSampler()
+    scenarios = [sampler.sample(seed) for seed in range(3)]
+    replacement = Scenario(
+        faults=(
+            Fault("process", "torque_left", 0.05, onset=0.2),
+            Fault("output", "accel_x", 0.3, onset=0.1, profile="stuck"),
+        ),
+        noise=SensorNoise.realistic(),
+        seed=99,
+        waypoints=((1.0, 0.0),) * 8,
+    )
+    config = SuiteConfig(derivatives="filter")
+
+    def start(batch_scenarios: list[Scenario]) -> tuple[RoverBatch, ResidualSuite]:
+        rovers = RoverBatch(batch_scenarios)
+        suite = ResidualSuite(config, n_envs=len(batch_scenarios))
+        suite.reset(rovers.states, rovers.measured_outputs)
+        return rovers, suite
+
+    def advance(rovers: RoverBatch, suite: ResidualSuite, steps: int) -> np.ndarray:
+        measured = rovers.advance(steps)
+        return suite.advance(measured.inputs, measured.outputs, measured.rates).residuals
+
+    rovers, suite = start(scenarios)
+    advance(rovers, suite, 37)
+    rovers.reset_envs([1], [replacement])
+    suite.reset_envs([1], rovers.states[[1]], rovers.measured_outputs[[1]])
+    assert rovers.faults.shape[1] == 3 and rovers.waypoints.shape[1] == 8  # tables grew
+    residuals = advance(rovers, suite, 60)
+    fresh_rovers, fresh_suite = start([replacement])
+    np.testing.assert_array_equal(residuals[1], advance(fresh_rovers, fresh_suite, 60)[0])
+    untouched_rovers, untouched_suite = start(scenarios)
+    expected = advance(untouched_rovers, untouched_suite, 97)[:, 37:]
+    np.testing.assert_array_equal(residuals[[0, 2]], expected[[0, 2]])
+
+
+def test_ten_thousand_random_steps_stay_finite() -> None:
+    """Noise, mismatch, loads and sensor faults up to 10 m/s^2 on accel_x (InvSim infeasible)."""
+    envs = make_vec(
+        16,
+        decision_period=0.1,
+        duration=6.0,
+        onset=(1.0, 4.0),
+        noise_level=2.0,
+        mismatch_level=0.2,
+        disturbance_probability=0.5,
+        disturbance_level=3.0,
+        no_fault_probability=0.1,
+        output_magnitude=(0.05, 20.0),
+        channels=(
+            "output.accel_x",
+            "output.gyro_z",
+            "output.encoder_1",
+            "input.voltage_left",
+            "process.torque_right",
+        ),
+    )
+    obs, _ = envs.reset(seed=123)
+    rng = np.random.default_rng(0)
+    unconverged = 0
+    for _ in range(625):
+        obs, rewards, terminated, truncated, infos = envs.step(mostly_watching(rng, 16, 0.02))
+        assert np.all(np.isfinite(obs)) and np.all(np.abs(obs) <= OBSERVATION_BOUND)
+        assert np.all(np.isfinite(rewards))
+        assert np.all(infos["non_finite"] == 0)
+        unconverged += int(np.sum(envs._batch.suite.last_diagnostics[:, 0, 1] == 0.0))
+    assert unconverged > 0  # some steps asked the IMU InvSim for the impossible
+
+
+def test_vector_env_pickles_and_renders() -> None:
+    envs = RoverFDIRVectorEnv(2, render_mode="rgb_array", **SHORT)
+    envs.reset(seed=1)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        envs.step(np.zeros(2, dtype=np.int64))
+    clone = pickle.loads(pickle.dumps(envs))
+    for _ in range(40):
+        actions = mostly_watching(rng, 2)
+        assert data_equivalence(envs.step(actions), clone.step(actions), exact=True)
+    frames = envs.render()
+    assert len(frames) == 2 and frames[0].dtype == np.uint8 and frames[0].shape[2] == 3
+
+
+def test_sb3_adapter_follows_the_vecenv_convention() -> None:
+    venv = RoverFDIRSB3VecEnv(num_envs=3, **SHORT)
+    venv.seed(5)
+    obs = venv.reset()
+    assert obs.shape == (3, 84) and venv.reset_infos[0]["outcome"] == "watching"
+    assert venv.get_attr("decision_period") == [0.1] * 3
+    native = RoverFDIRVectorEnv(3, **SHORT)
+    native_obs, _ = native.reset(seed=5)
+    np.testing.assert_array_equal(obs, native_obs)
+    saw_truncation = saw_declaration = False
+    for step in range(40):
+        actions = np.array([0, 0, 3 if step == 4 else 0])
+        obs, rewards, dones, infos = venv.step(actions)
+        assert rewards.dtype == np.float32 and obs.shape == (3, 84)
+        for env in np.flatnonzero(dones):
+            assert infos[env]["terminal_observation"].shape == (84,)
+            assert infos[env]["outcome"] != "watching"
+            assert venv.reset_infos[env]["time"] == 0.0
+            saw_truncation |= infos[env]["TimeLimit.truncated"]
+            saw_declaration |= env == 2 and not infos[env]["TimeLimit.truncated"]
+    assert saw_truncation and saw_declaration
+
+
+EASY = {
+    "channels": ("output.accel_x", "input.voltage_left", "process.torque_right"),
+    "profiles": ("step",),
+    "output_magnitude": (2.0, 2.0),
+    "input_magnitude": (2.0, 2.0),
+    "process_magnitude": (2.0, 2.0),
+    "onset": (1.0, 2.0),
+    "duration": 5.0,
+    "decision_period": 0.5,
+    "noise_level": 0.0,
+    "mismatch_level": 0.0,
+    "disturbance_probability": 0.0,
+    "no_fault_probability": 0.25,
+}
+
+
+def evaluate(model: PPO, normalise: VecNormalize, n: int = 128) -> tuple[float, float]:
+    """Mean episode reward and share of correct declarations of the (stochastic) policy."""
+    venv = RoverFDIRSB3VecEnv(num_envs=n, **EASY)
+    venv.seed(10_000)
+    obs = venv.reset()
+    totals = np.zeros(n)
+    finished = np.zeros(n, dtype=bool)
+    correct = np.zeros(n, dtype=bool)
+    while not finished.all():
+        actions, _ = model.predict(normalise.normalize_obs(obs), deterministic=False)
+        obs, rewards, dones, infos = venv.step(actions)
+        totals += np.where(finished, 0.0, rewards)
+        for env in np.flatnonzero(dones & ~finished):
+            correct[env] = infos[env]["outcome"] == "correct"
+        finished |= dones
+    return float(totals.mean()), float(correct.mean())
+
+
+def test_ppo_learns_through_the_batched_env() -> None:
+    """A few thousand PPO steps on large step faults of three classes beat the initial policy."""
+    torch.manual_seed(0)
+    venv = VecNormalize(RoverFDIRSB3VecEnv(num_envs=16, **EASY), norm_reward=False)
+    venv.seed(0)
+    model = PPO(
+        "MlpPolicy",
+        venv,
+        n_steps=32,
+        batch_size=256,
+        n_epochs=8,
+        learning_rate=1e-3,
+        seed=0,
+        device="cpu",
+    )
+    reward_before, accuracy_before = evaluate(model, venv)
+    model.learn(8192)
+    reward_after, accuracy_after = evaluate(model, venv)
+    assert reward_after > reward_before + 0.5, (reward_before, reward_after)
+    assert accuracy_after > accuracy_before + 0.1, (accuracy_before, accuracy_after)
