@@ -11,6 +11,14 @@ encoders).  Matching a degree-2 output directly makes the solution ring (a sampl
 becomes a pole of the inverse); the ``k y`` term, k about 2 1/s, stops the integral drifting
 (``model.md``).  Order-1 channels must be states of the model (pose, gyros, encoders).
 
+An order-0 accelerometer channel has no measured lower-order signal of its own, so a bias in it
+would be integrated by the model's velocity without bound (0.02 m/s^2 for 15 s is 0.3 m/s, and
+about 2 V of input residual to hold the extra friction).  Its feedback gain therefore ties the
+model's body velocity to the one motion capture measures (the position rates rotated into the
+body frame): the module matches ``a_x + k u`` against ``a_x,measured + k u_mocap`` (``a_y`` with
+the sway velocity), which bounds the drift to ``bias / k``.  Motion capture and the IMU are the
+rigid body's sensors together (paper Fig. 6); in the exact paper cases the term cancels.
+
 Newton uses a forward-difference Jacobian (2 extra RK4 steps) kept from step to step and
 corrected by Broyden's rank-one update after every iteration (recomputed when an iteration fails
 to cut the mismatch fourfold), solves the 2x2 system
@@ -32,10 +40,13 @@ from numba import prange
 from .integrators import RK4_SCRATCH_ROWS, rk4_step, rk4_step_row
 from .jit import inline_kernel, kernel
 from .model import (
+    ACCEL_X,
     N_MOTORS,
     N_OUTPUTS,
     N_STATES,
     OUTPUT_NAMES,
+    SURGE,
+    YAW,
     sensor_outputs_row,
     state_derivative_row,
 )
@@ -86,6 +97,11 @@ class InvSimModule:
                 )
             if not math.isfinite(gain) or gain < 0.0:
                 raise ValueError(f"InvSimModule.feedback_gains must be finite and >= 0, got {gain!r}")
+            if order == 0 and gain > 0.0 and channel not in ("accel_x", "accel_y"):
+                raise ValueError(
+                    f"InvSimModule.feedback_gains: an order-0 channel takes feedback only for "
+                    f"accel_x and accel_y (velocity from motion capture); set 0 for {channel}"
+                )
 
     def to_vector(self) -> np.ndarray:
         """The compiled row: channel indices, orders, feedback gains."""
@@ -95,8 +111,9 @@ class InvSimModule:
         )
 
 
-IMU_MODULE = InvSimModule("invsim_imu", ("accel_x", "gyro_z"), (0, 1), (0.0, 2.0))
-"""Driven by the IMU: forward specific force and the rate of the yaw rate (model.md defaults)."""
+IMU_MODULE = InvSimModule("invsim_imu", ("accel_x", "gyro_z"), (0, 1), (2.0, 2.0))
+"""Driven by the IMU: forward specific force (with motion-capture velocity feedback) and the rate
+of the yaw rate (model.md defaults)."""
 ENCODER_MODULE = InvSimModule("invsim_encoder", ("encoder_1", "encoder_4"), (1, 1), (2.0, 2.0))
 """Driven by the rates of the rear-left and rear-right encoders."""
 
@@ -136,12 +153,13 @@ def driving_quantities_row(state, side_voltage, module, parameters, zeros4, zero
         state_derivative_row(state, side_voltage, zeros4, zeros4, zeros6, parameters, derivative)
     for j in range(2):
         channel = int(module[CHANNEL_0 + j])
+        gain = module[GAIN_0 + j]
         if module[ORDER_0 + j] == 0:
             quantities_out[j] = outputs[channel]
+            if gain > 0.0:  # accelerometer: velocity feedback (module docstring)
+                quantities_out[j] += gain * state[SURGE + channel - ACCEL_X]
         else:
-            quantities_out[j] = (
-                derivative[OUTPUT_RATE_STATE[channel]] + module[GAIN_0 + j] * outputs[channel]
-            )
+            quantities_out[j] = derivative[OUTPUT_RATE_STATE[channel]] + gain * outputs[channel]
 
 
 @inline_kernel
@@ -149,10 +167,19 @@ def measured_quantities_row(module, measured_output, measured_rate, quantities_o
     """The same two quantities from the measurements (rate = measured or filtered derivative)."""
     for j in range(2):
         channel = int(module[CHANNEL_0 + j])
+        gain = module[GAIN_0 + j]
         if module[ORDER_0 + j] == 0:
             quantities_out[j] = measured_output[channel]
+            if gain > 0.0:  # body velocity from the motion-capture position rates
+                cos_yaw = math.cos(measured_output[YAW])
+                sin_yaw = math.sin(measured_output[YAW])
+                if channel == ACCEL_X:
+                    velocity = cos_yaw * measured_rate[0] + sin_yaw * measured_rate[1]
+                else:
+                    velocity = -sin_yaw * measured_rate[0] + cos_yaw * measured_rate[1]
+                quantities_out[j] += gain * velocity
         else:
-            quantities_out[j] = measured_rate[channel] + module[GAIN_0 + j] * measured_output[channel]
+            quantities_out[j] = measured_rate[channel] + gain * measured_output[channel]
 
 
 @kernel

@@ -8,7 +8,7 @@ much as the small model functions themselves, so the right-hand side and its hel
 
 numba's cache tracks only the file that defines each function, so a change in a callee in another
 file would reuse stale machine code.  The cache folder is therefore keyed by a hash of every
-source file of this package (``NUMBA_CACHE_DIR`` still wins when set).
+source file of this package that compiles kernels (``NUMBA_CACHE_DIR`` still wins when set).
 """
 
 from __future__ import annotations
@@ -24,8 +24,10 @@ import numba
 def _source_hash() -> str:
     digest = hashlib.sha256(numba.__version__.encode())
     for path in sorted(Path(__file__).parent.rglob("*.py")):
-        digest.update(path.name.encode())
-        digest.update(path.read_bytes())
+        source = path.read_bytes()
+        if b"from .jit import" in source or path.name == "jit.py":
+            digest.update(path.name.encode())
+            digest.update(source)
     return digest.hexdigest()[:16]
 
 
