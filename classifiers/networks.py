@@ -49,8 +49,15 @@ class CausalConvClassifier(nn.Module):
     at the datasets' 0.1 s sampling).
     """
 
-    def __init__(self, n_residuals: int, n_classes: int, channels: int = 64,
-                 kernel_size: int = 5, n_layers: int = 4, dropout: float = 0.1) -> None:
+    def __init__(
+        self,
+        n_residuals: int,
+        n_classes: int,
+        channels: int = 64,
+        kernel_size: int = 5,
+        n_layers: int = 4,
+        dropout: float = 0.1,
+    ) -> None:
         super().__init__()
         self.scaler = ResidualScaler(n_residuals)
         layers: list[nn.Module] = []
@@ -75,7 +82,9 @@ class CausalConvClassifier(nn.Module):
 class RecurrentClassifier(nn.Module):
     """A GRU over the scaled residuals, one logit vector per step."""
 
-    def __init__(self, n_residuals: int, n_classes: int, hidden: int = 64, n_layers: int = 1) -> None:
+    def __init__(
+        self, n_residuals: int, n_classes: int, hidden: int = 64, n_layers: int = 1
+    ) -> None:
         super().__init__()
         self.scaler = ResidualScaler(n_residuals)
         self.gru = nn.GRU(n_residuals, hidden, num_layers=n_layers, batch_first=True)

@@ -60,8 +60,10 @@ def _paper(args: argparse.Namespace) -> None:
     for path in paper_figures(runs, args.out):
         print(f"wrote {path}")
     failed = [m for m in merits if not m.passed]
-    print(f"{len(merits) - len(failed)}/{len(merits)} figures of merit within bounds "
-          f"({time.perf_counter() - started:.1f} s)")
+    print(
+        f"{len(merits) - len(failed)}/{len(merits)} figures of merit within bounds "
+        f"({time.perf_counter() - started:.1f} s)"
+    )
     if failed:
         raise SystemExit(1)
 
@@ -83,12 +85,19 @@ def _sampler(path: Path | None):
 def _generate(args: argparse.Namespace) -> None:
     from training.datasets import DatasetConfig, generate_dataset
 
-    config = DatasetConfig(sampler=_sampler(args.sampler), n_episodes=args.episodes, seed=args.seed,
-                           stride=args.stride, shard_size=args.shard_size,
-                           scenarios_only=args.scenarios_only)
+    config = DatasetConfig(
+        sampler=_sampler(args.sampler),
+        n_episodes=args.episodes,
+        seed=args.seed,
+        stride=args.stride,
+        shard_size=args.shard_size,
+        scenarios_only=args.scenarios_only,
+    )
     folder = generate_dataset(args.out, config, workers=args.workers)
-    print(f"dataset in {folder}: {config.n_episodes} episodes in {config.n_shards} shards"
-          + (" (scenarios only)" if config.scenarios_only else ""))
+    print(
+        f"dataset in {folder}: {config.n_episodes} episodes in {config.n_shards} shards"
+        + (" (scenarios only)" if config.scenarios_only else "")
+    )
 
 
 def _train_supervised(args: argparse.Namespace) -> None:
@@ -101,14 +110,20 @@ def _train_supervised(args: argparse.Namespace) -> None:
     path = args.out / f"classifier-{config.model}.pt"
     classifier.save(path)
     best = min(classifier.history, key=lambda h: h["validation_loss"])
-    print(f"wrote {path}: best validation loss {best['validation_loss']:.4f} at epoch {best['epoch']}")
+    print(
+        f"wrote {path}: best validation loss {best['validation_loss']:.4f} at epoch {best['epoch']}"
+    )
 
 
 def _train_rl(args: argparse.Namespace) -> None:
     from training.reinforcement import RLConfig, train_policy
 
-    config = RLConfig(algorithm=args.algorithm, total_timesteps=args.timesteps,
-                      num_envs=args.num_envs, seed=args.seed)
+    config = RLConfig(
+        algorithm=args.algorithm,
+        total_timesteps=args.timesteps,
+        num_envs=args.num_envs,
+        seed=args.seed,
+    )
     policy = train_policy(_sampler(args.sampler), config, args.out)
     rewards = policy.episode_rewards[-200:]
     mean = sum(rewards) / len(rewards) if rewards else float("nan")
@@ -122,11 +137,15 @@ def _benchmark(args: argparse.Namespace) -> None:
     config = BenchmarkConfig.quick(**changes) if args.quick else BenchmarkConfig(**changes)
     results = run_benchmark(args.out, config, workers=args.workers)
     for method, metrics in results["methods"].items():
-        print(f"{method:<11} isolation accuracy {metrics['isolation_accuracy']:.3f}  "
-              f"false alarms {metrics['false_alarm_rate']:.3f}  "
-              f"missed {metrics['missed_detection_rate']:.3f}")
-    print(f"wrote {args.out / 'metrics.json'} and {args.out / 'report.md'} "
-          f"({results['test_episodes']} test episodes, {results['timings_s']['total']:.0f} s)")
+        print(
+            f"{method:<11} isolation accuracy {metrics['isolation_accuracy']:.3f}  "
+            f"false alarms {metrics['false_alarm_rate']:.3f}  "
+            f"missed {metrics['missed_detection_rate']:.3f}"
+        )
+    print(
+        f"wrote {args.out / 'metrics.json'} and {args.out / 'report.md'} "
+        f"({results['test_episodes']} test episodes, {results['timings_s']['total']:.0f} s)"
+    )
 
 
 COMMANDS: dict[str, tuple[str, Callable[[argparse.Namespace], None]]] = {
@@ -146,13 +165,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     simulate = commands.add_parser("simulate", help=COMMANDS["simulate"][0])
     simulate.add_argument(
-        "--fault", action="append", default=[], metavar="LOCATION.CHANNEL=MAGNITUDE@ONSET[:PROFILE]",
+        "--fault",
+        action="append",
+        default=[],
+        metavar="LOCATION.CHANNEL=MAGNITUDE@ONSET[:PROFILE]",
         help="a fault, e.g. input.voltage_left=1@15 (repeatable)",
     )
     simulate.add_argument("--duration", type=float, default=30.0, help="seconds (default 30)")
     simulate.add_argument("--seed", type=int, default=0, help="seed of the noise draws (default 0)")
     simulate.add_argument(
-        "--noise", type=float, default=0.0,
+        "--noise",
+        type=float,
+        default=0.0,
         help="sensor noise as a multiple of SensorNoise.realistic() (default 0: exact sensors)",
     )
     simulate.add_argument("--out", type=Path, required=True, help="output .npz file")
@@ -168,16 +192,23 @@ def build_parser() -> argparse.ArgumentParser:
     generate.add_argument("--stride", type=int, default=10, help="store every N-th 0.01 s step")
     generate.add_argument("--shard-size", type=int, default=32, help="episodes per shard")
     generate.add_argument("--workers", type=int, help="processes (default: all cores)")
-    generate.add_argument("--scenarios-only", action="store_true",
-                          help="store only the manifest; episodes are regenerated on the fly")
+    generate.add_argument(
+        "--scenarios-only",
+        action="store_true",
+        help="store only the manifest; episodes are regenerated on the fly",
+    )
 
     supervised = commands.add_parser("train-supervised", help=COMMANDS["train-supervised"][0])
     supervised.add_argument("--train", type=Path, required=True, help="training dataset folder")
-    supervised.add_argument("--validation", type=Path, required=True, help="validation dataset folder")
+    supervised.add_argument(
+        "--validation", type=Path, required=True, help="validation dataset folder"
+    )
     supervised.add_argument("--model", choices=("cnn", "gru"), default="cnn")
     supervised.add_argument("--epochs", type=int, default=40)
     supervised.add_argument("--seed", type=int, default=0)
-    supervised.add_argument("--out", type=Path, required=True, help="folder for checkpoint and logs")
+    supervised.add_argument(
+        "--out", type=Path, required=True, help="folder for checkpoint and logs"
+    )
 
     rl = commands.add_parser("train-rl", help=COMMANDS["train-rl"][0])
     rl.add_argument("--algorithm", choices=("ppo", "dqn"), default="ppo")

@@ -44,18 +44,27 @@ class Disturbance:
         if not 0.0 <= self.variation <= 1.0:
             raise ValueError(f"Disturbance.variation must be in [0, 1], got {self.variation!r}")
         if self.variation_period <= 0.0:
-            raise ValueError(f"Disturbance.variation_period must be > 0 s, got {self.variation_period!r}")
+            raise ValueError(
+                f"Disturbance.variation_period must be > 0 s, got {self.variation_period!r}"
+            )
 
     @property
     def is_none(self) -> bool:
         """True when no load acts."""
-        return self.world_force == (0.0, 0.0) and self.body_force_x == 0.0 and self.yaw_moment == 0.0
+        return (
+            self.world_force == (0.0, 0.0) and self.body_force_x == 0.0 and self.yaw_moment == 0.0
+        )
 
     def to_vector(self) -> np.ndarray:
         """The layout :func:`disturbance_row` reads."""
         return np.array(
-            [*self.world_force, self.body_force_x, self.yaw_moment, self.variation,
-             self.variation_period]
+            [
+                *self.world_force,
+                self.body_force_x,
+                self.yaw_moment,
+                self.variation,
+                self.variation_period,
+            ]
         )
 
 

@@ -83,10 +83,13 @@ class Fault:
                 f"allowed: {', '.join(allowed)}"
             )
         if self.profile not in PROFILES:
-            raise ValueError(f"Fault.profile must be one of {', '.join(PROFILES)}; got {self.profile!r}")
+            raise ValueError(
+                f"Fault.profile must be one of {', '.join(PROFILES)}; got {self.profile!r}"
+            )
         if self.profile not in PROFILES_BY_LOCATION[self.location]:
             raise ValueError(
-                f"Fault.profile {self.profile!r} does not apply to {self.location} faults; allowed: "
+                f"Fault.profile {self.profile!r} does not apply to {self.location} faults; "
+                "allowed: "
                 f"{', '.join(PROFILES_BY_LOCATION[self.location])}"
             )
         _require_finite("magnitude", self.magnitude)
@@ -149,7 +152,10 @@ def _require_finite(name: str, value: float) -> None:
 
 
 def parse_fault(text: str) -> Fault:
-    """Parse the CLI form ``LOCATION.CHANNEL=MAGNITUDE@ONSET[:PROFILE]``, e.g. ``input.voltage_left=1@15``."""
+    """Parse the CLI form ``LOCATION.CHANNEL=MAGNITUDE@ONSET[:PROFILE]``.
+
+    For example ``input.voltage_left=1@15`` is the paper's case 2.
+    """
     try:
         target, rest = text.split("=", 1)
         location, channel = target.split(".", 1)

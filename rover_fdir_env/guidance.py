@@ -69,10 +69,17 @@ class ControllerConfig:
         }
         for name, value in positive.items():
             if not math.isfinite(value) or value <= 0.0:
-                raise ValueError(f"ControllerConfig.{name} must be positive and finite, got {value!r}")
-        for name, gains in (("heading_gains", self.heading_gains), ("speed_gains", self.speed_gains)):
+                raise ValueError(
+                    f"ControllerConfig.{name} must be positive and finite, got {value!r}"
+                )
+        for name, gains in (
+            ("heading_gains", self.heading_gains),
+            ("speed_gains", self.speed_gains),
+        ):
             if not all(math.isfinite(g) and g >= 0.0 for g in gains):
-                raise ValueError(f"ControllerConfig.{name} must be non-negative and finite, got {gains!r}")
+                raise ValueError(
+                    f"ControllerConfig.{name} must be non-negative and finite, got {gains!r}"
+                )
 
     def to_vector(self) -> np.ndarray:
         """The gains and settings as the vector :func:`controller_step_row` reads."""
@@ -132,9 +139,9 @@ def encoder_ground_speed(mean_motor_speed: float, parameters) -> float:
     damping = parameters[VISCOUS_FRICTION] + parameters[BASE_FRICTION]
     current = damping * mean_motor_speed / parameters[TORQUE_CONSTANT]
     efficiency = parameters[EFFICIENCY_SLOPE] * current + parameters[EFFICIENCY_OFFSET]
-    propulsion = N_MOTORS * parameters[TORQUE_CONSTANT] * current * efficiency / parameters[
-        WHEEL_RADIUS
-    ]
+    propulsion = (
+        N_MOTORS * parameters[TORQUE_CONSTANT] * current * efficiency / parameters[WHEEL_RADIUS]
+    )
     friction = parameters[MASS] * parameters[GRAVITY] * parameters[FRICTION_SURGE]
     drag = 0.5 * parameters[AIR_DENSITY] * parameters[DRAG_COEFFICIENT] * parameters[AREA_X]
     magnitude = abs(propulsion)
@@ -153,7 +160,10 @@ def reset_controller_row(initial_yaw: float, controller_state) -> None:
 def controller_step_row(
     measured_output, waypoints, n_waypoints, gains, parameters, dt, controller_state, voltage_out
 ) -> None:
-    """One control period: measurements (16) in, side voltages [V] out; updates ``controller_state``."""
+    """One control period: measurements (16) in, side voltages [V] out.
+
+    Updates ``controller_state`` in place.
+    """
     x = measured_output[0]
     y = measured_output[1]
     index = int(controller_state[WAYPOINT_INDEX])

@@ -27,16 +27,24 @@ def rk4_step_row(
     ``state_out`` may not alias ``state``.
     """
     k1, k2, k3, k4, stage = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4]
-    state_derivative_row(state, side_voltage, torque_gain, torque_offset, disturbance, parameters, k1)
+    state_derivative_row(
+        state, side_voltage, torque_gain, torque_offset, disturbance, parameters, k1
+    )
     for i in range(N_STATES):
         stage[i] = state[i] + 0.5 * dt * k1[i]
-    state_derivative_row(stage, side_voltage, torque_gain, torque_offset, disturbance, parameters, k2)
+    state_derivative_row(
+        stage, side_voltage, torque_gain, torque_offset, disturbance, parameters, k2
+    )
     for i in range(N_STATES):
         stage[i] = state[i] + 0.5 * dt * k2[i]
-    state_derivative_row(stage, side_voltage, torque_gain, torque_offset, disturbance, parameters, k3)
+    state_derivative_row(
+        stage, side_voltage, torque_gain, torque_offset, disturbance, parameters, k3
+    )
     for i in range(N_STATES):
         stage[i] = state[i] + dt * k3[i]
-    state_derivative_row(stage, side_voltage, torque_gain, torque_offset, disturbance, parameters, k4)
+    state_derivative_row(
+        stage, side_voltage, torque_gain, torque_offset, disturbance, parameters, k4
+    )
     for i in range(N_STATES):
         state_out[i] = state[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 

@@ -47,6 +47,7 @@ from .model import (
     OUTPUT_NAMES,
     SURGE,
     YAW,
+    batch_rows,
     sensor_outputs_row,
     state_derivative_row,
 )
@@ -83,11 +84,16 @@ class InvSimModule:
         if not self.name.startswith("invsim_") or not self.name.replace("_", "").isalnum():
             raise ValueError(f"InvSimModule.name must look like 'invsim_<word>', got {self.name!r}")
         if len(self.channels) != 2 or len(set(self.channels)) != 2:
-            raise ValueError(f"InvSimModule.channels must be two different outputs, got {self.channels!r}")
-        for channel, order, gain in zip(self.channels, self.orders, self.feedback_gains, strict=True):
+            raise ValueError(
+                f"InvSimModule.channels must be two different outputs, got {self.channels!r}"
+            )
+        for channel, order, gain in zip(
+            self.channels, self.orders, self.feedback_gains, strict=True
+        ):
             if channel not in OUTPUT_NAMES:
                 raise ValueError(
-                    f"InvSimModule.channels: {channel!r} is not an output; allowed: {', '.join(OUTPUT_NAMES)}"
+                    f"InvSimModule.channels: {channel!r} is not an output; "
+                    f"allowed: {', '.join(OUTPUT_NAMES)}"
                 )
             if order not in (0, 1):
                 raise ValueError(f"InvSimModule.orders must be 0 or 1, got {order!r} for {channel}")
@@ -96,7 +102,9 @@ class InvSimModule:
                     f"InvSimModule.orders: {channel} has no model rate, so its order must be 0"
                 )
             if not math.isfinite(gain) or gain < 0.0:
-                raise ValueError(f"InvSimModule.feedback_gains must be finite and >= 0, got {gain!r}")
+                raise ValueError(
+                    f"InvSimModule.feedback_gains must be finite and >= 0, got {gain!r}"
+                )
             if order == 0 and gain > 0.0 and channel not in ("accel_x", "accel_y"):
                 raise ValueError(
                     f"InvSimModule.feedback_gains: an order-0 channel takes feedback only for "
@@ -106,7 +114,9 @@ class InvSimModule:
     def to_vector(self) -> np.ndarray:
         """The compiled row: channel indices, orders, feedback gains."""
         return np.array(
-            [OUTPUT_NAMES.index(c) for c in self.channels] + list(self.orders) + list(self.feedback_gains),
+            [OUTPUT_NAMES.index(c) for c in self.channels]
+            + list(self.orders)
+            + list(self.feedback_gains),
             dtype=np.float64,
         )
 
@@ -134,17 +144,28 @@ class NewtonSettings:
             if not math.isfinite(value) or value <= 0.0:
                 raise ValueError(f"NewtonSettings.{name} must be positive, got {value!r}")
         if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
-            raise ValueError(f"NewtonSettings.max_iterations must be an integer >= 1, got {self.max_iterations!r}")
+            raise ValueError(
+                "NewtonSettings.max_iterations must be an integer >= 1, "
+                f"got {self.max_iterations!r}"
+            )
 
     def to_vector(self) -> np.ndarray:
         """The settings vector :func:`genisa_step_row` reads."""
         return np.array(
-            [self.tolerance, self.max_iterations, self.max_step, self.input_bound, self.difference_step]
+            [
+                self.tolerance,
+                self.max_iterations,
+                self.max_step,
+                self.input_bound,
+                self.difference_step,
+            ]
         )
 
 
 @inline_kernel
-def driving_quantities_row(state, side_voltage, module, parameters, zeros4, zeros6, work, quantities_out):
+def driving_quantities_row(
+    state, side_voltage, module, parameters, zeros4, zeros6, work, quantities_out
+):
     """The module's two driving quantities of the nominal model at ``state``."""
     outputs = work[0, :N_OUTPUTS]
     derivative = work[1]
@@ -183,32 +204,86 @@ def measured_quantities_row(module, measured_output, measured_rate, quantities_o
 
 
 @kernel
-def _mismatch(state, side_voltage, module, parameters, dt, target, zeros4, zeros6, scratch, work,
-              next_state_out, mismatch_out) -> None:
+def _mismatch(
+    state,
+    side_voltage,
+    module,
+    parameters,
+    dt,
+    target,
+    zeros4,
+    zeros6,
+    scratch,
+    work,
+    next_state_out,
+    mismatch_out,
+) -> None:
     """One RK4 step from ``state`` under ``side_voltage``; mismatch of the driving quantities."""
-    rk4_step_row(state, side_voltage, zeros4, zeros4, zeros6, parameters, dt, scratch, next_state_out)
-    driving_quantities_row(next_state_out, side_voltage, module, parameters, zeros4, zeros6, work,
-                           mismatch_out)
+    rk4_step_row(
+        state, side_voltage, zeros4, zeros4, zeros6, parameters, dt, scratch, next_state_out
+    )
+    driving_quantities_row(
+        next_state_out, side_voltage, module, parameters, zeros4, zeros6, work, mismatch_out
+    )
     mismatch_out[0] -= target[0]
     mismatch_out[1] -= target[1]
 
 
 @kernel
-def _jacobian(state, side_voltage, module, parameters, dt, target, base_mismatch, step, zeros4,
-              zeros6, scratch, work, probe_state, probe_voltage, probe_mismatch, jacobian_out):
+def _jacobian(
+    state,
+    side_voltage,
+    module,
+    parameters,
+    dt,
+    target,
+    base_mismatch,
+    step,
+    zeros4,
+    zeros6,
+    scratch,
+    work,
+    probe_state,
+    probe_voltage,
+    probe_mismatch,
+    jacobian_out,
+):
     for j in range(2):
         probe_voltage[0] = side_voltage[0]
         probe_voltage[1] = side_voltage[1]
         probe_voltage[j] += step
-        _mismatch(state, probe_voltage, module, parameters, dt, target, zeros4, zeros6, scratch,
-                  work, probe_state, probe_mismatch)
+        _mismatch(
+            state,
+            probe_voltage,
+            module,
+            parameters,
+            dt,
+            target,
+            zeros4,
+            zeros6,
+            scratch,
+            work,
+            probe_state,
+            probe_mismatch,
+        )
         jacobian_out[0, j] = (probe_mismatch[0] - base_mismatch[0]) / step
         jacobian_out[1, j] = (probe_mismatch[1] - base_mismatch[1]) / step
 
 
 @kernel
-def genisa_step_row(state, guess, target, module, parameters, settings, dt, work, jacobian,
-                    next_state_out, voltage_out):
+def genisa_step_row(
+    state,
+    guess,
+    target,
+    module,
+    parameters,
+    settings,
+    dt,
+    work,
+    jacobian,
+    next_state_out,
+    voltage_out,
+):
     """Solve one Genisa step in place: ``voltage_out`` and ``next_state_out`` get the solution.
 
     ``work`` is a ``(N_GENISA_WORK_ROWS, 20)`` scratch array.  ``jacobian`` (2 x 2) carries the
@@ -238,14 +313,41 @@ def genisa_step_row(state, guess, target, module, parameters, settings, dt, work
 
     voltage_out[0] = min(max(guess[0], -bound), bound)
     voltage_out[1] = min(max(guess[1], -bound), bound)
-    _mismatch(state, voltage_out, module, parameters, dt, target, zeros4, zeros6, scratch,
-              quantity_work, next_state_out, mismatch)
+    _mismatch(
+        state,
+        voltage_out,
+        module,
+        parameters,
+        dt,
+        target,
+        zeros4,
+        zeros6,
+        scratch,
+        quantity_work,
+        next_state_out,
+        mismatch,
+    )
     error = max(abs(mismatch[0]), abs(mismatch[1]))
     fresh = False
     if math.isnan(jacobian[0, 0]):
-        _jacobian(state, voltage_out, module, parameters, dt, target, mismatch, step, zeros4,
-                  zeros6, scratch, quantity_work, probe_state, probe_voltage, probe_mismatch,
-                  jacobian)
+        _jacobian(
+            state,
+            voltage_out,
+            module,
+            parameters,
+            dt,
+            target,
+            mismatch,
+            step,
+            zeros4,
+            zeros6,
+            scratch,
+            quantity_work,
+            probe_state,
+            probe_voltage,
+            probe_mismatch,
+            jacobian,
+        )
         fresh = True
     converged = False
     iterations = 0
@@ -254,9 +356,24 @@ def genisa_step_row(state, guess, target, module, parameters, settings, dt, work
         if not abs(determinant) > 1e-300:
             if fresh:
                 break  # singular (or NaN) even when fresh: no direction to move in
-            _jacobian(state, voltage_out, module, parameters, dt, target, mismatch, step, zeros4,
-                      zeros6, scratch, quantity_work, probe_state, probe_voltage, probe_mismatch,
-                      jacobian)
+            _jacobian(
+                state,
+                voltage_out,
+                module,
+                parameters,
+                dt,
+                target,
+                mismatch,
+                step,
+                zeros4,
+                zeros6,
+                scratch,
+                quantity_work,
+                probe_state,
+                probe_voltage,
+                probe_mismatch,
+                jacobian,
+            )
             fresh = True
             continue
         delta_0 = (jacobian[1, 1] * mismatch[0] - jacobian[0, 1] * mismatch[1]) / determinant
@@ -281,26 +398,56 @@ def genisa_step_row(state, guess, target, module, parameters, settings, dt, work
         iterations += 1
         previous_0 = mismatch[0]
         previous_1 = mismatch[1]
-        _mismatch(state, voltage_out, module, parameters, dt, target, zeros4, zeros6, scratch,
-                  quantity_work, next_state_out, mismatch)
+        _mismatch(
+            state,
+            voltage_out,
+            module,
+            parameters,
+            dt,
+            target,
+            zeros4,
+            zeros6,
+            scratch,
+            quantity_work,
+            next_state_out,
+            mismatch,
+        )
         new_error = max(abs(mismatch[0]), abs(mismatch[1]))
         fresh = False
         if new_error > CONTRACTION * error:  # the chord direction stopped helping
-            _jacobian(state, voltage_out, module, parameters, dt, target, mismatch, step, zeros4,
-                      zeros6, scratch, quantity_work, probe_state, probe_voltage, probe_mismatch,
-                      jacobian)
+            _jacobian(
+                state,
+                voltage_out,
+                module,
+                parameters,
+                dt,
+                target,
+                mismatch,
+                step,
+                zeros4,
+                zeros6,
+                scratch,
+                quantity_work,
+                probe_state,
+                probe_voltage,
+                probe_mismatch,
+                jacobian,
+            )
             fresh = True
         else:  # Broyden's rank-one update keeps the chord Jacobian current at no cost
             moved_squared = moved_0 * moved_0 + moved_1 * moved_1
-            surprise_0 = mismatch[0] - previous_0 - (jacobian[0, 0] * moved_0 + jacobian[0, 1] * moved_1)
-            surprise_1 = mismatch[1] - previous_1 - (jacobian[1, 0] * moved_0 + jacobian[1, 1] * moved_1)
+            surprise_0 = (
+                mismatch[0] - previous_0 - (jacobian[0, 0] * moved_0 + jacobian[0, 1] * moved_1)
+            )
+            surprise_1 = (
+                mismatch[1] - previous_1 - (jacobian[1, 0] * moved_0 + jacobian[1, 1] * moved_1)
+            )
             jacobian[0, 0] += surprise_0 * moved_0 / moved_squared
             jacobian[0, 1] += surprise_0 * moved_1 / moved_squared
             jacobian[1, 0] += surprise_1 * moved_0 / moved_squared
             jacobian[1, 1] += surprise_1 * moved_1 / moved_squared
         error = new_error
     return iterations, converged, error
-
 
 
 @kernel(parallel=True)
@@ -313,8 +460,17 @@ def _genisa_step_batch(states, guesses, targets, module, parameters, settings, d
         work = np.empty((N_GENISA_WORK_ROWS, N_STATES))
         jacobian = np.full((2, 2), np.nan)
         iterations, converged, mismatch = genisa_step_row(
-            states[env], guesses[env], targets[env], module, parameters[env], settings, dt, work,
-            jacobian, next_states[env], voltages[env],
+            states[env],
+            guesses[env],
+            targets[env],
+            module,
+            parameters[env],
+            settings,
+            dt,
+            work,
+            jacobian,
+            next_states[env],
+            voltages[env],
         )
         diagnostics[env, 0] = iterations
         diagnostics[env, 1] = 1.0 if converged else 0.0
@@ -330,8 +486,16 @@ def _driving_quantities_batch(states, voltages, module, parameters):
         work = np.empty((2, N_STATES))
         zeros4 = np.zeros(N_MOTORS)
         zeros6 = np.zeros(6)
-        driving_quantities_row(states[env], voltages[env], module, parameters[env], zeros4, zeros6,
-                               work, quantities[env])
+        driving_quantities_row(
+            states[env],
+            voltages[env],
+            module,
+            parameters[env],
+            zeros4,
+            zeros6,
+            work,
+            quantities[env],
+        )
     return quantities
 
 
@@ -349,25 +513,30 @@ def genisa_step(
     Returns the voltages ``(N, 2)``, the accepted next states ``(N, 20)`` and the diagnostics
     ``(N, 3)`` (iterations, converged, mismatch).
     """
-    states = np.ascontiguousarray(np.atleast_2d(states), dtype=np.float64)
+    states = np.array(np.atleast_2d(states), dtype=np.float64, order="C")
     n = states.shape[0]
     return _genisa_step_batch(
         states,
-        np.ascontiguousarray(np.broadcast_to(guesses, (n, 2)), dtype=np.float64),
-        np.ascontiguousarray(np.broadcast_to(targets, (n, 2)), dtype=np.float64),
+        batch_rows(guesses, n, 2),
+        batch_rows(targets, n, 2),
         module.to_vector(),
-        np.ascontiguousarray(np.broadcast_to(parameters, (n, parameters.shape[-1])), dtype=np.float64),
+        batch_rows(parameters, n, parameters.shape[-1]),
         (settings or NewtonSettings()).to_vector(),
         float(dt),
     )
 
 
 def one_step_driving_quantities(
-    states: np.ndarray, voltages: np.ndarray, module: InvSimModule, parameters: np.ndarray, dt: float = 0.01
+    states: np.ndarray,
+    voltages: np.ndarray,
+    module: InvSimModule,
+    parameters: np.ndarray,
+    dt: float = 0.01,
 ) -> np.ndarray:
     """The map Newton inverts: voltages held over one RK4 step -> driving quantities at its end."""
     states = np.atleast_2d(states)
-    voltages = np.ascontiguousarray(np.broadcast_to(voltages, (states.shape[0], 2)), dtype=np.float64)
+    n = states.shape[0]
+    voltages = batch_rows(voltages, n, 2)
     next_states = rk4_step(states, voltages, parameters, dt)
-    params = np.ascontiguousarray(np.broadcast_to(parameters, (states.shape[0], parameters.shape[-1])))
+    params = batch_rows(parameters, n, parameters.shape[-1])
     return _driving_quantities_batch(next_states, voltages, module.to_vector(), params)

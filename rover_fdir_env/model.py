@@ -141,7 +141,7 @@ def _cos_sin(angle: float) -> tuple[float, float]:
 
 @inline_kernel
 def motor_torque(current: float, parameters: np.ndarray) -> float:
-    """Shaft torque [N m] of one motor from its current [A] (eq 18, efficiency on signed current)."""
+    """Shaft torque [N m] of one motor from its current [A] (eq 18, signed-current efficiency)."""
     efficiency = parameters[EFFICIENCY_SLOPE] * current + parameters[EFFICIENCY_OFFSET]
     return parameters[TORQUE_CONSTANT] * current * efficiency
 
@@ -305,28 +305,25 @@ def sensor_outputs_row(state, torque_gain, torque_offset, disturbance, parameter
         output_out[ENCODER + motor] = state[SPEED + motor]
 
 
+def batch_rows(values, n: int, width: int) -> np.ndarray:
+    """``values`` broadcast to ``(n, width)`` as a fresh, writable C-contiguous float64 array.
+
+    Kernels then see one array type whatever the caller passed (a read-only broadcast view
+    would make numba compile another specialisation).
+    """
+    return np.array(np.broadcast_to(values, (n, width)), dtype=np.float64, order="C")
+
+
 def _batch_inputs(states, side_voltages, parameters, torque_gain, torque_offset, disturbance):
-    states = np.ascontiguousarray(np.atleast_2d(states), dtype=np.float64)
+    states = np.array(np.atleast_2d(states), dtype=np.float64, order="C")
     n = states.shape[0]
-    side_voltages = np.ascontiguousarray(
-        np.broadcast_to(side_voltages, (n, 2)), dtype=np.float64
-    )
-    parameters = np.ascontiguousarray(
-        np.broadcast_to(parameters, (n, parameters.shape[-1])), dtype=np.float64
-    )
-    zeros4 = np.zeros((n, N_MOTORS))
-    torque_gain = zeros4 if torque_gain is None else np.broadcast_to(torque_gain, (n, N_MOTORS))
-    torque_offset = (
-        zeros4 if torque_offset is None else np.broadcast_to(torque_offset, (n, N_MOTORS))
-    )
-    disturbance = np.zeros((n, 6)) if disturbance is None else np.broadcast_to(disturbance, (n, 6))
     return (
         states,
-        side_voltages,
-        parameters,
-        np.ascontiguousarray(torque_gain, dtype=np.float64),
-        np.ascontiguousarray(torque_offset, dtype=np.float64),
-        np.ascontiguousarray(disturbance, dtype=np.float64),
+        batch_rows(side_voltages, n, 2),
+        batch_rows(parameters, n, parameters.shape[-1]),
+        batch_rows(0.0 if torque_gain is None else torque_gain, n, N_MOTORS),
+        batch_rows(0.0 if torque_offset is None else torque_offset, n, N_MOTORS),
+        batch_rows(0.0 if disturbance is None else disturbance, n, 6),
     )
 
 
@@ -351,7 +348,11 @@ def _sensor_outputs_batch(states, torque_gain, torque_offset, disturbance, param
     outputs = np.empty((states.shape[0], N_OUTPUTS))
     for env in prange(states.shape[0]):
         sensor_outputs_row(
-            states[env], torque_gain[env], torque_offset[env], disturbance[env], params[env],
+            states[env],
+            torque_gain[env],
+            torque_offset[env],
+            disturbance[env],
+            params[env],
             outputs[env],
         )
     return outputs

@@ -23,9 +23,14 @@ import numpy as np
 
 from .model import N_OUTPUTS
 
-# Channel groups of the 16 outputs: position 0-2, attitude 3-5, accel 6-8, gyro 9-11, encoders 12-15.
-_GROUPS = {"position": slice(0, 3), "attitude": slice(3, 6), "accel": slice(6, 9),
-           "gyro": slice(9, 12), "encoder": slice(12, 16)}
+# Channel groups of the 16 outputs: position, attitude, accel, gyro (3 each) and the 4 encoders.
+_GROUPS = {
+    "position": slice(0, 3),
+    "attitude": slice(3, 6),
+    "accel": slice(6, 9),
+    "gyro": slice(9, 12),
+    "encoder": slice(12, 16),
+}
 
 
 @dataclass(frozen=True)
@@ -65,7 +70,7 @@ class SensorNoise:
         )
 
     def scaled(self, factor: float) -> SensorNoise:
-        """Every figure multiplied by ``factor`` (e.g. 2 for the benchmark's twice-the-noise set)."""
+        """Every figure multiplied by ``factor`` (2: the benchmark's twice-the-noise set)."""
         if not math.isfinite(factor) or factor < 0.0:
             raise ValueError(f"noise scale factor must be finite and >= 0, got {factor!r}")
         return replace(self, **{f.name: getattr(self, f.name) * factor for f in fields(self)})

@@ -36,7 +36,8 @@ class Merit:
 
     def __str__(self) -> str:
         verdict = "ok  " if self.passed else "FAIL"
-        return f"{verdict} {self.case:<8} {self.description:<58} {self.value:11.3g} <= {self.bound:g} {self.unit}"
+        figure = f"{self.value:11.3g} <= {self.bound:g} {self.unit}"
+        return f"{verdict} {self.case:<10} {self.description:<58} {figure}"
 
 
 PAPER_FAULTS: dict[str, Fault] = {
@@ -61,7 +62,13 @@ def output_case_merits(run: Run, case: str = "case1") -> list[Merit]:
         if c != fault.channel
     )
     return [
-        Merit(case, f"max |r_{fault.channel} - fault|", float(np.max(np.abs(own - fault.value(run.time)))), 1e-9, ""),
+        Merit(
+            case,
+            f"max |r_{fault.channel} - fault|",
+            float(np.max(np.abs(own - fault.value(run.time)))),
+            1e-9,
+            "",
+        ),
         Merit(case, "max |other output residuals|", others, 1e-9, ""),
     ]
 
@@ -74,9 +81,25 @@ def input_case_merits(run: Run, case: str = "case2") -> list[Merit]:
     merits = []
     for module in run.module_names:
         residual = run.residual(f"input.{fault.channel}:{module}-measured")
-        merits.append(Merit(case, f"{module}: max |r| before the fault", float(np.max(np.abs(residual[before]))), 0.01, "V"))
+        merits.append(
+            Merit(
+                case,
+                f"{module}: max |r| before the fault",
+                float(np.max(np.abs(residual[before]))),
+                0.01,
+                "V",
+            )
+        )
         error = residual[after] - fault.value(run.time[after])
-        merits.append(Merit(case, f"{module}: RMS(r - fault) from {fault.onset + 0.5:g} s", _rms(error), 0.01, "V"))
+        merits.append(
+            Merit(
+                case,
+                f"{module}: RMS(r - fault) from {fault.onset + 0.5:g} s",
+                _rms(error),
+                0.01,
+                "V",
+            )
+        )
     return merits
 
 
@@ -84,7 +107,9 @@ def process_case_merits(run: Run, case: str = "case3") -> list[Merit]:
     """Case 3: IMU-driven torque residuals follow the fault; encoder-driven ones stay at zero."""
     fault = run.scenario.faults[0]
     after = run.time >= fault.onset + 1.0
-    faulted = {"torque_left": ("torque_1", "torque_2"), "torque_right": ("torque_3", "torque_4")}[fault.channel]
+    faulted = {"torque_left": ("torque_1", "torque_2"), "torque_right": ("torque_3", "torque_4")}[
+        fault.channel
+    ]
     magnitude = abs(fault.magnitude)
     merits = []
     for torque in ("torque_1", "torque_2", "torque_3", "torque_4"):
@@ -92,16 +117,40 @@ def process_case_merits(run: Run, case: str = "case3") -> list[Merit]:
         imu = run.residual(f"process.{torque}:invsim_imu-forward")[after]
         encoder = run.residual(f"process.{torque}:invsim_encoder-forward")[after]
         bound = 5.0 if torque in faulted else 2.0
-        merits.append(Merit(case, f"invsim_imu {torque}: RMS error / fault", 100 * _rms(imu - expected) / magnitude, bound, "%"))
-        merits.append(Merit(case, f"invsim_encoder {torque}: RMS / fault", 100 * _rms(encoder) / magnitude, 1.0, "%"))
+        merits.append(
+            Merit(
+                case,
+                f"invsim_imu {torque}: RMS error / fault",
+                100 * _rms(imu - expected) / magnitude,
+                bound,
+                "%",
+            )
+        )
+        merits.append(
+            Merit(
+                case,
+                f"invsim_encoder {torque}: RMS / fault",
+                100 * _rms(encoder) / magnitude,
+                1.0,
+                "%",
+            )
+        )
     return merits
 
 
 def peak_case_merits(run: Run, case: str = "case3_peak") -> list[Merit]:
-    """Case 3 at 0.1 N m: wherever InvSim cannot match it says so, and every residual stays finite."""
+    """Case 3 at 0.1 N m: InvSim reports steps it cannot match; every residual stays finite."""
     unconverged = sum(int(np.sum(run.diagnostic(m, "converged") == 0)) for m in run.module_names)
-    merits = [Merit(case, "non-finite residual samples", float(np.sum(~np.isfinite(run.residuals))), 0.0, "")]
-    merits.append(Merit(case, "unconverged InvSim steps (reported, not bounded)", float(unconverged), np.inf, ""))
+    merits = [
+        Merit(
+            case, "non-finite residual samples", float(np.sum(~np.isfinite(run.residuals))), 0.0, ""
+        )
+    ]
+    merits.append(
+        Merit(
+            case, "unconverged InvSim steps (reported, not bounded)", float(unconverged), np.inf, ""
+        )
+    )
     return merits
 
 

@@ -89,7 +89,9 @@ class RoverParameters:
         for field in fields(self):
             value = getattr(self, field.name)
             if not isinstance(value, int | float) or not math.isfinite(value):
-                raise ValueError(f"RoverParameters.{field.name} must be a finite number, got {value!r}")
+                raise ValueError(
+                    f"RoverParameters.{field.name} must be a finite number, got {value!r}"
+                )
             if field.name != "efficiency_slope" and value <= 0.0:
                 raise ValueError(f"RoverParameters.{field.name} must be positive, got {value!r}")
 
@@ -109,17 +111,23 @@ class RoverParameters:
     @classmethod
     def from_vector(cls, vector: np.ndarray) -> RoverParameters:
         """Inverse of :meth:`to_vector`."""
-        return cls(**{name: float(value) for name, value in zip(PARAMETER_NAMES, vector, strict=True)})
+        return cls(
+            **{name: float(value) for name, value in zip(PARAMETER_NAMES, vector, strict=True)}
+        )
 
     def scaled(self, relative_change: dict[str, float]) -> RoverParameters:
         """A copy with each named field multiplied by ``1 + relative_change[name]``."""
         unknown = sorted(set(relative_change) - set(PARAMETER_NAMES))
         if unknown:
             raise ValueError(
-                f"mismatch names unknown parameters {unknown}; allowed: {', '.join(PARAMETER_NAMES)}"
+                f"mismatch names unknown parameters {unknown}; "
+                f"allowed: {', '.join(PARAMETER_NAMES)}"
             )
         return self.replace(
-            **{name: getattr(self, name) * (1.0 + change) for name, change in relative_change.items()}
+            **{
+                name: getattr(self, name) * (1.0 + change)
+                for name, change in relative_change.items()
+            }
         )
 
 

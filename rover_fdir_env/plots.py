@@ -46,14 +46,18 @@ def figure_9(run: Run, path: Path) -> Path:
     axes[0, 0].set_ylabel("f_Vl [V]")
     axes[0, 0].set_title("(a) Input fault in the left voltage")
     for channel in ("accel_x", "accel_y"):
-        axes[0, 1].plot(run.time, run.residual(f"output.{channel}:measured-forward"), label=f"r_{channel}")
+        axes[0, 1].plot(
+            run.time, run.residual(f"output.{channel}:measured-forward"), label=f"r_{channel}"
+        )
     axes[0, 1].set_ylabel("r_ax, r_ay [m/s²]")
     axes[0, 1].set_title("(b) Accelerometer residuals")
     axes[1, 0].plot(run.time, run.residual("output.gyro_z:measured-forward"))
     axes[1, 0].set_ylabel("r_gz [rad/s]")
     axes[1, 0].set_title("(c) Yaw-rate residual")
     for motor in range(1, 5):
-        axes[1, 1].plot(run.time, run.residual(f"output.encoder_{motor}:measured-forward"), label=f"r_e{motor}")
+        axes[1, 1].plot(
+            run.time, run.residual(f"output.encoder_{motor}:measured-forward"), label=f"r_e{motor}"
+        )
     axes[1, 1].set_ylabel("r_e [rad/s]")
     axes[1, 1].set_title("(d) Encoder residuals (motors clockwise from rear-left)")
     for axis in axes.ravel():
@@ -70,12 +74,24 @@ def figure_10(run: Run, path: Path) -> Path:
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
     top.plot(run.time, run.estimate("measured", "voltage_left"), label="System")
     top.plot(run.time, run.estimate("invsim_imu", "voltage_left"), "--", label="InvSim (IMU)")
-    top.plot(run.time, run.estimate("invsim_encoder", "voltage_left"), ":", label="InvSim (Encoder)")
+    top.plot(
+        run.time, run.estimate("invsim_encoder", "voltage_left"), ":", label="InvSim (Encoder)"
+    )
     top.set_ylabel("V_l [V]")
     top.set_title("(a) System and estimated inputs")
     bottom.plot(run.time, run.fault_signal(), label="Fault")
-    bottom.plot(run.time, run.residual("input.voltage_left:invsim_imu-measured"), "--", label="Residual (IMU)")
-    bottom.plot(run.time, run.residual("input.voltage_left:invsim_encoder-measured"), ":", label="Residual (Encoder)")
+    bottom.plot(
+        run.time,
+        run.residual("input.voltage_left:invsim_imu-measured"),
+        "--",
+        label="Residual (IMU)",
+    )
+    bottom.plot(
+        run.time,
+        run.residual("input.voltage_left:invsim_encoder-measured"),
+        ":",
+        label="Residual (Encoder)",
+    )
     bottom.set_ylabel("f_Vl, r_Vl [V]")
     bottom.set_xlabel("Time [s]")
     bottom.set_title("(b) Input fault and residual")
@@ -95,8 +111,18 @@ def figure_11(run: Run, path: Path) -> Path:
     top.set_title("(a) System and estimated process variables")
     bottom.plot(run.time, run.fault_signal(), label="Fault")
     for torque, style in (("torque_1", "--"), ("torque_2", "-.")):
-        bottom.plot(run.time, run.residual(f"process.{torque}:invsim_imu-forward"), style, label=f"Residual {torque} (IMU)")
-    bottom.plot(run.time, run.residual("process.torque_1:invsim_encoder-forward"), ":", label="Residual (Encoder)")
+        bottom.plot(
+            run.time,
+            run.residual(f"process.{torque}:invsim_imu-forward"),
+            style,
+            label=f"Residual {torque} (IMU)",
+        )
+    bottom.plot(
+        run.time,
+        run.residual("process.torque_1:invsim_encoder-forward"),
+        ":",
+        label="Residual (Encoder)",
+    )
     bottom.set_ylabel("f_τ, r_τ [N m]")
     bottom.set_xlabel("Time [s]")
     bottom.set_title("(b) Process fault and residual")

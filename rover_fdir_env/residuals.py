@@ -4,7 +4,8 @@ Estimators: ``measured`` (the rover's own signals), ``forward`` (the nominal mod
 measured inputs) and one estimator per :class:`~rover_fdir_env.invsim.InvSimModule`
 (``invsim_imu``, ``invsim_encoder`` by default).  Each estimator carries a *variable vector* per
 step: outputs (16), inputs (2), process torques (4) and model states (20).  A residual is the
-difference of one variable between two estimators, named ``<group>.<variable>:<estimate>-<reference>``:
+difference of one variable between two estimators, named
+``<group>.<variable>:<estimate>-<reference>``:
 
 * ``output.<channel>:measured-forward`` (eq 3) and ``output.<channel>:<module>-measured``;
 * ``input.<voltage>:<module>-measured`` (eq 6);
@@ -162,16 +163,33 @@ def _fill_model_variables(state, side_voltage, parameters, zeros4, zeros6, value
     sensor_outputs_row(state, zeros4, zeros4, zeros6, parameters, values[:N_OUTPUTS])
     values[FIRST_INPUT_VARIABLE] = side_voltage[0]
     values[FIRST_INPUT_VARIABLE + 1] = side_voltage[1]
-    process_torques_row(state, zeros4, zeros4, parameters,
-                        values[FIRST_PROCESS_VARIABLE:FIRST_STATE_VARIABLE])
+    process_torques_row(
+        state, zeros4, zeros4, parameters, values[FIRST_PROCESS_VARIABLE:FIRST_STATE_VARIABLE]
+    )
     values[FIRST_STATE_VARIABLE:] = state
 
 
 @kernel(parallel=True)
 def advance_suite(
-    inputs, outputs, rates, forward_states, module_states, module_voltages, module_voltage_steps,
-    module_jacobians, filter_states, parameters, modules, settings, filter_matrices, use_filter,
-    dt, table, residuals_out, diagnostics_out, estimates_out,
+    inputs,
+    outputs,
+    rates,
+    forward_states,
+    module_states,
+    module_voltages,
+    module_voltage_steps,
+    module_jacobians,
+    filter_states,
+    parameters,
+    modules,
+    settings,
+    filter_matrices,
+    use_filter,
+    dt,
+    table,
+    residuals_out,
+    diagnostics_out,
+    estimates_out,
 ):
     """Run the suite over ``K = inputs.shape[1]`` steps for every env, updating states in place.
 
@@ -218,22 +236,34 @@ def advance_suite(
             values[MEASURED, FIRST_INPUT_VARIABLE] = side_voltage[0]
             values[MEASURED, FIRST_INPUT_VARIABLE + 1] = side_voltage[1]
             # Forward model driven by the measured inputs.
-            rk4_step_row(forward_state, side_voltage, zeros4, zeros4, zeros6, env_parameters, dt,
-                         scratch, next_state)
+            rk4_step_row(
+                forward_state,
+                side_voltage,
+                zeros4,
+                zeros4,
+                zeros6,
+                env_parameters,
+                dt,
+                scratch,
+                next_state,
+            )
             forward_state[:] = next_state
-            _fill_model_variables(forward_state, side_voltage, env_parameters, zeros4, zeros6,
-                                  values[FORWARD])
+            _fill_model_variables(
+                forward_state, side_voltage, env_parameters, zeros4, zeros6, values[FORWARD]
+            )
             # Measured driving quantities: exact rates, or the causal derivative filter.
             if use_filter:
                 for channel in range(N_OUTPUTS):
                     value = filter_state[channel, 0]
                     rate = filter_state[channel, 1]
                     filter_state[channel, 0] = (
-                        filter_matrices[0] * value + filter_matrices[1] * rate
+                        filter_matrices[0] * value
+                        + filter_matrices[1] * rate
                         + filter_matrices[4] * measured[channel]
                     )
                     filter_state[channel, 1] = (
-                        filter_matrices[2] * value + filter_matrices[3] * rate
+                        filter_matrices[2] * value
+                        + filter_matrices[3] * rate
                         + filter_matrices[5] * measured[channel]
                     )
                     filtered_value[channel] = filter_state[channel, 0]
@@ -253,8 +283,17 @@ def advance_suite(
                 previous[0] = voltage[0]
                 previous[1] = voltage[1]
                 iterations, converged, mismatch = genisa_step_row(
-                    states[module], guess, target, row, env_parameters, env_settings, dt, work,
-                    jacobians[module], next_state, voltage,
+                    states[module],
+                    guess,
+                    target,
+                    row,
+                    env_parameters,
+                    env_settings,
+                    dt,
+                    work,
+                    jacobians[module],
+                    next_state,
+                    voltage,
                 )
                 voltage_step[0] = voltage[0] - previous[0]
                 voltage_step[1] = voltage[1] - previous[1]
@@ -262,13 +301,18 @@ def advance_suite(
                 diagnostics_out[env, step, module, 0] = iterations
                 diagnostics_out[env, step, module, 1] = 1.0 if converged else 0.0
                 diagnostics_out[env, step, module, 2] = mismatch
-                _fill_model_variables(next_state, voltage, env_parameters, zeros4, zeros6,
-                                      values[2 + module])
+                _fill_model_variables(
+                    next_state, voltage, env_parameters, zeros4, zeros6, values[2 + module]
+                )
             for row in range(residual_table.shape[0]):
                 estimate, reference, variable = (
-                    residual_table[row, 0], residual_table[row, 1], residual_table[row, 2]
+                    residual_table[row, 0],
+                    residual_table[row, 1],
+                    residual_table[row, 2],
                 )
-                residuals_out[env, step, row] = values[estimate, variable] - values[reference, variable]
+                residuals_out[env, step, row] = (
+                    values[estimate, variable] - values[reference, variable]
+                )
             if record:
                 for estimator in range(2 + n_modules):
                     for variable in range(N_VARIABLES):
@@ -379,7 +423,7 @@ class ResidualSuite:
         rates: np.ndarray | None = None,
         record_estimates: bool = False,
     ) -> SuiteOutput:
-        """Consume ``K`` steps of measurements ``(N, K, 2)``, ``(N, K, 16)`` [, rates ``(N, K, 16)``]."""
+        """Consume ``K`` steps: inputs ``(N, K, 2)``, outputs and rates ``(N, K, 16)``."""
         if not self._is_reset:
             raise RuntimeError("call ResidualSuite.reset() before stepping it")
         inputs = np.ascontiguousarray(inputs, dtype=np.float64)
@@ -387,13 +431,16 @@ class ResidualSuite:
         n, k = inputs.shape[:2]
         if inputs.shape != (self.n_envs, k, 2) or outputs.shape != (self.n_envs, k, N_OUTPUTS):
             raise ValueError(
-                f"inputs must be ({self.n_envs}, K, 2) and outputs ({self.n_envs}, K, {N_OUTPUTS}); "
+                f"inputs must be ({self.n_envs}, K, 2) and outputs "
+                f"({self.n_envs}, K, {N_OUTPUTS}); "
                 f"got {inputs.shape} and {outputs.shape}"
             )
         use_filter = self.config.derivatives == "filter"
         if rates is None:
             if not use_filter:
-                raise ValueError("derivatives='exact' needs measured rates; pass rates= or use 'filter'")
+                raise ValueError(
+                    "derivatives='exact' needs measured rates; pass rates= or use 'filter'"
+                )
             rates = np.zeros_like(outputs)
         rates = np.ascontiguousarray(rates, dtype=np.float64)
         n_estimators = len(self.estimator_names)
@@ -401,10 +448,25 @@ class ResidualSuite:
         diagnostics = np.empty((n, k, len(self.module_names), N_DIAGNOSTICS))
         estimates = np.empty((n, k if record_estimates else 0, n_estimators, N_VARIABLES))
         advance_suite(
-            inputs, outputs, rates, self.forward_states, self.module_states, self.module_voltages,
-            self.module_voltage_steps, self.module_jacobians, self.filter_states, self.parameters,
-            self._modules, self._settings, self._filter,
-            use_filter, self.config.dt, self._table, residuals, diagnostics, estimates,
+            inputs,
+            outputs,
+            rates,
+            self.forward_states,
+            self.module_states,
+            self.module_voltages,
+            self.module_voltage_steps,
+            self.module_jacobians,
+            self.filter_states,
+            self.parameters,
+            self._modules,
+            self._settings,
+            self._filter,
+            use_filter,
+            self.config.dt,
+            self._table,
+            residuals,
+            diagnostics,
+            estimates,
         )
         if k:
             self.last_diagnostics[:] = diagnostics[:, -1]

@@ -55,8 +55,20 @@ OUTPUT_RATE_STATE = np.array([0, 1, 2, 3, 4, 5, -1, -1, -1, 9, 10, 11, 16, 17, 1
 
 @kernel
 def measure_row(
-    state, time, faults, held, parameters, disturbance_spec, noise_std, noise_bias, quantum,
-    noise_draw, work4a, work4b, load, output_out,
+    state,
+    time,
+    faults,
+    held,
+    parameters,
+    disturbance_spec,
+    noise_std,
+    noise_bias,
+    quantum,
+    noise_draw,
+    work4a,
+    work4b,
+    load,
+    output_out,
 ) -> None:
     """What the sensors read at ``time``: truth, then bias + noise, quantisation, output faults."""
     torque_fault_row(faults, time, work4a, work4b)
@@ -64,7 +76,9 @@ def measure_row(
     sensor_outputs_row(state, work4a, work4b, load, parameters, output_out)
     if noise_draw.shape[0] > 0:
         for channel in range(N_OUTPUTS):
-            value = output_out[channel] + noise_bias[channel] + noise_std[channel] * noise_draw[channel]
+            value = (
+                output_out[channel] + noise_bias[channel] + noise_std[channel] * noise_draw[channel]
+            )
             if quantum[channel] > 0.0:
                 value = np.round(value / quantum[channel]) * quantum[channel]
             output_out[channel] = value
@@ -73,8 +87,18 @@ def measure_row(
 
 @kernel(parallel=True)
 def reset_rovers(
-    start_poses, faults, held, parameters, disturbances, noise_std, noise_bias, quantum,
-    noise_draws, states_out, controller_states_out, measured_outputs_out,
+    start_poses,
+    faults,
+    held,
+    parameters,
+    disturbances,
+    noise_std,
+    noise_bias,
+    quantum,
+    noise_draws,
+    states_out,
+    controller_states_out,
+    measured_outputs_out,
 ):
     """Put every rover at rest at its start pose and take its first measurement (t = 0)."""
     for env in prange(states_out.shape[0]):
@@ -89,17 +113,45 @@ def reset_rovers(
         held[env, :] = np.nan
         reset_controller_row(start_poses[env, 2], controller_states_out[env])
         measure_row(
-            state, 0.0, faults[env], held[env], parameters[env], disturbances[env],
-            noise_std[env], noise_bias[env], quantum[env], noise_draws[env],
-            work4a, work4b, load, measured_outputs_out[env],
+            state,
+            0.0,
+            faults[env],
+            held[env],
+            parameters[env],
+            disturbances[env],
+            noise_std[env],
+            noise_bias[env],
+            quantum[env],
+            noise_draws[env],
+            work4a,
+            work4b,
+            load,
+            measured_outputs_out[env],
         )
 
 
 @kernel(parallel=True)
 def advance_rovers(
-    step_index, states, measured_outputs, controller_states, faults, held, parameters,
-    controller_gains, waypoints, n_waypoints, disturbances, noise_std, noise_bias, quantum,
-    noise_draws, dt, inputs_out, outputs_out, rates_out, true_states_out,
+    step_index,
+    states,
+    measured_outputs,
+    controller_states,
+    faults,
+    held,
+    parameters,
+    controller_gains,
+    waypoints,
+    n_waypoints,
+    disturbances,
+    noise_std,
+    noise_bias,
+    quantum,
+    noise_draws,
+    dt,
+    inputs_out,
+    outputs_out,
+    rates_out,
+    true_states_out,
 ):
     """Advance every rover by ``inputs_out.shape[1]`` steps, writing what each step emits.
 
@@ -145,7 +197,14 @@ def advance_rovers(
             torque_fault_row(env_faults, time, torque_gain, torque_offset)
             disturbance_row(disturbance, state[YAW], time, load)
             rk4_step_row(
-                state, applied, torque_gain, torque_offset, load, env_parameters, dt, scratch,
+                state,
+                applied,
+                torque_gain,
+                torque_offset,
+                load,
+                env_parameters,
+                dt,
+                scratch,
                 next_state,
             )
             state[:] = next_state
@@ -154,8 +213,20 @@ def advance_rovers(
             for channel in range(draw.shape[0]):
                 draw[channel] = noise_draws[env, step, channel]
             measure_row(
-                state, time, env_faults, env_held, env_parameters, disturbance, std, bias,
-                env_quantum, draw, torque_gain, torque_offset, load, measured,
+                state,
+                time,
+                env_faults,
+                env_held,
+                env_parameters,
+                disturbance,
+                std,
+                bias,
+                env_quantum,
+                draw,
+                torque_gain,
+                torque_offset,
+                load,
+                measured,
             )
             # Exact output rates of the true system (faults and disturbance at t_{k+1}).
             torque_fault_row(env_faults, time, torque_gain, torque_offset)
@@ -270,9 +341,17 @@ class RoverBatch:
         controller_states = self.controller_states[envs]
         measured_outputs = self.measured_outputs[envs]
         reset_rovers(
-            self.start_poses[envs], self.faults[envs], held, self.parameters[envs],
-            self.disturbances[envs], self.noise_std[envs], self.noise_bias[envs],
-            self.quantum[envs], self._draw_noise(1, envs)[:, 0], states, controller_states,
+            self.start_poses[envs],
+            self.faults[envs],
+            held,
+            self.parameters[envs],
+            self.disturbances[envs],
+            self.noise_std[envs],
+            self.noise_bias[envs],
+            self.quantum[envs],
+            self._draw_noise(1, envs)[:, 0],
+            states,
+            controller_states,
             measured_outputs,
         )
         self.held[envs] = held
@@ -322,10 +401,25 @@ class RoverBatch:
             true_states=np.empty((n, n_steps, N_STATES)),
         )
         advance_rovers(
-            self.step_index, self.states, self.measured_outputs, self.controller_states,
-            self.faults, self.held, self.parameters, self.controller_gains, self.waypoints,
-            self.n_waypoints, self.disturbances, self.noise_std, self.noise_bias, self.quantum,
-            self._draw_noise(n_steps), self.dt, out.inputs, out.outputs, out.rates,
+            self.step_index,
+            self.states,
+            self.measured_outputs,
+            self.controller_states,
+            self.faults,
+            self.held,
+            self.parameters,
+            self.controller_gains,
+            self.waypoints,
+            self.n_waypoints,
+            self.disturbances,
+            self.noise_std,
+            self.noise_bias,
+            self.quantum,
+            self._draw_noise(n_steps),
+            self.dt,
+            out.inputs,
+            out.outputs,
+            out.rates,
             out.true_states,
         )
         return out

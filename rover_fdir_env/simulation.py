@@ -50,19 +50,24 @@ class Run:
     def estimate(self, estimator: str, variable: str) -> np.ndarray:
         """One estimator's value of one variable over time, e.g. ``("invsim_imu", "torque_1")``."""
         if self.estimates is None:
-            raise ValueError("this run did not record estimates; simulate(..., record_estimates=True)")
+            raise ValueError(
+                "this run did not record estimates; simulate(..., record_estimates=True)"
+            )
         if estimator not in self.estimator_names or variable not in VARIABLE_NAMES:
             raise ValueError(
                 f"unknown estimator {estimator!r} or variable {variable!r}; estimators: "
                 f"{', '.join(self.estimator_names)}"
             )
-        return self.estimates[:, self.estimator_names.index(estimator), VARIABLE_NAMES.index(variable)]
+        return self.estimates[
+            :, self.estimator_names.index(estimator), VARIABLE_NAMES.index(variable)
+        ]
 
     def diagnostic(self, module: str, name: str) -> np.ndarray:
         """A module's per-step InvSim diagnostic: ``iterations``, ``converged`` or ``mismatch``."""
         if module not in self.module_names or name not in DIAGNOSTIC_NAMES:
             raise ValueError(
-                f"modules: {', '.join(self.module_names)}; diagnostics: {', '.join(DIAGNOSTIC_NAMES)}"
+                f"modules: {', '.join(self.module_names)}; "
+                f"diagnostics: {', '.join(DIAGNOSTIC_NAMES)}"
             )
         return self.diagnostics[:, self.module_names.index(module), DIAGNOSTIC_NAMES.index(name)]
 
@@ -107,7 +112,11 @@ def simulate_batch(
     inputs = np.empty((n, n_steps, 2))
     outputs = np.empty((n, n_steps, N_OUTPUTS))
     true_states = np.empty((n, n_steps, N_STATES))
-    estimates = np.empty((n, n_steps, len(suite.estimator_names), len(VARIABLE_NAMES))) if record_estimates else None
+    estimates = (
+        np.empty((n, n_steps, len(suite.estimator_names), len(VARIABLE_NAMES)))
+        if record_estimates
+        else None
+    )
     for start in range(0, n_steps, CHUNK_STEPS):
         stop = min(start + CHUNK_STEPS, n_steps)
         measured = rovers.advance(stop - start)

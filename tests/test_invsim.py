@@ -33,9 +33,11 @@ def turning_state():
 
 
 def newton_jacobian(state, voltage, module, pvec, step):
-    """The Jacobian Newton uses, from invsim's own finite-difference routine."""
-    pair = np.stack([state, state]), np.stack([voltage, voltage])  # (the batch kernel's variant
-    base = one_step_driving_quantities(*pair, module, pvec)[0]  # that scipy's probes compile)
+    """The Jacobian Newton computes (and refreshes when Broyden updates stop helping): invsim's
+    own forward-difference routine."""
+    # Two identical rows: the same batch-kernel variant as scipy's probes (saves a compile).
+    pair = np.stack([state, state]), np.stack([voltage, voltage])
+    base = one_step_driving_quantities(*pair, module, pvec)[0]
     out = np.empty((2, 2))
     invsim._jacobian(
         state.copy(),
@@ -85,13 +87,15 @@ def test_newton_jacobian_matches_scipy_differentiate(module, turning_state, pvec
 def test_genisa_step_inverts_the_one_step_map(module, turning_state, pvec):
     state, voltage = turning_state
     target = one_step_driving_quantities(state[None], voltage[None], module, pvec)[0]
-    guess = voltage + np.array([0.3, -0.2])  # a warm start, as the suite has
-    solved, next_state, diagnostics = invsim.genisa_step(state[None], guess, target, module, pvec)
-    np.testing.assert_allclose(solved[0], voltage, atol=1e-8)
-    np.testing.assert_allclose(
-        next_state[0], integrators.rk4_step(state[None], voltage, pvec, DT)[0], atol=1e-9
-    )
-    assert diagnostics[0, 1] == 1.0 and diagnostics[0, 0] <= 12
+    # A warm start (as the suite has), a cold one from 0 V and one 3 V off on both sides.
+    for guess in (voltage + np.array([0.3, -0.2]), np.zeros(2), voltage + np.array([3.0, -3.0])):
+        solved, next_state, diagnostics = invsim.genisa_step(
+            state[None], guess, target, module, pvec
+        )
+        np.testing.assert_allclose(solved[0], voltage, atol=1e-8)
+        expected_state = integrators.rk4_step(state[None], voltage, pvec, DT)[0]
+        np.testing.assert_allclose(next_state[0], expected_state, atol=1e-9)
+        assert diagnostics[0, 1] == 1.0 and diagnostics[0, 0] <= 12
 
 
 def test_spec_coefficients_of_the_encoder_inverse(nominal):
@@ -158,8 +162,11 @@ def test_encoder_invsim_reproduces_the_closed_form_inverse(nominal, pvec):
 
 @pytest.mark.parametrize(
     "fault",
-    [Fault("output", "accel_x", 3.0, onset=5.0), Fault("process", "torque_left", 0.5, onset=5.0)],
-    ids=["accel_x-bias-3", "torque_left-0.5Nm"],
+    # With the IMU module's velocity feedback (gain k = 2 1/s) an accelerometer bias b makes the
+    # model run b/k faster than the rover: 6 m/s^2 asks ~3 m/s more, beyond the motors' 0.237 N m
+    # peak (3 m/s^2 is now feasible).  0.5 N m per left wheel is beyond the peak outright.
+    [Fault("output", "accel_x", 6.0, onset=5.0), Fault("process", "torque_left", 0.5, onset=5.0)],
+    ids=["accel_x-bias-6", "torque_left-0.5Nm"],
 )
 def test_infeasible_drive_is_flagged_and_stays_finite(fault):
     run = simulate([fault], duration=10.0)
@@ -179,9 +186,12 @@ def test_infeasible_drive_is_flagged_and_stays_finite(fault):
 
 
 NOISE_SEEDS = (0, 1, 2, 3)
-ENCODER_NOISE_BOUND = 0.25  # V: measured 0.121-0.125 V (std, seeds 0-3)
-IMU_JITTER_BOUND = 0.1  # V: measured 0.040-0.043 V (step-to-step, seeds 0-3)
-IMU_STD_BOUND = 0.75  # V: measured 0.17-0.36 V, mostly slow drift from the accelerometer bias
+# Measured over seeds 0-3 (std of the input residual between 2 s and the fault at 15 s); each
+# bound is about twice the largest measurement.
+ENCODER_NOISE_BOUND = 0.25  # V: measured 0.124-0.125 V
+IMU_STD_BOUND = 0.25  # V: measured 0.117-0.120 V (0.16-0.33 V before the IMU module's velocity
+#                       feedback bounded the drift an accelerometer bias causes)
+IMU_JITTER_BOUND = 0.1  # V: step-to-step part, measured 0.042-0.045 V
 
 
 def test_input_residual_noise_with_realistic_sensors():
@@ -209,13 +219,16 @@ def test_input_residual_noise_with_realistic_sensors():
         print(
             f"seed {run.scenario.seed}: encoder std {enc_std:.3f} V (bound {ENCODER_NOISE_BOUND}), "
             f"IMU std {imu_std:.3f} V (bound {IMU_STD_BOUND}), IMU jitter {imu_jitter:.3f} V "
-            f"(bound {IMU_JITTER_BOUND}); encoder mean after fault {enc[after].mean():.3f} V"
+            f"(bound {IMU_JITTER_BOUND}); mean shift at the fault: encoder "
+            f"{enc[after].mean() - enc[before].mean():.3f} V, IMU "
+            f"{imu[after].mean() - imu[before].mean():.3f} V"
         )
         assert enc_std < ENCODER_NOISE_BOUND
         assert imu_std < IMU_STD_BOUND
         assert imu_jitter < IMU_JITTER_BOUND
-        # The encoder module still measures the 1 V fault: its mean moves by the fault.
+        # Both modules still measure the 1 V fault: their means move by the fault.
         assert enc[after].mean() - enc[before].mean() == pytest.approx(1.0, abs=0.05)
+        assert imu[after].mean() - imu[before].mean() == pytest.approx(1.0, abs=0.1)
         right = run.residual("input.voltage_right:invsim_encoder-measured")
         assert abs(right[after].mean()) < 0.05
 

@@ -45,7 +45,7 @@ import numpy as np
 
 from classifiers.analytic import AnalyticConfig, AnalyticIsolator
 from classifiers.signatures import EmpiricalConfig, empirical_signature, structural_signature
-from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, FAULT_CLASSES, NO_FAULT
+from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from rover_fdir_env.scenarios import FAULT_SCALES, SamplerConfig
 from rover_fdir_env.storage import write_text
 from training.datasets import DatasetConfig, EpisodeArrays, generate_dataset, load_dataset
@@ -69,10 +69,18 @@ TRAIN_SAMPLER = SamplerConfig(
 
 DEFAULT_CONDITIONS: dict[str, dict[str, Any]] = {
     "in_distribution": {},
-    "smaller_faults": {"output_magnitude": (0.05, 0.2), "input_magnitude": (0.05, 0.2),
-                       "process_magnitude": (0.05, 0.2), "gain_magnitude": (0.02, 0.05)},
-    "larger_faults": {"output_magnitude": (1.5, 4.0), "input_magnitude": (1.5, 3.0),
-                      "process_magnitude": (1.5, 3.0), "gain_magnitude": (0.3, 0.6)},
+    "smaller_faults": {
+        "output_magnitude": (0.05, 0.2),
+        "input_magnitude": (0.05, 0.2),
+        "process_magnitude": (0.05, 0.2),
+        "gain_magnitude": (0.02, 0.05),
+    },
+    "larger_faults": {
+        "output_magnitude": (1.5, 4.0),
+        "input_magnitude": (1.5, 3.0),
+        "process_magnitude": (1.5, 3.0),
+        "gain_magnitude": (0.3, 0.6),
+    },
     "late_onset_paper_path": {"onset": (20.0, 27.0), "random_paths": False},
     "double_noise": {"noise_level": 2.0},
     "mismatch_10_percent": {"mismatch_level": 0.10},
@@ -95,25 +103,40 @@ class BenchmarkConfig:
     supervised: SupervisedConfig = field(default_factory=SupervisedConfig)
     rl: RLConfig = field(default_factory=lambda: RLConfig(total_timesteps=400_000))
     train_sampler: SamplerConfig = TRAIN_SAMPLER
-    conditions: Mapping[str, Mapping[str, Any]] = field(default_factory=lambda: dict(DEFAULT_CONDITIONS))
+    conditions: Mapping[str, Mapping[str, Any]] = field(
+        default_factory=lambda: dict(DEFAULT_CONDITIONS)
+    )
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.target_false_alarm_rate <= 1.0:
-            raise ValueError(f"target_false_alarm_rate must be in [0, 1], got {self.target_false_alarm_rate!r}")
-        for name in ("train_episodes", "validation_episodes", "test_episodes_per_condition", "persistence"):
+            raise ValueError(
+                f"target_false_alarm_rate must be in [0, 1], got {self.target_false_alarm_rate!r}"
+            )
+        for name in (
+            "train_episodes",
+            "validation_episodes",
+            "test_episodes_per_condition",
+            "persistence",
+        ):
             if int(getattr(self, name)) < 1:
-                raise ValueError(f"BenchmarkConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+                raise ValueError(
+                    f"BenchmarkConfig.{name} must be >= 1, got {getattr(self, name)!r}"
+                )
         if not self.conditions:
             raise ValueError("BenchmarkConfig.conditions must name at least one held-out condition")
-        for name, overrides in self.conditions.items():
+        for name in self.conditions:
             self.condition_sampler(name)  # validates every override now, not mid-run
 
     @classmethod
     def quick(cls, **changes: Any) -> BenchmarkConfig:
         """The small default ``make demo`` runs (under 10 minutes on 2 cores)."""
-        base = dict(train_episodes=256, validation_episodes=64, test_episodes_per_condition=13,
-                    supervised=SupervisedConfig(epochs=25, patience=5),
-                    rl=RLConfig(total_timesteps=60_000, num_envs=32))
+        base = dict(
+            train_episodes=256,
+            validation_episodes=64,
+            test_episodes_per_condition=13,
+            supervised=SupervisedConfig(epochs=25, patience=5),
+            rl=RLConfig(total_timesteps=60_000, num_envs=32),
+        )
         return cls(**{**base, **changes})
 
     def condition_sampler(self, name: str) -> SamplerConfig:
@@ -154,10 +177,17 @@ def read_scenarios_file(path: str | os.PathLike[str]) -> dict[str, Any]:
 # --- data -------------------------------------------------------------------------------------
 
 
-def _dataset(folder: Path, sampler: SamplerConfig, n_episodes: int, seed: int, workers: int | None,
-             progress: bool) -> EpisodeArrays:
-    config = DatasetConfig(sampler=sampler, n_episodes=n_episodes, seed=seed, stride=10,
-                           shard_size=32)
+def _dataset(
+    folder: Path,
+    sampler: SamplerConfig,
+    n_episodes: int,
+    seed: int,
+    workers: int | None,
+    progress: bool,
+) -> EpisodeArrays:
+    config = DatasetConfig(
+        sampler=sampler, n_episodes=n_episodes, seed=seed, stride=10, shard_size=32
+    )
     generate_dataset(folder, config, workers=workers, progress=progress)
     return load_dataset(folder)
 
@@ -166,12 +196,14 @@ def _records(arrays: EpisodeArrays, decisions: np.ndarray) -> list[EpisodeRecord
     records = []
     for episode, row in zip(arrays.episodes, decisions, strict=True):
         faulty = episode["fault_class"] != NO_FAULT
-        records.append(EpisodeRecord(
-            time=arrays.time,
-            decisions=row,
-            true_classes=(episode["fault_class"],) if faulty else (),
-            onset=float(episode["onset"]) if faulty else None,
-        ))
+        records.append(
+            EpisodeRecord(
+                time=arrays.time,
+                decisions=row,
+                true_classes=(episode["fault_class"],) if faulty else (),
+                onset=float(episode["onset"]) if faulty else None,
+            )
+        )
     return records
 
 
@@ -189,7 +221,9 @@ def _pre_fault_peaks(scores: np.ndarray, arrays: EpisodeArrays) -> np.ndarray:
     """Largest score of each episode while no fault acts (whole episode when fault-free)."""
     peaks = np.empty(len(scores))
     for k, episode in enumerate(arrays.episodes):
-        quiet = arrays.time < episode["onset"] if episode["fault_class"] != NO_FAULT else slice(None)
+        quiet = (
+            arrays.time < episode["onset"] if episode["fault_class"] != NO_FAULT else slice(None)
+        )
         values = scores[k][quiet]
         peaks[k] = values.max() if values.size else -np.inf
     return peaks
@@ -205,15 +239,18 @@ def matched_threshold(scores: np.ndarray, arrays: EpisodeArrays, target: float) 
     return float(np.nextafter(peaks[allowed], np.inf))
 
 
-def latched_decisions(scores: np.ndarray, classes: np.ndarray, threshold: float,
-                      follow: bool) -> np.ndarray:
+def latched_decisions(
+    scores: np.ndarray, classes: np.ndarray, threshold: float, follow: bool
+) -> np.ndarray:
     """Per-step decisions: ``no_fault`` until the score first exceeds ``threshold``, then the
     class at that step (``follow=False``: latched, as an env declaration) or at each step."""
     alarm = np.logical_or.accumulate(scores >= threshold, axis=1)
     names = np.array(FAULT_CLASSES)
     if not follow:
         first = np.where(alarm.any(axis=1), alarm.argmax(axis=1), 0)
-        classes = np.repeat(classes[np.arange(len(classes)), first][:, None], classes.shape[1], axis=1)
+        classes = np.repeat(
+            classes[np.arange(len(classes)), first][:, None], classes.shape[1], axis=1
+        )
     return np.where(alarm, names[classes], NO_FAULT)
 
 
@@ -236,11 +273,17 @@ class AnalyticMethod:
     def __init__(self, train: EpisodeArrays, sample_period: float, progress: bool) -> None:
         structural = structural_signature(train.residual_names)
         empirical = empirical_signature(EmpiricalConfig()).for_residuals(train.residual_names)
-        config = AnalyticConfig(dt=sample_period, persistence_steps=1,
-                                isolation_persistence_steps=max(1, int(round(0.5 / sample_period))))
+        config = AnalyticConfig(
+            dt=sample_period,
+            persistence_steps=1,
+            isolation_persistence_steps=max(1, int(round(0.5 / sample_period))),
+        )
         self.isolator = AnalyticIsolator(structural.union(empirical), config, response=empirical)
-        nominal = [r for r, e in zip(train.residuals, train.episodes, strict=True)
-                   if e["fault_class"] == NO_FAULT]
+        nominal = [
+            r
+            for r, e in zip(train.residuals, train.episodes, strict=True)
+            if e["fault_class"] == NO_FAULT
+        ]
         self.isolator.fit(nominal, train.residual_names)
         self.threshold = 1.0
 
@@ -256,7 +299,9 @@ class AnalyticMethod:
     def run(self, arrays: EpisodeArrays) -> MethodOutput:
         diagnoses = [self.isolator.diagnose(r) for r in arrays.residuals]
         scores = np.stack([d.score for d in diagnoses])
-        return MethodOutput(scores, np.stack([np.asarray(d.decisions, dtype=str) for d in diagnoses]))
+        return MethodOutput(
+            scores, np.stack([np.asarray(d.decisions, dtype=str) for d in diagnoses])
+        )
 
 
 class SupervisedMethod:
@@ -264,10 +309,18 @@ class SupervisedMethod:
 
     name = "supervised"
 
-    def __init__(self, train: EpisodeArrays, validation: EpisodeArrays, config: SupervisedConfig,
-                 out: Path, persistence: int, progress: bool) -> None:
-        self.classifier = train_classifier(train, validation, config, log_dir=out / "tensorboard",
-                                           progress=progress)
+    def __init__(
+        self,
+        train: EpisodeArrays,
+        validation: EpisodeArrays,
+        config: SupervisedConfig,
+        out: Path,
+        persistence: int,
+        progress: bool,
+    ) -> None:
+        self.classifier = train_classifier(
+            train, validation, config, log_dir=out / "tensorboard", progress=progress
+        )
         self.classifier.save(out / f"classifier-{config.model}.pt")
         self.persistence = persistence
         self.threshold = 0.5
@@ -290,8 +343,9 @@ class ReinforcementMethod:
 
     name = "rl"
 
-    def __init__(self, sampler: SamplerConfig, config: RLConfig, out: Path, persistence: int,
-                 progress: bool) -> None:
+    def __init__(
+        self, sampler: SamplerConfig, config: RLConfig, out: Path, persistence: int, progress: bool
+    ) -> None:
         self.policy = train_policy(sampler, config, out, progress=progress)
         self.persistence = persistence
         self.threshold = 0.5
@@ -305,7 +359,9 @@ class ReinforcementMethod:
 
     def run(self, arrays: EpisodeArrays) -> MethodOutput:
         scores, classes = self.raw(arrays)
-        return MethodOutput(scores, latched_decisions(scores, classes, self.threshold, follow=False))
+        return MethodOutput(
+            scores, latched_decisions(scores, classes, self.threshold, follow=False)
+        )
 
 
 # --- the run ----------------------------------------------------------------------------------
@@ -321,8 +377,12 @@ def fault_to_noise_ratio(episode: dict, noise_level: float) -> float:
     return abs(episode["magnitude"]) / scale / 0.05 / max(noise_level, 1e-9)
 
 
-def run_benchmark(out_dir: str | os.PathLike[str], config: BenchmarkConfig,
-                  workers: int | None = None, progress: bool = True) -> dict[str, Any]:
+def run_benchmark(
+    out_dir: str | os.PathLike[str],
+    config: BenchmarkConfig,
+    workers: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
     """Run the whole benchmark into ``out_dir``; returns what ``metrics.json`` holds.
 
     Datasets are kept under ``out_dir/datasets`` and reused (resumed) by a later run with the
@@ -339,13 +399,26 @@ def run_benchmark(out_dir: str | os.PathLike[str], config: BenchmarkConfig,
 
     clock = started
     data = out / "datasets"
-    train = _dataset(data / "train", config.train_sampler, config.train_episodes, config.seed,
-                     workers, progress)
-    validation = _dataset(data / "validation", config.train_sampler, config.validation_episodes,
-                          config.seed + 1, workers, progress)
+    train = _dataset(
+        data / "train", config.train_sampler, config.train_episodes, config.seed, workers, progress
+    )
+    validation = _dataset(
+        data / "validation",
+        config.train_sampler,
+        config.validation_episodes,
+        config.seed + 1,
+        workers,
+        progress,
+    )
     tests = {
-        name: _dataset(data / f"test-{name}", config.condition_sampler(name),
-                       config.test_episodes_per_condition, config.seed + 2 + k, workers, progress)
+        name: _dataset(
+            data / f"test-{name}",
+            config.condition_sampler(name),
+            config.test_episodes_per_condition,
+            config.seed + 2 + k,
+            workers,
+            progress,
+        )
         for k, name in enumerate(config.conditions)
     }
     clock = lap("datasets", clock)
@@ -353,21 +426,34 @@ def run_benchmark(out_dir: str | os.PathLike[str], config: BenchmarkConfig,
 
     methods = [AnalyticMethod(train, sample_period, progress)]
     clock = lap("analytic_calibration", clock)
-    methods.append(SupervisedMethod(train, validation, config.supervised, out / "supervised",
-                                    config.persistence, progress))
+    methods.append(
+        SupervisedMethod(
+            train, validation, config.supervised, out / "supervised", config.persistence, progress
+        )
+    )
     clock = lap("supervised_training", clock)
-    methods.append(ReinforcementMethod(config.train_sampler, config.rl, out / "rl",
-                                       config.persistence, progress))
+    methods.append(
+        ReinforcementMethod(
+            config.train_sampler, config.rl, out / "rl", config.persistence, progress
+        )
+    )
     clock = lap("rl_training", clock)
 
-    results: dict[str, Any] = {"methods": {}, "conditions": {}, "operating_points": {},
-                               "tradeoff_curves": {}, "accuracy_by_fault_to_noise": {}}
+    results: dict[str, Any] = {
+        "methods": {},
+        "conditions": {},
+        "operating_points": {},
+        "tradeoff_curves": {},
+        "accuracy_by_fault_to_noise": {},
+    }
     outputs: dict[str, dict[str, MethodOutput]] = {}
     for method in methods:
         method.calibrate(validation, config.target_false_alarm_rate)
         validation_metrics = evaluate(_records(validation, method.run(validation).decisions))
         outputs[method.name] = {name: method.run(arrays) for name, arrays in tests.items()}
-        records = {name: _records(tests[name], o.decisions) for name, o in outputs[method.name].items()}
+        records = {
+            name: _records(tests[name], o.decisions) for name, o in outputs[method.name].items()
+        }
         every = [r for name in tests for r in records[name]]
         results["methods"][method.name] = evaluate(every)
         results["conditions"][method.name] = {name: evaluate(r) for name, r in records.items()}
@@ -379,7 +465,9 @@ def run_benchmark(out_dir: str | os.PathLike[str], config: BenchmarkConfig,
         finite = scores[np.isfinite(scores)]
         sweep = np.unique(np.quantile(finite, np.linspace(0.0, 1.0, 41))) if finite.size else []
         results["tradeoff_curves"][method.name] = tradeoff_curve(list(scores), every, sweep)
-        results["accuracy_by_fault_to_noise"][method.name] = _accuracy_by_ratio(tests, records, config)
+        results["accuracy_by_fault_to_noise"][method.name] = _accuracy_by_ratio(
+            tests, records, config
+        )
     lap("evaluation", clock)
     timings["total"] = round(time.perf_counter() - started, 1)
     results = {
@@ -420,8 +508,11 @@ def _jsonable(value: object) -> object:
 RATIO_BINS = (0.0, 2.0, 5.0, 10.0, 20.0, 50.0, math.inf)
 
 
-def _accuracy_by_ratio(tests: dict[str, EpisodeArrays], records: dict[str, list[EpisodeRecord]],
-                       config: BenchmarkConfig) -> dict[str, list]:
+def _accuracy_by_ratio(
+    tests: dict[str, EpisodeArrays],
+    records: dict[str, list[EpisodeRecord]],
+    config: BenchmarkConfig,
+) -> dict[str, list]:
     ratios, isolated = [], []
     for name, arrays in tests.items():
         level = config.condition_sampler(name).noise_level
@@ -437,5 +528,7 @@ def _accuracy_by_ratio(tests: dict[str, EpisodeArrays], records: dict[str, list[
         out["bin_low"].append(low)
         out["bin_high"].append(high)
         out["episodes"].append(int(inside.sum()))
-        out["isolation_accuracy"].append(float(isolated_array[inside].mean()) if inside.any() else None)
+        out["isolation_accuracy"].append(
+            float(isolated_array[inside].mean()) if inside.any() else None
+        )
     return out

@@ -73,7 +73,9 @@ class DatasetConfig:
             if not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"DatasetConfig.{name} must be an integer >= 1, got {value!r}")
         if not isinstance(self.seed, int | np.integer) or self.seed < 0:
-            raise ValueError(f"DatasetConfig.seed must be a non-negative integer, got {self.seed!r}")
+            raise ValueError(
+                f"DatasetConfig.seed must be a non-negative integer, got {self.seed!r}"
+            )
 
     @property
     def n_shards(self) -> int:
@@ -139,7 +141,9 @@ def _json_default(value: object) -> object:
     return str(value)
 
 
-def simulate_episodes(config: DatasetConfig, episodes: Sequence[int]) -> tuple[list[Run], np.ndarray]:
+def simulate_episodes(
+    config: DatasetConfig, episodes: Sequence[int]
+) -> tuple[list[Run], np.ndarray]:
     """Simulate the given episodes in one batch; return the runs and the stored sample rows."""
     scenarios = [episode_scenario(config, k) for k in episodes]
     runs = simulate_batch(scenarios, suite_config(config))
@@ -164,7 +168,9 @@ def _shard_table(config: DatasetConfig, shard: int) -> pa.Table:
     metadata = {
         "fingerprint": fingerprint(config),
         "shard": shard,
-        "episodes": [episode_record(run.scenario, k) for run, k in zip(runs, episodes, strict=True)],
+        "episodes": [
+            episode_record(run.scenario, k) for run, k in zip(runs, episodes, strict=True)
+        ],
     }
     table = pa.table(columns)
     return table.replace_schema_metadata({METADATA_KEY: json.dumps(metadata, sort_keys=True)})
@@ -172,7 +178,9 @@ def _shard_table(config: DatasetConfig, shard: int) -> pa.Table:
 
 def fingerprint(config: DatasetConfig) -> str:
     """Hash of everything that determines the data (config and project version)."""
-    text = json.dumps({"config": config.to_mapping(), "version": rover_fdir_env.__version__}, sort_keys=True)
+    text = json.dumps(
+        {"config": config.to_mapping(), "version": rover_fdir_env.__version__}, sort_keys=True
+    )
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -259,13 +267,19 @@ def generate_dataset(
     missing = [s for s in range(config.n_shards) if not _shard_complete(folder, s)]
     tasks = [(config.to_mapping(), str(folder), shard) for shard in missing]
     workers = max(1, min(workers or os.cpu_count() or 1, len(tasks) or 1))
-    bar = tqdm(total=config.n_shards, initial=config.n_shards - len(missing), unit="shard",
-               desc=f"dataset {folder.name}", disable=not progress)
+    bar = tqdm(
+        total=config.n_shards,
+        initial=config.n_shards - len(missing),
+        unit="shard",
+        desc=f"dataset {folder.name}",
+        disable=not progress,
+    )
     if workers == 1:
         for task in tasks:
             _write_shard(task)
             bar.update()
     else:
+        simulate_episodes(config, [0])  # compile (or load) the kernels once, before the workers
         previous = os.environ.get("NUMBA_NUM_THREADS")
         os.environ["NUMBA_NUM_THREADS"] = "1"  # one core per worker
         try:
@@ -314,9 +328,14 @@ class EpisodeArrays:
     def subset(self, indices: Sequence[int] | np.ndarray) -> EpisodeArrays:
         """Some episodes (by position)."""
         indices = np.asarray(indices)
-        return EpisodeArrays(self.residuals[indices], self.labels[indices], self.time,
-                             self.residual_names, self.class_names,
-                             [self.episodes[i] for i in indices])
+        return EpisodeArrays(
+            self.residuals[indices],
+            self.labels[indices],
+            self.time,
+            self.residual_names,
+            self.class_names,
+            [self.episodes[i] for i in indices],
+        )
 
 
 def load_dataset(folder: str | os.PathLike[str]) -> EpisodeArrays:
@@ -331,8 +350,10 @@ def load_dataset(folder: str | os.PathLike[str]) -> EpisodeArrays:
     for shard in range(config.n_shards):
         path = shard_path(folder, shard)
         if not _shard_complete(folder, shard):
-            raise ValueError(f"{path} is missing, incomplete or corrupted (checksum mismatch); "
-                             "run the generation again to finish it")
+            raise ValueError(
+                f"{path} is missing, incomplete or corrupted (checksum mismatch); "
+                "run the generation again to finish it"
+            )
         try:
             table = pq.read_table(path)
             metadata = json.loads(table.schema.metadata[METADATA_KEY])
@@ -346,8 +367,14 @@ def load_dataset(folder: str | os.PathLike[str]) -> EpisodeArrays:
         labels.append(table.column("label").to_numpy().reshape(n_episodes, -1).astype(np.int64))
         time = table.column("time").to_numpy()[: residuals[-1].shape[1]].astype(np.float64)
         episodes.extend(metadata["episodes"])
-    return EpisodeArrays(np.concatenate(residuals), np.concatenate(labels), time, names,
-                         tuple(manifest["class_names"]), episodes)
+    return EpisodeArrays(
+        np.concatenate(residuals),
+        np.concatenate(labels),
+        time,
+        names,
+        tuple(manifest["class_names"]),
+        episodes,
+    )
 
 
 class RegeneratedEpisodes(torch.utils.data.IterableDataset):
@@ -390,6 +417,10 @@ def regenerate_arrays(folder: str | os.PathLike[str]) -> EpisodeArrays:
     time = (rows + 1) * 0.01
     episodes = [episode_record(episode_scenario(config, k), k) for k in range(config.n_episodes)]
     return EpisodeArrays(
-        np.stack([p[0].numpy() for p in pairs]), np.stack([p[1].numpy() for p in pairs]), time,
-        tuple(dataset.manifest["residual_names"]), tuple(dataset.manifest["class_names"]), episodes,
+        np.stack([p[0].numpy() for p in pairs]),
+        np.stack([p[1].numpy() for p in pairs]),
+        time,
+        tuple(dataset.manifest["residual_names"]),
+        tuple(dataset.manifest["class_names"]),
+        episodes,
     )

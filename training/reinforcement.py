@@ -54,8 +54,17 @@ class RLConfig:
 
     def __post_init__(self) -> None:
         if self.algorithm not in ALGORITHMS:
-            raise ValueError(f"RLConfig.algorithm must be one of {', '.join(ALGORITHMS)}; got {self.algorithm!r}")
-        for name in ("total_timesteps", "num_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every"):
+            raise ValueError(
+                f"RLConfig.algorithm must be one of {', '.join(ALGORITHMS)}; got {self.algorithm!r}"
+            )
+        for name in (
+            "total_timesteps",
+            "num_envs",
+            "n_steps",
+            "batch_size",
+            "n_epochs",
+            "checkpoint_every",
+        ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"RLConfig.{name} must be >= 1, got {getattr(self, name)!r}")
         for name in ("learning_rate", "gamma", "ent_coef", "decision_period", "wait_logit"):
@@ -105,21 +114,44 @@ class _Progress(BaseCallback):
 
 def _build(config: RLConfig, venv):
     algorithm = ALGORITHMS[config.algorithm]
-    common = dict(learning_rate=config.learning_rate, gamma=config.gamma, seed=config.seed,
-                  policy_kwargs={"net_arch": list(config.net_arch)}, device="cpu", verbose=0)
+    common = dict(
+        learning_rate=config.learning_rate,
+        gamma=config.gamma,
+        seed=config.seed,
+        policy_kwargs={"net_arch": list(config.net_arch)},
+        device="cpu",
+        verbose=0,
+    )
     if config.algorithm == "ppo":
-        model = algorithm("MlpPolicy", venv, n_steps=config.n_steps,
-                          batch_size=min(config.batch_size, config.n_steps * venv.num_envs),
-                          n_epochs=config.n_epochs, ent_coef=config.ent_coef, **common)
+        model = algorithm(
+            "MlpPolicy",
+            venv,
+            n_steps=config.n_steps,
+            batch_size=min(config.batch_size, config.n_steps * venv.num_envs),
+            n_epochs=config.n_epochs,
+            ent_coef=config.ent_coef,
+            **common,
+        )
         with torch.no_grad():
             model.policy.action_net.bias[0] += config.wait_logit
         return model
-    return algorithm("MlpPolicy", venv, batch_size=config.batch_size,
-                     learning_starts=min(5_000, config.total_timesteps // 10), **common)
+    return algorithm(
+        "MlpPolicy",
+        venv,
+        batch_size=config.batch_size,
+        learning_starts=min(5_000, config.total_timesteps // 10),
+        **common,
+    )
 
 
-def save_policy(path: Path, model, normaliser: ObservationNormaliser, config: RLConfig,
-                sampler: SamplerConfig, residual_names: tuple[str, ...]) -> None:
+def save_policy(
+    path: Path,
+    model,
+    normaliser: ObservationNormaliser,
+    config: RLConfig,
+    sampler: SamplerConfig,
+    residual_names: tuple[str, ...],
+) -> None:
     """Write ``policy.pt`` (tensors) and ``policy.json`` (config) atomically."""
     path.mkdir(parents=True, exist_ok=True)
     tensors = {
@@ -129,8 +161,12 @@ def save_policy(path: Path, model, normaliser: ObservationNormaliser, config: RL
     }
     with atomic_path(path / "policy.pt") as temporary:
         torch.save(tensors, temporary)
-    description = {"config": asdict(config), "sampler": json.loads(json.dumps(asdict(sampler), default=list)),
-                   "residual_names": list(residual_names), "observation_clip": normaliser.clip}
+    description = {
+        "config": asdict(config),
+        "sampler": json.loads(json.dumps(asdict(sampler), default=list)),
+        "residual_names": list(residual_names),
+        "observation_clip": normaliser.clip,
+    }
     write_text(path / "policy.json", json.dumps(description, indent=1) + "\n")
 
 
@@ -140,17 +176,25 @@ def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
     try:
         description = json.loads((path / "policy.json").read_text())
         tensors = torch.load(path / "policy.pt", weights_only=True)
-        config = RLConfig(**{**description["config"], "net_arch": tuple(description["config"]["net_arch"])})
+        config = RLConfig(
+            **{**description["config"], "net_arch": tuple(description["config"]["net_arch"])}
+        )
         sampler = SamplerConfig.from_mapping(description["sampler"])
     except (FileNotFoundError, KeyError, TypeError, json.JSONDecodeError, RuntimeError) as error:
         raise ValueError(f"{path} is not a rover-fdir policy checkpoint ({error})") from None
     venv = RoverFDIRSB3VecEnv(num_envs=1, sampler=sampler, decision_period=config.decision_period)
     model = _build(config, venv)
     model.policy.load_state_dict(tensors["policy"])
-    normaliser = ObservationNormaliser(tensors["obs_mean"].numpy(), tensors["obs_var"].numpy(),
-                                       description["observation_clip"])
-    return TrainedPolicy(PolicyIsolator(model, normaliser), config, sampler,
-                         tuple(description["residual_names"]), path)
+    normaliser = ObservationNormaliser(
+        tensors["obs_mean"].numpy(), tensors["obs_var"].numpy(), description["observation_clip"]
+    )
+    return TrainedPolicy(
+        PolicyIsolator(model, normaliser),
+        config,
+        sampler,
+        tuple(description["residual_names"]),
+        path,
+    )
 
 
 def train_policy(
@@ -159,10 +203,11 @@ def train_policy(
     out_dir: str | os.PathLike[str] | None = None,
     progress: bool = True,
 ) -> TrainedPolicy:
-    """Train a policy on episodes from ``sampler``; checkpoints and TensorBoard logs in ``out_dir``."""
+    """Train a policy on episodes from ``sampler``; checkpoints and logs go to ``out_dir``."""
     out = Path(out_dir) if out_dir is not None else None
-    base = RoverFDIRSB3VecEnv(num_envs=config.num_envs, sampler=sampler,
-                              decision_period=config.decision_period)
+    base = RoverFDIRSB3VecEnv(
+        num_envs=config.num_envs, sampler=sampler, decision_period=config.decision_period
+    )
     base.seed(config.seed)
     venv = VecNormalize(base, norm_obs=True, norm_reward=False, clip_obs=OBSERVATION_CLIP)
     model = _build(config, venv)
@@ -180,5 +225,11 @@ def train_policy(
     save()
     normaliser = ObservationNormaliser.from_running(venv.obs_rms, OBSERVATION_CLIP)
     venv.close()
-    return TrainedPolicy(PolicyIsolator(model, normaliser), config, sampler, names,
-                         None if out is None else out / "policy", callback.episode_rewards)
+    return TrainedPolicy(
+        PolicyIsolator(model, normaliser),
+        config,
+        sampler,
+        names,
+        None if out is None else out / "policy",
+        callback.episode_rewards,
+    )

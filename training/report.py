@@ -15,8 +15,14 @@ import numpy as np  # noqa: E402
 from rover_fdir_env.fault_classes import NO_FAULT  # noqa: E402
 from rover_fdir_env.storage import atomic_path, write_text  # noqa: E402
 
-HEADLINE = ("isolation_accuracy", "false_alarm_rate", "missed_detection_rate",
-            "mean_detection_delay_s", "mean_isolation_delay_s", "classification_accuracy")
+HEADLINE = (
+    "isolation_accuracy",
+    "false_alarm_rate",
+    "missed_detection_rate",
+    "mean_detection_delay_s",
+    "mean_isolation_delay_s",
+    "classification_accuracy",
+)
 
 
 def _save(figure: plt.Figure, path: Path) -> str:
@@ -56,16 +62,28 @@ def plot_tradeoff(results: dict, out: Path) -> str:
     figure, axis = plt.subplots(figsize=(7, 4.5))
     for method, curve in results["tradeoff_curves"].items():
         rate = np.array([np.nan if v is None else v for v in curve["false_alarm_rate"]], float)
-        delay = np.array([np.nan if v is None else v for v in curve["mean_detection_delay_s"]], float)
-        line, = axis.plot(rate, delay, ".-", label=method)
+        delay = np.array(
+            [np.nan if v is None else v for v in curve["mean_detection_delay_s"]], float
+        )
+        (line,) = axis.plot(rate, delay, ".-", label=method)
         point = results["methods"][method]
         if point["mean_detection_delay_s"] is not None:
-            axis.plot(point["false_alarm_rate"], point["mean_detection_delay_s"], "o", ms=10,
-                      mfc="none", color=line.get_color())
-    axis.axvline(results["target_false_alarm_rate"], color="grey", ls=":", label="target (validation)")
+            axis.plot(
+                point["false_alarm_rate"],
+                point["mean_detection_delay_s"],
+                "o",
+                ms=10,
+                mfc="none",
+                color=line.get_color(),
+            )
+    axis.axvline(
+        results["target_false_alarm_rate"], color="grey", ls=":", label="target (validation)"
+    )
     axis.set_xlabel("false-alarm rate [share of test episodes]")
     axis.set_ylabel("mean detection delay [s]")
-    axis.set_title("Detection delay against false alarms (threshold sweep on test; o = operating point)")
+    axis.set_title(
+        "Detection delay against false alarms (threshold sweep on test; o = operating point)"
+    )
     axis.grid(alpha=0.3)
     axis.legend()
     return _save(figure, out / "delay_vs_false_alarms.png")
@@ -74,8 +92,10 @@ def plot_tradeoff(results: dict, out: Path) -> str:
 def plot_accuracy_by_ratio(results: dict, out: Path) -> str:
     figure, axis = plt.subplots(figsize=(7, 4.5))
     for method, table in results["accuracy_by_fault_to_noise"].items():
-        centres = [math.sqrt(max(lo, 0.5) * (hi if hi is not None else 2 * lo))
-                   for lo, hi in zip(table["bin_low"], table["bin_high"], strict=True)]
+        centres = [
+            math.sqrt(max(lo, 0.5) * (hi if hi is not None else 2 * lo))
+            for lo, hi in zip(table["bin_low"], table["bin_high"], strict=True)
+        ]
         accuracy = [np.nan if a is None else a for a in table["isolation_accuracy"]]
         axis.semilogx(centres, accuracy, "o-", label=method)
     axis.set_xlabel("fault-to-noise ratio (additive faults)")
@@ -94,20 +114,26 @@ def plot_examples(tests: dict, outputs: dict, results: dict, out: Path) -> str:
     episode = faulty[0] if faulty else 0
     record = arrays.episodes[episode]
     methods = list(outputs)
-    figure, axes = plt.subplots(1 + len(methods), 1, figsize=(8, 2.4 * (1 + len(methods))), sharex=True)
+    figure, axes = plt.subplots(
+        1 + len(methods), 1, figsize=(8, 2.4 * (1 + len(methods))), sharex=True
+    )
     residuals = arrays.residuals[episode]
     spread = np.abs(residuals).max(axis=0)
     top = np.argsort(spread)[-4:]
     for index in top:
         axes[0].plot(arrays.time, residuals[:, index], label=arrays.residual_names[index], lw=1)
-    axes[0].set_title(f"test episode {record['episode']} ({condition}): {record['fault_mode']} "
-                      f"{record['profile']} {record['magnitude']:.3g} from {record['onset']:.1f} s")
+    axes[0].set_title(
+        f"test episode {record['episode']} ({condition}): {record['fault_mode']} "
+        f"{record['profile']} {record['magnitude']:.3g} from {record['onset']:.1f} s"
+    )
     axes[0].legend(fontsize=6, loc="upper left")
     axes[0].set_ylabel("residual")
     for axis, method in zip(axes[1:], methods, strict=True):
         output = outputs[method][condition]
         axis.plot(arrays.time, output.scores[episode], label="score")
-        axis.axhline(results["operating_points"][method]["threshold"], color="k", ls=":", label="threshold")
+        axis.axhline(
+            results["operating_points"][method]["threshold"], color="k", ls=":", label="threshold"
+        )
         decisions = output.decisions[episode]
         declared = np.flatnonzero(decisions != NO_FAULT)
         if declared.size:
@@ -127,14 +153,18 @@ def _winner_lines(results: dict) -> list[str]:
     lines = []
     conditions = next(iter(results["conditions"].values())).keys()
     for condition in conditions:
-        accuracy = {m: results["conditions"][m][condition]["isolation_accuracy"] for m in results["methods"]}
+        accuracy = {
+            m: results["conditions"][m][condition]["isolation_accuracy"] for m in results["methods"]
+        }
         known = {m: a for m, a in accuracy.items() if a is not None}
         if not known:
             continue
         best = max(known.values())
         winners = [m for m, a in known.items() if a == best]
-        lines.append(f"- **{condition}**: best isolation accuracy {best:.2f} by {', '.join(winners)} "
-                     f"({'; '.join(f'{m} {a:.2f}' for m, a in known.items())}).")
+        lines.append(
+            f"- **{condition}**: best isolation accuracy {best:.2f} by {', '.join(winners)} "
+            f"({'; '.join(f'{m} {a:.2f}' for m, a in known.items())})."
+        )
     return lines
 
 
@@ -160,28 +190,47 @@ def write_report(out: Path, results: dict, tests: dict, outputs: dict) -> Path:
         "|---|" + "---|" * len(methods),
     ]
     for key in HEADLINE:
-        lines.append(f"| {key} | " + " | ".join(_fmt(results["methods"][m][key]) for m in methods) + " |")
+        lines.append(
+            f"| {key} | " + " | ".join(_fmt(results["methods"][m][key]) for m in methods) + " |"
+        )
     lines += ["", "Operating points (threshold, false-alarm rate on validation):", ""]
     for method, point in results["operating_points"].items():
-        lines.append(f"- {method}: threshold {_fmt(point['threshold'])}, validation false-alarm "
-                     f"rate {_fmt(point['validation_false_alarm_rate'])}")
+        lines.append(
+            f"- {method}: threshold {_fmt(point['threshold'])}, validation false-alarm "
+            f"rate {_fmt(point['validation_false_alarm_rate'])}"
+        )
     lines += ["", "## Who wins where", ""] + _winner_lines(results)
-    lines += ["", "## By condition (isolation accuracy / false-alarm rate)", "",
-              "| condition | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    lines += [
+        "",
+        "## By condition (isolation accuracy / false-alarm rate)",
+        "",
+        "| condition | " + " | ".join(methods) + " |",
+        "|---|" + "---|" * len(methods),
+    ]
     for condition in tests:
         cells = []
         for method in methods:
             metrics = results["conditions"][method][condition]
-            cells.append(f"{_fmt(metrics['isolation_accuracy'])} / {_fmt(metrics['false_alarm_rate'])}")
+            cells.append(
+                f"{_fmt(metrics['isolation_accuracy'])} / {_fmt(metrics['false_alarm_rate'])}"
+            )
         lines.append(f"| {condition} | " + " | ".join(cells) + " |")
     lines += [
-        "", "## Plots", "",
-        f"![confusion matrices]({figures['confusion']})", "",
-        f"![delay against false alarms]({figures['tradeoff']})", "",
-        f"![accuracy against fault-to-noise ratio]({figures['ratio']})", "",
-        f"![example episode]({figures['example']})", "",
-        "## Timing", "",
-        ", ".join(f"{k} {v} s" for k, v in results["timings_s"].items()), "",
+        "",
+        "## Plots",
+        "",
+        f"![confusion matrices]({figures['confusion']})",
+        "",
+        f"![delay against false alarms]({figures['tradeoff']})",
+        "",
+        f"![accuracy against fault-to-noise ratio]({figures['ratio']})",
+        "",
+        f"![example episode]({figures['example']})",
+        "",
+        "## Timing",
+        "",
+        ", ".join(f"{k} {v} s" for k, v in results["timings_s"].items()),
+        "",
     ]
     path = out / "report.md"
     write_text(path, "\n".join(lines) + "\n")

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -38,10 +37,15 @@ class SupervisedConfig:
 
     def __post_init__(self) -> None:
         if self.model not in MODEL_KINDS:
-            raise ValueError(f"SupervisedConfig.model must be one of {', '.join(MODEL_KINDS)}; got {self.model!r}")
+            raise ValueError(
+                f"SupervisedConfig.model must be one of {', '.join(MODEL_KINDS)}; "
+                f"got {self.model!r}"
+            )
         for name in ("epochs", "batch_size", "patience"):
             if int(getattr(self, name)) < 1:
-                raise ValueError(f"SupervisedConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+                raise ValueError(
+                    f"SupervisedConfig.{name} must be >= 1, got {getattr(self, name)!r}"
+                )
         for name in ("learning_rate", "weight_decay"):
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0:
@@ -87,7 +91,9 @@ class TrainedClassifier:
             model = build_model(config.model, len(names), len(classes))
             model.load_state_dict(payload["state_dict"])
         except (KeyError, TypeError, RuntimeError) as error:
-            raise ValueError(f"{path} is not a rover-fdir classifier checkpoint ({error})") from None
+            raise ValueError(
+                f"{path} is not a rover-fdir classifier checkpoint ({error})"
+            ) from None
         return cls(model, config, names, classes, list(payload.get("history", [])))
 
 
@@ -113,8 +119,9 @@ def train_classifier(
     n_classes = len(train.class_names)
     model = build_model(config.model, train.residuals.shape[-1], n_classes)
     model.scaler.fit(train.residuals)
-    optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate,
-                                  weight_decay=config.weight_decay)
+    optimiser = torch.optim.AdamW(
+        model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
     loss_function = nn.CrossEntropyLoss(weight=_class_weights(train.labels, n_classes))
     x_train = torch.as_tensor(train.residuals, dtype=torch.float32)
     y_train = torch.as_tensor(train.labels, dtype=torch.long)
@@ -122,7 +129,9 @@ def train_classifier(
     y_val = torch.as_tensor(validation.labels, dtype=torch.long)
     writer = SummaryWriter(str(log_dir)) if log_dir is not None else None
     best_loss, best_state, stale, history = math.inf, None, 0, []
-    epochs = tqdm(range(config.epochs), desc=f"train {config.model}", unit="epoch", disable=not progress)
+    epochs = tqdm(
+        range(config.epochs), desc=f"train {config.model}", unit="epoch", disable=not progress
+    )
     for epoch in epochs:
         model.train()
         order = generator.permutation(len(x_train))
@@ -140,8 +149,12 @@ def train_classifier(
             val_logits = model(x_val)
             val_loss = float(loss_function(val_logits.reshape(-1, n_classes), y_val.reshape(-1)))
             val_accuracy = float((val_logits.argmax(-1) == y_val).float().mean())
-        record = {"epoch": epoch, "train_loss": total / len(order), "validation_loss": val_loss,
-                  "validation_step_accuracy": val_accuracy}
+        record = {
+            "epoch": epoch,
+            "train_loss": total / len(order),
+            "validation_loss": val_loss,
+            "validation_step_accuracy": val_accuracy,
+        }
         history.append(record)
         if writer is not None:
             for key, value in record.items():
@@ -159,8 +172,3 @@ def train_classifier(
         writer.close()
     model.load_state_dict(best_state)
     return TrainedClassifier(model, config, train.residual_names, train.class_names, history)
-
-
-def save_checkpoint_path(out_dir: str | os.PathLike[str], kind: str) -> Path:
-    """Where a classifier of ``kind`` is checkpointed under ``out_dir``."""
-    return Path(out_dir) / f"classifier-{kind}.pt"
