@@ -6,7 +6,8 @@ scores simulated runs and stored datasets alike.
 1. **Normalisation** from fault-free calibration runs: per residual, location = median and
    scale = 1.4826 x MAD of the pooled samples after the warm-up.
 2. **Run offsets.**  Sensor biases are drawn once per run, so a residual's level differs from run
-   to run (gyro_x reads its bias; the IMU InvSim integrates the accelerometer bias).  The spread
+   to run (gyro_x reads its bias; the IMU InvSim turns the accelerometer's into an offset of
+   about bias / k in velocity and what follows from it).  The spread
    of the calibration runs' medians, ``sigma_b``, gives each residual an allowance of
    ``bias_allowance * sigma_b`` that a level may sit off zero without being a fault.
 3. **Evaluation**, on ``z = (r - location) / scale``: either a fixed threshold on
@@ -16,8 +17,8 @@ scores simulated runs and stored datasets alike.
    allowance is bounded by the same statistic, without allowance, on the de-biased run.
 4. **Thresholds** for a target false-alarm rate of the whole detector, from calibration runs only:
    the de-biased statistic's maxima get Gumbel fits per residual, once over blocks of ``block_s``
-   (the tail within a run) and once over whole runs (what varies between runs: an integrated
-   bias drifts, it is no offset), and each residual gets ``1 / R`` of the rate (Bonferroni); a
+   (the tail within a run) and once over whole runs (what varies between runs beyond an
+   offset, such as a drift), and each residual gets ``1 / R`` of the rate (Bonferroni); a
    threshold is the larger of the two and never below the largest calibration value.
 5. **Decisions** over the fault classes of :data:`~rover_fdir_env.fault_classes.FAULT_CLASSES`
    (the signature's modes are merged into them), from a ternary view of each column: a residual
@@ -65,7 +66,7 @@ EULER_GAMMA = 0.5772156649015329
 class AnalyticConfig:
     """Settings of the analytic baseline (times in s; statistics in units of the robust scale)."""
 
-    statistic: str = "cusum"
+    statistic: str = "threshold"
     decision: str = "column_matching"
     target_false_alarms_per_hour: float = 1.0  # whole detector, extrapolated from calibration
     dt: float = 0.01  # s, residual sample period

@@ -47,7 +47,7 @@ from scipy.sparse.csgraph import maximum_bipartite_matching
 
 from rover_fdir_env import Fault, Scenario, SensorNoise, SuiteConfig, simulate_batch
 from rover_fdir_env.fault_classes import MERGED_MODES, NO_FAULT, all_fault_modes
-from rover_fdir_env.invsim import InvSimModule
+from rover_fdir_env.invsim import InvSimModule, measured_quantities_row
 from rover_fdir_env.model import (
     INPUT_NAMES,
     N_MOTORS,
@@ -95,10 +95,6 @@ class SignatureMatrix:
         """The 0/1 signature of one mode over the residuals."""
         return self.matrix[:, self.modes.index(mode)]
 
-    def sensitive_residuals(self, mode: str) -> tuple[str, ...]:
-        """Names of the residuals a mode shows in."""
-        return tuple(n for n, s in zip(self.residual_names, self.column(mode), strict=True) if s)
-
     def for_residuals(self, names: Sequence[str]) -> SignatureMatrix:
         """The rows of ``names``, in that order."""
         rows = [self.residual_names.index(n) for n in names]
@@ -137,11 +133,11 @@ class SignatureMatrix:
 
 @dataclass(frozen=True)
 class Equation:
-    """One equation of the structural model: its unknowns, its fault, the unknown it computes."""
+    """One equation of the structural model: its unknowns, its faults, the unknown it computes."""
 
     name: str
     unknowns: frozenset[str]
-    fault: str | None = None
+    faults: frozenset[str] = frozenset()
     defines: str | None = None  # the unknown it computes in forward (causal) use
 
 
@@ -264,7 +260,7 @@ def derive_structural_model(
         if len(group) > 1:
             members = frozenset(f"process.{n}" for n in names)
             equations.append(
-                Equation(f"sum.{'+'.join(names)}", members | {variable}, None, variable)
+                Equation(f"sum.{'+'.join(names)}", members | {variable}, defines=variable)
             )
 
     def incidence(deps: dict[tuple[str, int], np.ndarray], row: int) -> frozenset[str]:
@@ -275,7 +271,9 @@ def derive_structural_model(
 
     for v in INPUT_NAMES:
         equations.append(
-            Equation(f"actuator.{v}", frozenset({f"input.{v}"}), f"input.{v}", f"input.{v}")
+            Equation(
+                f"actuator.{v}", frozenset({f"input.{v}"}), frozenset({f"input.{v}"}), f"input.{v}"
+            )
         )
     for m, torque in enumerate(PROCESS_NAMES):
         states_used = {f"state.{STATE_NAMES[j]}" for j in driven if tau_dep[j][m]}
@@ -283,17 +281,19 @@ def derive_structural_model(
             Equation(
                 f"torque.{torque}",
                 frozenset(states_used | {f"process.{torque}"}),
-                f"process.{torque}",
+                frozenset({f"process.{torque}"}),
                 f"process.{torque}",
             )
         )
     for i in driven:
         name = f"state.{STATE_NAMES[i]}"
         equations.append(
-            Equation(f"dynamics.{STATE_NAMES[i]}", incidence(f_dep, i) | {name}, None, name)
+            Equation(f"dynamics.{STATE_NAMES[i]}", incidence(f_dep, i) | {name}, defines=name)
         )
     for c, channel in enumerate(OUTPUT_NAMES):
-        equations.append(Equation(f"sensor.{channel}", incidence(h_dep, c), f"output.{channel}"))
+        equations.append(
+            Equation(f"sensor.{channel}", incidence(h_dep, c), frozenset({f"output.{channel}"}))
+        )
     return StructuralModel(
         equations=tuple(equations),
         constant_states=tuple(STATE_NAMES[i] for i in sorted(constant)),
@@ -350,7 +350,7 @@ def _ancestors(
     return used
 
 
-def _needed(model: StructuralModel, names: set[str], targets: frozenset[str]) -> set[str]:
+def _needed(equations: Sequence[Equation], targets: frozenset[str]) -> set[Equation]:
     """The equations of a just-determined set that computing ``targets`` needs.
 
     An InvSim module solves its inversion and the model after it as one square system; under a
@@ -358,7 +358,7 @@ def _needed(model: StructuralModel, names: set[str], targets: frozenset[str]) ->
     equations that compute them and, recursively, every unknown those use (the blocks below
     them in the Dulmage-Mendelsohn order: the encoder module's left voltage needs encoder_1 only).
     """
-    equations = [model.equation(n) for n in sorted(names)]
+    equations = list(equations)
     unknowns = sorted(set().union(*(eq.unknowns for eq in equations)))
     index = {v: k for k, v in enumerate(unknowns)}
     rows = [r for r, eq in enumerate(equations) for _ in eq.unknowns]
@@ -370,16 +370,49 @@ def _needed(model: StructuralModel, names: set[str], targets: frozenset[str]) ->
     if len(unknowns) != len(equations) or np.any(matched < 0):
         raise ValueError("an InvSim module's equations must be just-determined")
     computed_by = {unknowns[c]: equations[r] for r, c in enumerate(matched)}
-    needed: set[str] = set()
+    needed: set[Equation] = set()
     stack, seen = list(targets), set()
     while stack:
         variable = stack.pop()
         if variable not in seen:
             seen.add(variable)
             eq = computed_by[variable]
-            needed.add(eq.name)
+            needed.add(eq)
             stack.extend(eq.unknowns - {variable})
     return needed
+
+
+def driving_equations(module: InvSimModule, model: StructuralModel) -> tuple[Equation, ...]:
+    """The module's two matching conditions, one equation each.
+
+    Model side: the unknowns of the driving channel's sensor equation.  Measured side: every
+    output whose value or rate changes the module's measured quantity (``measured_quantities_row``
+    perturbed at random points), so the IMU module's accelerometer condition, which ties the body
+    velocity to the motion-capture one, carries the pose sensors' faults too.
+    """
+    rng = np.random.default_rng(0)
+    vector = module.to_vector()
+    base, probe = np.empty(2), np.empty(2)
+    measured: list[set[str]] = [set(), set()]
+    for _ in range(4):
+        output, rate = rng.uniform(0.3, 1.5, (2, len(OUTPUT_NAMES)))
+        measured_quantities_row(vector, output, rate, base)
+        for c, channel in enumerate(OUTPUT_NAMES):
+            for k in range(2):
+                signals = [output.copy(), rate.copy()]
+                signals[k][c] += 0.37
+                measured_quantities_row(vector, *signals, probe)
+                for j in range(2):
+                    if probe[j] != base[j]:
+                        measured[j].add(f"output.{channel}")
+    return tuple(
+        Equation(
+            f"drive.{module.name}.{channel}",
+            model.equation(f"sensor.{channel}").unknowns,
+            frozenset(measured[j]),
+        )
+        for j, channel in enumerate(module.channels)
+    )
 
 
 def parse_residual_name(name: str) -> tuple[str, str, str, str]:
@@ -408,24 +441,25 @@ def residual_equations(
     else:
         target = frozenset({f"{'state' if group == 'state' else group}.{variable}"})
 
-    def estimator_equations(estimator: str) -> set[str]:
+    def estimator_equations(estimator: str) -> set[Equation]:
         if estimator == MEASURED:
             if group not in ("output", "input"):
                 raise ValueError(f"{name}: only outputs and inputs are measured")
-            return {f"sensor.{variable}" if group == "output" else f"actuator.{variable}"}
+            kind = "sensor" if group == "output" else "actuator"
+            return {model.equation(f"{kind}.{variable}")}
         if estimator == FORWARD:
-            return _ancestors(model, target, through_actuators=True)
+            return {model.equation(n) for n in _ancestors(model, target, through_actuators=True)}
         if estimator not in by_name:
             raise ValueError(
                 f"{name}: unknown estimator {estimator!r}; modules: {', '.join(by_name)}"
             )
-        channels = by_name[estimator].channels
-        driving = frozenset().union(*(model.equation(f"sensor.{c}").unknowns for c in channels))
-        inversion = {f"sensor.{c}" for c in channels} | _ancestors(model, driving, False)
-        return _needed(model, inversion | _ancestors(model, target, False), target)
+        drive = driving_equations(by_name[estimator], model)
+        driving = frozenset().union(*(eq.unknowns for eq in drive))
+        solved = _ancestors(model, driving, False) | _ancestors(model, target, False)
+        return _needed([*drive, *(model.equation(n) for n in sorted(solved))], target)
 
     used = estimator_equations(estimate) | estimator_equations(reference)
-    return tuple(eq for eq in model.equations if eq.name in used)
+    return tuple(sorted(used, key=lambda eq: eq.name))
 
 
 def structural_signature(
@@ -440,8 +474,8 @@ def structural_signature(
     matrix = np.zeros((len(names), len(modes)), dtype=np.int8)
     for r, name in enumerate(names):
         for eq in overdetermined_part(residual_equations(name, model, modules)):
-            if eq.fault is not None:
-                matrix[r, modes.index(eq.fault)] = 1
+            for fault in eq.faults:
+                matrix[r, modes.index(fault)] = 1
     return SignatureMatrix(tuple(names), modes, matrix)
 
 
