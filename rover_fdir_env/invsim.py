@@ -62,8 +62,13 @@ TOLERANCE, MAX_ITERATIONS, MAX_STEP, INPUT_BOUND, DIFFERENCE_STEP = range(5)
 # Per-step diagnostics of each module.
 DIAGNOSTIC_NAMES = ("iterations", "converged", "mismatch")
 N_DIAGNOSTICS = 3
-# Rows of the (rows, 20) scratch array genisa_step_row needs.
-N_GENISA_WORK_ROWS = 10
+# Rows of genisa_step_row's work array: RK4 scratch (5), driving-quantity scratch (2), a probe
+# state, zeros for the nominal model's fault and load inputs, and the small vectors of Newton.
+QUANTITY_WORK = RK4_SCRATCH_ROWS
+PROBE_STATE = RK4_SCRATCH_ROWS + 2
+ZEROS = PROBE_STATE + 1
+NEWTON = ZEROS + 1
+N_GENISA_WORK_ROWS = NEWTON + 1
 # A chord iteration must cut the mismatch at least this much, or the Jacobian is recomputed.
 CONTRACTION = 0.25
 
@@ -205,25 +210,31 @@ def measured_quantities_row(module, measured_output, measured_rate, quantities_o
 
 @kernel
 def _mismatch(
-    state,
-    side_voltage,
-    module,
-    parameters,
-    dt,
-    target,
-    zeros4,
-    zeros6,
-    scratch,
-    work,
-    next_state_out,
-    mismatch_out,
+    state, side_voltage, module, parameters, dt, target, work, next_state_out, mismatch_out
 ) -> None:
     """One RK4 step from ``state`` under ``side_voltage``; mismatch of the driving quantities."""
+    zeros4 = work[ZEROS, :N_MOTORS]
+    zeros6 = work[ZEROS, N_MOTORS : N_MOTORS + 6]
     rk4_step_row(
-        state, side_voltage, zeros4, zeros4, zeros6, parameters, dt, scratch, next_state_out
+        state,
+        side_voltage,
+        zeros4,
+        zeros4,
+        zeros6,
+        parameters,
+        dt,
+        work[:RK4_SCRATCH_ROWS],
+        next_state_out,
     )
     driving_quantities_row(
-        next_state_out, side_voltage, module, parameters, zeros4, zeros6, work, mismatch_out
+        next_state_out,
+        side_voltage,
+        module,
+        parameters,
+        zeros4,
+        zeros6,
+        work[QUANTITY_WORK : QUANTITY_WORK + 2],
+        mismatch_out,
     )
     mismatch_out[0] -= target[0]
     mismatch_out[1] -= target[1]
@@ -231,23 +242,11 @@ def _mismatch(
 
 @kernel
 def _jacobian(
-    state,
-    side_voltage,
-    module,
-    parameters,
-    dt,
-    target,
-    base_mismatch,
-    step,
-    zeros4,
-    zeros6,
-    scratch,
-    work,
-    probe_state,
-    probe_voltage,
-    probe_mismatch,
-    jacobian_out,
-):
+    state, side_voltage, module, parameters, dt, target, base_mismatch, step, work, jacobian_out
+) -> None:
+    """Forward-difference Jacobian of the mismatch with respect to the two voltages."""
+    probe_voltage = work[NEWTON, 2:4]
+    probe_mismatch = work[NEWTON, 4:6]
     for j in range(2):
         probe_voltage[0] = side_voltage[0]
         probe_voltage[1] = side_voltage[1]
@@ -259,11 +258,8 @@ def _jacobian(
             parameters,
             dt,
             target,
-            zeros4,
-            zeros6,
-            scratch,
             work,
-            probe_state,
+            work[PROBE_STATE],
             probe_mismatch,
         )
         jacobian_out[0, j] = (probe_mismatch[0] - base_mismatch[0]) / step
@@ -293,18 +289,8 @@ def genisa_step_row(
     ``(iterations, converged, mismatch)``: updates made, whether the last proposal was below the
     tolerance, and the larger absolute error of the two driving quantities.
     """
-    scratch = work[0:RK4_SCRATCH_ROWS]
-    quantity_work = work[RK4_SCRATCH_ROWS : RK4_SCRATCH_ROWS + 2]
-    probe_state = work[7]
-    zeros4 = work[8, :N_MOTORS]
-    zeros6 = work[8, N_MOTORS : N_MOTORS + 6]
-    small = work[9]
-    zeros4[:] = 0.0
-    zeros6[:] = 0.0
-    mismatch = small[0:2]
-    probe_voltage = small[2:4]
-    probe_mismatch = small[4:6]
-
+    work[ZEROS] = 0.0
+    mismatch = work[NEWTON, 0:2]
     tolerance = settings[TOLERANCE]
     max_iterations = int(settings[MAX_ITERATIONS])
     max_step = settings[MAX_STEP]
@@ -313,40 +299,12 @@ def genisa_step_row(
 
     voltage_out[0] = min(max(guess[0], -bound), bound)
     voltage_out[1] = min(max(guess[1], -bound), bound)
-    _mismatch(
-        state,
-        voltage_out,
-        module,
-        parameters,
-        dt,
-        target,
-        zeros4,
-        zeros6,
-        scratch,
-        quantity_work,
-        next_state_out,
-        mismatch,
-    )
+    _mismatch(state, voltage_out, module, parameters, dt, target, work, next_state_out, mismatch)
     error = max(abs(mismatch[0]), abs(mismatch[1]))
     fresh = False
     if math.isnan(jacobian[0, 0]):
         _jacobian(
-            state,
-            voltage_out,
-            module,
-            parameters,
-            dt,
-            target,
-            mismatch,
-            step,
-            zeros4,
-            zeros6,
-            scratch,
-            quantity_work,
-            probe_state,
-            probe_voltage,
-            probe_mismatch,
-            jacobian,
+            state, voltage_out, module, parameters, dt, target, mismatch, step, work, jacobian
         )
         fresh = True
     converged = False
@@ -357,22 +315,7 @@ def genisa_step_row(
             if fresh:
                 break  # singular (or NaN) even when fresh: no direction to move in
             _jacobian(
-                state,
-                voltage_out,
-                module,
-                parameters,
-                dt,
-                target,
-                mismatch,
-                step,
-                zeros4,
-                zeros6,
-                scratch,
-                quantity_work,
-                probe_state,
-                probe_voltage,
-                probe_mismatch,
-                jacobian,
+                state, voltage_out, module, parameters, dt, target, mismatch, step, work, jacobian
             )
             fresh = True
             continue
@@ -399,39 +342,13 @@ def genisa_step_row(
         previous_0 = mismatch[0]
         previous_1 = mismatch[1]
         _mismatch(
-            state,
-            voltage_out,
-            module,
-            parameters,
-            dt,
-            target,
-            zeros4,
-            zeros6,
-            scratch,
-            quantity_work,
-            next_state_out,
-            mismatch,
+            state, voltage_out, module, parameters, dt, target, work, next_state_out, mismatch
         )
         new_error = max(abs(mismatch[0]), abs(mismatch[1]))
         fresh = False
         if new_error > CONTRACTION * error:  # the chord direction stopped helping
             _jacobian(
-                state,
-                voltage_out,
-                module,
-                parameters,
-                dt,
-                target,
-                mismatch,
-                step,
-                zeros4,
-                zeros6,
-                scratch,
-                quantity_work,
-                probe_state,
-                probe_voltage,
-                probe_mismatch,
-                jacobian,
+                state, voltage_out, module, parameters, dt, target, mismatch, step, work, jacobian
             )
             fresh = True
         else:  # Broyden's rank-one update keeps the chord Jacobian current at no cost
