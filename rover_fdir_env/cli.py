@@ -191,7 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
     generate.add_argument("--sampler", type=Path, help="TOML file of SamplerConfig fields")
     generate.add_argument("--stride", type=int, default=10, help="store every N-th 0.01 s step")
     generate.add_argument("--shard-size", type=int, default=32, help="episodes per shard")
-    generate.add_argument("--workers", type=int, help="processes (default: all cores)")
+    generate.add_argument(
+        "--workers", type=int, help="processes (default 1, whose kernel uses every core)"
+    )
     generate.add_argument(
         "--scenarios-only",
         action="store_true",
@@ -221,7 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
     benchmark = commands.add_parser("benchmark", help=COMMANDS["benchmark"][0])
     benchmark.add_argument("--quick", action="store_true", help="the small default (< 10 min)")
     benchmark.add_argument("--scenarios", type=Path, help="TOML: [train] and [test.NAME] tables")
-    benchmark.add_argument("--workers", type=int, help="dataset processes (default: all cores)")
+    benchmark.add_argument(
+        "--workers", type=int, help="dataset processes (default 1, whose kernel uses every core)"
+    )
     benchmark.add_argument("--out", type=Path, required=True, help="folder for the results")
     return parser
 

@@ -134,8 +134,8 @@ class BenchmarkConfig:
             train_episodes=256,
             validation_episodes=64,
             test_episodes_per_condition=13,
-            supervised=SupervisedConfig(epochs=25, patience=5),
-            rl=RLConfig(total_timesteps=60_000, num_envs=32),
+            supervised=SupervisedConfig(epochs=20, patience=5),
+            rl=RLConfig(total_timesteps=100_000, num_envs=32),
         )
         return cls(**{**base, **changes})
 
@@ -165,12 +165,22 @@ def read_scenarios_file(path: str | os.PathLike[str]) -> dict[str, Any]:
     if unknown:
         raise ValueError(f"{path}: unknown tables {unknown}; allowed: train, test")
     changes: dict[str, Any] = {}
+    train = TRAIN_SAMPLER
     if "train" in document:
-        changes["train_sampler"] = SamplerConfig.from_mapping(
-            {**_sampler_mapping(TRAIN_SAMPLER), **document["train"]}
-        )
+        if not isinstance(document["train"], dict):
+            raise ValueError(f"{path}: train must be a [train] table of SamplerConfig fields")
+        train = SamplerConfig.from_mapping({**_sampler_mapping(TRAIN_SAMPLER), **document["train"]})
+        changes["train_sampler"] = train
     if "test" in document:
-        changes["conditions"] = {name: dict(table) for name, table in document["test"].items()}
+        tests = document["test"]
+        if not isinstance(tests, dict) or not all(isinstance(t, dict) for t in tests.values()):
+            raise ValueError(f"{path}: test conditions must be [test.NAME] tables of overrides")
+        for name, table in tests.items():
+            try:
+                SamplerConfig.from_mapping({**_sampler_mapping(train), **table})
+            except ValueError as error:
+                raise ValueError(f"{path}: [test.{name}]: {error}") from None
+        changes["conditions"] = {name: dict(table) for name, table in tests.items()}
     return changes
 
 

@@ -16,9 +16,12 @@ Shards are independent files, so each is written atomically and a killed run res
 generating only the shards that are missing.
 
 Episode ``k`` is made from ``SeedSequence(seed, spawn_key=(k,))`` alone, so the data do not depend
-on the worker count or on which shard an episode falls in.  Because simulation outruns storage,
-a dataset may also be only its manifest (``scenarios_only``): :class:`RegeneratedEpisodes`, a
-torch ``IterableDataset``, then simulates the same episodes on the fly.
+on the worker count or on which shard an episode falls in.  Parallelism: one process already
+runs a shard's episodes on every core (the batched kernel's threads); ``workers > 1`` adds
+processes, each on one core and its own shards, which pays off for many shards on many cores.
+Because simulation outruns storage, a dataset may also be only its manifest
+(``scenarios_only``): :class:`RegeneratedEpisodes`, a torch ``IterableDataset``, then simulates
+the same episodes on the fly.
 """
 
 from __future__ import annotations
@@ -266,7 +269,7 @@ def generate_dataset(
         return folder
     missing = [s for s in range(config.n_shards) if not _shard_complete(folder, s)]
     tasks = [(config.to_mapping(), str(folder), shard) for shard in missing]
-    workers = max(1, min(workers or os.cpu_count() or 1, len(tasks) or 1))
+    workers = max(1, min(workers or 1, len(tasks) or 1))
     bar = tqdm(
         total=config.n_shards,
         initial=config.n_shards - len(missing),

@@ -16,9 +16,11 @@ from __future__ import annotations
 import json
 import math
 import os
+import pickle
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
@@ -180,14 +182,24 @@ def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
             **{**description["config"], "net_arch": tuple(description["config"]["net_arch"])}
         )
         sampler = SamplerConfig.from_mapping(description["sampler"])
-    except (FileNotFoundError, KeyError, TypeError, json.JSONDecodeError, RuntimeError) as error:
+        venv = RoverFDIRSB3VecEnv(
+            num_envs=1, sampler=sampler, decision_period=config.decision_period
+        )
+        model = _build(config, venv)
+        model.policy.load_state_dict(tensors["policy"])
+        normaliser = ObservationNormaliser(
+            tensors["obs_mean"].numpy(), tensors["obs_var"].numpy(), description["observation_clip"]
+        )
+    except (
+        FileNotFoundError,
+        KeyError,
+        TypeError,
+        json.JSONDecodeError,
+        RuntimeError,
+        pickle.UnpicklingError,
+        EOFError,
+    ) as error:
         raise ValueError(f"{path} is not a rover-fdir policy checkpoint ({error})") from None
-    venv = RoverFDIRSB3VecEnv(num_envs=1, sampler=sampler, decision_period=config.decision_period)
-    model = _build(config, venv)
-    model.policy.load_state_dict(tensors["policy"])
-    normaliser = ObservationNormaliser(
-        tensors["obs_mean"].numpy(), tensors["obs_var"].numpy(), description["observation_clip"]
-    )
     return TrainedPolicy(
         PolicyIsolator(model, normaliser),
         config,
@@ -221,7 +233,14 @@ def train_policy(
             save_policy(out / "policy", model, normaliser, config, sampler, names)
 
     callback = _Progress(config.total_timesteps, config.checkpoint_every, save, progress)
-    model.learn(config.total_timesteps, callback=callback, tb_log_name=config.algorithm)
+    # One env step is ~0.1 ms of kernel work for the whole batch: spread over threads it costs
+    # more in synchronisation than it saves, and torch's policy update wants the other core.
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        model.learn(config.total_timesteps, callback=callback, tb_log_name=config.algorithm)
+    finally:
+        numba.set_num_threads(threads)
     save()
     normaliser = ObservationNormaliser.from_running(venv.obs_rms, OBSERVATION_CLIP)
     venv.close()

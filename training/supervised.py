@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import pickle
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -90,7 +91,7 @@ class TrainedClassifier:
             names, classes = tuple(payload["residual_names"]), tuple(payload["class_names"])
             model = build_model(config.model, len(names), len(classes))
             model.load_state_dict(payload["state_dict"])
-        except (KeyError, TypeError, RuntimeError) as error:
+        except (KeyError, TypeError, RuntimeError, pickle.UnpicklingError, EOFError) as error:
             raise ValueError(
                 f"{path} is not a rover-fdir classifier checkpoint ({error})"
             ) from None
