@@ -295,16 +295,17 @@ class AnalyticMethod:
             if e["fault_class"] == NO_FAULT
         ]
         self.isolator.fit(nominal, train.residual_names)
-        self.threshold = 1.0
+        self.threshold = 1.0  # the detector alarms where its score exceeds 1
+        self.threshold_scale = 1.0
 
     def raw_scores(self, arrays: EpisodeArrays) -> np.ndarray:
         return np.stack([self.isolator.detection_score(r) for r in arrays.residuals])
 
     def calibrate(self, validation: EpisodeArrays, target: float) -> None:
         """Scale the detector's thresholds so validation false alarms meet the target."""
-        scale = matched_threshold(self.raw_scores(validation), validation, target)
-        self.threshold = max(scale, np.finfo(float).tiny)
-        self.isolator.thresholds = self.isolator.thresholds * self.threshold
+        scale = max(matched_threshold(self.raw_scores(validation), validation, target), 1e-300)
+        self.isolator.thresholds = self.isolator.thresholds * scale
+        self.threshold_scale = scale  # the score is now relative to the scaled thresholds
 
     def run(self, arrays: EpisodeArrays) -> MethodOutput:
         diagnoses = [self.isolator.diagnose(r) for r in arrays.residuals]
@@ -470,6 +471,7 @@ def run_benchmark(
         results["operating_points"][method.name] = {
             "threshold": method.threshold,
             "validation_false_alarm_rate": validation_metrics["false_alarm_rate"],
+            **({"threshold_scale": method.threshold_scale} if method.name == "analytic" else {}),
         }
         scores = np.concatenate([outputs[method.name][name].scores for name in tests])
         finite = scores[np.isfinite(scores)]

@@ -13,6 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from rover_fdir_env.fault_classes import NO_FAULT  # noqa: E402
+from rover_fdir_env.scenarios import FAULT_SCALES  # noqa: E402
 from rover_fdir_env.storage import atomic_path, write_text  # noqa: E402
 
 HEADLINE = (
@@ -107,11 +108,18 @@ def plot_accuracy_by_ratio(results: dict, out: Path) -> str:
 
 
 def plot_examples(tests: dict, outputs: dict, results: dict, out: Path) -> str:
-    """One faulty in-distribution test episode: residuals, and each method's score and decision."""
+    """The largest additive fault of the first test condition: its residuals, and each method's
+    score, threshold and decision."""
     condition = next(iter(tests))
     arrays = tests[condition]
     faulty = [k for k, e in enumerate(arrays.episodes) if e["fault_class"] != NO_FAULT]
-    episode = faulty[0] if faulty else 0
+    sizes = [
+        abs(arrays.episodes[k]["magnitude"]) / FAULT_SCALES[arrays.episodes[k]["fault_mode"]]
+        if arrays.episodes[k]["profile"] not in ("gain", "stuck")
+        else 0.0
+        for k in faulty
+    ]
+    episode = faulty[int(np.argmax(sizes))] if faulty else 0  # the clearest additive fault
     record = arrays.episodes[episode]
     methods = list(outputs)
     figure, axes = plt.subplots(
