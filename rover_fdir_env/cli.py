@@ -33,7 +33,7 @@ def _simulate(args: argparse.Namespace) -> None:
     from .storage import save_npz
 
     faults = [parse_fault(text) for text in args.fault]
-    noise = SensorNoise.realistic().scaled(args.noise) if args.noise > 0 else None
+    noise = SensorNoise.realistic().scaled(args.noise) if args.noise != 0 else None
     run = simulate(faults, duration=args.duration, seed=args.seed, noise=noise)
     save_npz(
         args.out,

@@ -13,9 +13,11 @@ source file of this package that compiles kernels (``NUMBA_CACHE_DIR`` still win
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import numba
@@ -37,3 +39,18 @@ if "NUMBA_CACHE_DIR" not in os.environ:
 
 kernel = functools.partial(numba.njit, cache=True, error_model="numpy")
 inline_kernel = functools.partial(numba.njit, cache=True, error_model="numpy", inline="always")
+
+
+@contextlib.contextmanager
+def threads_for(n_envs: int) -> Iterator[None]:
+    """Run the batch kernels on at most one thread per env.
+
+    A kernel call for one env gains nothing from a second thread and pays its start-up and
+    synchronisation (a 30 s episode took twice as long on two threads as on one).
+    """
+    previous = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(previous, n_envs)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(previous)

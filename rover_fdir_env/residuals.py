@@ -48,7 +48,7 @@ from .invsim import (
     genisa_step_row,
     measured_quantities_row,
 )
-from .jit import kernel
+from .jit import kernel, threads_for
 from .model import (
     INPUT_NAMES,
     N_MOTORS,
@@ -447,27 +447,28 @@ class ResidualSuite:
         residuals = np.empty((n, k, self.n_residuals))
         diagnostics = np.empty((n, k, len(self.module_names), N_DIAGNOSTICS))
         estimates = np.empty((n, k if record_estimates else 0, n_estimators, N_VARIABLES))
-        advance_suite(
-            inputs,
-            outputs,
-            rates,
-            self.forward_states,
-            self.module_states,
-            self.module_voltages,
-            self.module_voltage_steps,
-            self.module_jacobians,
-            self.filter_states,
-            self.parameters,
-            self._modules,
-            self._settings,
-            self._filter,
-            use_filter,
-            self.config.dt,
-            self._table,
-            residuals,
-            diagnostics,
-            estimates,
-        )
+        with threads_for(self.n_envs):
+            advance_suite(
+                inputs,
+                outputs,
+                rates,
+                self.forward_states,
+                self.module_states,
+                self.module_voltages,
+                self.module_voltage_steps,
+                self.module_jacobians,
+                self.filter_states,
+                self.parameters,
+                self._modules,
+                self._settings,
+                self._filter,
+                use_filter,
+                self.config.dt,
+                self._table,
+                residuals,
+                diagnostics,
+                estimates,
+            )
         if k:
             self.last_diagnostics[:] = diagnostics[:, -1]
         return SuiteOutput(residuals, diagnostics, estimates if record_estimates else None)

@@ -35,7 +35,7 @@ from .guidance import (
     reset_controller_row,
 )
 from .integrators import RK4_SCRATCH_ROWS, rk4_step_row
-from .jit import kernel
+from .jit import kernel, threads_for
 from .model import (
     ATTITUDE,
     N_MOTORS,
@@ -340,20 +340,21 @@ class RoverBatch:
         states = self.states[envs]
         controller_states = self.controller_states[envs]
         measured_outputs = self.measured_outputs[envs]
-        reset_rovers(
-            self.start_poses[envs],
-            self.faults[envs],
-            held,
-            self.parameters[envs],
-            self.disturbances[envs],
-            self.noise_std[envs],
-            self.noise_bias[envs],
-            self.quantum[envs],
-            self._draw_noise(1, envs)[:, 0],
-            states,
-            controller_states,
-            measured_outputs,
-        )
+        with threads_for(len(envs)):
+            reset_rovers(
+                self.start_poses[envs],
+                self.faults[envs],
+                held,
+                self.parameters[envs],
+                self.disturbances[envs],
+                self.noise_std[envs],
+                self.noise_bias[envs],
+                self.quantum[envs],
+                self._draw_noise(1, envs)[:, 0],
+                states,
+                controller_states,
+                measured_outputs,
+            )
         self.held[envs] = held
         self.states[envs] = states
         self.controller_states[envs] = controller_states
@@ -400,26 +401,27 @@ class RoverBatch:
             rates=np.empty((n, n_steps, N_OUTPUTS)),
             true_states=np.empty((n, n_steps, N_STATES)),
         )
-        advance_rovers(
-            self.step_index,
-            self.states,
-            self.measured_outputs,
-            self.controller_states,
-            self.faults,
-            self.held,
-            self.parameters,
-            self.controller_gains,
-            self.waypoints,
-            self.n_waypoints,
-            self.disturbances,
-            self.noise_std,
-            self.noise_bias,
-            self.quantum,
-            self._draw_noise(n_steps),
-            self.dt,
-            out.inputs,
-            out.outputs,
-            out.rates,
-            out.true_states,
-        )
+        with threads_for(self.n_envs):
+            advance_rovers(
+                self.step_index,
+                self.states,
+                self.measured_outputs,
+                self.controller_states,
+                self.faults,
+                self.held,
+                self.parameters,
+                self.controller_gains,
+                self.waypoints,
+                self.n_waypoints,
+                self.disturbances,
+                self.noise_std,
+                self.noise_bias,
+                self.quantum,
+                self._draw_noise(n_steps),
+                self.dt,
+                out.inputs,
+                out.outputs,
+                out.rates,
+                out.true_states,
+            )
         return out

@@ -47,3 +47,9 @@ def write_text(path: str | os.PathLike[str], text: str) -> None:
     """Write a text file atomically."""
     with atomic_path(path) as temporary:
         temporary.write_text(text)
+
+
+def reason(error: BaseException) -> str:
+    """The first line of an error's message (or its type): why a file could not be read."""
+    text = str(error).strip()
+    return text.splitlines()[0] if text else type(error).__name__

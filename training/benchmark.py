@@ -242,7 +242,7 @@ def _pre_fault_peaks(scores: np.ndarray, arrays: EpisodeArrays) -> np.ndarray:
 def matched_threshold(scores: np.ndarray, arrays: EpisodeArrays, target: float) -> float:
     """The lowest threshold whose false-alarm rate on these (validation) episodes is <= target;
     an episode alarms falsely when its score exceeds the threshold while no fault acts."""
-    peaks = np.sort(_pre_fault_peaks(scores, arrays))[::-1]
+    peaks = np.sort(np.nan_to_num(_pre_fault_peaks(scores, arrays), nan=np.inf))[::-1]
     allowed = int(math.floor(target * len(peaks) + 1e-9))
     if allowed >= len(peaks):
         return -np.inf

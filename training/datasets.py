@@ -144,14 +144,25 @@ def _json_default(value: object) -> object:
     return str(value)
 
 
+DT = 0.01  # s, the kernels' step
+
+
+def sample_rows(config: DatasetConfig) -> np.ndarray:
+    """Which rows of a run a dataset stores: every ``stride``-th, ending each stride."""
+    return np.arange(config.stride - 1, int(round(config.sampler.duration / DT)), config.stride)
+
+
+def sample_times(config: DatasetConfig) -> np.ndarray:
+    """Times [s] of the stored samples (exact float64; the shards' float32 column rounds them)."""
+    return (sample_rows(config) + 1) * DT
+
+
 def simulate_episodes(
     config: DatasetConfig, episodes: Sequence[int]
 ) -> tuple[list[Run], np.ndarray]:
     """Simulate the given episodes in one batch; return the runs and the stored sample rows."""
     scenarios = [episode_scenario(config, k) for k in episodes]
-    runs = simulate_batch(scenarios, suite_config(config))
-    rows = np.arange(config.stride - 1, len(runs[0].time), config.stride)
-    return runs, rows
+    return simulate_batch(scenarios, suite_config(config), dt=DT), sample_rows(config)
 
 
 def _shard_table(config: DatasetConfig, shard: int) -> pa.Table:
@@ -226,8 +237,8 @@ def _manifest(config: DatasetConfig) -> dict:
         "project_version": rover_fdir_env.__version__,
         "fingerprint": fingerprint(config),
         "config": config.to_mapping(),
-        "dt": 0.01,
-        "sample_period": 0.01 * config.stride,
+        "dt": DT,
+        "sample_period": DT * config.stride,
         "residual_names": list(names),
         "class_names": list(CLASSES_WITH_NO_FAULT),
         "parameters": dataclasses.asdict(rover_fdir_env.RoverParameters()),
@@ -250,9 +261,13 @@ def generate_dataset(
     An existing folder must hold the same dataset (same fingerprint); its complete shards are
     kept and only the missing ones made, so an interrupted run loses nothing.
     """
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     manifest_path = folder / MANIFEST
+    if folder.is_dir() and not manifest_path.exists() and any(folder.iterdir()):
+        raise ValueError(f"{folder} is not empty and holds no dataset; choose an empty folder")
+    folder.mkdir(parents=True, exist_ok=True)
     manifest = _manifest(config)
     if manifest_path.exists():
         existing = read_manifest(folder)
@@ -349,7 +364,7 @@ def load_dataset(folder: str | os.PathLike[str]) -> EpisodeArrays:
     if config.scenarios_only:
         return regenerate_arrays(folder)
     names = tuple(manifest["residual_names"])
-    residuals, labels, episodes, time = [], [], [], None
+    residuals, labels, episodes = [], [], []
     for shard in range(config.n_shards):
         path = shard_path(folder, shard)
         if not _shard_complete(folder, shard):
@@ -368,12 +383,11 @@ def load_dataset(folder: str | os.PathLike[str]) -> EpisodeArrays:
         values = np.stack([table.column(name).to_numpy() for name in names], axis=-1)
         residuals.append(values.reshape(n_episodes, -1, len(names)))
         labels.append(table.column("label").to_numpy().reshape(n_episodes, -1).astype(np.int64))
-        time = table.column("time").to_numpy()[: residuals[-1].shape[1]].astype(np.float64)
         episodes.extend(metadata["episodes"])
     return EpisodeArrays(
         np.concatenate(residuals),
         np.concatenate(labels),
-        time,
+        sample_times(config),
         names,
         tuple(manifest["class_names"]),
         episodes,
@@ -416,13 +430,11 @@ def regenerate_arrays(folder: str | os.PathLike[str]) -> EpisodeArrays:
     dataset = RegeneratedEpisodes(folder)
     pairs = list(dataset)
     config = dataset.config
-    rows = np.arange(config.stride - 1, int(round(config.sampler.duration / 0.01)), config.stride)
-    time = (rows + 1) * 0.01
     episodes = [episode_record(episode_scenario(config, k), k) for k in range(config.n_episodes)]
     return EpisodeArrays(
         np.stack([p[0].numpy() for p in pairs]),
         np.stack([p[1].numpy() for p in pairs]),
-        time,
+        sample_times(config),
         tuple(dataset.manifest["residual_names"]),
         tuple(dataset.manifest["class_names"]),
         episodes,

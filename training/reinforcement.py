@@ -30,7 +30,7 @@ from tqdm import tqdm
 from classifiers.policies import ALGORITHMS, ObservationNormaliser, PolicyIsolator
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.scenarios import SamplerConfig
-from rover_fdir_env.storage import atomic_path, write_text
+from rover_fdir_env.storage import atomic_path, reason, write_text
 
 OBSERVATION_CLIP = 10.0
 
@@ -67,12 +67,19 @@ class RLConfig:
             "n_epochs",
             "checkpoint_every",
         ):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"RLConfig.{name} must be >= 1, got {getattr(self, name)!r}")
-        for name in ("learning_rate", "gamma", "ent_coef", "decision_period", "wait_logit"):
+            value = getattr(self, name)
+            if not isinstance(value, int | np.integer) or value < 1:
+                raise ValueError(f"RLConfig.{name} must be an integer >= 1, got {value!r}")
+        for name in ("learning_rate", "ent_coef", "wait_logit"):
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0:
                 raise ValueError(f"RLConfig.{name} must be finite and >= 0, got {value!r}")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"RLConfig.gamma must be in [0, 1], got {self.gamma!r}")
+        if not math.isfinite(self.decision_period) or self.decision_period <= 0:
+            raise ValueError(
+                f"RLConfig.decision_period must be > 0 s, got {self.decision_period!r}"
+            )
 
 
 @dataclass
@@ -199,7 +206,9 @@ def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
         pickle.UnpicklingError,
         EOFError,
     ) as error:
-        raise ValueError(f"{path} is not a rover-fdir policy checkpoint ({error})") from None
+        raise ValueError(
+            f"{path} is not a rover-fdir policy checkpoint ({reason(error)})"
+        ) from None
     return TrainedPolicy(
         PolicyIsolator(model, normaliser),
         config,

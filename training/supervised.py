@@ -20,7 +20,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from classifiers.networks import MODEL_KINDS, build_model
-from rover_fdir_env.storage import atomic_path
+from rover_fdir_env.storage import atomic_path, reason
 from training.datasets import EpisodeArrays
 
 
@@ -43,10 +43,9 @@ class SupervisedConfig:
                 f"got {self.model!r}"
             )
         for name in ("epochs", "batch_size", "patience"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(
-                    f"SupervisedConfig.{name} must be >= 1, got {getattr(self, name)!r}"
-                )
+            value = getattr(self, name)
+            if not isinstance(value, int | np.integer) or value < 1:
+                raise ValueError(f"SupervisedConfig.{name} must be an integer >= 1, got {value!r}")
         for name in ("learning_rate", "weight_decay"):
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0:
@@ -93,7 +92,7 @@ class TrainedClassifier:
             model.load_state_dict(payload["state_dict"])
         except (KeyError, TypeError, RuntimeError, pickle.UnpicklingError, EOFError) as error:
             raise ValueError(
-                f"{path} is not a rover-fdir classifier checkpoint ({error})"
+                f"{path} is not a rover-fdir classifier checkpoint ({reason(error)})"
             ) from None
         return cls(model, config, names, classes, list(payload.get("history", [])))
 

@@ -1,0 +1,253 @@
+"""The ``rover-fdir`` command: outputs that read without pickle, and one-line refusals.
+
+Most cases call ``cli.main`` in-process (fast); a few run the installed console script to show
+the real exit status and that no traceback reaches the terminal.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rover_fdir_env import Fault, SensorNoise, cli, simulate
+from training.datasets import load_dataset, read_manifest
+
+ROOT = Path(__file__).resolve().parents[1]
+_SCRIPT = Path(sys.executable).with_name("rover-fdir")
+ROVER_FDIR = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "rover_fdir_env.cli"]
+
+
+def run_main(capsys, argv: list[str]) -> tuple[int, str, str]:
+    code = cli.main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def assert_one_line_refusal(code: int, out: str, err: str) -> None:
+    assert code == 2
+    assert out == ""
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("rover-fdir: error: ")
+    assert "Traceback" not in err
+
+
+def listing(folder: Path) -> list[str]:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
+
+
+# --- simulate --------------------------------------------------------------------------------
+
+
+def test_simulate_writes_an_npz_that_loads_without_pickle(capsys, tmp_path):
+    path = tmp_path / "run.npz"
+    argv = ["simulate", "--fault", "input.voltage_left=1@1", "--fault",
+            "output.accel_x=0.5@1.5:ramp", "--duration", "2", "--seed", "3", "--noise", "1",
+            "--out", path]  # fmt: skip
+    code, out, err = run_main(capsys, argv)
+    assert code == 0, err
+    assert out.strip() == f"wrote {path}: 200 steps x 84 residuals"
+    expected = simulate(
+        [Fault("input", "voltage_left", 1.0, onset=1.0),
+         Fault("output", "accel_x", 0.5, onset=1.5, profile="ramp")],
+        duration=2.0, seed=3, noise=SensorNoise.realistic(),
+    )  # fmt: skip
+    with np.load(path, allow_pickle=False) as data:
+        assert {"time", "residuals", "names", "diagnostics", "inputs", "outputs"} <= set(data.files)
+        assert data["time"].shape == (200,) and data["residuals"].shape == (200, 84)
+        assert data["names"].dtype.kind == "U"
+        assert tuple(data["names"]) == expected.names
+        np.testing.assert_array_equal(data["time"], expected.time)
+        np.testing.assert_array_equal(data["residuals"], expected.residuals)
+        assert tuple(data["module_names"]) == expected.module_names
+    assert listing(tmp_path) == ["run.npz"]
+
+
+BAD_SIMULATE = {
+    "unknown-location": ["--fault", "engine.voltage_left=1@1"],
+    "unknown-channel": ["--fault", "input.voltage_middle=1@1"],
+    "nan-magnitude": ["--fault", "input.voltage_left=nan@1"],
+    "inf-magnitude": ["--fault", "input.voltage_left=inf@1"],
+    "negative-onset": ["--fault", "input.voltage_left=1@-1"],
+    "onset-past-end": ["--fault", "input.voltage_left=1@5", "--duration", "2"],
+    "unknown-profile": ["--fault", "input.voltage_left=1@1:wobble"],
+    "profile-not-for-location": ["--fault", "process.torque_1=0.1@1:stuck"],
+    "malformed-no-magnitude": ["--fault", "input.voltage_left"],
+    "malformed-no-onset": ["--fault", "input.voltage_left=1"],
+    "malformed-no-dot": ["--fault", "voltage_left=1@1"],
+    "malformed-text-magnitude": ["--fault", "input.voltage_left=big@1"],
+    "zero-duration": ["--duration", "0"],
+    "duration-not-a-number": ["--duration", "long"],
+    "negative-noise": ["--noise", "-1"],
+    "nan-noise": ["--noise", "nan"],
+}
+
+
+@pytest.mark.parametrize("extra", list(BAD_SIMULATE.values()), ids=list(BAD_SIMULATE))
+def test_bad_simulate_input_is_one_line_exit_2_and_no_file(capsys, tmp_path, extra):
+    out_path = tmp_path / "out" / "run.npz"
+    code, out, err = run_main(capsys, ["simulate", *extra, "--out", out_path])
+    assert_one_line_refusal(code, out, err)
+    assert listing(tmp_path) == []
+
+
+def test_simulate_without_out_is_refused(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, out, err = run_main(capsys, ["simulate", "--fault", "input.voltage_left=1@1"])
+    assert_one_line_refusal(code, out, err)
+    assert "--out" in err
+    assert listing(tmp_path) == []
+
+
+@pytest.mark.parametrize(
+    "argv", [[], ["fly"], ["simulate", "--bogus", "1"]], ids=["no-command", "unknown", "option"]
+)
+def test_bad_command_lines_are_one_line(capsys, argv):
+    assert_one_line_refusal(*run_main(capsys, argv))
+
+
+def test_console_script_refuses_in_one_line_without_traceback(tmp_path):
+    out_path = tmp_path / "run.npz"
+    result = subprocess.run(
+        [*ROVER_FDIR, "simulate", "--fault", "input.voltage_left=nan@1", "--out", out_path],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert_one_line_refusal(result.returncode, result.stdout, result.stderr)
+    assert "Fault.magnitude must be a finite number" in result.stderr
+    assert listing(tmp_path) == []
+
+
+def test_console_script_simulates(tmp_path):
+    out_path = tmp_path / "run.npz"
+    result = subprocess.run(
+        [*ROVER_FDIR, "simulate", "--fault", "input.voltage_left=1@0.5", "--duration", "1",
+         "--out", out_path],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    with np.load(out_path, allow_pickle=False) as data:
+        assert data["residuals"].shape == (100, len(data["names"]))
+
+
+# --- generate --------------------------------------------------------------------------------
+
+
+def test_generate_scenarios_only(capsys, tmp_path):
+    sampler = tmp_path / "sampler.toml"
+    sampler.write_text('duration = 3.0\nonset = [1.0, 2.0]\nlocations = ["input", "process"]\n')
+    folder = tmp_path / "data"
+    argv = ["generate", "--out", folder, "--episodes", "3", "--seed", "2", "--sampler", sampler,
+            "--scenarios-only"]  # fmt: skip
+    code, out, err = run_main(capsys, argv)
+    assert code == 0, err
+    assert out.strip() == f"dataset in {folder}: 3 episodes in 1 shards (scenarios only)"
+    assert listing(folder) == ["manifest.json"]
+    manifest = read_manifest(folder)
+    assert manifest["config"]["scenarios_only"] is True
+    assert manifest["config"]["sampler"]["locations"] == ["input", "process"]
+    arrays = load_dataset(folder)  # simulated from the manifest
+    assert arrays.residuals.shape == (3, 30, 84)
+    assert all(e["fault_class"].split(".")[0] in ("input", "process", "no_fault")
+               for e in arrays.episodes)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("extra", "sampler_text"),
+    [
+        (["--episodes", "0"], None),
+        (["--shard-size", "0"], None),
+        ([], "noise_levle = 1.0\n"),
+        ([], "duration = 3.0\n"),  # the default onset range does not fit
+        ([], "duration = [3.0\n"),
+    ],
+    ids=["no-episodes", "no-shard-size", "unknown-key", "onset-past-end", "broken-toml"],
+)
+def test_bad_generate_input_writes_nothing(capsys, tmp_path, extra, sampler_text):
+    folder = tmp_path / "data"
+    argv = ["generate", "--out", folder, "--scenarios-only", *extra]
+    if sampler_text is not None:
+        sampler = tmp_path / "sampler.toml"
+        sampler.write_text(sampler_text)
+        argv += ["--sampler", sampler]
+    assert_one_line_refusal(*run_main(capsys, argv))
+    assert not folder.exists()
+
+
+def test_generate_refuses_a_folder_of_another_dataset(capsys, tmp_path):
+    folder = tmp_path / "data"
+    sampler = tmp_path / "sampler.toml"
+    sampler.write_text("duration = 3.0\nonset = [1.0, 2.0]\n")
+    base = ["generate", "--out", folder, "--sampler", sampler, "--scenarios-only"]
+    assert run_main(capsys, [*base, "--episodes", "2"])[0] == 0
+    before = (folder / "manifest.json").read_bytes()
+    code, out, err = run_main(capsys, [*base, "--episodes", "3"])
+    assert_one_line_refusal(code, out, err)
+    assert "holds another dataset" in err
+    assert (folder / "manifest.json").read_bytes() == before
+
+
+def test_train_supervised_on_a_non_dataset_is_one_line(capsys, tmp_path):
+    (tmp_path / "empty").mkdir()
+    argv = ["train-supervised", "--train", tmp_path / "empty", "--validation",
+            tmp_path / "empty", "--out", tmp_path / "run"]  # fmt: skip
+    code, out, err = run_main(capsys, argv)
+    assert_one_line_refusal(code, out, err)
+    assert "is not a rover-fdir dataset" in err
+    assert not (tmp_path / "run").exists()
+
+
+# --- benchmark -------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def no_benchmark_run(monkeypatch):
+    """A refused scenarios file must stop the CLI before any work."""
+    import training.benchmark
+
+    def fail(*args, **kwargs):
+        raise AssertionError("run_benchmark was reached")
+
+    monkeypatch.setattr(training.benchmark, "run_benchmark", fail)
+
+
+BAD_SCENARIOS = {
+    "broken-toml": "[train\nnoise_level = 1.0\n",
+    "unknown-table": "[tarin]\nnoise_level = 1.0\n",
+    "unknown-train-key": "[train]\nnoise = 1.0\n",
+    "unknown-test-key": "[test.loud]\nnoise = 2.0\n",
+    "bad-test-value": '[test.loud]\nprofiles = ["wobble"]\n',
+    "test-without-name": "[test]\nnoise_level = 2.0\n",
+    "train-not-a-table": "train = 1\n",
+    "empty-test": "[test]\n",
+}
+
+
+@pytest.mark.parametrize("text", list(BAD_SCENARIOS.values()), ids=list(BAD_SCENARIOS))
+def test_benchmark_with_a_bad_scenarios_file_is_one_line(capsys, tmp_path, no_benchmark_run, text):
+    scenarios = tmp_path / "scenarios.toml"
+    scenarios.write_text(text)
+    argv = ["benchmark", "--quick", "--scenarios", scenarios, "--out", tmp_path / "bench"]
+    assert_one_line_refusal(*run_main(capsys, argv))
+    assert not (tmp_path / "bench").exists()
+
+
+def test_benchmark_with_a_missing_scenarios_file_is_one_line(capsys, tmp_path, no_benchmark_run):
+    argv = ["benchmark", "--quick", "--scenarios", tmp_path / "nope.toml", "--out", tmp_path / "b"]
+    assert_one_line_refusal(*run_main(capsys, argv))
+    assert listing(tmp_path) == []
+
+
+def test_console_script_benchmark_bad_scenarios(tmp_path):
+    scenarios = tmp_path / "scenarios.toml"
+    scenarios.write_text("[test]\nnoise_level = 2.0\n")
+    result = subprocess.run(
+        [*ROVER_FDIR, "benchmark", "--quick", "--scenarios", scenarios,
+         "--out", tmp_path / "bench"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert_one_line_refusal(result.returncode, result.stdout, result.stderr)
+    assert not (tmp_path / "bench").exists()

@@ -1,0 +1,386 @@
+"""Datasets (training.datasets): layout, labels, determinism, resumption and refusals.
+
+Everything runs on tiny datasets: a handful of 4-6 s episodes, two episodes per shard.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+import rover_fdir_env
+from classifiers.signatures import structural_signature
+from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, NO_FAULT, fault_class
+from rover_fdir_env.parameters import RoverParameters
+from rover_fdir_env.residuals import ResidualSuite
+from rover_fdir_env.scenarios import SamplerConfig, ScenarioSampler
+from training.datasets import (
+    DatasetConfig,
+    RegeneratedEpisodes,
+    episode_record,
+    episode_scenario,
+    fingerprint,
+    generate_dataset,
+    load_dataset,
+    read_manifest,
+    simulate_episodes,
+    suite_config,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLER = SamplerConfig(duration=4.0, onset=(1.0, 3.0))
+# Seed 0 gives: gain on torque_left, step on torque_4 (merged into torque_right), two fault-free
+# episodes, an intermittent position_z fault; 3 shards, the last one holding a single episode.
+CONFIG = DatasetConfig(sampler=SAMPLER, n_episodes=5, seed=0, stride=10, shard_size=2)
+SHARDS = [f"shard-{k:05d}.parquet" for k in range(3)]
+
+
+def files(folder: Path) -> dict[str, bytes]:
+    """Every entry of a folder (hidden ones included) with its bytes."""
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    """CONFIG generated in one process, uninterrupted."""
+    return generate_dataset(tmp_path_factory.mktemp("reference"), CONFIG, workers=1, progress=False)
+
+
+@pytest.fixture(scope="module")
+def arrays(reference):
+    return load_dataset(reference)
+
+
+def copy_of(reference: Path, tmp_path: Path) -> Path:
+    return Path(shutil.copytree(reference, tmp_path / "copy"))
+
+
+# --- layout and manifest ---------------------------------------------------------------------
+
+
+def test_generate_writes_manifest_shards_and_checksums(reference):
+    content = files(reference)
+    assert sorted(content) == sorted(
+        ["manifest.json", *SHARDS, *(f"{name}.sha256" for name in SHARDS)]
+    )
+    for name in SHARDS:
+        digest = hashlib.sha256(content[name]).hexdigest()
+        assert content[f"{name}.sha256"].decode() == digest + "\n"
+        table = pq.read_table(reference / name)
+        assert table.column_names[:3] == ["episode", "time", "label"]
+        assert len(table.column_names) == 3 + 84
+        assert all(table.schema.field(c).type == pa.float32() for c in table.column_names[3:])
+
+
+def test_manifest_describes_the_dataset(reference):
+    manifest = read_manifest(reference)
+    names = ResidualSuite(suite_config(CONFIG)).names
+    assert manifest["format"] == "rover-fdir-dataset"
+    assert manifest["project_version"] == rover_fdir_env.__version__
+    assert manifest["fingerprint"] == fingerprint(CONFIG)
+    assert DatasetConfig.from_mapping(manifest["config"]) == CONFIG
+    assert manifest["config"]["sampler"]["duration"] == 4.0
+    assert manifest["config"]["seed"] == 0
+    assert manifest["sample_period"] == pytest.approx(0.1)
+    assert manifest["residual_names"] == list(names) and len(names) == 84
+    assert manifest["class_names"] == list(CLASSES_WITH_NO_FAULT)
+    parameters = json.loads(json.dumps(dataclasses.asdict(RoverParameters())))
+    assert manifest["parameters"] == parameters
+    signature = structural_signature(names)
+    stored = manifest["signature_matrix"]
+    assert stored["modes"] == list(signature.modes)
+    assert stored["residuals"] == list(signature.residual_names)
+    matrix = np.array(stored["matrix"])
+    assert matrix.shape == (len(stored["residuals"]), len(stored["modes"]))
+    np.testing.assert_array_equal(matrix, signature.matrix.astype(int))
+    assert 0 < matrix.sum() < matrix.size
+
+
+def test_fingerprint_follows_the_config():
+    assert fingerprint(CONFIG) == fingerprint(DatasetConfig.from_mapping(CONFIG.to_mapping()))
+    for change in (
+        {"seed": 1},
+        {"n_episodes": 6},
+        {"stride": 5},
+        {"sampler": dataclasses.replace(SAMPLER, noise_level=2.0)},
+    ):
+        assert fingerprint(dataclasses.replace(CONFIG, **change)) != fingerprint(CONFIG)
+
+
+# --- loading ---------------------------------------------------------------------------------
+
+
+def test_load_dataset_shapes(arrays):
+    assert arrays.residuals.shape == (5, 40, 84) and arrays.residuals.dtype == np.float32
+    assert arrays.labels.shape == (5, 40) and arrays.labels.dtype == np.int64
+    np.testing.assert_allclose(arrays.time, np.arange(1, 41) * 0.1, rtol=1e-6)
+    assert arrays.residual_names == ResidualSuite(suite_config(CONFIG)).names
+    assert arrays.class_names == CLASSES_WITH_NO_FAULT
+    assert [e["episode"] for e in arrays.episodes] == list(range(5))
+    subset = arrays.subset([4, 1])
+    assert [e["episode"] for e in subset.episodes] == [4, 1]
+    np.testing.assert_array_equal(subset.residuals[0], arrays.residuals[4])
+
+
+def test_labels_agree_with_episode_records(arrays):
+    kinds = set()
+    for k, (record, labels) in enumerate(zip(arrays.episodes, arrays.labels, strict=True)):
+        scenario = episode_scenario(CONFIG, k)
+        expected_record = json.loads(json.dumps(episode_record(scenario, k)))
+        assert json.dumps(record, sort_keys=True) == json.dumps(expected_record, sort_keys=True)
+        if record["fault_class"] == NO_FAULT:
+            assert record["n_faults"] == 0 and np.isnan(record["onset"])
+            np.testing.assert_array_equal(labels, 0)
+            kinds.add("fault-free")
+            continue
+        assert record["fault_class"] == fault_class(scenario.faults[0])
+        assert record["onset"] == scenario.faults[0].onset
+        index = CLASSES_WITH_NO_FAULT.index(record["fault_class"])
+        expected = np.where(arrays.time >= record["onset"], index, 0)
+        np.testing.assert_array_equal(labels, expected)
+        assert labels[0] == 0 and labels[-1] == index > 0
+        kinds.add(record["fault_mode"])
+    # the seed covers fault-free episodes and a merged mode (torque_4 -> torque_right)
+    assert {"fault-free", "process.torque_4"} <= kinds
+    assert arrays.episodes[1]["fault_class"] == "process.torque_right"
+
+
+def test_stored_residuals_equal_a_fresh_simulation(arrays):
+    """A shard batches two episodes; simulating one alone gives the same numbers."""
+    for k in (0, 3, 4):
+        runs, rows = simulate_episodes(CONFIG, [k])
+        np.testing.assert_array_equal(
+            arrays.residuals[k], runs[0].residuals[rows].astype(np.float32)
+        )
+
+
+# --- determinism -----------------------------------------------------------------------------
+
+
+def test_episode_scenario_is_a_function_of_config_and_index():
+    later = [episode_scenario(CONFIG, k) for k in (4, 3, 2, 1, 0)][::-1]
+    first = [episode_scenario(CONFIG, k) for k in range(5)]
+    assert first == later
+    # the episode count and shard size do not enter
+    other_layout = dataclasses.replace(CONFIG, n_episodes=50, shard_size=7, stride=5)
+    assert [episode_scenario(other_layout, k) for k in range(5)] == first
+    # episode k is drawn from SeedSequence(seed, spawn_key=(k,)) alone
+    sampler = ScenarioSampler(SAMPLER)
+    assert sampler.sample(np.random.SeedSequence(0, spawn_key=(3,))) == first[3]
+    assert len({s.seed for s in first}) == 5
+    reseeded = [episode_scenario(dataclasses.replace(CONFIG, seed=1), k) for k in range(5)]
+    assert all(a != b for a, b in zip(first, reseeded, strict=True))
+
+
+def test_data_do_not_depend_on_the_worker_count(reference, tmp_path):
+    """workers=2 (spawned processes) writes byte-identical files to workers=1."""
+    threads = os.environ.get("NUMBA_NUM_THREADS")
+    folder = generate_dataset(tmp_path / "two", CONFIG, workers=2, progress=False)
+    assert files(folder) == files(reference)
+    assert os.environ.get("NUMBA_NUM_THREADS") == threads  # restored after the pool
+
+
+def test_killed_generation_resumes_to_identical_files(tmp_path):
+    """SIGKILL the CLI after its first shard, run it again: same files as an uninterrupted run."""
+    sampler_file = tmp_path / "sampler.toml"
+    sampler_file.write_text("duration = 6.0\nonset = [1.0, 5.0]\n")
+    config = DatasetConfig(
+        sampler=SamplerConfig(duration=6.0, onset=(1.0, 5.0)),
+        n_episodes=24,
+        seed=5,
+        stride=10,
+        shard_size=2,
+    )
+    folder = tmp_path / "killed"
+    script = Path(sys.executable).with_name("rover-fdir")
+    command = [
+        *([str(script)] if script.exists() else [sys.executable, "-m", "rover_fdir_env.cli"]),
+        "generate",
+        "--out", str(folder),
+        "--episodes", "24",
+        "--seed", "5",
+        "--shard-size", "2",
+        "--workers", "1",
+        "--sampler", str(sampler_file),
+    ]  # fmt: skip
+    env = {**os.environ, "NUMBA_NUM_THREADS": "1"}
+    process = subprocess.Popen(
+        command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    first = folder / "shard-00000.parquet.sha256"
+    deadline = time.monotonic() + 300.0  # room for a cold numba cache
+    while not first.exists() and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.002)
+    process.send_signal(signal.SIGKILL)
+    assert process.wait() == -signal.SIGKILL, "the generation ended before it could be killed"
+    complete = sorted(p.name for p in folder.glob("shard-*.parquet.sha256"))
+    assert 1 <= len(complete) < 12, "the kill should land mid-run"
+    # What a kill at a worse moment leaves: a temporary file, a shard without its checksum
+    # and one whose checksum no longer matches.
+    (folder / ".shard-00009.parquet.k1ll3d.tmp").write_bytes(b"partial")
+    (folder / "shard-00010.parquet").write_bytes(b"half a shard")
+    (folder / "shard-00011.parquet").write_bytes(b"stale")
+    (folder / "shard-00011.parquet.sha256").write_text("0" * 64 + "\n")
+
+    finished = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True)
+    assert finished.returncode == 0, finished.stderr
+    assert "24 episodes in 12 shards" in finished.stdout
+
+    clean = generate_dataset(tmp_path / "clean", config, workers=1, progress=False)
+    assert files(folder) == files(clean)  # same names (no .tmp left), same bytes
+    assert len(files(clean)) == 1 + 2 * 12
+
+
+# --- refusals --------------------------------------------------------------------------------
+
+
+def test_corrupted_shard_is_refused_then_regenerated(reference, tmp_path):
+    folder = copy_of(reference, tmp_path)
+    path = folder / SHARDS[1]
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    data[len(data) // 2 + 1] ^= 0x55
+    path.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"shard-00001\.parquet is missing, incomplete or corrupt"):
+        load_dataset(folder)
+    (folder / SHARDS[2]).unlink()
+    with pytest.raises(ValueError, match=r"shard-00001\.parquet"):
+        load_dataset(folder)
+    generate_dataset(folder, CONFIG, workers=1, progress=False)  # remakes exactly those two
+    assert files(folder) == files(reference)
+
+
+@pytest.mark.parametrize(
+    "content", [b"this is no parquet file", "truncated"], ids=["junk", "truncated"]
+)
+def test_unreadable_shard_with_a_matching_checksum_is_refused(reference, tmp_path, content):
+    folder = copy_of(reference, tmp_path)
+    path = folder / SHARDS[0]
+    if content == "truncated":
+        content = path.read_bytes()[: path.stat().st_size // 2]
+    path.write_bytes(content)
+    (folder / f"{SHARDS[0]}.sha256").write_text(hashlib.sha256(content).hexdigest() + "\n")
+    with pytest.raises(ValueError, match=r"shard-00000\.parquet is corrupted or not a rover-fdir"):
+        load_dataset(folder)
+
+
+def test_parquet_file_without_dataset_metadata_is_refused(reference, tmp_path):
+    folder = copy_of(reference, tmp_path)
+    path = folder / SHARDS[0]
+    pq.write_table(pq.read_table(path).replace_schema_metadata({}), path)
+    (folder / f"{SHARDS[0]}.sha256").write_text(
+        hashlib.sha256(path.read_bytes()).hexdigest() + "\n"
+    )
+    with pytest.raises(ValueError, match=r"shard-00000\.parquet is corrupted or not a rover-fdir"):
+        load_dataset(folder)
+
+
+def test_shard_of_another_dataset_is_refused(reference, tmp_path):
+    other = generate_dataset(
+        tmp_path / "other", dataclasses.replace(CONFIG, seed=9), workers=1, progress=False
+    )
+    folder = copy_of(reference, tmp_path)
+    for name in (SHARDS[0], f"{SHARDS[0]}.sha256"):
+        shutil.copyfile(other / name, folder / name)
+    with pytest.raises(ValueError, match=r"shard-00000\.parquet belongs to another dataset"):
+        load_dataset(folder)
+
+
+@pytest.mark.parametrize(
+    ("manifest", "message"),
+    [
+        ('{"hello": "world"}\n', "is not a rover-fdir dataset manifest"),
+        ('{"format": "rover-fdir-dataset", "format_version": 99}', "format version 99"),
+        ("[1, 2, 3]", "is not a rover-fdir dataset manifest"),
+        ("{ not json", "is corrupted or not a rover-fdir manifest"),
+        (b"\xff\xfe\x00garbage", "is corrupted or not a rover-fdir manifest"),
+    ],
+    ids=["other-json", "future-version", "json-list", "broken-json", "binary"],
+)
+def test_foreign_manifest_is_refused_by_load_and_generate(tmp_path, manifest, message):
+    folder = tmp_path / "foreign"
+    folder.mkdir()
+    path = folder / "manifest.json"
+    if isinstance(manifest, bytes):
+        path.write_bytes(manifest)
+    else:
+        path.write_text(manifest)
+    before = files(folder)
+    with pytest.raises(ValueError, match=message):
+        load_dataset(folder)
+    with pytest.raises(ValueError, match=message):
+        generate_dataset(folder, CONFIG, workers=1, progress=False)
+    with pytest.raises(ValueError, match=message):
+        RegeneratedEpisodes(folder)
+    assert files(folder) == before  # nothing written, nothing replaced
+
+
+def test_non_dataset_folder_is_refused(tmp_path):
+    (tmp_path / "notes.txt").write_text("not a dataset")
+    with pytest.raises(ValueError, match="is not a rover-fdir dataset \\(no manifest.json\\)"):
+        load_dataset(tmp_path)
+    with pytest.raises(ValueError, match="no manifest.json"):
+        load_dataset(tmp_path / "does-not-exist")
+
+
+def test_folder_of_another_dataset_is_refused(reference, tmp_path):
+    folder = copy_of(reference, tmp_path)
+    before = files(folder)
+    for change in ({"seed": 1}, {"n_episodes": 7}, {"scenarios_only": True}):
+        with pytest.raises(ValueError, match="holds another dataset"):
+            generate_dataset(
+                folder, dataclasses.replace(CONFIG, **change), workers=1, progress=False
+            )
+    assert files(folder) == before
+
+
+def test_bad_dataset_config_is_refused():
+    for field, value in (("n_episodes", 0), ("stride", -1), ("shard_size", 1.5), ("seed", -2)):
+        with pytest.raises(ValueError, match=f"DatasetConfig.{field}"):
+            DatasetConfig(sampler=SAMPLER, **{field: value})
+
+
+# --- scenarios only ----------------------------------------------------------------------------
+
+
+def test_scenarios_only_dataset_regenerates_the_stored_arrays(arrays, tmp_path):
+    config = dataclasses.replace(CONFIG, scenarios_only=True)
+    folder = generate_dataset(tmp_path / "scenarios", config, workers=1, progress=False)
+    assert sorted(files(folder)) == ["manifest.json"]
+    regenerated = load_dataset(folder)
+    assert np.array_equal(regenerated.residuals, arrays.residuals)
+    assert np.array_equal(regenerated.labels, arrays.labels)
+    assert regenerated.residuals.dtype == np.float32 and regenerated.labels.dtype == np.int64
+    # stored times are float32, regenerated ones float64
+    np.testing.assert_allclose(regenerated.time, arrays.time, rtol=1e-6)
+    assert regenerated.residual_names == arrays.residual_names
+    assert regenerated.class_names == arrays.class_names
+    assert json.dumps(regenerated.episodes, sort_keys=True) == json.dumps(
+        json.loads(json.dumps(arrays.episodes)), sort_keys=True
+    )
+
+    dataset = RegeneratedEpisodes(folder, batch_size=2)
+    assert isinstance(dataset, torch.utils.data.IterableDataset) and len(dataset) == 5
+    loader = torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=0)
+    pairs = list(loader)
+    assert len(pairs) == 5
+    assert all(x.dtype == torch.float32 and y.dtype == torch.int64 for x, y in pairs)
+    assert np.array_equal(np.stack([x.numpy() for x, _ in pairs]), arrays.residuals)
+    assert np.array_equal(np.stack([y.numpy() for _, y in pairs]), arrays.labels)
+    batched = list(torch.utils.data.DataLoader(RegeneratedEpisodes(folder), batch_size=5))
+    assert len(batched) == 1 and batched[0][0].shape == (5, 40, 84)
+    assert np.array_equal(batched[0][0].numpy(), arrays.residuals)

@@ -1,0 +1,169 @@
+"""RL training (training.reinforcement) and SB3 policies as isolators (classifiers.policies).
+
+Budgets are tiny (a few hundred timesteps on 4-second episodes): these tests check the
+plumbing, the checkpoints and the wait prior, not what PPO learns.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from classifiers.policies import ObservationNormaliser, PolicyIsolator
+from rover_fdir_env.envs.episodes import sanitise
+from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
+from rover_fdir_env.fault_classes import FAULT_CLASSES
+from rover_fdir_env.scenarios import SamplerConfig
+from training.datasets import DatasetConfig, simulate_episodes
+from training.reinforcement import RLConfig, _build, load_policy, train_policy
+
+SAMPLER = SamplerConfig(duration=4.0, onset=(1.0, 3.0))
+TINY = RLConfig(
+    total_timesteps=256,
+    num_envs=4,
+    n_steps=32,
+    batch_size=64,
+    n_epochs=2,
+    net_arch=(32, 32),
+    checkpoint_every=128,
+)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def observations() -> np.ndarray:
+    """Residual episodes ``(6, 40, 84)`` at the 0.1 s decision period, noise and faults on."""
+    config = DatasetConfig(sampler=SAMPLER, n_episodes=6, seed=0, stride=10)
+    runs, rows = simulate_episodes(config, range(6))
+    return np.stack([run.residuals[rows] for run in runs])
+
+
+@pytest.fixture(scope="module")
+def ppo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ppo")
+    return train_policy(SAMPLER, TINY, out, progress=False), out
+
+
+def test_train_policy_saves_a_tensor_only_checkpoint(ppo):
+    policy, out = ppo
+    assert policy.checkpoint == out / "policy"
+    assert sorted(p.name for p in policy.checkpoint.iterdir()) == ["policy.json", "policy.pt"]
+    assert list((out / "tensorboard").rglob("events.out.tfevents.*"))
+    tensors = torch.load(policy.checkpoint / "policy.pt", weights_only=True)
+    assert set(tensors) == {"policy", "obs_mean", "obs_var"}
+    assert tensors["obs_mean"].shape == tensors["obs_var"].shape == (84,)
+    assert all(isinstance(v, torch.Tensor) for v in tensors["policy"].values())
+    description = json.loads((policy.checkpoint / "policy.json").read_text())
+    assert description["config"] == json.loads(json.dumps(dataclasses.asdict(TINY)))
+    assert SamplerConfig.from_mapping(description["sampler"]) == SAMPLER
+    assert description["residual_names"] == list(policy.residual_names)
+    assert len(policy.residual_names) == 84
+    assert description["observation_clip"] == 10.0
+    # 4 envs x 64 steps on 40-step episodes: several episodes ended, each with a bounded return
+    assert len(policy.episode_rewards) >= 4
+    assert all(-1.0 <= r <= 1.0 for r in policy.episode_rewards)
+
+
+def test_loaded_policy_acts_like_the_trained_one(ppo, observations):
+    policy, _ = ppo
+    loaded = load_policy(policy.checkpoint)
+    assert loaded.config == TINY and loaded.sampler == SAMPLER
+    assert loaded.residual_names == policy.residual_names
+    np.testing.assert_array_equal(loaded.isolator.normaliser.mean, policy.isolator.normaliser.mean)
+    expected = policy.isolator.action_probabilities(observations)
+    assert expected.shape == (6, 40, 1 + len(FAULT_CLASSES))
+    np.testing.assert_allclose(expected.sum(axis=-1), 1.0, rtol=1e-5)
+    np.testing.assert_array_equal(loaded.isolator.action_probabilities(observations), expected)
+    score, classes = loaded.isolator.scores(observations)
+    np.testing.assert_allclose(score, 1.0 - expected[..., 0], rtol=1e-6)
+    np.testing.assert_array_equal(classes, expected[..., 1:].argmax(axis=-1))
+    assert classes.min() >= 0 and classes.max() < len(FAULT_CLASSES)
+
+
+def test_dqn_checkpoint_round_trips(tmp_path, observations):
+    config = RLConfig(
+        algorithm="dqn", total_timesteps=128, num_envs=4, batch_size=32, net_arch=(16,)
+    )
+    policy = train_policy(SAMPLER, config, tmp_path, progress=False)
+    loaded = load_policy(tmp_path / "policy")
+    np.testing.assert_array_equal(
+        loaded.isolator.action_probabilities(observations),
+        policy.isolator.action_probabilities(observations),
+    )
+
+
+def test_load_policy_refuses_what_is_not_a_checkpoint(ppo, tmp_path):
+    policy, _ = ppo
+    with pytest.raises(ValueError, match="is not a rover-fdir policy checkpoint"):
+        load_policy(tmp_path)  # empty folder
+    folder = tmp_path / "bad"
+    folder.mkdir()
+    (folder / "policy.json").write_text("{ not json")
+    (folder / "policy.pt").write_bytes((policy.checkpoint / "policy.pt").read_bytes())
+    with pytest.raises(ValueError, match="is not a rover-fdir policy checkpoint"):
+        load_policy(folder)
+    (folder / "policy.json").write_text((policy.checkpoint / "policy.json").read_text())
+    (folder / "policy.pt").write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="is not a rover-fdir policy checkpoint"):
+        load_policy(folder)
+    torch.save({"weights": torch.zeros(3)}, folder / "policy.pt")  # tensors, but other ones
+    with pytest.raises(ValueError, match="is not a rover-fdir policy checkpoint"):
+        load_policy(folder)
+    # tensors of another network than policy.json describes
+    (folder / "policy.pt").write_bytes((policy.checkpoint / "policy.pt").read_bytes())
+    description = json.loads((policy.checkpoint / "policy.json").read_text())
+    description["config"]["net_arch"] = [8]
+    (folder / "policy.json").write_text(json.dumps(description))
+    with pytest.raises(ValueError, match="is not a rover-fdir policy checkpoint"):
+        load_policy(folder)
+
+
+def untrained_probabilities(wait_logit: float, observations: np.ndarray) -> np.ndarray:
+    venv = RoverFDIRSB3VecEnv(num_envs=1, sampler=SAMPLER)
+    model = _build(dataclasses.replace(RLConfig(), wait_logit=wait_logit), venv)
+    flat, _, _ = sanitise(observations.reshape(-1, observations.shape[-1]).astype(np.float64))
+    normaliser = ObservationNormaliser(flat.mean(axis=0), flat.var(axis=0))  # as VecNormalize
+    return PolicyIsolator(model, normaliser).action_probabilities(observations)
+
+
+def test_wait_prior_makes_the_untrained_policy_keep_watching(observations):
+    watching = untrained_probabilities(RLConfig().wait_logit, observations)[..., 0]
+    assert watching.min() > 0.95
+    # the prior is what does it: without it the 21 actions are about equally likely
+    without = untrained_probabilities(0.0, observations)[..., 0]
+    assert without.max() < 0.2
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("algorithm", "a2c"),
+        ("total_timesteps", 0),
+        ("num_envs", 0),
+        ("n_steps", -1),
+        ("batch_size", 0),
+        ("n_epochs", 0),
+        ("checkpoint_every", 0),
+        ("learning_rate", math.nan),
+        ("learning_rate", -1e-4),
+        ("gamma", -0.5),
+        ("ent_coef", math.inf),
+        ("decision_period", -0.1),
+        ("wait_logit", math.nan),
+    ],
+)
+def test_bad_rl_config_names_the_field(field, value):
+    with pytest.raises(ValueError, match=f"RLConfig.{field} must"):
+        RLConfig(**{field: value})

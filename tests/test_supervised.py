@@ -1,0 +1,242 @@
+"""Supervised classifiers (classifiers.networks, training.supervised): causality, training with
+early stopping, checkpoints, config checks.  Training runs on a tiny synthetic dataset."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from classifiers.networks import MODEL_KINDS, build_model
+from training.datasets import EpisodeArrays
+from training.supervised import (
+    SupervisedConfig,
+    TrainedClassifier,
+    _class_weights,
+    train_classifier,
+)
+
+CLASSES = ("no_fault", "fault_a", "fault_b", "fault_c")
+N_RESIDUALS = 6
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny models: torch's thread pool only costs time on a shared machine."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def synthetic(n: int, seed: int, wrong_labels: float = 0.0) -> EpisodeArrays:
+    """Episodes of 60 steps: class ``e % 4``; from a random onset, residual ``class - 1`` steps
+    up by 2 (noise std 1).  ``wrong_labels``: share of faulty episodes labelled with another
+    class (a validation set an over-confident model does worse on, so early stopping stops)."""
+    rng = np.random.default_rng(seed)
+    steps = 60
+    time = np.arange(1, steps + 1) * 0.1
+    residuals = rng.normal(0.0, 1.0, (n, steps, N_RESIDUALS)).astype(np.float32)
+    labels = np.zeros((n, steps), dtype=np.int64)
+    episodes = []
+    for e in range(n):
+        label = e % 4
+        onset = float(rng.uniform(1.5, 4.5))
+        after = time >= onset
+        if label:
+            residuals[e, after, label - 1] += 2.0
+            labels[e, after] = 1 + (label % 3) if rng.random() < wrong_labels else label
+        episodes.append(
+            {"episode": e, "fault_class": CLASSES[label], "onset": onset if label else math.nan}
+        )
+    names = tuple(f"residual_{i}" for i in range(N_RESIDUALS))
+    return EpisodeArrays(residuals, labels, time, names, CLASSES, episodes)
+
+
+TRAIN = synthetic(16, seed=0)
+VALIDATION = synthetic(16, seed=1, wrong_labels=0.2)
+CONFIG = SupervisedConfig(model="cnn", epochs=40, batch_size=4, patience=3, seed=0)
+
+
+@pytest.fixture(scope="module")
+def trained() -> dict[str, TrainedClassifier]:
+    return {
+        kind: train_classifier(
+            TRAIN, VALIDATION, dataclasses.replace(CONFIG, model=kind), progress=False
+        )
+        for kind in MODEL_KINDS
+    }
+
+
+# --- causality -------------------------------------------------------------------------------
+
+
+def fitted_model(kind: str) -> nn.Module:
+    torch.manual_seed(0)
+    model = build_model(kind, N_RESIDUALS, len(CLASSES))
+    model.scaler.fit(np.random.default_rng(0).normal(size=(4, 30, N_RESIDUALS)))
+    return model.eval()
+
+
+@pytest.mark.parametrize("kind", MODEL_KINDS)
+def test_output_at_t_ignores_inputs_after_t(kind):
+    model = fitted_model(kind)
+    generator = torch.Generator().manual_seed(1)
+    inputs = torch.randn(3, 80, N_RESIDUALS, generator=generator)
+    with torch.no_grad():
+        reference = model(inputs)
+        assert reference.shape == (3, 80, len(CLASSES))
+        for t in (0, 17, 55, 78):
+            changed = inputs.clone()
+            changed[:, t + 1 :] = 100.0 * torch.randn(3, 79 - t, N_RESIDUALS, generator=generator)
+            output = model(changed)
+            torch.testing.assert_close(output[:, : t + 1], reference[:, : t + 1], rtol=0, atol=0)
+            assert not torch.allclose(output[:, t + 1 :], reference[:, t + 1 :])
+
+
+def test_cnn_receptive_field_is_61_samples():
+    model = fitted_model("cnn")
+    inputs = torch.randn(1, 100, N_RESIDUALS, generator=torch.Generator().manual_seed(2))
+    changed = inputs.clone()
+    changed[:, 0] += 50.0
+    with torch.no_grad():
+        difference = (model(changed) - model(inputs)).abs().amax(dim=-1)[0]
+    assert difference[0] > 0 and difference[60] > 0
+    assert torch.all(difference[61:] == 0)
+
+
+def test_unknown_model_kind_is_refused():
+    with pytest.raises(ValueError, match="model kind must be one of cnn, gru; got 'mlp'"):
+        build_model("mlp", N_RESIDUALS, len(CLASSES))
+
+
+# --- training --------------------------------------------------------------------------------
+
+
+def validation_loss(classifier: TrainedClassifier) -> float:
+    loss = nn.CrossEntropyLoss(weight=_class_weights(TRAIN.labels, len(CLASSES)))
+    classifier.model.eval()
+    with torch.no_grad():
+        logits = classifier.model(torch.as_tensor(VALIDATION.residuals))
+    return float(loss(logits.reshape(-1, len(CLASSES)), torch.as_tensor(VALIDATION.labels).ravel()))
+
+
+@pytest.mark.parametrize("kind", MODEL_KINDS)
+def test_training_improves_validation_loss_and_stops_early(trained, kind):
+    classifier = trained[kind]
+    losses = [h["validation_loss"] for h in classifier.history]
+    best = int(np.argmin(losses))
+    assert [h["epoch"] for h in classifier.history] == list(range(len(losses)))
+    assert losses[0] == pytest.approx(math.log(len(CLASSES)), abs=0.3)  # near chance at first
+    assert losses[best] < 0.8 * losses[0]
+    # early stopping: exactly `patience` epochs without improvement after the best one
+    assert len(losses) < CONFIG.epochs
+    assert len(losses) == best + 1 + CONFIG.patience
+    # the best epoch's weights are the ones returned
+    assert validation_loss(classifier) == pytest.approx(losses[best], rel=1e-5)
+    assert classifier.history[best]["validation_step_accuracy"] > 0.6
+    assert classifier.residual_names == TRAIN.residual_names
+    assert classifier.class_names == CLASSES
+
+
+def test_training_is_deterministic_given_the_seed(trained):
+    again = train_classifier(TRAIN, VALIDATION, CONFIG, progress=False)
+    assert again.history == trained["cnn"].history
+    expected = trained["cnn"].probabilities(VALIDATION.residuals)
+    np.testing.assert_array_equal(again.probabilities(VALIDATION.residuals), expected)
+
+
+def test_training_writes_tensorboard_logs(tmp_path):
+    config = dataclasses.replace(CONFIG, epochs=1)
+    train_classifier(TRAIN, VALIDATION, config, log_dir=tmp_path / "tb", progress=False)
+    assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
+
+
+def test_training_refuses_mismatched_residual_names():
+    other = dataclasses.replace(VALIDATION, residual_names=tuple(reversed(TRAIN.residual_names)))
+    with pytest.raises(ValueError, match="different residual names"):
+        train_classifier(TRAIN, other, CONFIG, progress=False)
+
+
+# --- checkpoints -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", MODEL_KINDS)
+def test_checkpoint_round_trips(trained, tmp_path, kind):
+    classifier = trained[kind]
+    path = tmp_path / f"classifier-{kind}.pt"
+    classifier.save(path)
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary left
+    payload = torch.load(path, weights_only=True)
+    assert set(payload) == {"state_dict", "config", "residual_names", "class_names", "history"}
+    loaded = TrainedClassifier.load(path)
+    assert loaded.config == classifier.config
+    assert loaded.residual_names == classifier.residual_names
+    assert loaded.class_names == classifier.class_names
+    assert loaded.history == classifier.history
+    probabilities = classifier.probabilities(VALIDATION.residuals)
+    assert probabilities.shape == (16, 60, len(CLASSES))
+    np.testing.assert_allclose(probabilities.sum(axis=-1), 1.0, rtol=1e-5)
+    np.testing.assert_array_equal(loaded.probabilities(VALIDATION.residuals), probabilities)
+
+
+def _write_other_torch_file(path):
+    torch.save({"weights": torch.zeros(3)}, path)
+
+
+def _write_npz(path):
+    with open(path, "wb") as file:
+        np.savez(file, a=np.zeros(3))
+
+
+@pytest.mark.parametrize(
+    "write",
+    [
+        lambda p: p.write_bytes(b"definitely not a checkpoint"),
+        lambda p: p.write_bytes(b""),
+        lambda p: p.write_text('{"state_dict": {}}'),
+        _write_other_torch_file,
+        _write_npz,
+    ],
+    ids=["junk", "empty", "json", "other-torch-file", "npz"],
+)
+def test_loading_a_non_checkpoint_raises_value_error(tmp_path, write):
+    path = tmp_path / "model.pt"
+    write(path)
+    with pytest.raises(ValueError, match="is not a rover-fdir classifier checkpoint"):
+        TrainedClassifier.load(path)
+
+
+def test_checkpoint_of_another_shape_is_refused(trained, tmp_path):
+    path = tmp_path / "model.pt"
+    trained["cnn"].save(path)
+    payload = torch.load(path, weights_only=True)
+    payload["class_names"] = payload["class_names"][:2]
+    torch.save(payload, path)
+    with pytest.raises(ValueError, match="is not a rover-fdir classifier checkpoint"):
+        TrainedClassifier.load(path)
+
+
+# --- config ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("model", "mlp"),
+        ("epochs", 0),
+        ("batch_size", -4),
+        ("patience", 0),
+        ("learning_rate", math.nan),
+        ("learning_rate", -1e-3),
+        ("learning_rate", math.inf),
+        ("weight_decay", -0.1),
+    ],
+)
+def test_bad_supervised_config_names_the_field(field, value):
+    with pytest.raises(ValueError, match=f"SupervisedConfig.{field} must"):
+        SupervisedConfig(**{field: value})
