@@ -8,7 +8,6 @@ import pytest
 from scipy.differentiate import jacobian
 
 from rover_fdir_env import Fault, SensorNoise, integrators, invsim, model, simulate, simulate_batch
-from rover_fdir_env.integrators import RK4_SCRATCH_ROWS
 from rover_fdir_env.invsim import (
     ENCODER_MODULE,
     IMU_MODULE,
@@ -48,13 +47,7 @@ def newton_jacobian(state, voltage, module, pvec, step):
         np.zeros(2),
         base.copy(),
         step,
-        np.zeros(4),
-        np.zeros(6),
-        np.empty((RK4_SCRATCH_ROWS, model.N_STATES)),
-        np.empty((2, model.N_STATES)),
-        np.empty(model.N_STATES),
-        np.empty(2),
-        np.empty(2),
+        np.zeros((invsim.N_GENISA_WORK_ROWS, model.N_STATES)),
         out,
     )
     return out
