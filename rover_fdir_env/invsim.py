@@ -45,15 +45,15 @@ from .model import (
     N_OUTPUTS,
     N_STATES,
     OUTPUT_NAMES,
+    OUTPUT_STATE,
+    SPEED,
     SURGE,
     YAW,
     batch_rows,
+    motor_derivative_row,
     sensor_outputs_row,
     state_derivative_row,
 )
-
-# Output channel -> state index whose derivative is that channel's rate (-1: not a state).
-OUTPUT_RATE_STATE = np.array([0, 1, 2, 3, 4, 5, -1, -1, -1, 9, 10, 11, 16, 17, 18, 19])
 
 # Layout of a compiled module row and of the Newton settings vector.
 CHANNEL_0, CHANNEL_1, ORDER_0, ORDER_1, GAIN_0, GAIN_1 = range(6)
@@ -102,7 +102,7 @@ class InvSimModule:
                 )
             if order not in (0, 1):
                 raise ValueError(f"InvSimModule.orders must be 0 or 1, got {order!r} for {channel}")
-            if order == 1 and OUTPUT_RATE_STATE[OUTPUT_NAMES.index(channel)] < 0:
+            if order == 1 and OUTPUT_STATE[OUTPUT_NAMES.index(channel)] < 0:
                 raise ValueError(
                     f"InvSimModule.orders: {channel} has no model rate, so its order must be 0"
                 )
@@ -171,21 +171,37 @@ class NewtonSettings:
 def driving_quantities_row(
     state, side_voltage, module, parameters, zeros4, zeros6, work, quantities_out
 ):
-    """The module's two driving quantities of the nominal model at ``state``."""
+    """The module's two driving quantities of the nominal model at ``state``.
+
+    Only what the channels need is evaluated: the sensor model for accelerometer channels (every
+    other sensor reads a state directly), and for rates the motor subsystem alone when every rate
+    is an encoder's (the motors do not depend on the body), else the whole right-hand side.
+    """
     outputs = work[0, :N_OUTPUTS]
     derivative = work[1]
-    sensor_outputs_row(state, zeros4, zeros4, zeros6, parameters, outputs)
-    if module[ORDER_0] + module[ORDER_1] > 0:
+    reads_accelerometer = False
+    needs_body_rates = False
+    for j in range(2):
+        channel = int(module[CHANNEL_0 + j])
+        reads_accelerometer |= OUTPUT_STATE[channel] < 0
+        needs_body_rates |= module[ORDER_0 + j] == 1 and OUTPUT_STATE[channel] < SPEED
+    if reads_accelerometer:
+        sensor_outputs_row(state, zeros4, zeros4, zeros6, parameters, outputs)
+    if needs_body_rates:
         state_derivative_row(state, side_voltage, zeros4, zeros4, zeros6, parameters, derivative)
+    elif module[ORDER_0] + module[ORDER_1] > 0:
+        motor_derivative_row(state, side_voltage, parameters, derivative)
     for j in range(2):
         channel = int(module[CHANNEL_0 + j])
         gain = module[GAIN_0 + j]
+        source = OUTPUT_STATE[channel]
+        value = outputs[channel] if source < 0 else state[source]
         if module[ORDER_0 + j] == 0:
-            quantities_out[j] = outputs[channel]
+            quantities_out[j] = value
             if gain > 0.0:  # accelerometer: velocity feedback (module docstring)
                 quantities_out[j] += gain * state[SURGE + channel - ACCEL_X]
         else:
-            quantities_out[j] = derivative[OUTPUT_RATE_STATE[channel]] + gain * outputs[channel]
+            quantities_out[j] = derivative[source] + gain * value
 
 
 @inline_kernel

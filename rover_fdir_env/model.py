@@ -125,6 +125,9 @@ GYRO = 9
 GYRO_Z = 11
 ENCODER = 12
 
+# State each sensor reads directly (its rate is that state's derivative); -1 for the
+# accelerometers, whose specific force is a function of the state.
+OUTPUT_STATE = np.array([0, 1, 2, 3, 4, 5, -1, -1, -1, 9, 10, 11, 16, 17, 18, 19])
 # Side of each motor for the yaw moment: +1 left (pushes the nose right), -1 right.
 MOTOR_SIDE = np.array([1.0, 1.0, -1.0, -1.0])
 # Below this speed [m/s] the slip angle (eq 15) is undefined and taken as zero.

@@ -43,6 +43,7 @@ from .invsim import (
     IMU_MODULE,
     N_DIAGNOSTICS,
     N_GENISA_WORK_ROWS,
+    N_MODULE_FIELDS,
     InvSimModule,
     NewtonSettings,
     genisa_step_row,
@@ -350,7 +351,9 @@ class ResidualSuite:
         self.names, self._table = residual_table(self.config)
         self.estimator_names = self.config.estimator_names
         self.module_names = tuple(m.name for m in self.config.modules)
-        self._modules = np.stack([m.to_vector() for m in self.config.modules])
+        self._modules = np.array(
+            [m.to_vector() for m in self.config.modules], dtype=np.float64
+        ).reshape(len(self.config.modules), N_MODULE_FIELDS)
         self._settings = self.config.newton.to_vector()
         self._filter = derivative_filter_matrices(self.config.filter_bandwidth, self.config.dt)
         n, m = self.n_envs, len(self.config.modules)

@@ -41,6 +41,7 @@ from .model import (
     N_MOTORS,
     N_OUTPUTS,
     N_STATES,
+    OUTPUT_STATE,
     POSITION,
     YAW,
     sensor_outputs_row,
@@ -48,9 +49,6 @@ from .model import (
 )
 from .parameters import N_PARAMETERS
 from .scenarios import Scenario
-
-# Output channel -> index of the state whose derivative is that channel's rate (-1: none).
-OUTPUT_RATE_STATE = np.array([0, 1, 2, 3, 4, 5, -1, -1, -1, 9, 10, 11, 16, 17, 18, 19])
 
 
 @kernel
@@ -235,7 +233,7 @@ def advance_rovers(
                 state, applied, torque_gain, torque_offset, load, env_parameters, derivative
             )
             for channel in range(N_OUTPUTS):
-                source = OUTPUT_RATE_STATE[channel]
+                source = OUTPUT_STATE[channel]
                 rates[channel] = derivative[source] if source >= 0 else np.nan
             apply_fault_rates_row(env_faults, time, rates, 0)
             inputs_out[env, step, 0] = command[0]
