@@ -148,9 +148,20 @@ def _benchmark(args: argparse.Namespace) -> None:
     )
 
 
+def _signatures(args: argparse.Namespace) -> None:
+    from classifiers.signatures import main as signatures_main
+
+    signatures_main(["--plot", str(args.out)])
+    print(f"wrote the structural and empirical signature/isolability plots into {args.out}")
+
+
 COMMANDS: dict[str, tuple[str, Callable[[argparse.Namespace], None]]] = {
     "simulate": ("simulate one episode and write its residuals (.npz)", _simulate),
     "paper": ("redraw the paper's Figs 8-11 and print each case's figures of merit", _paper),
+    "signatures": (
+        "fault signature and isolability matrices, structural and simulated",
+        _signatures,
+    ),
     "generate": ("generate a dataset of residual episodes (Parquet shards, resumable)", _generate),
     "train-supervised": ("train a torch classifier on two datasets", _train_supervised),
     "train-rl": ("train an SB3 policy on RoverFDIR-v0", _train_rl),
@@ -183,6 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     paper = commands.add_parser("paper", help=COMMANDS["paper"][0])
     paper.add_argument("--out", type=Path, default=Path("out/paper"), help="folder for the PNGs")
+
+    signatures = commands.add_parser("signatures", help=COMMANDS["signatures"][0])
+    signatures.add_argument("--out", type=Path, default=Path("out/signatures"), help="PNG folder")
 
     generate = commands.add_parser("generate", help=COMMANDS["generate"][0])
     generate.add_argument("--out", type=Path, required=True, help="dataset folder")
