@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -21,22 +22,50 @@ def _save(figure: plt.Figure, path: Path) -> Path:
     return path
 
 
-def figure_8(run: Run, path: Path) -> Path:
-    """Output fault in accel_x: (a) measured vs model output, (b) fault vs residual."""
+Line = tuple[np.ndarray, str, str]  # values, line style, legend label
+
+
+def _estimates_and_residuals(
+    run: Run,
+    path: Path,
+    estimates: list[Line],
+    estimate_label: str,
+    what: str,
+    residuals: list[Line],
+    residual_label: str,
+) -> Path:
+    """The paper's two-panel figure: (a) system and estimated signals, (b) fault and residuals."""
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
-    top.plot(run.time, run.estimate("measured", "accel_x"), label="System")
-    top.plot(run.time, run.estimate("forward", "accel_x"), "--", label="Model")
-    top.set_ylabel("a_x [m/s²]")
-    top.set_title("(a) System and estimated outputs")
+    for values, style, label in estimates:
+        top.plot(run.time, values, style, label=label)
+    top.set_ylabel(estimate_label)
+    top.set_title(f"(a) System and estimated {what}")
     bottom.plot(run.time, run.fault_signal(), label="Fault")
-    bottom.plot(run.time, run.residual("output.accel_x:measured-forward"), "--", label="Residual")
-    bottom.set_ylabel("f_ax, r_ax [m/s²]")
+    for values, style, label in residuals:
+        bottom.plot(run.time, values, style, label=label)
+    bottom.set_ylabel(residual_label)
     bottom.set_xlabel("Time [s]")
-    bottom.set_title("(b) Output fault and residual")
+    bottom.set_title(f"(b) {run.scenario.faults[0].location.capitalize()} fault and residual")
     for axis in (top, bottom):
         axis.legend(loc="best")
         axis.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def figure_8(run: Run, path: Path) -> Path:
+    """Output fault in accel_x: (a) measured vs model output, (b) fault vs residual."""
+    return _estimates_and_residuals(
+        run,
+        path,
+        [
+            (run.estimate("measured", "accel_x"), "-", "System"),
+            (run.estimate("forward", "accel_x"), "--", "Model"),
+        ],
+        "a_x [m/s²]",
+        "outputs",
+        [(run.residual("output.accel_x:measured-forward"), "--", "Residual")],
+        "f_ax, r_ax [m/s²]",
+    )
 
 
 def figure_9(run: Run, path: Path) -> Path:
@@ -71,65 +100,43 @@ def figure_9(run: Run, path: Path) -> Path:
 
 def figure_10(run: Run, path: Path) -> Path:
     """Input fault: (a) measured vs InvSim voltages, (b) fault vs InvSim input residuals."""
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
-    top.plot(run.time, run.estimate("measured", "voltage_left"), label="System")
-    top.plot(run.time, run.estimate("invsim_imu", "voltage_left"), "--", label="InvSim (IMU)")
-    top.plot(
-        run.time, run.estimate("invsim_encoder", "voltage_left"), ":", label="InvSim (Encoder)"
+    return _estimates_and_residuals(
+        run,
+        path,
+        [
+            (run.estimate("measured", "voltage_left"), "-", "System"),
+            (run.estimate("invsim_imu", "voltage_left"), "--", "InvSim (IMU)"),
+            (run.estimate("invsim_encoder", "voltage_left"), ":", "InvSim (Encoder)"),
+        ],
+        "V_l [V]",
+        "inputs",
+        [
+            (run.residual("input.voltage_left:invsim_imu-measured"), "--", "Residual (IMU)"),
+            (run.residual("input.voltage_left:invsim_encoder-measured"), ":", "Residual (Encoder)"),
+        ],
+        "f_Vl, r_Vl [V]",
     )
-    top.set_ylabel("V_l [V]")
-    top.set_title("(a) System and estimated inputs")
-    bottom.plot(run.time, run.fault_signal(), label="Fault")
-    bottom.plot(
-        run.time,
-        run.residual("input.voltage_left:invsim_imu-measured"),
-        "--",
-        label="Residual (IMU)",
-    )
-    bottom.plot(
-        run.time,
-        run.residual("input.voltage_left:invsim_encoder-measured"),
-        ":",
-        label="Residual (Encoder)",
-    )
-    bottom.set_ylabel("f_Vl, r_Vl [V]")
-    bottom.set_xlabel("Time [s]")
-    bottom.set_title("(b) Input fault and residual")
-    for axis in (top, bottom):
-        axis.legend(loc="best")
-        axis.grid(alpha=0.3)
-    return _save(fig, path)
 
 
 def figure_11(run: Run, path: Path) -> Path:
     """Process fault in the left torques: (a) torque estimates, (b) fault vs process residuals."""
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
-    top.plot(run.time, run.estimate("forward", "torque_1"), label="Forward sim")
-    top.plot(run.time, run.estimate("invsim_imu", "torque_1"), "--", label="InvSim (IMU)")
-    top.plot(run.time, run.estimate("invsim_encoder", "torque_1"), ":", label="InvSim (Encoder)")
-    top.set_ylabel("τ_1 = τ_2 [N m]")
-    top.set_title("(a) System and estimated process variables")
-    bottom.plot(run.time, run.fault_signal(), label="Fault")
-    for torque, style in (("torque_1", "--"), ("torque_2", "-.")):
-        bottom.plot(
-            run.time,
-            run.residual(f"process.{torque}:invsim_imu-forward"),
-            style,
-            label=f"Residual {torque} (IMU)",
-        )
-    bottom.plot(
-        run.time,
-        run.residual("process.torque_1:invsim_encoder-forward"),
-        ":",
-        label="Residual (Encoder)",
+    return _estimates_and_residuals(
+        run,
+        path,
+        [
+            (run.estimate("forward", "torque_1"), "-", "Forward sim"),
+            (run.estimate("invsim_imu", "torque_1"), "--", "InvSim (IMU)"),
+            (run.estimate("invsim_encoder", "torque_1"), ":", "InvSim (Encoder)"),
+        ],
+        "τ_1 = τ_2 [N m]",
+        "process variables",
+        [
+            (run.residual("process.torque_1:invsim_imu-forward"), "--", "Residual torque_1 (IMU)"),
+            (run.residual("process.torque_2:invsim_imu-forward"), "-.", "Residual torque_2 (IMU)"),
+            (run.residual("process.torque_1:invsim_encoder-forward"), ":", "Residual (Encoder)"),
+        ],
+        "f_τ, r_τ [N m]",
     )
-    bottom.set_ylabel("f_τ, r_τ [N m]")
-    bottom.set_xlabel("Time [s]")
-    bottom.set_title("(b) Process fault and residual")
-    for axis in (top, bottom):
-        axis.legend(loc="best")
-        axis.grid(alpha=0.3)
-    return _save(fig, path)
 
 
 def paper_figures(runs: dict[str, Run], out_dir: str | Path) -> list[Path]:
