@@ -108,6 +108,31 @@ def check_render_mode(render_mode: str | None) -> None:
         raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}")
 
 
+def build_episode_batch(
+    n_envs: int,
+    sampler: SamplerConfig | Mapping[str, Any] | None,
+    decision_period: float,
+    window: int,
+    reward: RewardConfig | Mapping[str, Any] | None,
+    suite_config: SuiteConfig | None,
+    render_mode: str | None,
+    fields: Mapping[str, Any],
+) -> tuple[EpisodeBatch, SamplerConfig, RewardConfig]:
+    """The batch behind an env (single or vector) from the env's keyword arguments."""
+    check_render_mode(render_mode)
+    sampler_config, reward_config = resolve_configs(sampler, reward, fields)
+    batch = EpisodeBatch(
+        n_envs,
+        sampler_config,
+        decision_period,
+        window,
+        reward_config,
+        suite_config,
+        record_history=render_mode is not None,
+    )
+    return batch, sampler_config, reward_config
+
+
 def observation_space(batch: EpisodeBatch) -> spaces.Box:
     """The single-episode observation space of a batch."""
     size = len(batch.observation_names)
@@ -129,19 +154,9 @@ class RoverFDIREnv(gym.Env[np.ndarray, np.int64]):
         render_mode: str | None = None,
         **fields: Any,
     ) -> None:
-        check_render_mode(render_mode)
-        sampler_config, reward_config = resolve_configs(sampler, reward, fields)
-        self._batch = EpisodeBatch(
-            1,
-            sampler_config,
-            decision_period,
-            window,
-            reward_config,
-            suite_config,
-            record_history=render_mode is not None,
+        self._batch, self.sampler_config, self.reward_config = build_episode_batch(
+            1, sampler, decision_period, window, reward, suite_config, render_mode, fields
         )
-        self.sampler_config = sampler_config
-        self.reward_config = reward_config
         self.residual_names: tuple[str, ...] = self._batch.observation_names
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.decision_period}

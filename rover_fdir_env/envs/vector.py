@@ -31,8 +31,8 @@ from gymnasium.vector.utils import batch_space
 from ..fault_classes import FAULT_CLASSES
 from ..residuals import SuiteConfig
 from ..scenarios import SamplerConfig, Scenario
-from .episodes import WATCHING, EpisodeBatch, RewardConfig, resolve_configs
-from .rover_fdir import RENDER_MODES, check_render_mode, observation_space
+from .episodes import WATCHING, RewardConfig
+from .rover_fdir import RENDER_MODES, build_episode_batch, observation_space
 
 
 class RoverFDIRVectorEnv(VectorEnv):
@@ -55,20 +55,10 @@ class RoverFDIRVectorEnv(VectorEnv):
         render_mode: str | None = None,
         **fields: Any,
     ) -> None:
-        check_render_mode(render_mode)
-        sampler_config, reward_config = resolve_configs(sampler, reward, fields)
-        self._batch = EpisodeBatch(
-            num_envs,
-            sampler_config,
-            decision_period,
-            window,
-            reward_config,
-            suite_config,
-            record_history=render_mode is not None,
+        self._batch, self.sampler_config, self.reward_config = build_episode_batch(
+            num_envs, sampler, decision_period, window, reward, suite_config, render_mode, fields
         )
         self.num_envs = self._batch.n_envs
-        self.sampler_config = sampler_config
-        self.reward_config = reward_config
         self.residual_names: tuple[str, ...] = self._batch.observation_names
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.decision_period}
