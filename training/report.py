@@ -176,6 +176,20 @@ def _winner_lines(results: dict) -> list[str]:
     return lines
 
 
+def _false_alarm_lines(results: dict) -> list[str]:
+    """How far each method's test false-alarm rate moved from the validation target, and where."""
+    target = results["target_false_alarm_rate"]
+    lines = [f"False alarms on the test episodes, against the {target:.2f} set on validation:", ""]
+    for method, metrics in results["methods"].items():
+        rates = {c: m["false_alarm_rate"] for c, m in results["conditions"][method].items()}
+        worst = max(rates, key=rates.get)
+        lines.append(
+            f"- {method}: {metrics['false_alarm_rate']:.2f} overall; worst in {worst} "
+            f"({rates[worst]:.2f})"
+        )
+    return lines
+
+
 def write_report(out: Path, results: dict, tests: dict, outputs: dict) -> Path:
     """Draw the plots and write ``report.md``."""
     figures = {
@@ -207,7 +221,9 @@ def write_report(out: Path, results: dict, tests: dict, outputs: dict) -> Path:
             f"- {method}: threshold {_fmt(point['threshold'])}, validation false-alarm "
             f"rate {_fmt(point['validation_false_alarm_rate'])}"
         )
-    lines += ["", "## Who wins where", ""] + _winner_lines(results)
+    lines += (
+        ["", "## Who wins where", ""] + _winner_lines(results) + ["", *_false_alarm_lines(results)]
+    )
     lines += [
         "",
         "## By condition (isolation accuracy / false-alarm rate)",
