@@ -29,6 +29,7 @@ format: $(STAMP)
 
 benchmark: $(STAMP)
 	$(BIN)/python benchmarks/residual_suite.py
+	$(BIN)/python benchmarks/env_throughput.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
