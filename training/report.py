@@ -176,6 +176,18 @@ def _winner_lines(results: dict) -> list[str]:
     return lines
 
 
+def _sample_size_line(results: dict) -> str:
+    """How coarse the per-condition figures are."""
+    conditions = next(iter(results["conditions"].values()))
+    faulty = [m["n_faulty"] for m in conditions.values()]
+    episodes = [m["n_episodes"] for m in conditions.values()]
+    return (
+        f"Each condition holds {min(episodes)}-{max(episodes)} episodes, {min(faulty)}-"
+        f"{max(faulty)} of them faulty: one episode moves a condition's accuracy by up to "
+        f"{1 / max(min(faulty), 1):.2f}, so read small differences as ties."
+    )
+
+
 def _false_alarm_lines(results: dict) -> list[str]:
     """How far each method's test false-alarm rate moved from the validation target, and where."""
     target = results["target_false_alarm_rate"]
@@ -227,6 +239,8 @@ def write_report(out: Path, results: dict, tests: dict, outputs: dict) -> Path:
     lines += [
         "",
         "## By condition (isolation accuracy / false-alarm rate)",
+        "",
+        _sample_size_line(results),
         "",
         "| condition | " + " | ".join(methods) + " |",
         "|---|" + "---|" * len(methods),
