@@ -124,7 +124,12 @@ def _train_rl(args: argparse.Namespace) -> None:
         num_envs=args.num_envs,
         seed=args.seed,
     )
-    policy = train_policy(_sampler(args.sampler), config, args.out)
+    demonstrations = None
+    if args.demonstrations is not None:
+        from training.datasets import load_dataset
+
+        demonstrations = load_dataset(args.demonstrations)
+    policy = train_policy(_sampler(args.sampler), config, args.out, demonstrations=demonstrations)
     rewards = policy.episode_rewards[-200:]
     mean = sum(rewards) / len(rewards) if rewards else float("nan")
     print(f"wrote {policy.checkpoint}: mean return of the last {len(rewards)} episodes {mean:.3f}")
@@ -232,6 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--num-envs", type=int, default=32)
     rl.add_argument("--seed", type=int, default=0)
     rl.add_argument("--sampler", type=Path, help="TOML file of SamplerConfig fields")
+    rl.add_argument(
+        "--demonstrations", type=Path, help="dataset folder to clone the policy from before PPO"
+    )
     rl.add_argument("--out", type=Path, required=True, help="folder for checkpoints and logs")
 
     benchmark = commands.add_parser("benchmark", help=COMMANDS["benchmark"][0])

@@ -167,3 +167,66 @@ def test_wait_prior_makes_the_untrained_policy_keep_watching(observations):
 def test_bad_rl_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=f"RLConfig.{field} must"):
         RLConfig(**{field: value})
+
+
+def _demonstrations(n_episodes: int, seed: int):
+    """A tiny dataset at the decision period (as the benchmark clones from), in memory."""
+    from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT
+    from training.datasets import EpisodeArrays, episode_record, sample_times, step_labels
+
+    config = DatasetConfig(sampler=SAMPLER, n_episodes=n_episodes, seed=seed, stride=10)
+    runs, rows = simulate_episodes(config, range(n_episodes))
+    time = sample_times(config)
+    return EpisodeArrays(
+        residuals=np.stack([run.residuals[rows] for run in runs]).astype(np.float32),
+        labels=np.stack([step_labels(run.scenario, time) for run in runs]).astype(np.int64),
+        time=time,
+        residual_names=runs[0].names,
+        class_names=CLASSES_WITH_NO_FAULT,
+        episodes=[episode_record(run.scenario, k) for k, run in enumerate(runs)],
+    )
+
+
+def test_cloning_from_demonstrations_imitates_their_labels():
+    demonstrations = _demonstrations(12, seed=3)
+    config = dataclasses.replace(
+        TINY, total_timesteps=32, demonstration_epochs=300, demonstration_learning_rate=3e-3
+    )
+    untrained = train_policy(
+        SAMPLER,
+        dataclasses.replace(config, demonstration_epochs=1),
+        progress=False,
+        demonstrations=demonstrations,
+    )
+    cloned = train_policy(SAMPLER, config, progress=False, demonstrations=demonstrations)
+
+    def agreement(policy) -> float:
+        probabilities = policy.isolator.action_probabilities(demonstrations.residuals)
+        return float((probabilities.argmax(axis=-1) == demonstrations.labels).mean())
+
+    # Labels are mostly "keep watching": cloning must get the faulty steps right as well.
+    faulty = demonstrations.labels > 0
+    assert faulty.any() and (~faulty).any()
+    cloned_probabilities = cloned.isolator.action_probabilities(demonstrations.residuals)
+    cloned_faulty = (cloned_probabilities.argmax(axis=-1) == demonstrations.labels)[faulty].mean()
+    assert agreement(cloned) > agreement(untrained)
+    assert agreement(cloned) > 0.8
+    assert cloned_faulty > 0.5
+
+
+def test_demonstrations_must_match_the_env():
+    demonstrations = _demonstrations(2, seed=0)
+    with pytest.raises(ValueError, match="ppo"):
+        train_policy(
+            SAMPLER,
+            dataclasses.replace(TINY, algorithm="dqn"),
+            progress=False,
+            demonstrations=demonstrations,
+        )
+    with pytest.raises(ValueError, match="decides every"):
+        train_policy(
+            SAMPLER,
+            dataclasses.replace(TINY, decision_period=0.2),
+            progress=False,
+            demonstrations=demonstrations,
+        )

@@ -12,7 +12,8 @@ The story in four steps (``rover-fdir benchmark --out DIR``):
 2. **Methods.**  The analytic baseline (``classifiers.analytic``) is calibrated on fault-free
    training episodes; the supervised classifier (``training.supervised``) is trained on the
    training set with early stopping on the validation set; the RL policy
-   (``training.reinforcement``) learns on ``RoverFDIR-v0`` episodes from the training sampler.
+   (``training.reinforcement``) is cloned from the training episodes, then fine-tuned by PPO on
+   ``RoverFDIR-v0`` episodes from the training sampler.
 3. **Matched false alarms.**  Every method turns its per-step output into one declaration per
    episode through a threshold (analytic: its detection statistic; supervised: one minus the
    probability of ``no_fault``; RL: the probability of declaring) held for ``persistence``
@@ -67,6 +68,11 @@ TRAIN_SAMPLER = SamplerConfig(
 )
 """The training (and validation) distribution; intermittent faults are left out on purpose."""
 
+FINE_TUNING = RLConfig(
+    total_timesteps=100_000, num_envs=32, learning_rate=3e-5, clip_range=0.1, ent_coef=0.0
+)
+"""PPO after cloning the training episodes: small steps (``training.reinforcement``)."""
+
 DEFAULT_CONDITIONS: dict[str, dict[str, Any]] = {
     "in_distribution": {},
     "smaller_faults": {
@@ -101,7 +107,7 @@ class BenchmarkConfig:
     persistence: int = 3  # samples a score must stay above threshold to declare
     seed: int = 0
     supervised: SupervisedConfig = field(default_factory=SupervisedConfig)
-    rl: RLConfig = field(default_factory=lambda: RLConfig(total_timesteps=400_000))
+    rl: RLConfig = dataclasses.replace(FINE_TUNING, total_timesteps=400_000)
     train_sampler: SamplerConfig = TRAIN_SAMPLER
     conditions: Mapping[str, Mapping[str, Any]] = field(
         default_factory=lambda: dict(DEFAULT_CONDITIONS)
@@ -135,7 +141,7 @@ class BenchmarkConfig:
             validation_episodes=64,
             test_episodes_per_condition=13,
             supervised=SupervisedConfig(epochs=20, patience=5),
-            rl=RLConfig(total_timesteps=100_000, num_envs=32),
+            rl=FINE_TUNING,
         )
         return cls(**{**base, **changes})
 
@@ -350,14 +356,25 @@ class SupervisedMethod:
 
 
 class ReinforcementMethod:
-    """An SB3 policy replayed offline: score P(declare), class its most probable declaration."""
+    """An SB3 policy replayed offline: score P(declare), class its most probable declaration.
+
+    The policy is cloned from the training episodes, then fine-tuned by PPO on the env.
+    """
 
     name = "rl"
 
     def __init__(
-        self, sampler: SamplerConfig, config: RLConfig, out: Path, persistence: int, progress: bool
+        self,
+        sampler: SamplerConfig,
+        config: RLConfig,
+        out: Path,
+        persistence: int,
+        progress: bool,
+        demonstrations: EpisodeArrays | None = None,
     ) -> None:
-        self.policy = train_policy(sampler, config, out, progress=progress)
+        self.policy = train_policy(
+            sampler, config, out, progress=progress, demonstrations=demonstrations
+        )
         self.persistence = persistence
         self.threshold = 0.5
 
@@ -445,7 +462,7 @@ def run_benchmark(
     clock = lap("supervised_training", clock)
     methods.append(
         ReinforcementMethod(
-            config.train_sampler, config.rl, out / "rl", config.persistence, progress
+            config.train_sampler, config.rl, out / "rl", config.persistence, progress, train
         )
     )
     clock = lap("rl_training", clock)

@@ -5,6 +5,13 @@ An untrained policy that picks among 21 actions uniformly declares at the first 
 every episode, so it would never see a fault.  The policy therefore starts with a prior of
 watching: the logit of action 0 is raised by ``wait_logit`` (8: P(wait) about 0.99 per step,
 so a first declaration lands anywhere in a 30 s episode), and learning moves it from there.
+Given *demonstrations* (a training dataset, whose rows are exactly the env's observations at the
+decision period), the policy is first cloned from them: the action at each step is the step's
+label (keep watching before the onset and on fault-free runs, the fault's class after it), fitted
+by maximum likelihood; then PPO fine-tunes it on the env.  In a check on the quick benchmark's
+data, cloning alone isolated 5 of 10 larger faults where PPO from scratch isolated none, and
+PPO with its default step sizes then unlearned it (0 of 10): fine-tuning wants small steps
+(learning rate 3e-5, clip range 0.1, no entropy bonus), as the benchmark uses.
 Observations are normalised by SB3's ``VecNormalize`` (residuals span many orders of magnitude);
 its statistics travel with the checkpoint.  Checkpoints hold only the policy's tensors and plain
 values (``policy.pt``, loaded with ``weights_only=True``) beside a JSON config, so loading one
@@ -28,9 +35,11 @@ from stable_baselines3.common.vec_env import VecNormalize
 from tqdm import tqdm
 
 from classifiers.policies import ALGORITHMS, ObservationNormaliser, PolicyIsolator
+from rover_fdir_env.envs.episodes import sanitise
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.scenarios import SamplerConfig
 from rover_fdir_env.storage import atomic_path, reason, write_text
+from training.datasets import EpisodeArrays
 
 OBSERVATION_CLIP = 10.0
 
@@ -49,6 +58,9 @@ class RLConfig:
     n_epochs: int = 5
     gamma: float = 0.99
     ent_coef: float = 0.01
+    clip_range: float = 0.2  # PPO
+    demonstration_epochs: int = 8  # behaviour-cloning passes over the demonstrations
+    demonstration_learning_rate: float = 1e-3
     net_arch: tuple[int, ...] = (128, 128)
     wait_logit: float = 8.0  # initial log-odds bonus of "keep watching" (PPO)
     checkpoint_every: int = 50_000  # timesteps
@@ -66,14 +78,17 @@ class RLConfig:
             "batch_size",
             "n_epochs",
             "checkpoint_every",
+            "demonstration_epochs",
         ):
             value = getattr(self, name)
             if not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"RLConfig.{name} must be an integer >= 1, got {value!r}")
-        for name in ("learning_rate", "ent_coef", "wait_logit"):
+        for name in ("learning_rate", "ent_coef", "wait_logit", "demonstration_learning_rate"):
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0:
                 raise ValueError(f"RLConfig.{name} must be finite and >= 0, got {value!r}")
+        if not 0.0 < self.clip_range <= 1.0:
+            raise ValueError(f"RLConfig.clip_range must be in (0, 1], got {self.clip_range!r}")
         if not 0.0 <= self.gamma <= 1.0:
             raise ValueError(f"RLConfig.gamma must be in [0, 1], got {self.gamma!r}")
         if not math.isfinite(self.decision_period) or self.decision_period <= 0:
@@ -139,6 +154,7 @@ def _build(config: RLConfig, venv):
             batch_size=min(config.batch_size, config.n_steps * venv.num_envs),
             n_epochs=config.n_epochs,
             ent_coef=config.ent_coef,
+            clip_range=config.clip_range,
             **common,
         )
         with torch.no_grad():
@@ -218,13 +234,60 @@ def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
     )
 
 
+def _clone(
+    model,
+    venv: VecNormalize,
+    demonstrations: EpisodeArrays,
+    names: tuple[str, ...],
+    config: RLConfig,
+    progress: bool,
+) -> None:
+    """Behaviour cloning: fit the policy's action distribution to the demonstrations' labels."""
+    if config.algorithm != "ppo":
+        raise ValueError("demonstrations warm-start PPO policies only; use algorithm='ppo'")
+    if tuple(demonstrations.residual_names) != names:
+        raise ValueError("the demonstrations' residual names differ from the env's observation")
+    period = float(demonstrations.time[1] - demonstrations.time[0])
+    if abs(period - config.decision_period) > 1e-9:
+        raise ValueError(
+            f"demonstrations are sampled every {period:g} s; the policy decides every "
+            f"{config.decision_period:g} s"
+        )
+    flat, _, _ = sanitise(demonstrations.residuals.reshape(-1, len(names)).astype(np.float64))
+    venv.obs_rms.mean = flat.mean(axis=0)
+    venv.obs_rms.var = flat.var(axis=0)
+    venv.obs_rms.count = float(len(flat))
+    observations = torch.as_tensor(venv.normalize_obs(flat), dtype=torch.float32)
+    # Label k is CLASSES_WITH_NO_FAULT[k]: 0 keeps watching, k declares FAULT_CLASSES[k - 1].
+    actions = torch.as_tensor(demonstrations.labels.reshape(-1), dtype=torch.long)
+    optimiser = torch.optim.Adam(model.policy.parameters(), lr=config.demonstration_learning_rate)
+    generator = torch.Generator().manual_seed(config.seed)
+    model.policy.set_training_mode(True)
+    for _ in tqdm(
+        range(config.demonstration_epochs), desc="clone", unit="epoch", disable=not progress
+    ):
+        order = torch.randperm(len(observations), generator=generator)
+        for start in range(0, len(order), 1024):
+            batch = order[start : start + 1024]
+            distribution = model.policy.get_distribution(observations[batch])
+            loss = -distribution.log_prob(actions[batch]).mean()
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+
+
 def train_policy(
     sampler: SamplerConfig,
     config: RLConfig,
     out_dir: str | os.PathLike[str] | None = None,
     progress: bool = True,
+    demonstrations: EpisodeArrays | None = None,
 ) -> TrainedPolicy:
-    """Train a policy on episodes from ``sampler``; checkpoints and logs go to ``out_dir``."""
+    """Train a policy on episodes from ``sampler``; checkpoints and logs go to ``out_dir``.
+
+    With ``demonstrations`` (a dataset sampled at the decision period) the policy is cloned from
+    their labels before PPO fine-tunes it (module docstring).
+    """
     out = Path(out_dir) if out_dir is not None else None
     base = RoverFDIRSB3VecEnv(
         num_envs=config.num_envs, sampler=sampler, decision_period=config.decision_period
@@ -235,6 +298,8 @@ def train_policy(
     if out is not None:
         model.tensorboard_log = str(out / "tensorboard")
     names = tuple(base.env.residual_names)
+    if demonstrations is not None:
+        _clone(model, venv, demonstrations, names, config, progress)
 
     def save() -> None:
         if out is not None:
