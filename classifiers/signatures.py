@@ -40,6 +40,7 @@ import argparse
 import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse
@@ -636,10 +637,9 @@ def merged_classes(signature: SignatureMatrix, exoneration: bool = False) -> lis
 
 def plot_signatures(signature: SignatureMatrix, path: str, title: str = "") -> None:
     """Signature matrix and isolability matrix side by side, as a PNG at ``path``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from rover_fdir_env.plots import save_figure  # sets the Agg backend
 
     im = isolability_matrix(signature)
     n_res, n_modes = signature.matrix.shape
@@ -654,9 +654,7 @@ def plot_signatures(signature: SignatureMatrix, path: str, title: str = "") -> N
     right.set_xticks(range(n_modes - 1), signature.fault_modes, rotation=90, fontsize=6)
     right.set_yticks(range(n_modes - 1), signature.fault_modes, fontsize=6)
     right.set_title("isolability: 1 = row fault not isolable from column fault", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    save_figure(fig, Path(path), dpi=130)
 
 
 def signature_report(structural: SignatureMatrix, empirical: SignatureMatrix) -> str:

@@ -1,7 +1,8 @@
 """The ``rover-fdir`` command: a thin layer over the library.
 
-Every failure a user can cause (a bad fault, a bad path, a bad option) prints one line on stderr
-and exits with status 2; nothing is written.
+Every failure a user can cause (a bad fault, a bad path, a bad option, a missing optional extra,
+a cluster that lost the work) prints one line on stderr and exits with status 2; nothing is
+written.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+
+from .errors import ClusterError, MissingExtraError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -93,7 +96,17 @@ def _generate(args: argparse.Namespace) -> None:
         shard_size=args.shard_size,
         scenarios_only=args.scenarios_only,
     )
-    folder = generate_dataset(args.out, config, workers=args.workers)
+    if args.backend == "ray":
+        from training.distributed import RayBackend
+
+        backend = RayBackend(address=args.address, workers=args.workers)
+    elif args.address is not None:
+        raise UsageError("rover-fdir generate: --address needs --backend ray")
+    else:
+        backend = None
+    folder = generate_dataset(
+        args.out, config, workers=None if backend else args.workers, backend=backend
+    )
     print(
         f"dataset in {folder}: {config.n_episodes} episodes in {config.n_shards} shards"
         + (" (scenarios only)" if config.scenarios_only else "")
@@ -153,6 +166,20 @@ def _benchmark(args: argparse.Namespace) -> None:
     )
 
 
+def _sweep(args: argparse.Namespace) -> None:
+    from training.sweep import read_sweep_file, run_sweep
+
+    config = read_sweep_file(args.config)
+    best = run_sweep(args.out, config, address=args.address)
+    print(
+        f"best of {best['n_trials']} trials ({best['n_failed']} failed): {best['metric']} "
+        f"{best['value']:.3f} with {best['params']}"
+    )
+    print(
+        f"wrote {args.out / 'best.json'}, {args.out / 'trials.json'} and {args.out / 'summary.png'}"
+    )
+
+
 def _signatures(args: argparse.Namespace) -> None:
     from classifiers.signatures import main as signatures_main
 
@@ -171,7 +198,14 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.Namespace], None]]] = {
     "train-supervised": ("train a torch classifier on two datasets", _train_supervised),
     "train-rl": ("train an SB3 policy on RoverFDIR-v0", _train_rl),
     "benchmark": ("analytic vs supervised vs RL on the same held-out episodes", _benchmark),
+    "sweep": ("hyper-parameter search on Ray Tune, scored on validation episodes", _sweep),
 }
+
+
+RAY_ADDRESS_HELP = (
+    "Ray cluster to run on: auto, HOST:6379 or ray://HOST:10001 "
+    "(default: RAY_ADDRESS, else a new local Ray instance)"
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -211,7 +245,20 @@ def build_parser() -> argparse.ArgumentParser:
     generate.add_argument("--stride", type=int, default=10, help="store every N-th 0.01 s step")
     generate.add_argument("--shard-size", type=int, default=32, help="episodes per shard")
     generate.add_argument(
-        "--workers", type=int, help="processes (default 1, whose kernel uses every core)"
+        "--workers",
+        type=int,
+        help="local: processes (default 1, whose kernel uses every core); ray: shards at once "
+        "(default: every CPU of the cluster) and the CPUs of a local Ray instance",
+    )
+    generate.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="where shards are made: this machine (default) or Ray tasks (the ray extra)",
+    )
+    generate.add_argument(
+        "--address",
+        help=RAY_ADDRESS_HELP,
     )
     generate.add_argument(
         "--scenarios-only",
@@ -249,6 +296,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--workers", type=int, help="dataset processes (default 1, whose kernel uses every core)"
     )
     benchmark.add_argument("--out", type=Path, required=True, help="folder for the results")
+
+    sweep = commands.add_parser("sweep", help=COMMANDS["sweep"][0])
+    sweep.add_argument("--config", type=Path, required=True, help="sweep file (TOML)")
+    sweep.add_argument("--out", type=Path, default=Path("out/sweep"), help="folder for results")
+    sweep.add_argument(
+        "--address",
+        help=RAY_ADDRESS_HELP,
+    )
     return parser
 
 
@@ -257,7 +312,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         COMMANDS[args.command][1](args)
-    except (UsageError, ValueError, OSError) as error:
+    except (UsageError, ValueError, OSError, MissingExtraError, ClusterError) as error:
         print(f"rover-fdir: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -14,10 +14,11 @@ from .simulation import Run  # noqa: E402
 from .storage import atomic_path  # noqa: E402
 
 
-def _save(figure: plt.Figure, path: Path) -> Path:
+def save_figure(figure: plt.Figure, path: Path, dpi: int = 120) -> Path:
+    """Lay the figure out, write it as a PNG atomically and close it; returns ``path``."""
     figure.tight_layout()
     with atomic_path(path) as temporary:
-        figure.savefig(temporary, format="png", dpi=120)
+        figure.savefig(temporary, format="png", dpi=dpi)
     plt.close(figure)
     return path
 
@@ -49,7 +50,7 @@ def _estimates_and_residuals(
     for axis in (top, bottom):
         axis.legend(loc="best")
         axis.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def figure_8(run: Run, path: Path) -> Path:
@@ -95,7 +96,7 @@ def figure_9(run: Run, path: Path) -> Path:
             axis.legend(loc="best")
     for axis in axes[1]:
         axis.set_xlabel("Time [s]")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def figure_10(run: Run, path: Path) -> Path:

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -43,10 +46,36 @@ def save_npz(path: str | os.PathLike[str], **arrays: np.ndarray) -> None:
         np.savez(file, **arrays)
 
 
-def write_text(path: str | os.PathLike[str], text: str) -> None:
-    """Write a text file atomically."""
+def write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write a file atomically."""
     with atomic_path(path) as temporary:
-        temporary.write_text(text)
+        temporary.write_bytes(data)
+
+
+def write_text(path: str | os.PathLike[str], text: str) -> None:
+    """Write a text file (UTF-8) atomically."""
+    write_bytes(path, text.encode())
+
+
+def json_ready(value: Any) -> Any:
+    """``value`` with numpy scalars and arrays as plain numbers and lists, and inf or NaN (which
+    JSON lacks) as None; anything else unknown as its ``str``."""
+    if isinstance(value, dict):
+        return {str(k): json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple | np.ndarray):
+        return [json_ready(v) for v in value]
+    if isinstance(value, np.generic):
+        return json_ready(value.item())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    return str(value)
+
+
+def write_json(path: str | os.PathLike[str], value: Any) -> None:
+    """Write ``json_ready(value)`` as indented JSON, atomically."""
+    write_text(path, json.dumps(json_ready(value), indent=1, allow_nan=False) + "\n")
 
 
 def reason(error: BaseException) -> str:

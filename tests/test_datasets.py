@@ -188,10 +188,8 @@ def test_episode_scenario_is_a_function_of_config_and_index():
 
 def test_data_do_not_depend_on_the_worker_count(reference, tmp_path):
     """workers=2 (spawned processes) writes byte-identical files to workers=1."""
-    threads = os.environ.get("NUMBA_NUM_THREADS")
     folder = generate_dataset(tmp_path / "two", CONFIG, workers=2, progress=False)
     assert files(folder) == files(reference)
-    assert os.environ.get("NUMBA_NUM_THREADS") == threads  # restored after the pool
 
 
 def test_killed_generation_resumes_to_identical_files(tmp_path):

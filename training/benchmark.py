@@ -32,7 +32,6 @@ given, they replace the default conditions).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import time
@@ -40,15 +39,16 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from classifiers.analytic import AnalyticConfig, AnalyticIsolator
 from classifiers.signatures import EmpiricalConfig, empirical_signature, structural_signature
+from rover_fdir_env.envs.episodes import RewardConfig
 from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from rover_fdir_env.scenarios import FAULT_SCALES, SamplerConfig
-from rover_fdir_env.storage import write_text
+from rover_fdir_env.storage import json_ready, write_json
 from training.datasets import DatasetConfig, EpisodeArrays, generate_dataset, load_dataset
 from training.metrics import EpisodeRecord, evaluate, tradeoff_curve
 from training.reinforcement import RLConfig, train_policy
@@ -281,6 +281,21 @@ class MethodOutput:
     decisions: np.ndarray  # (E, T) str
 
 
+class Method(Protocol):
+    """What the benchmark needs of a diagnoser."""
+
+    name: str
+    threshold: float
+
+    def calibrate(self, validation: EpisodeArrays, target: float) -> None:
+        """Choose the threshold on validation episodes."""
+        ...
+
+    def run(self, arrays: EpisodeArrays) -> MethodOutput:
+        """Scores and decisions on a set of episodes."""
+        ...
+
+
 class AnalyticMethod:
     """The signature-matrix baseline, with its threshold scale matched on validation."""
 
@@ -371,9 +386,10 @@ class ReinforcementMethod:
         persistence: int,
         progress: bool,
         demonstrations: EpisodeArrays | None = None,
+        reward: RewardConfig | None = None,
     ) -> None:
         self.policy = train_policy(
-            sampler, config, out, progress=progress, demonstrations=demonstrations
+            sampler, config, out, progress=progress, demonstrations=demonstrations, reward=reward
         )
         self.persistence = persistence
         self.threshold = 0.5
@@ -390,6 +406,13 @@ class ReinforcementMethod:
         return MethodOutput(
             scores, latched_decisions(scores, classes, self.threshold, follow=False)
         )
+
+
+def calibrated_metrics(method: Method, validation: EpisodeArrays, target: float) -> dict:
+    """Match the method's threshold on the validation episodes to the target false-alarm rate,
+    then score it on them (``training.metrics.evaluate``)."""
+    method.calibrate(validation, target)
+    return evaluate(_records(validation, method.run(validation).decisions))
 
 
 # --- the run ----------------------------------------------------------------------------------
@@ -476,8 +499,7 @@ def run_benchmark(
     }
     outputs: dict[str, dict[str, MethodOutput]] = {}
     for method in methods:
-        method.calibrate(validation, config.target_false_alarm_rate)
-        validation_metrics = evaluate(_records(validation, method.run(validation).decisions))
+        validation_metrics = calibrated_metrics(method, validation, config.target_false_alarm_rate)
         outputs[method.name] = {name: method.run(arrays) for name, arrays in tests.items()}
         records = {
             name: _records(tests[name], o.decisions) for name, o in outputs[method.name].items()
@@ -505,33 +527,14 @@ def run_benchmark(
         "matched_on": "validation episodes",
         **results,
         "timings_s": timings,
-        "config": json.loads(json.dumps(dataclasses.asdict(config), default=list)),
+        "config": dataclasses.asdict(config),
     }
-    results = _finite_or_none(json.loads(json.dumps(results, default=_jsonable)))
-    write_text(out / "metrics.json", json.dumps(results, indent=1, allow_nan=False) + "\n")
+    results = json_ready(results)
+    write_json(out / "metrics.json", results)
     from training.report import write_report
 
     write_report(out, results, tests, outputs)
     return results
-
-
-def _finite_or_none(value: Any) -> Any:
-    """JSON has no inf or NaN: such numbers become null."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite_or_none(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_finite_or_none(v) for v in value]
-    return value
-
-
-def _jsonable(value: object) -> object:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    return str(value)
 
 
 RATIO_BINS = (0.0, 2.0, 5.0, 10.0, 20.0, 50.0, math.inf)

@@ -15,10 +15,13 @@ episode's labels (fault class, mode, profile, magnitude, onset, seed, scenario) 
 Shards are independent files, so each is written atomically and a killed run resumes by
 generating only the shards that are missing.
 
-Episode ``k`` is made from ``SeedSequence(seed, spawn_key=(k,))`` alone, so the data do not depend
-on the worker count or on which shard an episode falls in.  Parallelism: one process already
-runs a shard's episodes on every core (the batched kernel's threads); ``workers > 1`` adds
-processes, each on one core and its own shards, which pays off for many shards on many cores.
+Episode ``k`` is made from ``SeedSequence(seed, spawn_key=(k,))`` alone, and a shard's file is a
+pure function of the config and its index (:func:`make_shard`), so the data do not depend on the
+worker count, the backend or on which shard an episode falls in.  Workers return a shard's bytes
+and only the calling process writes files.  Backends: :class:`LocalBackend` (default) runs
+shards in this process, whose batched kernel already uses every core, or ``workers > 1``
+spawned processes of one core each, which pays off for many shards on many cores;
+``training.distributed.RayBackend`` runs them as Ray tasks on a cluster.
 Because simulation outruns storage, a dataset may also be only its manifest
 (``scenarios_only``): :class:`RegeneratedEpisodes`, a torch ``IterableDataset``, then simulates
 the same episodes on the fly.
@@ -34,7 +37,9 @@ import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
+import numba
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -47,7 +52,7 @@ from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, NO_FAULT, fault_
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
 from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
 from rover_fdir_env.simulation import Run, simulate_batch
-from rover_fdir_env.storage import atomic_path, write_text
+from rover_fdir_env.storage import write_bytes, write_text
 
 FORMAT = "rover-fdir-dataset"
 FORMAT_VERSION = 1
@@ -190,6 +195,25 @@ def _shard_table(config: DatasetConfig, shard: int) -> pa.Table:
     return table.replace_schema_metadata({METADATA_KEY: json.dumps(metadata, sort_keys=True)})
 
 
+def make_shard(config_mapping: dict, shard: int, threads: int | None = None) -> bytes:
+    """The Parquet file of one shard, as bytes: a pure function of the config and the index.
+
+    It takes the config as plain JSON-ready values (``DatasetConfig.to_mapping``) so that any
+    process, local or on a cluster, can run it; ``threads`` caps the kernel's threads there.
+    Whoever calls it stores the bytes (:func:`store_shard`), so workers need no shared disk.
+    """
+    config = DatasetConfig.from_mapping(config_mapping)
+    previous = numba.get_num_threads()
+    numba.set_num_threads(min(threads or previous, previous))
+    try:
+        table = _shard_table(config, shard)
+    finally:
+        numba.set_num_threads(previous)
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, compression="zstd")
+    return sink.getvalue().to_pybytes()
+
+
 def fingerprint(config: DatasetConfig) -> str:
     """Hash of everything that determines the data (config and project version)."""
     text = json.dumps(
@@ -217,15 +241,66 @@ def _shard_complete(folder: Path, shard: int) -> bool:
     return path.exists() and checksum.exists() and checksum.read_text().strip() == _sha256(path)
 
 
-def _write_shard(task: tuple[dict, str, int]) -> int:
-    mapping, folder, shard = task
-    config = DatasetConfig.from_mapping(mapping)
-    path = shard_path(Path(folder), shard)
-    table = _shard_table(config, shard)
-    with atomic_path(path) as temporary:
-        pq.write_table(table, temporary, compression="zstd")
-    write_text(path.with_name(path.name + ".sha256"), _sha256(path) + "\n")
-    return shard
+def store_shard(folder: Path, config: DatasetConfig, shard: int, data: bytes) -> None:
+    """Write one shard's bytes and then its checksum, each atomically, after checking that the
+    bytes are that shard of this dataset (a worker running another project version makes
+    another fingerprint)."""
+    try:
+        metadata = json.loads(pq.read_schema(pa.BufferReader(data)).metadata[METADATA_KEY])
+    except (pa.ArrowInvalid, KeyError, TypeError, json.JSONDecodeError):
+        raise ValueError(f"shard {shard} came back unreadable from its worker") from None
+    expected = fingerprint(config)
+    if metadata.get("fingerprint") != expected or metadata.get("shard") != shard:
+        raise ValueError(
+            f"shard {shard} came back as shard {metadata.get('shard')} of dataset "
+            f"{metadata.get('fingerprint')} (expected {expected}); run the same rover-fdir "
+            f"version ({rover_fdir_env.__version__}) on every worker"
+        )
+    path = shard_path(folder, shard)
+    write_bytes(path, data)
+    write_text(path.with_name(path.name + ".sha256"), hashlib.sha256(data).hexdigest() + "\n")
+
+
+class ShardBackend(Protocol):
+    """Where shards are made: anything that turns shard indices into shard bytes."""
+
+    def make_shards(
+        self, config: DatasetConfig, shards: Sequence[int]
+    ) -> Iterator[tuple[int, bytes]]:
+        """Yield ``(shard, make_shard(...))`` once for each of ``shards``, in any order."""
+        ...
+
+
+@dataclass(frozen=True)
+class LocalBackend:
+    """Shards made on this machine: in this process (``workers=1``, the kernel then uses every
+    core) or in a pool of ``workers`` spawned processes of one kernel thread each."""
+
+    workers: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.workers is not None and (
+            not isinstance(self.workers, int | np.integer) or self.workers < 1
+        ):
+            raise ValueError(f"workers must be an integer >= 1, got {self.workers!r}")
+
+    def make_shards(
+        self, config: DatasetConfig, shards: Sequence[int]
+    ) -> Iterator[tuple[int, bytes]]:
+        mapping = config.to_mapping()
+        workers = max(1, min(self.workers or 1, len(shards)))
+        if workers == 1:
+            for shard in shards:
+                yield shard, make_shard(mapping, shard)
+            return
+        simulate_episodes(config, [0])  # compile (or load) the kernels once, before the workers
+        tasks = [(mapping, shard, 1) for shard in shards]
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            yield from pool.imap_unordered(_indexed_shard, tasks)
+
+
+def _indexed_shard(task: tuple[dict, int, int]) -> tuple[int, bytes]:
+    return task[1], make_shard(*task)
 
 
 def _manifest(config: DatasetConfig) -> dict:
@@ -255,14 +330,20 @@ def generate_dataset(
     config: DatasetConfig,
     workers: int | None = None,
     progress: bool = True,
+    backend: ShardBackend | None = None,
 ) -> Path:
     """Generate (or finish generating) a dataset in ``folder``; returns the folder.
 
-    An existing folder must hold the same dataset (same fingerprint); its complete shards are
-    kept and only the missing ones made, so an interrupted run loses nothing.
+    Shards are made by ``backend`` (default ``LocalBackend(workers)``; a cluster's is
+    :class:`training.distributed.RayBackend`) and stored here, each as soon as it arrives.  An
+    existing folder must hold the same dataset (same fingerprint); its complete shards are kept
+    and only the missing ones made, so an interrupted run loses nothing.  The files do not depend
+    on the backend or its worker count.
     """
-    if workers is not None and (not isinstance(workers, int) or workers < 1):
-        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    if backend is None:
+        backend = LocalBackend(workers)
+    elif workers is not None:
+        raise ValueError("give the worker count to the backend, not to generate_dataset")
     folder = Path(folder)
     manifest_path = folder / MANIFEST
     if folder.is_dir() and not manifest_path.exists() and any(folder.iterdir()):
@@ -283,33 +364,16 @@ def generate_dataset(
     if config.scenarios_only:
         return folder
     missing = [s for s in range(config.n_shards) if not _shard_complete(folder, s)]
-    tasks = [(config.to_mapping(), str(folder), shard) for shard in missing]
-    workers = max(1, min(workers or 1, len(tasks) or 1))
-    bar = tqdm(
+    with tqdm(
         total=config.n_shards,
         initial=config.n_shards - len(missing),
         unit="shard",
         desc=f"dataset {folder.name}",
         disable=not progress,
-    )
-    if workers == 1:
-        for task in tasks:
-            _write_shard(task)
+    ) as bar:
+        for shard, data in backend.make_shards(config, missing):
+            store_shard(folder, config, shard, data)
             bar.update()
-    else:
-        simulate_episodes(config, [0])  # compile (or load) the kernels once, before the workers
-        previous = os.environ.get("NUMBA_NUM_THREADS")
-        os.environ["NUMBA_NUM_THREADS"] = "1"  # one core per worker
-        try:
-            with multiprocessing.get_context("spawn").Pool(workers) as pool:
-                for _ in pool.imap_unordered(_write_shard, tasks):
-                    bar.update()
-        finally:
-            if previous is None:
-                os.environ.pop("NUMBA_NUM_THREADS")
-            else:
-                os.environ["NUMBA_NUM_THREADS"] = previous
-    bar.close()
     return folder
 
 

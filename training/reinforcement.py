@@ -35,7 +35,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 from tqdm import tqdm
 
 from classifiers.policies import ALGORITHMS, ObservationNormaliser, PolicyIsolator
-from rover_fdir_env.envs.episodes import sanitise
+from rover_fdir_env.envs.episodes import RewardConfig, sanitise
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.scenarios import SamplerConfig
 from rover_fdir_env.storage import atomic_path, reason, write_text
@@ -282,15 +282,20 @@ def train_policy(
     out_dir: str | os.PathLike[str] | None = None,
     progress: bool = True,
     demonstrations: EpisodeArrays | None = None,
+    reward: RewardConfig | None = None,
 ) -> TrainedPolicy:
     """Train a policy on episodes from ``sampler``; checkpoints and logs go to ``out_dir``.
 
     With ``demonstrations`` (a dataset sampled at the decision period) the policy is cloned from
-    their labels before PPO fine-tunes it (module docstring).
+    their labels before PPO fine-tunes it (module docstring).  ``reward`` weighs the env's
+    outcomes (default ``RewardConfig()``).
     """
     out = Path(out_dir) if out_dir is not None else None
     base = RoverFDIRSB3VecEnv(
-        num_envs=config.num_envs, sampler=sampler, decision_period=config.decision_period
+        num_envs=config.num_envs,
+        sampler=sampler,
+        reward=reward,
+        decision_period=config.decision_period,
     )
     base.seed(config.seed)
     venv = VecNormalize(base, norm_obs=True, norm_reward=False, clip_obs=OBSERVATION_CLIP)

@@ -13,8 +13,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from rover_fdir_env.fault_classes import NO_FAULT  # noqa: E402
+from rover_fdir_env.plots import save_figure  # noqa: E402
 from rover_fdir_env.scenarios import FAULT_SCALES  # noqa: E402
-from rover_fdir_env.storage import atomic_path, write_text  # noqa: E402
+from rover_fdir_env.storage import write_text  # noqa: E402
 
 HEADLINE = (
     "isolation_accuracy",
@@ -27,11 +28,7 @@ HEADLINE = (
 
 
 def _save(figure: plt.Figure, path: Path) -> str:
-    figure.tight_layout()
-    with atomic_path(path) as temporary:
-        figure.savefig(temporary, format="png", dpi=110)
-    plt.close(figure)
-    return path.name
+    return save_figure(figure, path, dpi=110).name
 
 
 def _fmt(value: Any) -> str:

@@ -1,0 +1,116 @@
+"""Ray, the optional scale-out extra (``pip install 'rover-fdir[ray]'``): shards as Ray tasks.
+
+:class:`RayBackend` is a :class:`training.datasets.ShardBackend`: each missing shard becomes one
+Ray task running :func:`training.datasets.make_shard`, which returns the shard's Parquet bytes;
+the calling process stores them (checksum, atomic rename) as each task finishes.  So the files
+are byte-identical to the local backend's for the same seeds whatever the number of workers,
+the workers need no shared disk, and a worker killed mid-shard costs only that task, which Ray
+runs again (``max_retries``): nothing is lost, and nothing is written twice.
+
+Where Ray runs: in a session already open in this process (``ray.init`` by the caller), else on
+the cluster at ``address`` (``auto`` for the one this machine belongs to, ``ray://HOST:10001``
+for a remote one; ``RAY_ADDRESS`` is honoured as Ray honours it), else on a new local instance
+that lives as long as the generation.  Every node must have this version of rover-fdir
+installed: a shard made by another version carries another fingerprint and is refused.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from types import ModuleType
+
+from rover_fdir_env.errors import ClusterError, require_extra
+from rover_fdir_env.storage import reason
+from training.datasets import DatasetConfig, make_shard, simulate_episodes
+
+INSTALL_PURPOSE = "the Ray backend"
+
+
+@contextlib.contextmanager
+def ray_session(address: str | None = None, num_cpus: int | None = None) -> Iterator[ModuleType]:
+    """Yield the ``ray`` module, connected as the module docstring says; a session opened here
+    is shut down on exit.  ``num_cpus`` sizes a new local instance only."""
+    ray = require_extra("ray", "ray", INSTALL_PURPOSE)
+    if ray.is_initialized():
+        yield ray
+        return
+    local = address is None and not os.environ.get("RAY_ADDRESS")
+    if num_cpus is not None and not local:
+        raise ValueError(
+            "the worker count sizes a local Ray instance only; a cluster's size is its own "
+            "(leave the workers out with --address or RAY_ADDRESS)"
+        )
+    ray.init(
+        address=address,
+        num_cpus=num_cpus if local else None,
+        include_dashboard=False,
+        logging_level=logging.WARNING,
+    )
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+@dataclass(frozen=True)
+class RayBackend:
+    """Shards as Ray tasks of one CPU each, at most ``workers`` at once (default: every CPU of
+    the cluster); a task whose worker dies is run again up to ``max_retries`` times."""
+
+    address: str | None = None
+    workers: int | None = None
+    max_retries: int = 3
+
+    def __post_init__(self) -> None:
+        if self.workers is not None and (not isinstance(self.workers, int) or self.workers < 1):
+            raise ValueError(f"RayBackend.workers must be an integer >= 1, got {self.workers!r}")
+        if not isinstance(self.max_retries, int) or self.max_retries < 0:
+            raise ValueError(
+                f"RayBackend.max_retries must be an integer >= 0, got {self.max_retries!r}"
+            )
+        require_extra("ray", "ray", INSTALL_PURPOSE)  # say so now, before any work
+
+    def make_shards(
+        self, config: DatasetConfig, shards: Sequence[int]
+    ) -> Iterator[tuple[int, bytes]]:
+        if not shards:
+            return
+        local = self.address is None and not os.environ.get("RAY_ADDRESS")
+        with ray_session(self.address, self.workers if local else None) as ray:
+            if local:
+                simulate_episodes(config, [0])  # compile (or load) the kernels before the workers
+            task = ray.remote(make_shard).options(
+                num_cpus=1, max_retries=self.max_retries, retry_exceptions=False
+            )
+            limit = self.workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+            mapping = config.to_mapping()
+            queue, pending = list(shards), {}
+            try:
+                while queue or pending:
+                    while queue and len(pending) < limit:
+                        shard = queue.pop(0)
+                        pending[task.remote(mapping, shard, 1)] = shard
+                    (ready,), _ = ray.wait(list(pending), num_returns=1)
+                    shard = pending.pop(ready)
+                    yield shard, _result(ray, ready, shard, self.max_retries)
+            finally:
+                for ref in pending:
+                    ray.cancel(ref, force=True)
+
+
+def _result(ray: ModuleType, ref: object, shard: int, max_retries: int) -> bytes:
+    """A finished task's bytes; the task's own error as itself, a lost worker as ClusterError."""
+    try:
+        return ray.get(ref)
+    except ray.exceptions.RayTaskError as error:
+        if isinstance(error.cause, ValueError):
+            raise error.cause from None
+        raise ClusterError(f"shard {shard} failed on its Ray worker: {reason(error)}") from None
+    except ray.exceptions.RayError as error:
+        raise ClusterError(
+            f"shard {shard} failed on Ray after {max_retries} retries: {reason(error)}"
+        ) from None
