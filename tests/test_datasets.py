@@ -36,8 +36,10 @@ from training.datasets import (
     fingerprint,
     generate_dataset,
     load_dataset,
+    make_shard,
     read_manifest,
     simulate_episodes,
+    store_shard,
     suite_config,
 )
 
@@ -382,3 +384,19 @@ def test_scenarios_only_dataset_regenerates_the_stored_arrays(arrays, tmp_path):
     batched = list(torch.utils.data.DataLoader(RegeneratedEpisodes(folder), batch_size=5))
     assert len(batched) == 1 and batched[0][0].shape == (5, 40, 84)
     assert np.array_equal(batched[0][0].numpy(), arrays.residuals)
+
+
+def test_a_worker_returning_the_wrong_shard_is_refused(tmp_path):
+    """Whoever stores a shard checks its bytes are that shard of this dataset (a worker of
+    another version or config makes another fingerprint)."""
+    shard_1 = make_shard(CONFIG.to_mapping(), 1)
+    with pytest.raises(ValueError, match=r"shard 0 came back as shard 1 of dataset"):
+        store_shard(tmp_path, CONFIG, 0, shard_1)
+    other = make_shard(dataclasses.replace(CONFIG, seed=9).to_mapping(), 0)
+    with pytest.raises(ValueError, match=r"run the same rover-fdir version \(.*\) on every worker"):
+        store_shard(tmp_path, CONFIG, 0, other)
+    with pytest.raises(ValueError, match=r"shard 0 came back unreadable"):
+        store_shard(tmp_path, CONFIG, 0, b"not parquet")
+    assert list(tmp_path.iterdir()) == []
+    store_shard(tmp_path, CONFIG, 1, shard_1)
+    assert (tmp_path / "shard-00001.parquet").read_bytes() == shard_1

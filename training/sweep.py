@@ -175,7 +175,8 @@ class SweepConfig:
 
     def trial_configs(self, params: Mapping[str, Any]) -> tuple[Any, RewardConfig | None]:
         """The method's config and (RL) reward weights of one trial's drawn ``params``."""
-        values = {**_flat(self.fixed), **params}
+        plain = {k: v for k, v in self.space.items() if not isinstance(v, Mapping)}
+        values = {**_flat(self.fixed), **plain, **params}
         config_cls = METHODS[self.method]
         base = SupervisedConfig() if self.method == "supervised" else FINE_TUNING
         allowed = [f.name for f in dataclasses.fields(config_cls) if f.name not in NON_SWEEPABLE]

@@ -1,0 +1,275 @@
+"""The Ray extra on a local Ray instance this module starts (``ray.init`` with 2 CPUs).
+
+Generation: the Ray backend's shards equal the local backend's byte for byte, whatever the
+number of workers, after a worker is killed mid-shard, and when it finishes a partial dataset.
+Sweeps: trials draw within their bounds, each trial's score is what the metrics module gives the
+same training outside Ray, and a rerun reports the trials it finished instead of training them.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from rover_fdir_env.scenarios import SamplerConfig
+from training.datasets import DatasetConfig, generate_dataset, load_dataset
+from training.sweep import METRICS, SweepConfig, run_sweep, run_trial
+
+ray = pytest.importorskip("ray")
+from training.distributed import RayBackend  # noqa: E402  (needs Ray)
+
+ROOT = Path(__file__).resolve().parents[1]
+_SCRIPT = Path(sys.executable).with_name("rover-fdir")
+ROVER_FDIR = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "rover_fdir_env.cli"]
+SMALL = DatasetConfig(
+    sampler=SamplerConfig(duration=4.0, onset=(1.0, 3.0)), n_episodes=5, seed=0, shard_size=2
+)
+# Shards of about a second each, so that a worker can be caught in the middle of one.
+LONGER = DatasetConfig(
+    sampler=SamplerConfig(duration=20.0, onset=(2.0, 15.0)), n_episodes=48, seed=4, shard_size=8
+)
+
+
+def files(folder: Path) -> dict[str, bytes]:
+    """Every entry of a folder (hidden ones included) with its bytes."""
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        object_store_memory=200 * 2**20,
+        log_to_driver=False,
+        logging_level=logging.WARNING,
+    )
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def small_reference(tmp_path_factory) -> Path:
+    return generate_dataset(tmp_path_factory.mktemp("local"), SMALL, workers=1, progress=False)
+
+
+# --- generation -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_ray_shards_equal_the_local_backend_byte_for_byte(
+    cluster, small_reference, tmp_path, workers
+):
+    folder = generate_dataset(
+        tmp_path / "ray", SMALL, backend=RayBackend(workers=workers), progress=False
+    )
+    assert files(folder) == files(small_reference)
+
+
+def _shard_workers() -> list[int]:
+    """Pids of Ray workers executing ``make_shard`` now (Ray titles a busy worker after its
+    task)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        try:
+            title = (entry / "cmdline").read_bytes().split(b"\0")[0]
+        except OSError:
+            continue
+        if title.startswith(b"ray::make_shard"):
+            pids.append(int(entry.name))
+    return pids
+
+
+def test_a_worker_killed_mid_shard_is_retried_and_the_output_is_identical(cluster, tmp_path):
+    reference = generate_dataset(tmp_path / "local", LONGER, workers=1, progress=False)
+    killed: list[int] = []
+    stop = threading.Event()
+
+    def kill_one_busy_worker() -> None:
+        while not stop.is_set():
+            busy = _shard_workers()
+            if busy:
+                os.kill(busy[0], signal.SIGKILL)
+                killed.append(busy[0])
+                return
+            time.sleep(0.005)
+
+    killer = threading.Thread(target=kill_one_busy_worker)
+    killer.start()
+    try:
+        folder = generate_dataset(tmp_path / "ray", LONGER, backend=RayBackend(), progress=False)
+    finally:
+        stop.set()
+        killer.join()
+    assert len(killed) == 1, "no worker was caught mid-shard"
+    with pytest.raises(ProcessLookupError):
+        os.kill(killed[0], 0)  # it really died
+    assert files(folder) == files(reference)  # complete, nothing lost or duplicated
+    assert len(files(folder)) == 1 + 2 * LONGER.n_shards
+
+
+def test_ray_backend_finishes_a_partial_local_dataset(cluster, small_reference, tmp_path):
+    folder = Path(shutil.copytree(small_reference, tmp_path / "partial"))
+    (folder / "shard-00001.parquet").unlink()
+    (folder / "shard-00002.parquet").write_bytes(b"half a shard")
+    generate_dataset(folder, SMALL, backend=RayBackend(), progress=False)
+    assert files(folder) == files(small_reference)
+
+
+def test_cli_generate_on_its_own_local_ray_instance(small_reference, tmp_path):
+    """Without a session in the calling process the CLI starts (and stops) a local instance."""
+    sampler = tmp_path / "sampler.toml"
+    sampler.write_text("duration = 4.0\nonset = [1.0, 3.0]\n")
+    folder = tmp_path / "cli"
+    argv = ["generate", "--backend", "ray", "--workers", "2", "--out", folder, "--episodes", "5",
+            "--seed", "0", "--shard-size", "2", "--sampler", sampler]  # fmt: skip
+    environment = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    result = subprocess.run(
+        [*ROVER_FDIR, *map(str, argv)], cwd=ROOT, env=environment, capture_output=True, text=True
+    )
+    assert result.returncode == 0, result.stderr
+    assert "5 episodes in 3 shards" in result.stdout
+    assert files(folder) == files(small_reference)
+
+
+# --- sweeps -----------------------------------------------------------------------------------
+
+SUPERVISED_SWEEP = {
+    "method": "supervised",
+    "samples": 3,
+    "metric": "classification_accuracy",
+    "seed": 7,
+    "data": {
+        "train_episodes": 24,
+        "validation_episodes": 12,
+        "sampler": {"duration": 10.0, "onset": [2.0, 8.0]},
+    },
+    "fixed": {"epochs": 3},
+    "search": {
+        "learning_rate": {"loguniform": [1e-3, 1e-2]},
+        "model": {"choice": ["cnn", "gru"]},
+    },
+}
+
+
+@pytest.fixture(scope="module")
+def supervised_sweep(cluster, tmp_path_factory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("sweep")
+    best = run_sweep(out, SweepConfig.from_mapping(SUPERVISED_SWEEP), progress=False)
+    return out, best
+
+
+def test_sweep_draws_every_trial_within_its_search_space(supervised_sweep):
+    out, best = supervised_sweep
+    trials = json.loads((out / "trials.json").read_text())
+    assert [t["trial"] for t in trials] == ["trial-00000", "trial-00001", "trial-00002"]
+    assert all(t["error"] is None for t in trials)
+    for trial in trials:
+        assert 1e-3 <= trial["params"]["learning_rate"] <= 1e-2
+        assert trial["params"]["model"] in ("cnn", "gru")
+        assert set(trial["metrics"]) == set(METRICS)
+        assert 0.0 <= trial["metrics"]["classification_accuracy"] <= 1.0
+    assert len({t["params"]["learning_rate"] for t in trials}) == 3
+
+
+def test_best_json_holds_the_best_trial_and_its_full_config(supervised_sweep):
+    out, best = supervised_sweep
+    trials = json.loads((out / "trials.json").read_text())
+    values = [t["metrics"]["classification_accuracy"] for t in trials]
+    assert best == json.loads((out / "best.json").read_text())
+    assert best["value"] == max(values)
+    winner = next(t for t in trials if t["trial"] == best["trial"])
+    assert winner["metrics"]["classification_accuracy"] == max(values)
+    assert best["config"]["learning_rate"] == winner["params"]["learning_rate"]
+    assert best["config"]["model"] == winner["params"]["model"]
+    assert best["config"]["epochs"] == 3 and best["config"]["seed"] == 7
+    assert (out / "summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    trial_folder = out / "tune" / "sweep" / best["trial"]
+    assert (trial_folder / f"classifier-{best['config']['model']}.pt").exists()
+
+
+def test_a_trial_scores_what_the_same_training_scores_outside_ray(supervised_sweep, tmp_path):
+    out, best = supervised_sweep
+    config = SweepConfig.from_mapping(SUPERVISED_SWEEP)
+    train = load_dataset(out / "datasets" / "train")
+    validation = load_dataset(out / "datasets" / "validation")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.cpus_per_trial)  # as the trial ran
+    try:
+        metrics = run_trial(config, best["params"], train, validation, tmp_path)
+    finally:
+        torch.set_num_threads(threads)
+    recorded = {k: np.nan if v is None else v for k, v in best["metrics"].items()}
+    np.testing.assert_array_equal(list(metrics.values()), [recorded[k] for k in metrics])
+
+
+def test_a_rerun_reports_finished_trials_and_trains_only_the_missing_one(
+    supervised_sweep, tmp_path
+):
+    out = Path(shutil.copytree(supervised_sweep[0], tmp_path / "rerun"))
+    first = json.loads((out / "trials.json").read_text())
+    # A record says what the trial scored: a marked one must come back as it is, untrained.
+    marked = json.loads((out / "trials" / "trial-00000.json").read_text())
+    marked["metrics"]["classification_accuracy"] = 0.123
+    (out / "trials" / "trial-00000.json").write_text(json.dumps(marked))
+    (out / "trials" / "trial-00002.json").unlink()  # as if interrupted during trial 2
+    run_sweep(out, SweepConfig.from_mapping(SUPERVISED_SWEEP), progress=False)
+    again = json.loads((out / "trials.json").read_text())
+    assert again[0]["metrics"]["classification_accuracy"] == 0.123
+    assert again[1:] == first[1:]  # trial 2 trained again to the same draw and the same score
+    assert (out / "trials" / "trial-00002.json").exists()
+
+
+def test_a_folder_holding_another_sweep_is_refused(supervised_sweep):
+    other = SweepConfig.from_mapping({**SUPERVISED_SWEEP, "seed": 8})
+    with pytest.raises(ValueError, match="holds another sweep"):
+        run_sweep(supervised_sweep[0], other, progress=False)
+
+
+def test_rl_sweep_draws_reward_weights_and_trains_a_policy_per_trial(cluster, tmp_path):
+    config = SweepConfig.from_mapping(
+        {
+            "method": "rl",
+            "samples": 2,
+            "seed": 1,
+            "data": {
+                "train_episodes": 8,
+                "validation_episodes": 8,
+                "sampler": {"duration": 6.0, "onset": [1.0, 4.0]},
+            },
+            "fixed": {
+                "total_timesteps": 256,
+                "num_envs": 4,
+                "n_steps": 32,
+                "batch_size": 64,
+                "n_epochs": 1,
+                "demonstration_epochs": 1,
+            },  # fmt: skip
+            "search": {
+                "learning_rate": {"loguniform": [1e-5, 1e-4]},
+                "reward": {"false_alarm_penalty": {"uniform": [0.5, 2.0]}},
+            },
+        }
+    )
+    best = run_sweep(tmp_path, config, progress=False)
+    trials = json.loads((tmp_path / "trials.json").read_text())
+    assert len(trials) == 2 and all(t["error"] is None for t in trials)
+    for trial in trials:
+        assert 0.5 <= trial["params"]["reward.false_alarm_penalty"] <= 2.0
+        assert (tmp_path / "tune" / "sweep" / trial["trial"] / "policy" / "policy.pt").exists()
+    winner = next(t for t in trials if t["trial"] == best["trial"])
+    assert best["reward"]["false_alarm_penalty"] == winner["params"]["reward.false_alarm_penalty"]
+    assert best["reward"]["correct_bonus"] == 1.0  # the weights not drawn keep their defaults
+    assert best["config"]["learning_rate"] == winner["params"]["learning_rate"]
