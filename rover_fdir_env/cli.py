@@ -96,17 +96,16 @@ def _generate(args: argparse.Namespace) -> None:
         shard_size=args.shard_size,
         scenarios_only=args.scenarios_only,
     )
-    if args.backend == "ray":
-        from training.distributed import RayBackend
+    if args.backend == "local":
+        if args.address is not None:
+            raise UsageError("rover-fdir generate: --address needs --backend ray")
+        folder = generate_dataset(args.out, config, workers=args.workers)
+    else:
+        from training.distributed import RayBackend, ray_session
 
         backend = RayBackend(address=args.address, workers=args.workers)
-    elif args.address is not None:
-        raise UsageError("rover-fdir generate: --address needs --backend ray")
-    else:
-        backend = None
-    folder = generate_dataset(
-        args.out, config, workers=None if backend else args.workers, backend=backend
-    )
+        with ray_session(args.address, args.workers):  # connect before writing anything
+            folder = generate_dataset(args.out, config, backend=backend)
     print(
         f"dataset in {folder}: {config.n_episodes} episodes in {config.n_shards} shards"
         + (" (scenarios only)" if config.scenarios_only else "")

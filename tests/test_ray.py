@@ -144,6 +144,23 @@ def test_cli_generate_on_its_own_local_ray_instance(small_reference, tmp_path):
     assert files(folder) == files(small_reference)
 
 
+@pytest.mark.parametrize("address", ["127.0.0.1:1", "ray://127.0.0.1:1"])
+def test_an_address_where_no_cluster_answers_is_refused_at_once(tmp_path, address):
+    folder = tmp_path / "never"
+    result = subprocess.run(
+        [*ROVER_FDIR, "generate", "--backend", "ray", "--address", address, "--out", str(folder)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,  # ray.init alone would retry for minutes
+    )
+    assert result.returncode == 2
+    assert result.stderr.splitlines() == [
+        f"rover-fdir: error: no Ray cluster answers at {address}: [Errno 111] Connection refused"
+    ]
+    assert not folder.exists()  # connected before writing anything
+
+
 # --- sweeps -----------------------------------------------------------------------------------
 
 SUPERVISED_SWEEP = {

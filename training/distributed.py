@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import socket
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from types import ModuleType
@@ -38,15 +39,11 @@ def ray_session(address: str | None = None, num_cpus: int | None = None) -> Iter
     if ray.is_initialized():
         yield ray
         return
-    local = address is None and not os.environ.get("RAY_ADDRESS")
-    if num_cpus is not None and not local:
-        raise ValueError(
-            "the worker count sizes a local Ray instance only; a cluster's size is its own "
-            "(leave the workers out with --address or RAY_ADDRESS)"
-        )
+    if address is not None:
+        _check_reachable(address)
     ray.init(
         address=address,
-        num_cpus=num_cpus if local else None,
+        num_cpus=num_cpus if starts_locally(address) else None,
         include_dashboard=False,
         logging_level=logging.WARNING,
     )
@@ -54,6 +51,23 @@ def ray_session(address: str | None = None, num_cpus: int | None = None) -> Iter
         yield ray
     finally:
         ray.shutdown()
+
+
+def starts_locally(address: str | None) -> bool:
+    """Whether Ray runs on this machine: no ``address`` and no ``RAY_ADDRESS``."""
+    return address is None and not os.environ.get("RAY_ADDRESS")
+
+
+def _check_reachable(address: str) -> None:
+    """Fail fast on ``HOST:PORT`` (or ``ray://HOST:PORT``) that nothing listens on: ``ray.init``
+    would retry such an address for minutes before giving up."""
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        return  # "auto", "local" and other forms Ray resolves itself
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=10.0).close()
+    except OSError as error:
+        raise ConnectionError(f"no Ray cluster answers at {address}: {reason(error)}") from None
 
 
 @dataclass(frozen=True)
@@ -79,9 +93,8 @@ class RayBackend:
     ) -> Iterator[tuple[int, bytes]]:
         if not shards:
             return
-        local = self.address is None and not os.environ.get("RAY_ADDRESS")
-        with ray_session(self.address, self.workers if local else None) as ray:
-            if local:
+        with ray_session(self.address, self.workers) as ray:
+            if starts_locally(self.address):
                 simulate_episodes(config, [0])  # compile (or load) the kernels before the workers
             task = ray.remote(make_shard).options(
                 num_cpus=1, max_retries=self.max_retries, retry_exceptions=False

@@ -355,8 +355,8 @@ def run_sweep(
     from training.distributed import RayBackend, ray_session
 
     out = Path(out_dir).resolve()
-    _claim(out, config)
-    with ray_session(address):
+    with ray_session(address):  # connect before writing anything
+        _claim(out, config)
         # Sweep data: seeds apart from the benchmark's splits (seed, seed + 1, ...), so a sweep
         # on the benchmark's training sampler never draws its test episodes.
         backend = RayBackend(address=address)
