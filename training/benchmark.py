@@ -49,7 +49,14 @@ from rover_fdir_env.envs.episodes import RewardConfig
 from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from rover_fdir_env.scenarios import FAULT_SCALES, SamplerConfig
 from rover_fdir_env.storage import json_ready, write_json
-from training.datasets import DatasetConfig, EpisodeArrays, generate_dataset, load_dataset
+from training.datasets import (
+    DatasetConfig,
+    EpisodeArrays,
+    LocalBackend,
+    ShardBackend,
+    generate_dataset,
+    load_dataset,
+)
 from training.metrics import EpisodeRecord, evaluate, tradeoff_curve
 from training.reinforcement import RLConfig, train_policy
 from training.supervised import SupervisedConfig, train_classifier
@@ -193,18 +200,20 @@ def read_scenarios_file(path: str | os.PathLike[str]) -> dict[str, Any]:
 # --- data -------------------------------------------------------------------------------------
 
 
-def _dataset(
+def dataset_split(
     folder: Path,
     sampler: SamplerConfig,
     n_episodes: int,
     seed: int,
-    workers: int | None,
+    backend: ShardBackend,
     progress: bool,
 ) -> EpisodeArrays:
+    """One split (train, validation, a test condition): generated or resumed in ``folder`` at
+    the decision period, then loaded."""
     config = DatasetConfig(
         sampler=sampler, n_episodes=n_episodes, seed=seed, stride=10, shard_size=32
     )
-    generate_dataset(folder, config, workers=workers, progress=progress)
+    generate_dataset(folder, config, progress=progress, backend=backend)
     return load_dataset(folder)
 
 
@@ -450,24 +459,25 @@ def run_benchmark(
 
     clock = started
     data = out / "datasets"
-    train = _dataset(
-        data / "train", config.train_sampler, config.train_episodes, config.seed, workers, progress
+    backend = LocalBackend(workers)
+    train = dataset_split(
+        data / "train", config.train_sampler, config.train_episodes, config.seed, backend, progress
     )
-    validation = _dataset(
+    validation = dataset_split(
         data / "validation",
         config.train_sampler,
         config.validation_episodes,
         config.seed + 1,
-        workers,
+        backend,
         progress,
     )
     tests = {
-        name: _dataset(
+        name: dataset_split(
             data / f"test-{name}",
             config.condition_sampler(name),
             config.test_episodes_per_condition,
             config.seed + 2 + k,
-            workers,
+            backend,
             progress,
         )
         for k, name in enumerate(config.conditions)

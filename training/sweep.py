@@ -72,14 +72,9 @@ from training.benchmark import (
     ReinforcementMethod,
     SupervisedMethod,
     calibrated_metrics,
+    dataset_split,
 )
-from training.datasets import (
-    DatasetConfig,
-    EpisodeArrays,
-    ShardBackend,
-    generate_dataset,
-    load_dataset,
-)
+from training.datasets import EpisodeArrays
 from training.reinforcement import RLConfig
 from training.supervised import SupervisedConfig
 
@@ -129,9 +124,14 @@ class SweepConfig:
             raise ValueError(
                 f"sweep metric must be one of {', '.join(METRICS)}; got {self.metric!r}"
             )
-        for name in ("samples", "cpus_per_trial", "persistence", "train_episodes"):
+        for name in (
+            "samples",
+            "cpus_per_trial",
+            "persistence",
+            "train_episodes",
+            "validation_episodes",
+        ):
             _check_count(name, getattr(self, name))
-        _check_count("validation_episodes", self.validation_episodes)
         if self.max_concurrent_trials is not None:
             _check_count("max_concurrent_trials", self.max_concurrent_trials)
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -333,14 +333,6 @@ def run_trial(
 # --- the sweep --------------------------------------------------------------------------------
 
 
-def _dataset(
-    folder: Path, config: SweepConfig, n_episodes: int, seed: int, backend: ShardBackend | None
-) -> EpisodeArrays:
-    dataset = DatasetConfig(sampler=config.sampler, n_episodes=n_episodes, seed=seed, stride=10)
-    generate_dataset(folder, dataset, backend=backend)
-    return load_dataset(folder)
-
-
 def run_sweep(
     out_dir: str | os.PathLike[str],
     config: SweepConfig,
@@ -360,15 +352,22 @@ def run_sweep(
         # Sweep data: seeds apart from the benchmark's splits (seed, seed + 1, ...), so a sweep
         # on the benchmark's training sampler never draws its test episodes.
         backend = RayBackend(address=address)
-        train = _dataset(
-            out / "datasets" / "train", config, config.train_episodes, 1000 + config.seed, backend
+        data = out / "datasets"
+        train = dataset_split(
+            data / "train",
+            config.sampler,
+            config.train_episodes,
+            1000 + config.seed,
+            backend,
+            progress,
         )
-        validation = _dataset(
-            out / "datasets" / "validation",
-            config,
+        validation = dataset_split(
+            data / "validation",
+            config.sampler,
             config.validation_episodes,
             2000 + config.seed,
             backend,
+            progress,
         )
         trials = tuning.fit(config, out, train, validation, progress)
     scored = [t for t in trials if t["error"] is None and _finite(t["metrics"][config.metric])]
