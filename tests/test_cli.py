@@ -163,8 +163,20 @@ def test_generate_scenarios_only(capsys, tmp_path):
         ([], "noise_levle = 1.0\n"),
         ([], "duration = 3.0\n"),  # the default onset range does not fit
         ([], "duration = [3.0\n"),
+        (["--address", "auto"], None),
+        (["--backend", "spark"], None),
+        (["--backend", "ray", "--workers", "0"], None),
     ],
-    ids=["no-episodes", "no-shard-size", "unknown-key", "onset-past-end", "broken-toml"],
+    ids=[
+        "no-episodes",
+        "no-shard-size",
+        "unknown-key",
+        "onset-past-end",
+        "broken-toml",
+        "address-without-ray",
+        "unknown-backend",
+        "no-ray-workers",
+    ],  # fmt: skip
 )
 def test_bad_generate_input_writes_nothing(capsys, tmp_path, extra, sampler_text):
     folder = tmp_path / "data"

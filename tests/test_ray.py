@@ -17,17 +17,20 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from rover_fdir_env import cli
 from rover_fdir_env.scenarios import SamplerConfig
 from training.datasets import DatasetConfig, generate_dataset, load_dataset
-from training.sweep import METRICS, SweepConfig, run_sweep, run_trial
+from training.sweep import REPORTED, SweepConfig, run_sweep, run_trial
 
 ray = pytest.importorskip("ray")
+from rover_fdir_env.errors import ClusterError  # noqa: E402
 from training.distributed import RayBackend  # noqa: E402  (needs Ray)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,46 +81,86 @@ def test_ray_shards_equal_the_local_backend_byte_for_byte(
     assert files(folder) == files(small_reference)
 
 
+def _parent(pid: int) -> int:
+    # /proc/PID/stat: "pid (name) state ppid ..."; the name may hold spaces, not ")"
+    return int((Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[1])
+
+
+def _descends_from_this_process(pid: int) -> bool:
+    while pid > 1:
+        pid = _parent(pid)
+        if pid == os.getpid():
+            return True
+    return False
+
+
 def _shard_workers() -> list[int]:
-    """Pids of Ray workers executing ``make_shard`` now (Ray titles a busy worker after its
-    task)."""
+    """Pids of this test's Ray workers executing ``make_shard`` now (Ray titles a busy worker
+    after its task; the workers descend from the raylet this process started)."""
     pids = []
     for entry in Path("/proc").iterdir():
         try:
             title = (entry / "cmdline").read_bytes().split(b"\0")[0]
-        except OSError:
-            continue
-        if title.startswith(b"ray::make_shard"):
-            pids.append(int(entry.name))
+            if title.startswith(b"ray::make_shard") and _descends_from_this_process(
+                int(entry.name)
+            ):
+                pids.append(int(entry.name))
+        except (OSError, ValueError):
+            continue  # gone meanwhile, or not a process
     return pids
 
 
-def test_a_worker_killed_mid_shard_is_retried_and_the_output_is_identical(cluster, tmp_path):
-    reference = generate_dataset(tmp_path / "local", LONGER, workers=1, progress=False)
+def _kill_first_busy_worker(killed: list[int], stop: threading.Event) -> None:
+    while not stop.is_set():
+        busy = _shard_workers()
+        if busy:
+            os.kill(busy[0], signal.SIGKILL)
+            killed.append(busy[0])
+            return
+        time.sleep(0.005)
+
+
+def _generate_killing_one_worker(folder: Path, backend: RayBackend) -> list[int]:
+    """Generate LONGER while a thread SIGKILLs the first worker it catches mid-shard."""
     killed: list[int] = []
     stop = threading.Event()
-
-    def kill_one_busy_worker() -> None:
-        while not stop.is_set():
-            busy = _shard_workers()
-            if busy:
-                os.kill(busy[0], signal.SIGKILL)
-                killed.append(busy[0])
-                return
-            time.sleep(0.005)
-
-    killer = threading.Thread(target=kill_one_busy_worker)
+    killer = threading.Thread(target=_kill_first_busy_worker, args=(killed, stop))
     killer.start()
     try:
-        folder = generate_dataset(tmp_path / "ray", LONGER, backend=RayBackend(), progress=False)
+        generate_dataset(folder, LONGER, backend=backend, progress=False)
     finally:
         stop.set()
         killer.join()
+    return killed
+
+
+@pytest.fixture(scope="module")
+def longer_reference(tmp_path_factory) -> Path:
+    return generate_dataset(tmp_path_factory.mktemp("longer"), LONGER, workers=1, progress=False)
+
+
+def test_a_worker_killed_mid_shard_is_retried_and_the_output_is_identical(
+    cluster, longer_reference, tmp_path
+):
+    killed = _generate_killing_one_worker(tmp_path / "ray", RayBackend())
     assert len(killed) == 1, "no worker was caught mid-shard"
     with pytest.raises(ProcessLookupError):
         os.kill(killed[0], 0)  # it really died
-    assert files(folder) == files(reference)  # complete, nothing lost or duplicated
-    assert len(files(folder)) == 1 + 2 * LONGER.n_shards
+    assert files(tmp_path / "ray") == files(longer_reference)  # nothing lost or duplicated
+    assert len(files(longer_reference)) == 1 + 2 * LONGER.n_shards
+
+
+def test_a_shard_out_of_retries_fails_the_run_but_keeps_every_other_shard(
+    cluster, longer_reference, tmp_path
+):
+    folder = tmp_path / "ray"
+    with pytest.raises(ClusterError, match=r"1 shard\(s\) lost their Ray worker more than 0 times"):
+        _generate_killing_one_worker(folder, RayBackend(max_retries=0))
+    stored = files(folder)
+    assert len(stored) == 1 + 2 * (LONGER.n_shards - 1)  # all but the lost shard, no .tmp
+    assert all(stored[name] == files(longer_reference)[name] for name in stored)
+    generate_dataset(folder, LONGER, backend=RayBackend(), progress=False)  # makes only that one
+    assert files(folder) == files(longer_reference)
 
 
 def test_ray_backend_finishes_a_partial_local_dataset(cluster, small_reference, tmp_path):
@@ -155,30 +198,33 @@ def test_an_address_where_no_cluster_answers_is_refused_at_once(tmp_path, addres
         timeout=120,  # ray.init alone would retry for minutes
     )
     assert result.returncode == 2
-    assert result.stderr.splitlines() == [
-        f"rover-fdir: error: no Ray cluster answers at {address}: [Errno 111] Connection refused"
-    ]
+    (line,) = result.stderr.splitlines()
+    assert line.startswith(f"rover-fdir: error: no Ray cluster answers at {address}: ")
+    assert "refused" in line
     assert not folder.exists()  # connected before writing anything
 
 
 # --- sweeps -----------------------------------------------------------------------------------
 
-SUPERVISED_SWEEP = {
-    "method": "supervised",
-    "samples": 3,
-    "metric": "classification_accuracy",
-    "seed": 7,
-    "data": {
-        "train_episodes": 24,
-        "validation_episodes": 12,
-        "sampler": {"duration": 10.0, "onset": [2.0, 8.0]},
-    },
-    "fixed": {"epochs": 3},
-    "search": {
-        "learning_rate": {"loguniform": [1e-3, 1e-2]},
-        "model": {"choice": ["cnn", "gru"]},
-    },
-}
+TOML_OF_SUPERVISED_SWEEP = """\
+method = "supervised"
+samples = 3
+metric = "classification_accuracy"
+seed = 7
+[data]
+train_episodes = 24
+validation_episodes = 12
+[data.sampler]
+duration = 10.0
+onset = [2.0, 8.0]
+[fixed]
+epochs = 3
+[search]
+learning_rate = { loguniform = [1e-3, 1e-2] }
+model = { choice = ["cnn", "gru"] }
+"""
+
+SUPERVISED_SWEEP = tomllib.loads(TOML_OF_SUPERVISED_SWEEP)
 
 
 @pytest.fixture(scope="module")
@@ -196,7 +242,7 @@ def test_sweep_draws_every_trial_within_its_search_space(supervised_sweep):
     for trial in trials:
         assert 1e-3 <= trial["params"]["learning_rate"] <= 1e-2
         assert trial["params"]["model"] in ("cnn", "gru")
-        assert set(trial["metrics"]) == set(METRICS)
+        assert set(trial["metrics"]) == set(REPORTED)
         assert 0.0 <= trial["metrics"]["classification_accuracy"] <= 1.0
     assert len({t["params"]["learning_rate"] for t in trials}) == 3
 
@@ -247,6 +293,27 @@ def test_a_rerun_reports_finished_trials_and_trains_only_the_missing_one(
     assert again[0]["metrics"]["classification_accuracy"] == 0.123
     assert again[1:] == first[1:]  # trial 2 trained again to the same draw and the same score
     assert (out / "trials" / "trial-00002.json").exists()
+
+
+def test_cli_sweep_prints_the_best_trial(supervised_sweep, tmp_path, capsys):
+    """The CLI in this process (it joins the open Ray session), on a copy of a finished sweep."""
+    out = Path(shutil.copytree(supervised_sweep[0], tmp_path / "cli"))
+    sweep_file = tmp_path / "sweep.toml"
+    sweep_file.write_text(TOML_OF_SUPERVISED_SWEEP)
+    assert cli.main(["sweep", "--config", str(sweep_file), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    best = supervised_sweep[1]
+    assert printed[0] == (
+        f"best of 3 trials (0 failed): classification_accuracy {best['value']:.3f} "
+        f"with {best['params']}"
+    )
+    assert json.loads((out / "best.json").read_text()) == best
+
+
+def test_a_sweep_through_ray_client_is_refused(tmp_path):
+    with pytest.raises(ValueError, match=r"does not run through Ray Client \(ray://\)"):
+        run_sweep(tmp_path, SweepConfig.from_mapping(SUPERVISED_SWEEP), address="ray://h:10001")
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_folder_holding_another_sweep_is_refused(supervised_sweep):

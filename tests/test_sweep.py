@@ -91,7 +91,15 @@ def test_the_config_round_trips_through_its_mapping():
         (("search", "model"), {"choice": ["cnn", "mlp"]}, r"model must be one of cnn, gru"),
         (("search", "learning_rate"), {"choice": ["fast"]}, r"do not fit SupervisedConfig's"),
         (("search", "reward"), {"correct_bonus": 2.0}, r"\['reward.correct_bonus'\] are not"),
-        (("search",), {}, r"sweep search must name at least one field"),
+        (("search",), {}, r"sweep search must draw at least one field"),
+        (("search",), {"epochs": 4}, r"must draw at least one field .*plain values belong in"),
+        (("search",), 3, r"sweep \[search\] must be a table, got 3"),
+        (("fixed",), 3, r"sweep \[fixed\] must be a table, got 3"),
+        (("data",), 3, r"sweep \[data\] must be a table, got 3"),
+        (("search", "reward"), 3, r"sweep reward \(a table of RewardConfig weights\) must be"),
+        (("seed",), True, r"sweep seed must be an integer >= 0, got True"),
+        (("target_false_alarm_rate",), "x", r"target_false_alarm_rate must be in \[0, 1\]"),
+        (("search", "learning_rate"), {"uniform": [True, 2]}, r"uniform needs \[low, high\]"),
     ],
 )
 def test_bad_sweep_files_are_refused_naming_the_field(path, value, message):
@@ -100,7 +108,8 @@ def test_bad_sweep_files_are_refused_naming_the_field(path, value, message):
 
 
 def test_bad_reward_bounds_are_refused_before_any_trial():
-    mapping = {**BASE, "method": "rl", "fixed": {}, "search": {"reward": {"delay_penalty": -1}}}
+    reward = {"delay_penalty": {"uniform": [-1.0, 0.1]}}
+    mapping = {**BASE, "method": "rl", "fixed": {}, "search": {"reward": reward}}
     with pytest.raises(
         ValueError, match=r"RewardConfig.delay_penalty must be a finite number >= 0"
     ):

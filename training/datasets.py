@@ -48,11 +48,12 @@ from tqdm import tqdm
 
 import rover_fdir_env
 from classifiers.signatures import structural_signature
+from rover_fdir_env.checks import check_count
 from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, NO_FAULT, fault_class
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
 from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
 from rover_fdir_env.simulation import Run, simulate_batch
-from rover_fdir_env.storage import write_bytes, write_text
+from rover_fdir_env.storage import json_ready, write_bytes, write_text
 
 FORMAT = "rover-fdir-dataset"
 FORMAT_VERSION = 1
@@ -77,13 +78,8 @@ class DatasetConfig:
 
     def __post_init__(self) -> None:
         for name in ("n_episodes", "stride", "shard_size"):
-            value = getattr(self, name)
-            if not isinstance(value, int | np.integer) or value < 1:
-                raise ValueError(f"DatasetConfig.{name} must be an integer >= 1, got {value!r}")
-        if not isinstance(self.seed, int | np.integer) or self.seed < 0:
-            raise ValueError(
-                f"DatasetConfig.seed must be a non-negative integer, got {self.seed!r}"
-            )
+            check_count(f"DatasetConfig.{name}", getattr(self, name))
+        check_count("DatasetConfig.seed", self.seed, minimum=0)
 
     @property
     def n_shards(self) -> int:
@@ -93,7 +89,7 @@ class DatasetConfig:
     def to_mapping(self) -> dict:
         """JSON-ready form (the manifest's ``config``)."""
         mapping = dataclasses.asdict(self)
-        mapping["sampler"] = json.loads(json.dumps(dataclasses.asdict(self.sampler), default=list))
+        mapping["sampler"] = json_ready(dataclasses.asdict(self.sampler))
         return mapping
 
     @classmethod
@@ -168,6 +164,12 @@ def simulate_episodes(
     """Simulate the given episodes in one batch; return the runs and the stored sample rows."""
     scenarios = [episode_scenario(config, k) for k in episodes]
     return simulate_batch(scenarios, suite_config(config), dt=DT), sample_rows(config)
+
+
+def warm_up(config: DatasetConfig) -> None:
+    """Compile (or load) the kernels in this process once, so that worker processes started
+    after it on this machine load them from the cache instead of each compiling them."""
+    simulate_episodes(config, [0])
 
 
 def _shard_table(config: DatasetConfig, shard: int) -> pa.Table:
@@ -279,10 +281,8 @@ class LocalBackend:
     workers: int | None = None
 
     def __post_init__(self) -> None:
-        if self.workers is not None and (
-            not isinstance(self.workers, int | np.integer) or self.workers < 1
-        ):
-            raise ValueError(f"workers must be an integer >= 1, got {self.workers!r}")
+        if self.workers is not None:
+            check_count("workers", self.workers)
 
     def make_shards(
         self, config: DatasetConfig, shards: Sequence[int]
@@ -293,7 +293,7 @@ class LocalBackend:
             for shard in shards:
                 yield shard, make_shard(mapping, shard)
             return
-        simulate_episodes(config, [0])  # compile (or load) the kernels once, before the workers
+        warm_up(config)
         tasks = [(mapping, shard, 1) for shard in shards]
         with multiprocessing.get_context("spawn").Pool(workers) as pool:
             yield from pool.imap_unordered(_indexed_shard, tasks)

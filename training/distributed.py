@@ -24,9 +24,10 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from types import ModuleType
 
+from rover_fdir_env.checks import check_count
 from rover_fdir_env.errors import ClusterError, require_extra
 from rover_fdir_env.storage import reason
-from training.datasets import DatasetConfig, make_shard, simulate_episodes
+from training.datasets import DatasetConfig, make_shard, warm_up
 
 INSTALL_PURPOSE = "the Ray backend"
 
@@ -39,11 +40,14 @@ def ray_session(address: str | None = None, num_cpus: int | None = None) -> Iter
     if ray.is_initialized():
         yield ray
         return
-    if address is not None:
-        _check_reachable(address)
+    target = address or os.environ.get("RAY_ADDRESS")
+    if target:
+        _check_reachable(target)
     ray.init(
-        address=address,
-        num_cpus=num_cpus if starts_locally(address) else None,
+        # "local" starts a new instance even on a machine where `ray start` left a cluster,
+        # which a bare ray.init() would join.
+        address=target or "local",
+        num_cpus=None if target else num_cpus,
         include_dashboard=False,
         logging_level=logging.WARNING,
     )
@@ -80,28 +84,28 @@ class RayBackend:
     max_retries: int = 3
 
     def __post_init__(self) -> None:
-        if self.workers is not None and (not isinstance(self.workers, int) or self.workers < 1):
-            raise ValueError(f"RayBackend.workers must be an integer >= 1, got {self.workers!r}")
-        if not isinstance(self.max_retries, int) or self.max_retries < 0:
-            raise ValueError(
-                f"RayBackend.max_retries must be an integer >= 0, got {self.max_retries!r}"
-            )
+        if self.workers is not None:
+            check_count("RayBackend.workers", self.workers)
+        check_count("RayBackend.max_retries", self.max_retries, minimum=0)
         require_extra("ray", "ray", INSTALL_PURPOSE)  # say so now, before any work
 
     def make_shards(
         self, config: DatasetConfig, shards: Sequence[int]
     ) -> Iterator[tuple[int, bytes]]:
+        """Yield each shard as its task finishes.  A shard whose worker was lost more than
+        ``max_retries`` times does not stop the others: every shard that can be made is
+        yielded (and so stored) before :class:`ClusterError` names the lost ones."""
         if not shards:
             return
         with ray_session(self.address, self.workers) as ray:
             if starts_locally(self.address):
-                simulate_episodes(config, [0])  # compile (or load) the kernels before the workers
+                warm_up(config)
             task = ray.remote(make_shard).options(
                 num_cpus=1, max_retries=self.max_retries, retry_exceptions=False
             )
             limit = self.workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
             mapping = config.to_mapping()
-            queue, pending = list(shards), {}
+            queue, pending, lost = list(shards), {}, {}
             try:
                 while queue or pending:
                     while queue and len(pending) < limit:
@@ -109,21 +113,23 @@ class RayBackend:
                         pending[task.remote(mapping, shard, 1)] = shard
                     (ready,), _ = ray.wait(list(pending), num_returns=1)
                     shard = pending.pop(ready)
-                    yield shard, _result(ray, ready, shard, self.max_retries)
+                    try:
+                        data = ray.get(ready)
+                    except ray.exceptions.RayTaskError as error:
+                        if isinstance(error.cause, ValueError):  # the same for every shard
+                            raise error.cause from None
+                        raise ClusterError(f"shard {shard} failed: {reason(error)}") from None
+                    except ray.exceptions.RayError as error:
+                        lost[shard] = reason(error)
+                        continue
+                    yield shard, data
             finally:
                 for ref in pending:
                     ray.cancel(ref, force=True)
-
-
-def _result(ray: ModuleType, ref: object, shard: int, max_retries: int) -> bytes:
-    """A finished task's bytes; the task's own error as itself, a lost worker as ClusterError."""
-    try:
-        return ray.get(ref)
-    except ray.exceptions.RayTaskError as error:
-        if isinstance(error.cause, ValueError):
-            raise error.cause from None
-        raise ClusterError(f"shard {shard} failed on its Ray worker: {reason(error)}") from None
-    except ray.exceptions.RayError as error:
-        raise ClusterError(
-            f"shard {shard} failed on Ray after {max_retries} retries: {reason(error)}"
-        ) from None
+            if lost:
+                first = min(lost)
+                raise ClusterError(
+                    f"{len(lost)} shard(s) lost their Ray worker more than {self.max_retries} "
+                    f"times (shards {sorted(lost)}; shard {first}: {lost[first]}); the others "
+                    "are stored, and running the generation again makes only the lost ones"
+                )

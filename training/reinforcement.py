@@ -38,7 +38,7 @@ from classifiers.policies import ALGORITHMS, ObservationNormaliser, PolicyIsolat
 from rover_fdir_env.envs.episodes import RewardConfig, sanitise
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.scenarios import SamplerConfig
-from rover_fdir_env.storage import atomic_path, reason, write_text
+from rover_fdir_env.storage import atomic_path, json_ready, reason, write_text
 from training.datasets import EpisodeArrays
 
 OBSERVATION_CLIP = 10.0
@@ -188,7 +188,7 @@ def save_policy(
         torch.save(tensors, temporary)
     description = {
         "config": asdict(config),
-        "sampler": json.loads(json.dumps(asdict(sampler), default=list)),
+        "sampler": json_ready(asdict(sampler)),
         "residual_names": list(residual_names),
         "observation_clip": normaliser.clip,
     }

@@ -61,11 +61,12 @@ from typing import Any
 
 import numpy as np
 
+from rover_fdir_env.checks import check_count
 from rover_fdir_env.envs.episodes import REWARD_FIELDS, RewardConfig
 from rover_fdir_env.errors import ClusterError, require_extra
 from rover_fdir_env.plots import save_figure
 from rover_fdir_env.scenarios import SamplerConfig
-from rover_fdir_env.storage import write_json
+from rover_fdir_env.storage import json_ready, write_json
 from training.benchmark import (
     FINE_TUNING,
     TRAIN_SAMPLER,
@@ -84,13 +85,16 @@ METHODS: dict[str, type] = {"supervised": SupervisedConfig, "rl": RLConfig}
 METRICS: dict[str, str] = {
     "isolation_accuracy": "max",
     "classification_accuracy": "max",
-    "false_alarm_rate": "min",
     "missed_detection_rate": "min",
     "mean_hamming_distance": "min",
     "mean_detection_delay_s": "min",
     "mean_isolation_delay_s": "min",
 }
-"""Validation figures a sweep can optimise, each with its direction; every trial reports all."""
+"""Validation figures a sweep can optimise, each with its direction.  The false-alarm rate is
+not one: every trial's threshold is matched to the same target on these episodes."""
+
+REPORTED = (*METRICS, "false_alarm_rate")
+"""What every trial reports."""
 
 DISTRIBUTIONS = ("uniform", "loguniform", "randint", "choice", "grid")
 REWARD_PREFIX = "reward."
@@ -131,18 +135,21 @@ class SweepConfig:
             "train_episodes",
             "validation_episodes",
         ):
-            _check_count(name, getattr(self, name))
+            check_count(f"sweep {name}", getattr(self, name))
         if self.max_concurrent_trials is not None:
-            _check_count("max_concurrent_trials", self.max_concurrent_trials)
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"sweep seed must be an integer >= 0, got {self.seed!r}")
-        if not 0.0 <= self.target_false_alarm_rate <= 1.0:
+            check_count("sweep max_concurrent_trials", self.max_concurrent_trials)
+        check_count("sweep seed", self.seed, minimum=0)
+        rate = self.target_false_alarm_rate
+        if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0.0 <= rate <= 1.0:
             raise ValueError(
                 f"sweep target_false_alarm_rate must be in [0, 1], "
                 f"got {self.target_false_alarm_rate!r}"
             )
-        if not self.search:
-            raise ValueError("sweep search must name at least one field to draw")
+        if not self.drawn:
+            raise ValueError(
+                "sweep search must draw at least one field ({kind = [...]}); plain values "
+                "belong in [fixed]"
+            )
         overlap = sorted(set(self.space) & set(_flat(self.fixed)))
         if overlap:
             raise ValueError(f"sweep fields {overlap} are both in [search] and in [fixed]")
@@ -207,9 +214,11 @@ class SweepConfig:
     @classmethod
     def from_mapping(cls, mapping: Mapping[str, Any]) -> SweepConfig:
         """A sweep from the TOML file's tables (module docstring), every key checked."""
-        values = dict(mapping)
-        data = dict(values.pop("data", {}))
-        sampler = dict(data.pop("sampler", {}))
+        values = dict(_table("the sweep file", mapping))
+        data = dict(_table("[data]", values.pop("data", {})))
+        sampler = dict(_table("[data.sampler]", data.pop("sampler", {})))
+        for name in ("search", "fixed"):
+            _table(f"[{name}]", values.get(name, {}))
         allowed = {f.name for f in dataclasses.fields(cls)} - {
             "sampler",
             "train_episodes",
@@ -231,7 +240,7 @@ class SweepConfig:
 
     def to_mapping(self) -> dict[str, Any]:
         """The sweep file's form, JSON-ready (``from_mapping`` reads it back)."""
-        values = json.loads(json.dumps(dataclasses.asdict(self), default=list))
+        values = json_ready(dataclasses.asdict(self))
         values["data"] = {
             "train_episodes": values.pop("train_episodes"),
             "validation_episodes": values.pop("validation_episodes"),
@@ -249,17 +258,16 @@ def read_sweep_file(path: str | os.PathLike[str]) -> SweepConfig:
         raise ValueError(f"{path} is not valid TOML: {error}") from None
 
 
-def _check_count(name: str, value: Any) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"sweep {name} must be an integer >= 1, got {value!r}")
+def _table(name: str, value: Any) -> Mapping[str, Any]:
+    if not isinstance(value, Mapping):
+        raise ValueError(f"sweep {name} must be a table, got {value!r}")
+    return value
 
 
 def _flat(table: Mapping[str, Any]) -> dict[str, Any]:
     """``[search]`` with its ``[search.reward]`` subtable as ``reward.NAME`` keys."""
     flat = {k: v for k, v in table.items() if k != "reward"}
-    reward = table.get("reward", {})
-    if not isinstance(reward, Mapping):
-        raise ValueError("sweep 'reward' must be a table of RewardConfig weights")
+    reward = _table("reward (a table of RewardConfig weights)", table.get("reward", {}))
     flat.update({REWARD_PREFIX + k: v for k, v in reward.items()})
     return flat
 
@@ -283,7 +291,9 @@ def _spec_values(name: str, spec: Any) -> list[Any]:
         raise ValueError(f"sweep search {name!r}: {kind} needs a non-empty list, got {values!r}")
     if kind in ("choice", "grid"):
         return values
-    if len(values) != 2 or not all(isinstance(v, int | float) for v in values):
+    if len(values) != 2 or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in values
+    ):
         raise ValueError(f"sweep search {name!r}: {kind} needs [low, high], got {values!r}")
     low, high = values
     if not low < high or (kind == "loguniform" and low <= 0):
@@ -327,7 +337,7 @@ def run_trial(
             reward=reward,
         )
     metrics = calibrated_metrics(method, validation, config.target_false_alarm_rate)
-    return {name: math.nan if metrics[name] is None else float(metrics[name]) for name in METRICS}
+    return {name: math.nan if metrics[name] is None else float(metrics[name]) for name in REPORTED}
 
 
 # --- the sweep --------------------------------------------------------------------------------
@@ -346,6 +356,13 @@ def run_sweep(
     from training import tuning
     from training.distributed import RayBackend, ray_session
 
+    if (address or os.environ.get("RAY_ADDRESS", "")).startswith("ray://"):
+        # Through Ray Client, Tune's driver runs on the head node and would keep the trial
+        # records there, out of reach of the rerun that resumes from them.
+        raise ValueError(
+            "rover-fdir sweep does not run through Ray Client (ray://); run it on a node of "
+            "the cluster with --address auto"
+        )
     out = Path(out_dir).resolve()
     with ray_session(address):  # connect before writing anything
         _claim(out, config)
@@ -370,7 +387,14 @@ def run_sweep(
             progress,
         )
         trials = tuning.fit(config, out, train, validation, progress)
-    scored = [t for t in trials if t["error"] is None and _finite(t["metrics"][config.metric])]
+    write_json(out / "trials.json", trials)
+    unfinished = [t["trial"] for t in trials if t["error"] is None and not t["metrics"]]
+    if unfinished:
+        raise ClusterError(
+            f"{len(unfinished)} of {len(trials)} trials did not finish ({', '.join(unfinished)}); "
+            "run the sweep again to finish them"
+        )
+    scored = [t for t in trials if t["error"] is None and _finite(t["metrics"].get(config.metric))]
     if not scored:
         errors = [t["error"] for t in trials if t["error"]]
         raise ClusterError(
@@ -388,14 +412,13 @@ def run_sweep(
         "value": best["metrics"][config.metric],
         "trial": best["trial"],
         "params": best["params"],
-        "config": json.loads(json.dumps(dataclasses.asdict(method_config), default=list)),
+        "config": dataclasses.asdict(method_config),
         "reward": None if reward is None else dataclasses.asdict(reward),
         "metrics": best["metrics"],
         "n_trials": len(trials),
         "n_failed": sum(t["error"] is not None for t in trials),
         "sweep": config.to_mapping(),
     }
-    write_json(out / "trials.json", trials)
     write_json(out / "best.json", summary)
     summary_plot(trials, config, best, out / "summary.png")
     return summary
@@ -413,7 +436,7 @@ def _claim(out: Path, config: SweepConfig) -> None:
             existing = json.loads(path.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError):
             raise ValueError(f"{path} is corrupted; choose an empty folder") from None
-        if existing != json.loads(json.dumps(config.to_mapping())):
+        if existing != config.to_mapping():
             raise ValueError(
                 f"{out} holds another sweep (its {SWEEP_FILE} differs); choose an empty folder"
             )
@@ -453,8 +476,10 @@ def _finite(value: Any) -> bool:
 
 
 def summary_plot(trials: list[dict], config: SweepConfig, best: dict, path: Path) -> Path:
-    """The metric of every trial, then against each drawn parameter (best trial in red)."""
+    """The metric of every trial with the best so far, then the metric against each drawn
+    parameter (best trial in red, failed or undefined trials left out)."""
     import matplotlib.pyplot as plt  # after rover_fdir_env.plots chose the Agg backend
+    from matplotlib.ticker import MaxNLocator
 
     drawn = config.drawn
     figure, axes = plt.subplots(
@@ -462,22 +487,25 @@ def summary_plot(trials: list[dict], config: SweepConfig, best: dict, path: Path
     )
     values = np.array(
         [
-            t["metrics"][config.metric] if _finite(t["metrics"][config.metric]) else np.nan
+            t["metrics"][config.metric] if _finite(t["metrics"].get(config.metric)) else np.nan
             for t in trials
         ]
     )
     colours = ["tab:red" if t is best else "tab:blue" for t in trials]
     order = axes[0, 0]
-    order.bar(range(len(trials)), np.nan_to_num(values), color=colours)
+    running = np.fmax.accumulate(values) if config.mode == "max" else np.fmin.accumulate(values)
+    order.step(range(len(trials)), running, where="post", color="grey", label="best so far")
+    order.scatter(range(len(trials)), values, c=colours, zorder=3)
+    order.xaxis.set_major_locator(MaxNLocator(integer=True))
     order.set_xlabel("trial")
     order.set_ylabel(config.metric)
+    order.legend(fontsize=8)
     order.set_title(f"{config.method}: {config.metric} ({config.mode}) on validation", fontsize=9)
     for axis, name in zip(axes[0, 1:], drawn, strict=True):
         x = [t["params"][name] for t in trials]
         if all(isinstance(v, int | float) and not isinstance(v, bool) for v in x):
             positions = np.asarray(x, dtype=float)
-            kind = next(iter(config.space[name]))
-            if kind == "loguniform":
+            if next(iter(config.space[name])) == "loguniform":
                 axis.set_xscale("log")
         else:
             labels = sorted({str(v) for v in x})
@@ -486,5 +514,9 @@ def summary_plot(trials: list[dict], config: SweepConfig, best: dict, path: Path
         axis.scatter(positions, values, c=colours)
         axis.set_xlabel(name)
         axis.set_ylabel(config.metric)
-    figure.suptitle(f"{len(trials)} trials; best {best['trial']}", fontsize=10)
+    figure.suptitle(
+        f"{len(trials)} trials; best {best['trial']}: {config.metric} "
+        f"{best['metrics'][config.metric]:.3f}",
+        fontsize=10,
+    )
     return save_figure(figure, path)

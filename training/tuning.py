@@ -8,8 +8,11 @@ seed, so the same sweep file draws the same trials; each trial is named by its i
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -19,27 +22,27 @@ from ray import tune
 from tqdm import tqdm
 
 from training.datasets import EpisodeArrays
-from training.sweep import METRICS, SweepConfig, finished_trials, record_trial, run_trial
-
-DISTRIBUTIONS = {
-    "uniform": lambda bounds: tune.uniform(float(bounds[0]), float(bounds[1])),
-    "loguniform": lambda bounds: tune.loguniform(float(bounds[0]), float(bounds[1])),
-    "randint": lambda bounds: tune.randint(bounds[0], bounds[1]),
-    "choice": tune.choice,
-    "grid": tune.grid_search,
-}
-"""The sweep file's distributions as Ray Tune's."""
+from training.sweep import REPORTED, SweepConfig, finished_trials, record_trial, run_trial
 
 
 def param_space(config: SweepConfig) -> dict[str, Any]:
     """The search space in Tune's terms: flat names, plain values passed through."""
-    space = {}
+    space: dict[str, Any] = {}
     for name, spec in config.space.items():
-        if name in config.drawn:
-            ((kind, values),) = spec.items()
-            space[name] = DISTRIBUTIONS[kind](values)
-        else:
+        if name not in config.drawn:
             space[name] = spec
+            continue
+        ((kind, values),) = spec.items()
+        if kind == "uniform":
+            space[name] = tune.uniform(float(values[0]), float(values[1]))
+        elif kind == "loguniform":
+            space[name] = tune.loguniform(float(values[0]), float(values[1]))
+        elif kind == "randint":
+            space[name] = tune.randint(values[0], values[1])
+        elif kind == "choice":
+            space[name] = tune.choice(values)
+        else:  # "grid", the last of training.sweep.DISTRIBUTIONS
+            space[name] = tune.grid_search(values)
     return space
 
 
@@ -78,13 +81,20 @@ class TrialProgress(tune.Callback):
     """A tqdm bar over finished trials with the best score so far (Tune's tables are off)."""
 
     def __init__(self, config: SweepConfig, out: Path, show: bool) -> None:
-        self.out = out
+        self.out, self.total, self.show = out, config.n_trials, show
         self.metric, self.sign = config.metric, 1.0 if config.mode == "max" else -1.0
         self.best = -math.inf
-        self.bar = tqdm(total=config.n_trials, unit="trial", desc="sweep", disable=not show)
+        self.bar: tqdm | None = None
+
+    def setup(self, **info: Any) -> None:
+        # Made here, not in __init__: Tune pickles its callbacks, and a bar holds the terminal.
+        self.bar = tqdm(total=self.total, unit="trial", desc="sweep", disable=not self.show)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "bar": None}
 
     def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-        metrics = {name: trial.last_result.get(name, math.nan) for name in METRICS}
+        metrics = {name: trial.last_result.get(name, math.nan) for name in REPORTED}
         record_trial(self.out, trial_name(trial), trial.config, metrics)
         value = metrics[self.metric]
         if math.isfinite(value) and self.sign * value > self.best:
@@ -98,6 +108,21 @@ class TrialProgress(tune.Callback):
 
     def on_experiment_end(self, trials: list, **info: Any) -> None:
         self.bar.close()
+
+
+@contextlib.contextmanager
+def _environment(**variables: str) -> Iterator[None]:
+    """Set environment variables for the duration of the block."""
+    previous = {name: os.environ.get(name) for name in variables}
+    os.environ.update(variables)
+    try:
+        yield
+    finally:
+        for name, value in previous.items():
+            if value is None:
+                os.environ.pop(name)
+            else:
+                os.environ[name] = value
 
 
 def fit(
@@ -138,16 +163,26 @@ def fit(
             storage_path=str(out / "tune"),
             verbose=0,
             callbacks=[TrialProgress(config, out, progress)],
+            failure_config=tune.FailureConfig(max_failures=2),  # a lost trial worker
         ),
     )
+    with _environment(
+        # Ctrl-C raises KeyboardInterrupt (as everywhere in rover-fdir) instead of going to
+        # Tune's handler, which stops the trials and returns as if the sweep had finished.
+        TUNE_DISABLE_SIGINT_HANDLER="1",
+        # Tune's newer console output prints its configuration table even at verbose=0.
+        RAY_AIR_NEW_OUTPUT="0",
+    ):
+        results = tuner.fit()
     trials = []
-    for result in tuner.fit():
+    for result in results:
         metrics = result.metrics or {}
         trials.append(
             {
                 "trial": Path(result.path).name,
                 "params": result.config,
-                "metrics": {name: metrics.get(name) for name in METRICS},
+                # empty when the trial never reported (it did not finish)
+                "metrics": {name: metrics[name] for name in REPORTED if name in metrics},
                 # the last line of a trial's traceback is its exception and message
                 "error": None
                 if result.error is None
