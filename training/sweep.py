@@ -4,13 +4,14 @@ A sweep trains one method (the supervised classifier or the RL policy) once per 
 with hyper-parameters drawn from a search space, and scores every trial the way the benchmark
 scores a method: its threshold is matched on the *validation* episodes to the target false-alarm
 rate, then ``training.metrics.evaluate`` scores those episodes, and ``metric`` picks the best
-trial.  The test conditions of the benchmark are never touched, so a sweep cannot tune on them.
+trial.  The same episodes stop the supervised training early, so the best score is optimistic;
+the benchmark's test conditions are never touched, so a sweep cannot tune on them.
 
 The sweep file (TOML)::
 
     method = "supervised"            # or "rl"
     samples = 8                      # trials; with grid entries, trials per grid point
-    metric = "isolation_accuracy"    # one of METRICS (its direction is known)
+    metric = "isolation_accuracy"    # one of METRICS (each has its direction)
     seed = 0                         # draws of the search and the data
     cpus_per_trial = 1
     max_concurrent_trials = 2        # default: as many as the cluster's CPUs allow
@@ -320,7 +321,7 @@ def run_trial(
     out: Path,
 ) -> dict[str, float]:
     """Train one method with the trial's ``params`` and score it on the validation episodes;
-    returns every figure of ``METRICS`` (NaN where undefined, e.g. no isolated fault)."""
+    returns every figure of ``REPORTED`` (NaN where undefined, e.g. no isolated fault)."""
     method_config, reward = config.trial_configs(params)
     if config.method == "supervised":
         method = SupervisedMethod(
@@ -479,7 +480,7 @@ def summary_plot(trials: list[dict], config: SweepConfig, best: dict, path: Path
     """The metric of every trial with the best so far, then the metric against each drawn
     parameter (best trial in red, failed or undefined trials left out)."""
     import matplotlib.pyplot as plt  # after rover_fdir_env.plots chose the Agg backend
-    from matplotlib.ticker import MaxNLocator
+    from matplotlib.ticker import MaxNLocator, NullFormatter
 
     drawn = config.drawn
     figure, axes = plt.subplots(
@@ -503,14 +504,17 @@ def summary_plot(trials: list[dict], config: SweepConfig, best: dict, path: Path
     order.set_title(f"{config.method}: {config.metric} ({config.mode}) on validation", fontsize=9)
     for axis, name in zip(axes[0, 1:], drawn, strict=True):
         x = [t["params"][name] for t in trials]
-        if all(isinstance(v, int | float) and not isinstance(v, bool) for v in x):
-            positions = np.asarray(x, dtype=float)
-            if next(iter(config.space[name])) == "loguniform":
-                axis.set_xscale("log")
-        else:
-            labels = sorted({str(v) for v in x})
+        ((kind, choices),) = config.space[name].items()
+        if kind in ("choice", "grid"):  # categories, in the file's order
+            labels = [str(v) for v in choices]
             positions = np.array([labels.index(str(v)) for v in x], dtype=float)
             axis.set_xticks(range(len(labels)), labels)
+            axis.set_xlim(-0.5, len(labels) - 0.5)
+        else:
+            positions = np.asarray(x, dtype=float)
+            if kind == "loguniform":
+                axis.set_xscale("log")
+                axis.xaxis.set_minor_formatter(NullFormatter())
         axis.scatter(positions, values, c=colours)
         axis.set_xlabel(name)
         axis.set_ylabel(config.metric)
