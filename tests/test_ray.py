@@ -52,6 +52,7 @@ def files(folder: Path) -> dict[str, bytes]:
 
 @pytest.fixture(scope="module")
 def cluster():
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # as rover-fdir's own sessions
     ray.init(
         num_cpus=2,
         include_dashboard=False,

@@ -30,6 +30,7 @@ from rover_fdir_env.storage import reason
 from training.datasets import DatasetConfig, make_shard, warm_up
 
 INSTALL_PURPOSE = "the Ray backend"
+USAGE_STATS = "RAY_USAGE_STATS_ENABLED"
 
 
 @contextlib.contextmanager
@@ -43,6 +44,10 @@ def ray_session(address: str | None = None, num_cpus: int | None = None) -> Iter
     target = address or os.environ.get("RAY_ADDRESS")
     if target:
         _check_reachable(target)
+    else:
+        # A local instance made for one command reports no usage statistics to Ray's servers
+        # unless the user asked for it (RAY_USAGE_STATS_ENABLED=1).
+        os.environ.setdefault(USAGE_STATS, "0")
     ray.init(
         # "local" starts a new instance even on a machine where `ray start` left a cluster,
         # which a bare ray.init() would join.
