@@ -112,12 +112,29 @@ def _generate(args: argparse.Namespace) -> None:
     )
 
 
+def _best_config(path: Path | None, method: str, default):
+    """The config a sweep's best.json holds (``--config``), else ``default``; and RL's reward."""
+    if path is None:
+        return default, None
+    from training.sweep import read_best
+
+    return read_best(path, method)
+
+
+def _with_flags(config, **flags):
+    """``config`` with the flags that were given on the command line (not None)."""
+    import dataclasses
+
+    return dataclasses.replace(config, **{k: v for k, v in flags.items() if v is not None})
+
+
 def _train_supervised(args: argparse.Namespace) -> None:
     from training.datasets import load_dataset
     from training.supervised import SupervisedConfig, train_classifier
 
+    config, _ = _best_config(args.config, "supervised", SupervisedConfig())
+    config = _with_flags(config, model=args.model, epochs=args.epochs, seed=args.seed)
     train, validation = load_dataset(args.train), load_dataset(args.validation)
-    config = SupervisedConfig(model=args.model, epochs=args.epochs, seed=args.seed)
     classifier = train_classifier(train, validation, config, log_dir=args.out / "tensorboard")
     path = args.out / f"classifier-{config.model}.pt"
     classifier.save(path)
@@ -130,7 +147,9 @@ def _train_supervised(args: argparse.Namespace) -> None:
 def _train_rl(args: argparse.Namespace) -> None:
     from training.reinforcement import RLConfig, train_policy
 
-    config = RLConfig(
+    config, reward = _best_config(args.config, "rl", RLConfig())
+    config = _with_flags(
+        config,
         algorithm=args.algorithm,
         total_timesteps=args.timesteps,
         num_envs=args.num_envs,
@@ -141,7 +160,9 @@ def _train_rl(args: argparse.Namespace) -> None:
         from training.datasets import load_dataset
 
         demonstrations = load_dataset(args.demonstrations)
-    policy = train_policy(_sampler(args.sampler), config, args.out, demonstrations=demonstrations)
+    policy = train_policy(
+        _sampler(args.sampler), config, args.out, demonstrations=demonstrations, reward=reward
+    )
     rewards = policy.episode_rewards[-200:]
     mean = sum(rewards) / len(rewards) if rewards else float("nan")
     print(f"wrote {policy.checkpoint}: mean return of the last {len(rewards)} episodes {mean:.3f}")
@@ -201,6 +222,8 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.Namespace], None]]] = {
 }
 
 
+BEST_CONFIG_HELP = "a sweep's best.json: train with its config (flags given here override it)"
+FROM_CONFIG = "default: --config's, else %sConfig's"
 RAY_ADDRESS_HELP = (
     "Ray cluster to run on: auto, HOST:6379 or ray://HOST:10001 "
     "(default: RAY_ADDRESS, else a new local Ray instance)"
@@ -270,18 +293,20 @@ def build_parser() -> argparse.ArgumentParser:
     supervised.add_argument(
         "--validation", type=Path, required=True, help="validation dataset folder"
     )
-    supervised.add_argument("--model", choices=("cnn", "gru"), default="cnn")
-    supervised.add_argument("--epochs", type=int, default=40)
-    supervised.add_argument("--seed", type=int, default=0)
+    supervised.add_argument("--config", type=Path, help=BEST_CONFIG_HELP)
+    supervised.add_argument("--model", choices=("cnn", "gru"), help=FROM_CONFIG % "Supervised")
+    supervised.add_argument("--epochs", type=int, help=FROM_CONFIG % "Supervised")
+    supervised.add_argument("--seed", type=int, help=FROM_CONFIG % "Supervised")
     supervised.add_argument(
         "--out", type=Path, required=True, help="folder for checkpoint and logs"
     )
 
     rl = commands.add_parser("train-rl", help=COMMANDS["train-rl"][0])
-    rl.add_argument("--algorithm", choices=("ppo", "dqn"), default="ppo")
-    rl.add_argument("--timesteps", type=int, default=100_000)
-    rl.add_argument("--num-envs", type=int, default=32)
-    rl.add_argument("--seed", type=int, default=0)
+    rl.add_argument("--config", type=Path, help=BEST_CONFIG_HELP + " and reward weights")
+    rl.add_argument("--algorithm", choices=("ppo", "dqn"), help=FROM_CONFIG % "RL")
+    rl.add_argument("--timesteps", type=int, help=FROM_CONFIG % "RL")
+    rl.add_argument("--num-envs", type=int, help=FROM_CONFIG % "RL")
+    rl.add_argument("--seed", type=int, help=FROM_CONFIG % "RL")
     rl.add_argument("--sampler", type=Path, help="TOML file of SamplerConfig fields")
     rl.add_argument(
         "--demonstrations", type=Path, help="dataset folder to clone the policy from before PPO"

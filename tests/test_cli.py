@@ -6,6 +6,9 @@ the real exit status and that no traceback reaches the terminal.
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +17,11 @@ import numpy as np
 import pytest
 
 from rover_fdir_env import Fault, SensorNoise, cli, simulate
-from training.datasets import load_dataset, read_manifest
+from rover_fdir_env.envs.episodes import RewardConfig
+from rover_fdir_env.scenarios import SamplerConfig
+from training.datasets import DatasetConfig, generate_dataset, load_dataset, read_manifest
+from training.reinforcement import RLConfig
+from training.supervised import TrainedClassifier
 
 ROOT = Path(__file__).resolve().parents[1]
 _SCRIPT = Path(sys.executable).with_name("rover-fdir")
@@ -263,3 +270,73 @@ def test_console_script_benchmark_bad_scenarios(tmp_path):
     )  # fmt: skip
     assert_one_line_refusal(result.returncode, result.stdout, result.stderr)
     assert not (tmp_path / "bench").exists()
+
+
+# --- training from a sweep's best.json -------------------------------------------------------
+
+
+def best_json(path: Path, method: str, config: dict, reward: dict | None = None) -> Path:
+    """The part of a sweep's best.json that the training commands read."""
+    path.write_text(json.dumps({"method": method, "config": config, "reward": reward}))
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny_datasets(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("tiny")
+    config = DatasetConfig(
+        sampler=SamplerConfig(duration=4.0, onset=(1.0, 3.0)), n_episodes=4, shard_size=4
+    )
+    generate_dataset(folder / "train", config, progress=False)
+    generate_dataset(folder / "val", dataclasses.replace(config, seed=1), progress=False)
+    return folder
+
+
+def test_train_supervised_takes_a_sweeps_best_config(capsys, tmp_path, tiny_datasets):
+    config = {"model": "gru", "epochs": 5, "batch_size": 2, "learning_rate": 1e-3,
+              "weight_decay": 0.0, "patience": 2, "seed": 3}  # fmt: skip
+    path = best_json(tmp_path / "best.json", "supervised", config)
+    argv = ["train-supervised", "--train", tiny_datasets / "train", "--validation",
+            tiny_datasets / "val", "--config", path, "--epochs", "1",
+            "--out", tmp_path / "run"]  # fmt: skip
+    code, out, err = run_main(capsys, argv)
+    assert code == 0, err
+    trained = TrainedClassifier.load(tmp_path / "run" / "classifier-gru.pt")
+    assert dataclasses.asdict(trained.config) == {**config, "epochs": 1}  # the flag overrides
+    assert len(trained.history) == 1
+
+
+def test_train_rl_takes_a_sweeps_best_config_and_reward(capsys, tmp_path):
+    config = dataclasses.asdict(RLConfig(n_steps=16, batch_size=32, n_epochs=1, learning_rate=1e-5))
+    reward = dataclasses.asdict(RewardConfig(false_alarm_penalty=2.5, delay_penalty=0.05))
+    path = best_json(tmp_path / "best.json", "rl", config, reward)
+    argv = ["train-rl", "--config", path, "--timesteps", "64", "--num-envs", "2", "--out",
+            tmp_path / "run"]  # fmt: skip
+    code, out, err = run_main(capsys, argv)
+    assert code == 0, err
+    description = json.loads((tmp_path / "run" / "policy" / "policy.json").read_text())
+    assert description["reward"] == reward
+    expected = {**config, "total_timesteps": 64, "num_envs": 2, "net_arch": [128, 128]}
+    assert description["config"] == expected
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        ("{ not json", r"is not a sweep's best.json \(not JSON\)"),
+        ('{"config": {}}', r"is not a sweep's best.json \(it names no method and config\)"),
+        ('{"method": "rl", "config": {}}', r"holds the best rl config; this command trains super"),
+        ('{"method": "supervised", "config": {"lr": 1}}', r"does not fit this rover-fdir"),
+        ('{"method": "supervised", "config": {"epochs": 0}}', r"SupervisedConfig.epochs must be"),
+    ],
+    ids=["not-json", "not-best", "other-method", "unknown-field", "bad-value"],
+)
+def test_train_supervised_refuses_a_bad_best_json_in_one_line(capsys, tmp_path, content, message):
+    path = tmp_path / "best.json"
+    path.write_text(content)
+    argv = ["train-supervised", "--train", tmp_path, "--validation", tmp_path, "--config", path,
+            "--out", tmp_path / "run"]  # fmt: skip
+    code, out, err = run_main(capsys, argv)
+    assert_one_line_refusal(code, out, err)
+    assert re.search(message, err), err
+    assert not (tmp_path / "run").exists()

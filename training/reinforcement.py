@@ -176,8 +176,10 @@ def save_policy(
     config: RLConfig,
     sampler: SamplerConfig,
     residual_names: tuple[str, ...],
+    reward: RewardConfig | None = None,
 ) -> None:
-    """Write ``policy.pt`` (tensors) and ``policy.json`` (config) atomically."""
+    """Write ``policy.pt`` (tensors) and ``policy.json`` (config, and the reward weights it was
+    trained with, for the record) atomically."""
     path.mkdir(parents=True, exist_ok=True)
     tensors = {
         "policy": model.policy.state_dict(),
@@ -189,6 +191,7 @@ def save_policy(
     description = {
         "config": asdict(config),
         "sampler": json_ready(asdict(sampler)),
+        "reward": asdict(reward or RewardConfig()),
         "residual_names": list(residual_names),
         "observation_clip": normaliser.clip,
     }
@@ -309,7 +312,7 @@ def train_policy(
     def save() -> None:
         if out is not None:
             normaliser = ObservationNormaliser.from_running(venv.obs_rms, OBSERVATION_CLIP)
-            save_policy(out / "policy", model, normaliser, config, sampler, names)
+            save_policy(out / "policy", model, normaliser, config, sampler, names, reward)
 
     callback = _Progress(config.total_timesteps, config.checkpoint_every, save, progress)
     # One env step is ~0.1 ms of kernel work for the whole batch: spread over threads it costs

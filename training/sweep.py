@@ -67,7 +67,7 @@ from rover_fdir_env.envs.episodes import REWARD_FIELDS, RewardConfig
 from rover_fdir_env.errors import ClusterError, require_extra
 from rover_fdir_env.plots import save_figure
 from rover_fdir_env.scenarios import SamplerConfig
-from rover_fdir_env.storage import json_ready, write_json
+from rover_fdir_env.storage import json_ready, reason, write_json
 from training.benchmark import (
     FINE_TUNING,
     TRAIN_SAMPLER,
@@ -423,6 +423,30 @@ def run_sweep(
     write_json(out / "best.json", summary)
     summary_plot(trials, config, best, out / "summary.png")
     return summary
+
+
+def read_best(path: str | os.PathLike[str], method: str) -> tuple[Any, RewardConfig | None]:
+    """The ``method``'s config (and, for RL, the reward weights) in a sweep's ``best.json``, to
+    train with them (``rover-fdir train-supervised --config best.json``)."""
+    try:
+        best = json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise ValueError(f"{path} is not a sweep's best.json (not JSON)") from None
+    if not isinstance(best, dict) or best.get("method") not in METHODS or "config" not in best:
+        raise ValueError(f"{path} is not a sweep's best.json (it names no method and config)")
+    if best["method"] != method:
+        raise ValueError(
+            f"{path} holds the best {best['method']} config; this command trains {method}"
+        )
+    fields = dict(best["config"])
+    if "net_arch" in fields:
+        fields["net_arch"] = tuple(fields["net_arch"])
+    try:
+        config = METHODS[method](**fields)
+        reward = RewardConfig(**best["reward"]) if best.get("reward") else None
+    except TypeError as error:
+        raise ValueError(f"{path} does not fit this rover-fdir ({reason(error)})") from None
+    return config, reward
 
 
 SWEEP_FILE = "sweep.json"
