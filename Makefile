@@ -30,6 +30,7 @@ format: $(STAMP)
 benchmark: $(STAMP)
 	$(BIN)/python benchmarks/residual_suite.py
 	$(BIN)/python benchmarks/env_throughput.py
+	$(BIN)/python benchmarks/generation_backends.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
