@@ -13,8 +13,10 @@ import logging
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import tomllib
@@ -54,6 +56,7 @@ def files(folder: Path) -> dict[str, bytes]:
 def cluster():
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # as rover-fdir's own sessions
     ray.init(
+        address="local",  # a new instance, whatever `ray start` left behind on this machine
         num_cpus=2,
         include_dashboard=False,
         object_store_memory=200 * 2**20,
@@ -95,15 +98,14 @@ def _descends_from_this_process(pid: int) -> bool:
     return False
 
 
-def _shard_workers() -> list[int]:
-    """Pids of this test's Ray workers executing ``make_shard`` now (Ray titles a busy worker
-    after its task; the workers descend from the raylet this process started)."""
+def _busy_workers(title: bytes) -> list[int]:
+    """Pids of this test's Ray workers running ``title`` now (Ray titles a busy worker after
+    its task, ``ray::make_shard``; the workers descend from the raylet this process started)."""
     pids = []
     for entry in Path("/proc").iterdir():
         try:
-            title = (entry / "cmdline").read_bytes().split(b"\0")[0]
-            if title.startswith(b"ray::make_shard") and _descends_from_this_process(
-                int(entry.name)
+            if (entry / "cmdline").read_bytes().split(b"\0")[0] == title and (
+                _descends_from_this_process(int(entry.name))
             ):
                 pids.append(int(entry.name))
         except (OSError, ValueError):
@@ -111,28 +113,37 @@ def _shard_workers() -> list[int]:
     return pids
 
 
-def _kill_first_busy_worker(killed: list[int], stop: threading.Event) -> None:
-    while not stop.is_set():
-        busy = _shard_workers()
-        if busy:
-            os.kill(busy[0], signal.SIGKILL)
-            killed.append(busy[0])
-            return
-        time.sleep(0.005)
-
-
-def _generate_killing_one_worker(folder: Path, backend: RayBackend) -> list[int]:
-    """Generate LONGER while a thread SIGKILLs the first worker it catches mid-shard."""
+def _killing_one_worker(title: bytes, work) -> list[int]:
+    """Run ``work()`` while a thread SIGKILLs the first worker it catches running ``title``;
+    returns the killed pid (none if it caught none)."""
     killed: list[int] = []
     stop = threading.Event()
-    killer = threading.Thread(target=_kill_first_busy_worker, args=(killed, stop))
+
+    def kill_first() -> None:
+        while not stop.is_set():
+            busy = _busy_workers(title)
+            if busy:
+                os.kill(busy[0], signal.SIGKILL)
+                killed.append(busy[0])
+                return
+            time.sleep(0.005)
+
+    killer = threading.Thread(target=kill_first)
     killer.start()
     try:
-        generate_dataset(folder, LONGER, backend=backend, progress=False)
+        work()
     finally:
         stop.set()
         killer.join()
     return killed
+
+
+def _generate_killing_one_worker(folder: Path, backend: RayBackend) -> list[int]:
+    """Generate LONGER while one worker is SIGKILLed mid-shard."""
+    return _killing_one_worker(
+        b"ray::make_shard",
+        lambda: generate_dataset(folder, LONGER, backend=backend, progress=False),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -186,6 +197,107 @@ def test_cli_generate_on_its_own_local_ray_instance(small_reference, tmp_path):
     assert result.returncode == 0, result.stderr
     assert "5 episodes in 3 shards" in result.stdout
     assert files(folder) == files(small_reference)
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def _answers(port: int) -> bool:
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
+        return True
+    except OSError:
+        return False
+
+
+@pytest.fixture(scope="module")
+def head_node():
+    """An existing cluster, as the README has users start one: ``ray start --head`` (blocking,
+    so that SIGTERM stops it and no other Ray on the machine); yields its two addresses."""
+    port, client_port = _free_port(), _free_port()
+    head = subprocess.Popen(
+        [
+            str(Path(sys.executable).with_name("ray")),
+            "start",
+            "--head",
+            f"--port={port}",
+            f"--ray-client-server-port={client_port}",
+            "--num-cpus=2",
+            "--include-dashboard=false",
+            "--disable-usage-stats",
+            "--block",
+        ],  # fmt: skip
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 120.0
+        while not (_answers(port) and _answers(client_port)):
+            assert head.poll() is None and time.monotonic() < deadline, "ray start failed"
+            time.sleep(0.2)
+        yield f"127.0.0.1:{port}", f"ray://127.0.0.1:{client_port}"
+    finally:
+        head.terminate()
+        head.wait(timeout=60)
+        # what `ray stop` would also remove: the pointer a bare ray.init() follows
+        pointer = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
+        if pointer.exists() and pointer.read_text().strip().endswith(f":{port}"):
+            pointer.unlink()
+
+
+@pytest.mark.parametrize("kind", ["gcs", "ray-client"])
+def test_cli_generate_on_an_existing_cluster(head_node, small_reference, tmp_path, kind):
+    """``--address HOST:PORT`` (a node's driver) and ``--address ray://HOST:PORT`` (Ray
+    Client, from afar) on a cluster that ``ray start`` made: the same bytes."""
+    address = head_node[0] if kind == "gcs" else head_node[1]
+    sampler = tmp_path / "sampler.toml"
+    sampler.write_text("duration = 4.0\nonset = [1.0, 3.0]\n")
+    folder = tmp_path / "data"
+    argv = ["generate", "--backend", "ray", "--address", address, "--out", folder,
+            "--episodes", "5", "--seed", "0", "--shard-size", "2",
+            "--sampler", sampler]  # fmt: skip
+    result = subprocess.run(
+        [*ROVER_FDIR, *map(str, argv)], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+    assert result.returncode == 0, result.stderr
+    assert files(folder) == files(small_reference)
+
+
+def test_cli_sweep_on_an_existing_cluster(head_node, tmp_path):
+    sweep_file = tmp_path / "sweep.toml"
+    sweep_file.write_text(
+        TOML_OF_SUPERVISED_SWEEP.replace("samples = 3", "samples = 2").replace(
+            "epochs = 3", "epochs = 1"
+        )
+    )
+    out = tmp_path / "out"
+    result = subprocess.run(
+        [
+            *ROVER_FDIR,
+            "sweep",
+            "--config",
+            str(sweep_file),
+            "--address",
+            head_node[0],
+            "--out",
+            str(out),
+        ],  # fmt: skip
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith("best of 2 trials (0 failed): classification_accuracy ")
+    trials = json.loads((out / "trials.json").read_text())
+    assert [t["error"] for t in trials] == [None, None]
+    assert sorted(p.name for p in (out / "trials").iterdir()) == [
+        "trial-00000.json",
+        "trial-00001.json",
+    ]
 
 
 @pytest.mark.parametrize("address", ["127.0.0.1:1", "ray://127.0.0.1:1"])
@@ -315,6 +427,19 @@ def test_a_sweep_through_ray_client_is_refused(tmp_path):
     with pytest.raises(ValueError, match=r"does not run through Ray Client \(ray://\)"):
         run_sweep(tmp_path, SweepConfig.from_mapping(SUPERVISED_SWEEP), address="ray://h:10001")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_trial_whose_worker_is_killed_runs_again_to_the_same_score(supervised_sweep, tmp_path):
+    """SIGKILL a trial's worker while it trains: Tune runs the trial again (FailureConfig) and
+    the sweep ends as the uninterrupted one did."""
+    out = tmp_path / "killed"
+    config = SweepConfig.from_mapping(SUPERVISED_SWEEP)
+    killed = _killing_one_worker(
+        b"ray::ImplicitFunc.train", lambda: run_sweep(out, config, progress=False)
+    )
+    assert len(killed) == 1, "no trial was caught training"
+    assert (out / "trials.json").read_bytes() == (supervised_sweep[0] / "trials.json").read_bytes()
+    assert json.loads((out / "best.json").read_text()) == supervised_sweep[1]
 
 
 def test_a_folder_holding_another_sweep_is_refused(supervised_sweep):
