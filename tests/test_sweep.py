@@ -1,6 +1,6 @@
 """Sweep files (training.sweep.SweepConfig): what they may say, checked before Ray starts.
 
-The sweeps themselves run on Ray in ``test_ray.py``; nothing here needs Ray.
+The sweeps themselves run on Ray in ``test_ray_sweeps.py``; nothing here needs Ray.
 """
 
 from __future__ import annotations
