@@ -172,6 +172,15 @@ def _benchmark(args: argparse.Namespace) -> None:
     from training.benchmark import BenchmarkConfig, read_scenarios_file, run_benchmark
 
     changes = read_scenarios_file(args.scenarios) if args.scenarios else {}
+    if args.supervised_config is not None or args.rl_config is not None:
+        from training.sweep import read_best
+
+        if args.supervised_config is not None:
+            changes["supervised"], _ = read_best(args.supervised_config, "supervised")
+        if args.rl_config is not None:
+            changes["rl"], reward = read_best(args.rl_config, "rl")
+            if reward is not None:
+                changes["rl_reward"] = reward
     config = BenchmarkConfig.quick(**changes) if args.quick else BenchmarkConfig(**changes)
     results = run_benchmark(args.out, config, workers=args.workers)
     for method, metrics in results["methods"].items():
@@ -318,6 +327,12 @@ def build_parser() -> argparse.ArgumentParser:
     benchmark.add_argument("--scenarios", type=Path, help="TOML: [train] and [test.NAME] tables")
     benchmark.add_argument(
         "--workers", type=int, help="dataset processes (default 1, whose kernel uses every core)"
+    )
+    benchmark.add_argument(
+        "--supervised-config", type=Path, help="a supervised sweep's best.json to train with"
+    )
+    benchmark.add_argument(
+        "--rl-config", type=Path, help="an RL sweep's best.json (config and reward weights)"
     )
     benchmark.add_argument("--out", type=Path, required=True, help="folder for the results")
 

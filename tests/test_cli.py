@@ -19,9 +19,10 @@ import pytest
 from rover_fdir_env import Fault, SensorNoise, cli, simulate
 from rover_fdir_env.envs.episodes import RewardConfig
 from rover_fdir_env.scenarios import SamplerConfig
+from training.benchmark import BenchmarkConfig
 from training.datasets import DatasetConfig, generate_dataset, load_dataset, read_manifest
 from training.reinforcement import RLConfig
-from training.supervised import TrainedClassifier
+from training.supervised import SupervisedConfig, TrainedClassifier
 
 ROOT = Path(__file__).resolve().parents[1]
 _SCRIPT = Path(sys.executable).with_name("rover-fdir")
@@ -340,3 +341,34 @@ def test_train_supervised_refuses_a_bad_best_json_in_one_line(capsys, tmp_path, 
     assert_one_line_refusal(code, out, err)
     assert re.search(message, err), err
     assert not (tmp_path / "run").exists()
+
+
+class _Reached(Exception):
+    """run_benchmark was called (with the config the test inspects)."""
+
+
+def test_benchmark_trains_with_sweeps_best_configs(capsys, tmp_path, monkeypatch):
+    import training.benchmark
+
+    seen = {}
+
+    def capture(out, config, workers=None, progress=True):
+        seen["config"] = config
+        raise _Reached
+
+    monkeypatch.setattr(training.benchmark, "run_benchmark", capture)
+    supervised = dataclasses.asdict(SupervisedConfig(model="gru", epochs=7, learning_rate=1e-3))
+    rl = dataclasses.asdict(RLConfig(learning_rate=2e-5, clip_range=0.05))
+    reward = dataclasses.asdict(RewardConfig(false_alarm_penalty=3.0))
+    argv = ["benchmark", "--quick", "--out", str(tmp_path / "bench"),
+            "--supervised-config", str(best_json(tmp_path / "s.json", "supervised", supervised)),
+            "--rl-config", str(best_json(tmp_path / "r.json", "rl", rl, reward))]  # fmt: skip
+    with pytest.raises(_Reached):
+        cli.main(argv)
+    config = seen["config"]
+    assert config.supervised == SupervisedConfig(**supervised)
+    assert config.rl == RLConfig(**{**rl, "net_arch": tuple(rl["net_arch"])})
+    assert config.rl_reward == RewardConfig(**reward)
+    assert config.train_episodes == BenchmarkConfig.quick().train_episodes  # the rest is --quick's
+    wrong = ["benchmark", "--out", str(tmp_path / "b"), "--rl-config", str(tmp_path / "s.json")]
+    assert_one_line_refusal(*run_main(capsys, wrong))

@@ -115,6 +115,7 @@ class BenchmarkConfig:
     seed: int = 0
     supervised: SupervisedConfig = field(default_factory=SupervisedConfig)
     rl: RLConfig = dataclasses.replace(FINE_TUNING, total_timesteps=400_000)
+    rl_reward: RewardConfig = field(default_factory=RewardConfig)  # the env's, while PPO trains
     train_sampler: SamplerConfig = TRAIN_SAMPLER
     conditions: Mapping[str, Mapping[str, Any]] = field(
         default_factory=lambda: dict(DEFAULT_CONDITIONS)
@@ -495,7 +496,13 @@ def run_benchmark(
     clock = lap("supervised_training", clock)
     methods.append(
         ReinforcementMethod(
-            config.train_sampler, config.rl, out / "rl", config.persistence, progress, train
+            config.train_sampler,
+            config.rl,
+            out / "rl",
+            config.persistence,
+            progress,
+            demonstrations=train,
+            reward=config.rl_reward,
         )
     )
     clock = lap("rl_training", clock)
