@@ -1,8 +1,9 @@
 """The ``rover-fdir`` command: a thin layer over the library.
 
 Every failure a user can cause (a bad fault, a bad path, a bad option, a missing optional extra,
-a cluster that lost the work) prints one line on stderr and exits with status 2; nothing is
-written.
+a cluster that lost work) prints one line on stderr and exits with status 2.  Refused input
+writes nothing; work that fails midway (a shard lost for good, a sweep trial that did not
+finish) keeps what had finished, and running the command again completes it.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ClusterError, MissingExtraError
+from .storage import reason
 
 
 class _Parser(argparse.ArgumentParser):
@@ -112,15 +114,6 @@ def _generate(args: argparse.Namespace) -> None:
     )
 
 
-def _best_config(path: Path | None, method: str, default):
-    """The config a sweep's best.json holds (``--config``), else ``default``; and RL's reward."""
-    if path is None:
-        return default, None
-    from training.sweep import read_best
-
-    return read_best(path, method)
-
-
 def _with_flags(config, **flags):
     """``config`` with the flags that were given on the command line (not None)."""
     import dataclasses
@@ -131,8 +124,11 @@ def _with_flags(config, **flags):
 def _train_supervised(args: argparse.Namespace) -> None:
     from training.datasets import load_dataset
     from training.supervised import SupervisedConfig, train_classifier
+    from training.sweep import read_best
 
-    config, _ = _best_config(args.config, "supervised", SupervisedConfig())
+    config = (
+        SupervisedConfig() if args.config is None else read_best(args.config, "supervised").config
+    )
     config = _with_flags(config, model=args.model, epochs=args.epochs, seed=args.seed)
     train, validation = load_dataset(args.train), load_dataset(args.validation)
     classifier = train_classifier(train, validation, config, log_dir=args.out / "tensorboard")
@@ -145,23 +141,33 @@ def _train_supervised(args: argparse.Namespace) -> None:
 
 
 def _train_rl(args: argparse.Namespace) -> None:
+    from training.datasets import load_dataset
     from training.reinforcement import RLConfig, train_policy
+    from training.sweep import read_best
 
-    config, reward = _best_config(args.config, "rl", RLConfig())
+    # A sweep's winner was trained on its sweep's sampler and cloned from its training episodes;
+    # both are the defaults with --config, so the command repeats the winning trial.
+    best = None if args.config is None else read_best(args.config, "rl")
     config = _with_flags(
-        config,
+        RLConfig() if best is None else best.config,
         algorithm=args.algorithm,
         total_timesteps=args.timesteps,
         num_envs=args.num_envs,
         seed=args.seed,
     )
-    demonstrations = None
-    if args.demonstrations is not None:
-        from training.datasets import load_dataset
-
-        demonstrations = load_dataset(args.demonstrations)
+    if args.sampler is not None or best is None or best.sampler is None:
+        sampler = _sampler(args.sampler)
+    else:
+        sampler = best.sampler
+    demonstrations = args.demonstrations
+    if demonstrations is None and best is not None:
+        demonstrations = best.train_dataset
     policy = train_policy(
-        _sampler(args.sampler), config, args.out, demonstrations=demonstrations, reward=reward
+        sampler,
+        config,
+        args.out,
+        demonstrations=None if demonstrations is None else load_dataset(demonstrations),
+        reward=None if best is None else best.reward,
     )
     rewards = policy.episode_rewards[-200:]
     mean = sum(rewards) / len(rewards) if rewards else float("nan")
@@ -176,11 +182,12 @@ def _benchmark(args: argparse.Namespace) -> None:
         from training.sweep import read_best
 
         if args.supervised_config is not None:
-            changes["supervised"], _ = read_best(args.supervised_config, "supervised")
+            changes["supervised"] = read_best(args.supervised_config, "supervised").config
         if args.rl_config is not None:
-            changes["rl"], reward = read_best(args.rl_config, "rl")
-            if reward is not None:
-                changes["rl_reward"] = reward
+            best = read_best(args.rl_config, "rl")
+            changes["rl"] = best.config
+            if best.reward is not None:
+                changes["rl_reward"] = best.reward
     config = BenchmarkConfig.quick(**changes) if args.quick else BenchmarkConfig(**changes)
     results = run_benchmark(args.out, config, workers=args.workers)
     for method, metrics in results["methods"].items():
@@ -311,7 +318,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     rl = commands.add_parser("train-rl", help=COMMANDS["train-rl"][0])
-    rl.add_argument("--config", type=Path, help=BEST_CONFIG_HELP + " and reward weights")
+    rl.add_argument(
+        "--config",
+        type=Path,
+        help=BEST_CONFIG_HELP + ", reward weights, sampler and (as demonstrations) training set",
+    )
     rl.add_argument("--algorithm", choices=("ppo", "dqn"), help=FROM_CONFIG % "RL")
     rl.add_argument("--timesteps", type=int, help=FROM_CONFIG % "RL")
     rl.add_argument("--num-envs", type=int, help=FROM_CONFIG % "RL")
@@ -352,7 +363,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         COMMANDS[args.command][1](args)
     except (UsageError, ValueError, OSError, MissingExtraError, ClusterError) as error:
-        print(f"rover-fdir: error: {error}", file=sys.stderr)
+        print(f"rover-fdir: error: {reason(error)}", file=sys.stderr)  # one line, always
         return 2
     except KeyboardInterrupt:
         print("rover-fdir: interrupted", file=sys.stderr)

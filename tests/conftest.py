@@ -21,7 +21,7 @@ import pytest
 from rover_fdir_env import model
 from rover_fdir_env.parameters import RoverParameters
 
-from ray_support import answers, free_port
+from support import answers, free_port
 
 DT = 0.01
 
@@ -112,7 +112,11 @@ def head_node():
         yield f"127.0.0.1:{port}", f"ray://127.0.0.1:{client_port}"
     finally:
         head.terminate()
-        head.wait(timeout=60)
+        try:
+            head.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            head.kill()
+            head.wait()
         # what `ray stop` would also remove: the pointer a bare ray.init() follows
         pointer = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
         if pointer.exists() and pointer.read_text().strip().endswith(f":{port}"):

@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 import torch
 
+import training.reinforcement
+from rover_fdir_env.envs.episodes import RewardConfig
 from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, FAULT_CLASSES, NO_FAULT
 from rover_fdir_env.scenarios import SamplerConfig
 from training.benchmark import (
@@ -57,6 +59,10 @@ def one_thread():
     torch.set_num_threads(previous)
 
 
+REWARD = RewardConfig(false_alarm_penalty=1.7)
+ENV_REWARDS: list[RewardConfig] = []  # the reward of every env the RL training made
+
+
 @pytest.fixture(scope="module")
 def benchmark(tmp_path_factory):
     out = tmp_path_factory.mktemp("benchmark")
@@ -66,11 +72,25 @@ def benchmark(tmp_path_factory):
         test_episodes_per_condition=2,
         supervised=SupervisedConfig(epochs=2),
         rl=RLConfig(total_timesteps=2000, num_envs=8),
+        rl_reward=REWARD,
         train_sampler=SHORT_TRAIN,
         conditions=CONDITIONS,
     )
-    results = run_benchmark(out, config, workers=1, progress=False)
+
+    class EnvSpy(training.reinforcement.RoverFDIRSB3VecEnv):
+        def __init__(self, **kwargs):
+            ENV_REWARDS.append(kwargs["reward"])
+            super().__init__(**kwargs)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(training.reinforcement, "RoverFDIRSB3VecEnv", EnvSpy)
+        results = run_benchmark(out, config, workers=1, progress=False)
     return out, config, results
+
+
+def test_the_rl_policy_trains_on_the_configured_reward(benchmark):
+    assert ENV_REWARDS == [REWARD]
+    assert benchmark[2]["config"]["rl_reward"] == dataclasses.asdict(REWARD)
 
 
 # --- the end-to-end run --------------------------------------------------------------------------

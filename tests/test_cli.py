@@ -9,8 +9,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -24,9 +24,7 @@ from training.datasets import DatasetConfig, generate_dataset, load_dataset, rea
 from training.reinforcement import RLConfig
 from training.supervised import SupervisedConfig, TrainedClassifier
 
-ROOT = Path(__file__).resolve().parents[1]
-_SCRIPT = Path(sys.executable).with_name("rover-fdir")
-ROVER_FDIR = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "rover_fdir_env.cli"]
+from support import ROOT, ROVER_FDIR
 
 
 def run_main(capsys, argv: list[str]) -> tuple[int, str, str]:
@@ -307,18 +305,54 @@ def test_train_supervised_takes_a_sweeps_best_config(capsys, tmp_path, tiny_data
     assert len(trained.history) == 1
 
 
-def test_train_rl_takes_a_sweeps_best_config_and_reward(capsys, tmp_path):
-    config = dataclasses.asdict(RLConfig(n_steps=16, batch_size=32, n_epochs=1, learning_rate=1e-5))
+def test_train_rl_repeats_a_sweeps_winner(capsys, tmp_path, tiny_datasets, monkeypatch):
+    """Its config and reward weights, the sweep's sampler, and the sweep's training episodes
+    (beside best.json) as demonstrations; flags given beside --config override it."""
+    import training.reinforcement
+
+    seen = {}
+
+    class EnvSpy(training.reinforcement.RoverFDIRSB3VecEnv):
+        def __init__(self, **kwargs):
+            seen["env_reward"] = kwargs["reward"]
+            super().__init__(**kwargs)
+
+    def train_spy(*args, **kwargs):
+        seen["demonstrations"] = kwargs["demonstrations"]
+        return real_train(*args, **kwargs)
+
+    real_train = training.reinforcement.train_policy
+    monkeypatch.setattr(training.reinforcement, "RoverFDIRSB3VecEnv", EnvSpy)
+    monkeypatch.setattr(training.reinforcement, "train_policy", train_spy)
+    sweep = tmp_path / "sweep"
+    shutil.copytree(tiny_datasets / "train", sweep / "datasets" / "train")
+    config = dataclasses.asdict(
+        RLConfig(n_steps=16, batch_size=32, n_epochs=1, learning_rate=1e-5, decision_period=0.1)
+    )
     reward = dataclasses.asdict(RewardConfig(false_alarm_penalty=2.5, delay_penalty=0.05))
-    path = best_json(tmp_path / "best.json", "rl", config, reward)
+    sampler = {"duration": 4.0, "onset": [1.0, 3.0], "noise_level": 0.5}
+    path = sweep / "best.json"
+    path.write_text(
+        json.dumps(
+            {
+                "method": "rl",
+                "config": config,
+                "reward": reward,
+                "sweep": {"data": {"sampler": sampler}},
+            }  # fmt: skip
+        )
+    )
     argv = ["train-rl", "--config", path, "--timesteps", "64", "--num-envs", "2", "--out",
             tmp_path / "run"]  # fmt: skip
     code, out, err = run_main(capsys, argv)
     assert code == 0, err
+    assert seen["env_reward"] == RewardConfig(**reward)  # the env PPO trained on
+    assert seen["demonstrations"].residuals.shape[0] == 4  # the sweep's training episodes
     description = json.loads((tmp_path / "run" / "policy" / "policy.json").read_text())
     assert description["reward"] == reward
-    expected = {**config, "total_timesteps": 64, "num_envs": 2, "net_arch": [128, 128]}
-    assert description["config"] == expected
+    expected = json.loads(json.dumps({**config, "total_timesteps": 64, "num_envs": 2}))
+    assert description["config"] == expected  # the flags override the winner's two fields
+    assert SamplerConfig.from_mapping(description["sampler"]) == SamplerConfig.from_mapping(sampler)
 
 
 @pytest.mark.parametrize(
@@ -327,10 +361,25 @@ def test_train_rl_takes_a_sweeps_best_config_and_reward(capsys, tmp_path):
         ("{ not json", r"is not a sweep's best.json \(not JSON\)"),
         ('{"config": {}}', r"is not a sweep's best.json \(it names no method and config\)"),
         ('{"method": "rl", "config": {}}', r"holds the best rl config; this command trains super"),
-        ('{"method": "supervised", "config": {"lr": 1}}', r"does not fit this rover-fdir"),
+        ('{"method": "supervised", "config": {"lr": 1}}', r"config: unknown fields \['lr'\]"),
         ('{"method": "supervised", "config": {"epochs": 0}}', r"SupervisedConfig.epochs must be"),
-    ],
-    ids=["not-json", "not-best", "other-method", "unknown-field", "bad-value"],
+        (
+            '{"method": "supervised", "config": {"learning_rate": "x"}}',
+            r"config: learning_rate = 'x' is not of the type SupervisedConfig.learning_rate takes",
+        ),
+        ('{"method": ["supervised"], "config": {}}', r"it names no method and config"),
+        ('{"method": "supervised", "config": 5}', r"it names no method and config"),
+    ],  # fmt: skip
+    ids=[
+        "not-json",
+        "not-best",
+        "other-method",
+        "unknown-field",
+        "bad-value",
+        "bad-type",
+        "method-list",
+        "config-number",
+    ],  # fmt: skip
 )
 def test_train_supervised_refuses_a_bad_best_json_in_one_line(capsys, tmp_path, content, message):
     path = tmp_path / "best.json"

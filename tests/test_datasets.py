@@ -12,7 +12,6 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -43,17 +42,13 @@ from training.datasets import (
     suite_config,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+from support import ROOT, ROVER_FDIR, files
+
 SAMPLER = SamplerConfig(duration=4.0, onset=(1.0, 3.0))
 # Seed 0 gives: gain on torque_left, step on torque_4 (merged into torque_right), two fault-free
 # episodes, an intermittent position_z fault; 3 shards, the last one holding a single episode.
 CONFIG = DatasetConfig(sampler=SAMPLER, n_episodes=5, seed=0, stride=10, shard_size=2)
 SHARDS = [f"shard-{k:05d}.parquet" for k in range(3)]
-
-
-def files(folder: Path) -> dict[str, bytes]:
-    """Every entry of a folder (hidden ones included) with its bytes."""
-    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
 
 
 @pytest.fixture(scope="module")
@@ -206,9 +201,8 @@ def test_killed_generation_resumes_to_identical_files(tmp_path):
         shard_size=2,
     )
     folder = tmp_path / "killed"
-    script = Path(sys.executable).with_name("rover-fdir")
     command = [
-        *([str(script)] if script.exists() else [sys.executable, "-m", "rover_fdir_env.cli"]),
+        *ROVER_FDIR,
         "generate",
         "--out", str(folder),
         "--episodes", "24",

@@ -1,5 +1,6 @@
 """The Ray backend of dataset generation, on a local Ray instance (``ray.init`` with 2 CPUs,
-the ``ray_instance`` fixture) and on a cluster started as users start one (``ray start --head``).
+the ``ray_instance`` fixture) and on a cluster started as users start one (``ray start --head``),
+at which the sweep command is pointed too.
 
 Its shards equal the local backend's byte for byte whatever the number of workers, after a
 worker is killed mid-shard, when it finishes a partial dataset, and through every kind of
@@ -21,7 +22,7 @@ from rover_fdir_env.scenarios import SamplerConfig
 from training.datasets import DatasetConfig, generate_dataset
 from training.distributed import RayBackend
 
-from ray_support import ROOT, ROVER_FDIR, TOML_OF_SUPERVISED_SWEEP, files, killing_one_worker
+from support import ROOT, ROVER_FDIR, TOML_OF_SUPERVISED_SWEEP, files, killing_one_worker
 
 pytest.importorskip("ray")
 

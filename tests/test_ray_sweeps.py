@@ -20,7 +20,7 @@ from rover_fdir_env import cli
 from training.datasets import load_dataset
 from training.sweep import REPORTED, SweepConfig, run_sweep, run_trial
 
-from ray_support import SUPERVISED_SWEEP, TOML_OF_SUPERVISED_SWEEP, killing_one_worker
+from support import SUPERVISED_SWEEP, TOML_OF_SUPERVISED_SWEEP, killing_one_worker
 
 pytest.importorskip("ray")
 

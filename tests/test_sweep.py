@@ -14,6 +14,8 @@ from rover_fdir_env.envs.episodes import RewardConfig
 from training.benchmark import FINE_TUNING, TRAIN_SAMPLER
 from training.sweep import SweepConfig, read_sweep_file
 
+from support import ROOT
+
 BASE = {
     "method": "supervised",
     "samples": 2,
@@ -89,9 +91,15 @@ def test_the_config_round_trips_through_its_mapping():
         (("search", "batch_size"), {"choice": []}, r"choice needs a non-empty list"),
         (("search", "batch_size"), {"choice": [16, 0]}, r"batch_size must be an integer >= 1"),
         (("search", "model"), {"choice": ["cnn", "mlp"]}, r"model must be one of cnn, gru"),
-        (("search", "learning_rate"), {"choice": ["fast"]}, r"do not fit SupervisedConfig's"),
+        (
+            ("search", "learning_rate"),
+            {"choice": ["fast"]},
+            r"sweep: learning_rate = 'fast' is not of the type SupervisedConfig.learning_rate",
+        ),
         (("search", "reward"), {"correct_bonus": 2.0}, r"\['reward.correct_bonus'\] are not"),
         (("search",), {}, r"sweep search must draw at least one field"),
+        (("method",), ["rl"], r"sweep method must be one of supervised, rl; got \['rl'\]"),
+        (("metric",), {"a": 1}, r"sweep metric must be one of isolation_accuracy"),
         (("search",), {"epochs": 4}, r"must draw at least one field .*plain values belong in"),
         (("search",), 3, r"sweep \[search\] must be a table, got 3"),
         (("fixed",), 3, r"sweep \[fixed\] must be a table, got 3"),
@@ -128,3 +136,10 @@ def test_cli_refuses_a_bad_sweep_file_in_one_line(capsys, tmp_path):
     path.write_text("method = [")
     assert cli.main(["sweep", "--config", str(path)]) == 2
     assert "is not valid TOML" in capsys.readouterr().err
+
+
+def test_the_example_sweep_files_are_valid_and_the_readme_shows_one():
+    examples = sorted((ROOT / "examples").glob("sweep-*.toml"))
+    assert [p.name for p in examples] == ["sweep-rl.toml", "sweep-supervised.toml"]
+    assert [read_sweep_file(p).method for p in examples] == ["rl", "supervised"]
+    assert examples[1].read_text() in (ROOT / "README.md").read_text()

@@ -31,6 +31,7 @@ from training.datasets import DatasetConfig, make_shard, warm_up
 
 INSTALL_PURPOSE = "the Ray backend"
 USAGE_STATS = "RAY_USAGE_STATS_ENABLED"
+CLIENT_ATTEMPTS = 3  # connections tried through Ray Client (ray://) before giving up
 
 
 @contextlib.contextmanager
@@ -44,22 +45,51 @@ def ray_session(address: str | None = None, num_cpus: int | None = None) -> Iter
     target = address or os.environ.get("RAY_ADDRESS")
     if target:
         _check_reachable(target)
-    else:
-        # A local instance made for one command reports no usage statistics to Ray's servers
-        # unless the user asked for it (RAY_USAGE_STATS_ENABLED=1).
-        os.environ.setdefault(USAGE_STATS, "0")
-    ray.init(
-        # "local" starts a new instance even on a machine where `ray start` left a cluster,
-        # which a bare ray.init() would join.
-        address=target or "local",
-        num_cpus=None if target else num_cpus,
-        include_dashboard=False,
-        logging_level=logging.WARNING,
-    )
+    # A local instance made for one command reports no usage statistics to Ray's servers
+    # unless the user asked for it (RAY_USAGE_STATS_ENABLED=1); its processes read the
+    # variable as they start.
+    quiet = {} if target or USAGE_STATS in os.environ else {USAGE_STATS: "0"}
+    for attempt in range(1, CLIENT_ATTEMPTS + 1):
+        try:
+            with environment(**quiet):
+                ray.init(
+                    # "local" starts a new instance even on a machine where `ray start` left
+                    # a cluster, which a bare ray.init() would join.
+                    address=target or "local",
+                    num_cpus=None if target else num_cpus,
+                    include_dashboard=False,
+                    logging_level=logging.WARNING,
+                )
+            break
+        except ConnectionError as error:
+            # Ray Client starts a server process per connection, which can fail to come up
+            # on a loaded head node; a new connection gets a new one.
+            ray.shutdown()  # drop what the failed connection left behind
+            lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+            if not (target or "").startswith("ray://") or attempt == CLIENT_ATTEMPTS:
+                raise ConnectionError(
+                    f"Ray at {target or 'a new local instance'} refused the connection: "
+                    f"{lines[-1] if lines else type(error).__name__}"
+                ) from None
     try:
         yield ray
     finally:
         ray.shutdown()
+
+
+@contextlib.contextmanager
+def environment(**variables: str) -> Iterator[None]:
+    """Set environment variables for the duration of the block."""
+    previous = {name: os.environ.get(name) for name in variables}
+    os.environ.update(variables)
+    try:
+        yield
+    finally:
+        for name, value in previous.items():
+            if value is None:
+                os.environ.pop(name)
+            else:
+                os.environ[name] = value
 
 
 def starts_locally(address: str | None) -> bool:

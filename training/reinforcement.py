@@ -35,6 +35,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 from tqdm import tqdm
 
 from classifiers.policies import ALGORITHMS, ObservationNormaliser, PolicyIsolator
+from rover_fdir_env.checks import replace_checked
 from rover_fdir_env.envs.episodes import RewardConfig, sanitise
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.scenarios import SamplerConfig
@@ -204,9 +205,7 @@ def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
     try:
         description = json.loads((path / "policy.json").read_text())
         tensors = torch.load(path / "policy.pt", weights_only=True)
-        config = RLConfig(
-            **{**description["config"], "net_arch": tuple(description["config"]["net_arch"])}
-        )
+        config = replace_checked(RLConfig(), description["config"], f"{path}/policy.json config")
         sampler = SamplerConfig.from_mapping(description["sampler"])
         venv = RoverFDIRSB3VecEnv(
             num_envs=1, sampler=sampler, decision_period=config.decision_period

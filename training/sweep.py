@@ -62,12 +62,12 @@ from typing import Any
 
 import numpy as np
 
-from rover_fdir_env.checks import check_count
+from rover_fdir_env.checks import check_count, replace_checked
 from rover_fdir_env.envs.episodes import REWARD_FIELDS, RewardConfig
 from rover_fdir_env.errors import ClusterError, require_extra
 from rover_fdir_env.plots import save_figure
 from rover_fdir_env.scenarios import SamplerConfig
-from rover_fdir_env.storage import json_ready, reason, write_json
+from rover_fdir_env.storage import json_ready, write_json
 from training.benchmark import (
     FINE_TUNING,
     TRAIN_SAMPLER,
@@ -121,11 +121,11 @@ class SweepConfig:
     sampler: SamplerConfig = TRAIN_SAMPLER
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
+        if not isinstance(self.method, str) or self.method not in METHODS:
             raise ValueError(
                 f"sweep method must be one of {', '.join(METHODS)}; got {self.method!r}"
             )
-        if self.metric not in METRICS:
+        if not isinstance(self.metric, str) or self.metric not in METRICS:
             raise ValueError(
                 f"sweep metric must be one of {', '.join(METRICS)}; got {self.metric!r}"
             )
@@ -202,14 +202,10 @@ class SweepConfig:
             if k.startswith(REWARD_PREFIX)
         }
         config_values = {k: v for k, v in values.items() if not k.startswith(REWARD_PREFIX)}
-        try:
-            config = dataclasses.replace(base, seed=self.seed, **config_values)
-            reward = RewardConfig(**reward_values) if self.method == "rl" else None
-        except TypeError:  # a value of the wrong type (a string for a rate, ...)
-            raise ValueError(
-                f"sweep values {dict(sorted(values.items()))} do not fit "
-                f"{config_cls.__name__}'s field types"
-            ) from None
+        config = replace_checked(base, {**config_values, "seed": self.seed}, "sweep")
+        reward = None
+        if self.method == "rl":
+            reward = replace_checked(RewardConfig(), reward_values, "sweep reward")
         return config, reward
 
     @classmethod
@@ -425,28 +421,46 @@ def run_sweep(
     return summary
 
 
-def read_best(path: str | os.PathLike[str], method: str) -> tuple[Any, RewardConfig | None]:
-    """The ``method``'s config (and, for RL, the reward weights) in a sweep's ``best.json``, to
-    train with them (``rover-fdir train-supervised --config best.json``)."""
+@dataclass(frozen=True)
+class BestConfig:
+    """What a sweep's ``best.json`` gives a training command: the winner's config, its reward
+    weights (RL), the sampler its episodes came from, and the sweep's training episodes."""
+
+    config: Any
+    reward: RewardConfig | None
+    sampler: SamplerConfig | None
+    train_dataset: Path | None
+
+
+def read_best(path: str | os.PathLike[str], method: str) -> BestConfig:
+    """The ``method``'s winner in a sweep's ``best.json``, to train with it
+    (``rover-fdir train-supervised --config best.json``)."""
+    path = Path(path)
     try:
-        best = json.loads(Path(path).read_text())
+        best = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise ValueError(f"{path} is not a sweep's best.json (not JSON)") from None
-    if not isinstance(best, dict) or best.get("method") not in METHODS or "config" not in best:
+    name = best.get("method") if isinstance(best, dict) else None
+    if not isinstance(name, str) or name not in METHODS or not isinstance(best.get("config"), dict):
         raise ValueError(f"{path} is not a sweep's best.json (it names no method and config)")
-    if best["method"] != method:
-        raise ValueError(
-            f"{path} holds the best {best['method']} config; this command trains {method}"
-        )
-    fields = dict(best["config"])
-    if "net_arch" in fields:
-        fields["net_arch"] = tuple(fields["net_arch"])
-    try:
-        config = METHODS[method](**fields)
-        reward = RewardConfig(**best["reward"]) if best.get("reward") else None
-    except TypeError as error:
-        raise ValueError(f"{path} does not fit this rover-fdir ({reason(error)})") from None
-    return config, reward
+    if name != method:
+        raise ValueError(f"{path} holds the best {name} config; this command trains {method}")
+    config = replace_checked(METHODS[method](), best["config"], f"{path} config")
+    reward = best.get("reward")
+    if reward is not None and not isinstance(reward, dict):
+        raise ValueError(f"{path} reward must be a table of RewardConfig weights")
+    sweep = best.get("sweep")
+    data = sweep.get("data") if isinstance(sweep, dict) else None
+    sampler = data.get("sampler") if isinstance(data, dict) else None
+    if sampler is not None and not isinstance(sampler, dict):
+        raise ValueError(f"{path} sweep.data.sampler must be a table of SamplerConfig fields")
+    train = path.parent / "datasets" / "train"
+    return BestConfig(
+        config,
+        None if reward is None else replace_checked(RewardConfig(), reward, f"{path} reward"),
+        None if sampler is None else SamplerConfig.from_mapping(sampler),
+        train if (train / "manifest.json").exists() else None,
+    )
 
 
 SWEEP_FILE = "sweep.json"

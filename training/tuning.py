@@ -8,11 +8,8 @@ seed, so the same sweep file draws the same trials; each trial is named by its i
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
-import os
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +19,7 @@ from ray import tune
 from tqdm import tqdm
 
 from training.datasets import EpisodeArrays
+from training.distributed import environment
 from training.sweep import REPORTED, SweepConfig, finished_trials, record_trial, run_trial
 
 
@@ -110,21 +108,6 @@ class TrialProgress(tune.Callback):
         self.bar.close()
 
 
-@contextlib.contextmanager
-def _environment(**variables: str) -> Iterator[None]:
-    """Set environment variables for the duration of the block."""
-    previous = {name: os.environ.get(name) for name in variables}
-    os.environ.update(variables)
-    try:
-        yield
-    finally:
-        for name, value in previous.items():
-            if value is None:
-                os.environ.pop(name)
-            else:
-                os.environ[name] = value
-
-
 def fit(
     config: SweepConfig,
     out: Path,
@@ -166,7 +149,7 @@ def fit(
             failure_config=tune.FailureConfig(max_failures=2),  # a lost trial worker
         ),
     )
-    with _environment(
+    with environment(
         # Ctrl-C raises KeyboardInterrupt (as everywhere in rover-fdir) instead of going to
         # Tune's handler, which stops the trials and returns as if the sweep had finished.
         TUNE_DISABLE_SIGINT_HANDLER="1",

@@ -1,5 +1,5 @@
-"""Helpers of the Ray tests (``test_ray_generation.py``, ``test_ray_sweeps.py``): the Ray
-fixtures themselves live in ``conftest.py``."""
+"""Helpers shared by test modules: the command line, folder contents, and the Ray tests'
+process and cluster helpers (the Ray fixtures themselves live in ``conftest.py``)."""
 
 from __future__ import annotations
 
