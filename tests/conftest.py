@@ -64,6 +64,18 @@ def motor_steady():
     return steady
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Tiny models: torch's thread pool only costs time on a shared machine (and results then
+    do not depend on the core count)."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 # --- Ray (the optional extra): fixtures of test_ray_generation.py and test_ray_sweeps.py -------
 
 

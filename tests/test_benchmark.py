@@ -13,7 +13,6 @@ import re
 
 import numpy as np
 import pytest
-import torch
 
 import training.reinforcement
 from rover_fdir_env.envs.episodes import RewardConfig
@@ -51,12 +50,7 @@ HEADLINE = (
 )
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 REWARD = RewardConfig(false_alarm_penalty=1.7)

@@ -24,13 +24,7 @@ CLASSES = ("no_fault", "fault_a", "fault_b", "fault_c")
 N_RESIDUALS = 6
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny models: torch's thread pool only costs time on a shared machine."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def synthetic(n: int, seed: int, wrong_labels: float = 0.0) -> EpisodeArrays:
