@@ -61,8 +61,9 @@ from rover_fdir_env.model import (
     state_derivative,
 )
 from rover_fdir_env.parameters import RoverParameters
+from rover_fdir_env.redundancy import SENSORS_READ
 
-MEASURED, FORWARD = "measured", "forward"
+MEASURED, FORWARD, REDUNDANT = "measured", "forward", "redundant"
 
 
 @dataclass(frozen=True)
@@ -474,6 +475,12 @@ def structural_signature(
     modes = (NO_FAULT, *all_fault_modes())
     matrix = np.zeros((len(names), len(modes)), dtype=np.int8)
     for r, name in enumerate(names):
+        group, variable, _, reference = parse_residual_name(name)
+        if reference == REDUNDANT:  # model-free: its structure is the sensors it reads
+            sensors = SENSORS_READ[variable]
+            for sensor in sensors if len(sensors) > 1 else ():  # one sensor alone: no structure
+                matrix[r, modes.index(f"output.{sensor}")] = 1
+            continue
         for eq in overdetermined_part(residual_equations(name, model, modules)):
             for fault in eq.faults:
                 matrix[r, modes.index(fault)] = 1
@@ -534,11 +541,14 @@ def empirical_signature(config: EmpiricalConfig | None = None) -> SignatureMatri
     of the residual's nominal spread."""
     config = config or EmpiricalConfig()
     modes = all_fault_modes()
+    # The noisy runs give each residual's scale, so they run the fault runs' suite (the paper's,
+    # on filtered derivatives), not the robust one, whose residual list differs.
     nominal = simulate_batch(
         [
             Scenario(duration=config.duration, seed=config.nominal_seed + k, noise=config.noise)
             for k in range(config.n_nominal_runs)
-        ]
+        ],
+        SuiteConfig(derivatives="filter"),
     )
     warm = nominal[0].time >= config.warmup_s
     scale = robust_scale(np.concatenate([run.residuals[warm] for run in nominal]))

@@ -116,6 +116,14 @@ class InvSimModule:
                     f"accel_x and accel_y (velocity from motion capture); set 0 for {channel}"
                 )
 
+    @property
+    def has_velocity_feedback(self) -> bool:
+        """True when an accelerometer channel ties the module's velocity to motion capture."""
+        return any(
+            order == 0 and gain > 0.0
+            for order, gain in zip(self.orders, self.feedback_gains, strict=True)
+        )
+
     def to_vector(self) -> np.ndarray:
         """The compiled row: channel indices, orders, feedback gains."""
         return np.array(

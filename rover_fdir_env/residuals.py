@@ -1,21 +1,32 @@
-"""The residual suite (paper Fig. 12): forward model and InvSim modules side by side.
+"""The residual suite (paper Fig. 12): forward model, InvSim modules and model-free redundancy.
 
 Estimators: ``measured`` (the rover's own signals), ``forward`` (the nominal model driven by the
-measured inputs) and one estimator per :class:`~rover_fdir_env.invsim.InvSimModule`
-(``invsim_imu``, ``invsim_encoder`` by default).  Each estimator carries a *variable vector* per
-step: outputs (16), inputs (2), process torques (4) and model states (20).  A residual is the
-difference of one variable between two estimators, named
-``<group>.<variable>:<estimate>-<reference>``:
+measured inputs), one estimator per :class:`~rover_fdir_env.invsim.InvSimModule` (``invsim_imu``,
+``invsim_encoder`` by default) and ``redundant`` (each sensor estimated from *other* sensors
+without the dynamic model; below).  Each estimator carries a *variable vector* per step: outputs
+(16), inputs (2), process torques (4) and model states (20).  A residual is the difference of one
+variable between two estimators, named ``<group>.<variable>:<estimate>-<reference>``:
 
 * ``output.<channel>:measured-forward`` (eq 3) and ``output.<channel>:<module>-measured``;
 * ``input.<voltage>:<module>-measured`` (eq 6);
 * ``process.<torque>:<module>-forward`` (eq 8);
 * ``state.<state>:<module>-forward`` for the states no sensor reads (surge and sway velocity,
   motor currents);
-* between every pair of modules, their inputs, process variables and those states.
+* between every pair of modules, their inputs, process variables and those states;
+* ``output.<channel>:measured-redundant`` for ``accel_x``, ``accel_y``, ``gyro_z`` and the four
+  encoders (appended last, so the paper's residuals keep their positions).
 
 Comparisons that are identically zero (the forward model's input is the measured one) or mere
 sums of others (module-minus-forward outputs) are left out.
+
+The ``redundant`` estimator uses no model parameter, so neither mismatch nor an external load
+moves it: ``accel_x``/``accel_y`` from the motion-capture position's second derivative, rotated
+into the body frame by the measured yaw (for planar motion the specific force is exactly the
+body-frame acceleration); ``gyro_z`` from the rate of the measured yaw; each encoder from its
+twin on the same side (both motors of a side take one voltage and are built alike, so their
+speeds agree).  Value and derivatives come from one order-3 state-variable filter
+(:mod:`~rover_fdir_env.filters`, ``redundancy_bandwidth``) and the measurement it is compared
+with goes through the same filter, so the comparison is like with like.
 
 Timing: one suite step consumes ``(u_k, y_{k+1}, dy/dt_{k+1})`` and produces the residual row of
 time ``t_{k+1}``: outputs, states and torques at ``t_{k+1}``, inputs held over ``[t_k, t_{k+1})``.
@@ -31,12 +42,14 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
-import scipy.linalg
 from numba import prange
 
+from . import identification, redundancy
+from .filters import filter_step_row, state_variable_filter
+from .identification import apply_coefficients_row, identification_step_row
 from .integrators import RK4_SCRATCH_ROWS, rk4_step_row
 from .invsim import (
     ENCODER_MODULE,
@@ -62,6 +75,8 @@ from .model import (
     sensor_outputs_row,
 )
 from .parameters import RoverParameters
+from .redundancy import redundant_estimates_row
+from .timing import steps_in
 
 MEASURED, FORWARD = 0, 1
 FIRST_INPUT_VARIABLE = N_OUTPUTS
@@ -78,17 +93,47 @@ UNMEASURED_STATES = (
     "motor_current_4",
 )
 DERIVATIVE_SOURCES = ("exact", "filter")
+FILTERED_MEASUREMENTS = ("measured_derivative_filtered", "measured_redundancy_filtered")
+N_FILTERED = N_OUTPUTS + len(INPUT_NAMES)  # derivative filter: every output and both voltages
 
 
 @dataclass(frozen=True)
 class SuiteConfig:
-    """What the residual suite runs: its modules, nominal model, Newton and derivative settings."""
+    """What the residual suite runs: its modules, nominal model, filters and robustness options.
+
+    The paper's suite is the default: exact derivatives, nothing identified, InvSim compared with
+    the raw measurement.  :meth:`for_measurements` picks the settings for real sensors.
+
+    * ``derivatives``: ``"exact"`` (rates from the true system, the paper cases) or ``"filter"``
+      (the causal derivative filter of bandwidth ``filter_bandwidth`` [rad/s]).
+    * ``compare_filtered``: InvSim outputs and voltages are compared with the measurement passed
+      through the same derivative filter as the signals that drove InvSim (like with like); off,
+      with the raw measurement, which InvSim trails by the filter's 50 ms (a spike at every turn).
+      Needs ``derivatives="filter"``.
+    * ``identify_motors``: learn the motors' voltage-to-speed coefficients from the first
+      ``identification_time`` [s] of each episode and run every estimator on them
+      (:mod:`~rover_fdir_env.identification`).
+    * ``open_loop_pose``: compare the pose (``position_x``, ``position_y``, ``yaw``) of the
+      estimators that integrate it open loop (the forward model, and every InvSim module without
+      motion-capture velocity feedback, i.e. no accelerometer channel with a feedback gain) with
+      the measurement.  Their nominal drift grows without bound under mismatch (metres over an
+      episode) and buries every pose fault, so the robust suite leaves them out; the
+      ``redundant`` estimator's pose residuals take their place.
+    * ``redundancy_bandwidth`` [rad/s]: the order-3 filter of the ``redundant`` estimator and of
+      the identification.
+    * ``newton.input_bound``: InvSim's voltage bound.
+    """
 
     modules: tuple[InvSimModule, ...] = (IMU_MODULE, ENCODER_MODULE)
     parameters: RoverParameters = field(default_factory=RoverParameters)
     newton: NewtonSettings = field(default_factory=NewtonSettings)
     derivatives: str = "exact"
     filter_bandwidth: float = 40.0  # rad/s
+    compare_filtered: bool = False
+    identify_motors: bool = False
+    identification_time: float = 1.0  # s
+    open_loop_pose: bool = True
+    redundancy_bandwidth: float = 10.0  # rad/s
     dt: float = 0.01  # s
 
     def __post_init__(self) -> None:
@@ -101,35 +146,86 @@ class SuiteConfig:
                 f"SuiteConfig.derivatives must be one of {', '.join(DERIVATIVE_SOURCES)}; "
                 f"got {self.derivatives!r}"
             )
-        for name in ("filter_bandwidth", "dt"):
+        for name in ("filter_bandwidth", "redundancy_bandwidth", "dt"):
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0.0:
                 raise ValueError(f"SuiteConfig.{name} must be positive, got {value!r}")
+        if not math.isfinite(self.identification_time) or self.identification_time < 0.0:
+            raise ValueError(
+                f"SuiteConfig.identification_time must be >= 0 s, got {self.identification_time!r}"
+            )
+        if self.compare_filtered and self.derivatives != "filter":
+            raise ValueError("SuiteConfig.compare_filtered needs derivatives='filter'")
+
+    @classmethod
+    def for_measurements(
+        cls, noisy: bool, parameters: RoverParameters | None = None
+    ) -> SuiteConfig:
+        """The one rule for the suite a run needs: the paper's when sensors are exact, else robust.
+
+        Exact sensors: exact derivatives, the paper's suite unchanged.  Noisy sensors: the
+        derivative filter, like-with-like comparisons, motor identification, no open-loop pose
+        comparisons and InvSim bounded to the supply limit, the settings the robust-residuals
+        measurements (``benchmarks/residual_robustness.py``) were made with.
+        """
+        parameters = parameters or RoverParameters()
+        if not noisy:
+            return cls(parameters=parameters)
+        return cls(
+            parameters=parameters,
+            derivatives="filter",
+            compare_filtered=True,
+            identify_motors=True,
+            open_loop_pose=False,
+            newton=replace(NewtonSettings(), input_bound=parameters.voltage_limit),
+        )
 
     @property
     def estimator_names(self) -> tuple[str, ...]:
-        """``measured``, ``forward`` and the modules, in the kernel's order."""
-        return ("measured", "forward") + tuple(m.name for m in self.modules)
+        """``measured``, ``forward``, the modules and ``redundant``, in the kernel's order."""
+        return ("measured", "forward") + tuple(m.name for m in self.modules) + ("redundant",)
+
+    @property
+    def record_names(self) -> tuple[str, ...]:
+        """The rows a recorded run holds: the estimators, then the measurement through each
+        filter (the references that residual names call ``measured`` when they compare like with
+        like, see :func:`residual_table`)."""
+        return self.estimator_names + FILTERED_MEASUREMENTS
 
 
 def residual_table(config: SuiteConfig) -> tuple[tuple[str, ...], np.ndarray]:
-    """Residual names and the ``(R, 3)`` table (estimate, reference, variable) the kernel reads."""
-    estimators = config.estimator_names
-    modules = range(2, len(estimators))
+    """Residual names and the ``(R, 3)`` table (estimate, reference, variable) the kernel reads.
+
+    Rows index :attr:`SuiteConfig.record_names`.  A reference may be one of the two rows past the
+    named estimators, the measurement through the derivative filter (InvSim's comparisons when
+    ``compare_filtered``) or through the redundancy filter (the ``redundant`` estimator's); the
+    residual's name calls both ``measured``.
+    """
+    estimators = config.record_names
+    n_modules = len(config.modules)
+    modules = range(2, 2 + n_modules)
+    redundant = 2 + n_modules
+    derivative_filtered, redundancy_filtered = redundant + 1, redundant + 2
+    module_reference = derivative_filtered if config.compare_filtered else MEASURED
     rows: list[tuple[str, int, int, int]] = []
 
     def add(group: str, variable: str, estimate: int, reference: int) -> None:
-        name = f"{group}.{variable}:{estimators[estimate]}-{estimators[reference]}"
+        names = estimators[: len(config.estimator_names)] + ("measured",) * 2
+        name = f"{group}.{variable}:{names[estimate]}-{names[reference]}"
         rows.append((name, estimate, reference, VARIABLE_NAMES.index(variable)))
 
-    for channel in OUTPUT_NAMES:
+    pose = ("position_x", "position_y", "yaw")
+    kept = (
+        OUTPUT_NAMES if config.open_loop_pose else tuple(c for c in OUTPUT_NAMES if c not in pose)
+    )
+    for channel in kept:
         add("output", channel, MEASURED, FORWARD)
-    for module in modules:
-        for channel in OUTPUT_NAMES:
-            add("output", channel, module, MEASURED)
+    for module, spec in zip(modules, config.modules, strict=True):
+        for channel in OUTPUT_NAMES if spec.has_velocity_feedback else kept:
+            add("output", channel, module, module_reference)
     for module in modules:
         for voltage in INPUT_NAMES:
-            add("input", voltage, module, MEASURED)
+            add("input", voltage, module, module_reference)
     for module in modules:
         for torque in PROCESS_NAMES:
             add("process", torque, module, FORWARD)
@@ -143,20 +239,17 @@ def residual_table(config: SuiteConfig) -> tuple[tuple[str, ...], np.ndarray]:
             add("process", torque, first, second)
         for state in UNMEASURED_STATES:
             add("state", state, first, second)
+    for channel in redundancy.REDUNDANT_CHANNELS:
+        filtered = channel in redundancy.FILTERED_CHANNELS
+        add("output", channel, redundancy_filtered if filtered else MEASURED, redundant)
     names = tuple(r[0] for r in rows)
     table = np.array([r[1:] for r in rows], dtype=np.int64)
     return names, table
 
 
-def derivative_filter_matrices(bandwidth: float, dt: float) -> np.ndarray:
-    """Exact zero-order-hold discretisation of the state-variable filter, flattened ``[Ad, Bd]``."""
-    a = np.array([[0.0, 1.0], [-(bandwidth**2), -2.0 * bandwidth]])
-    b = np.array([[0.0], [bandwidth**2]])
-    augmented = np.zeros((3, 3))
-    augmented[:2, :2] = a * dt
-    augmented[:2, 2:] = b * dt
-    discrete = scipy.linalg.expm(augmented)
-    return np.concatenate([discrete[:2, :2].ravel(), discrete[:2, 2]])
+def derivative_filter_matrices(bandwidth: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(A, B)`` of the order-2 derivative filter (value and rate), ZOH-discretised."""
+    return state_variable_filter(2, bandwidth, dt)
 
 
 @kernel
@@ -181,11 +274,21 @@ def advance_suite(
     module_voltage_steps,
     module_jacobians,
     filter_states,
+    redundancy_states,
+    identified,
+    identification_covariances,
+    identification_filters,
+    steps_taken,
     parameters,
     modules,
     settings,
-    filter_matrices,
+    derivative_transition,
+    derivative_input_gain,
+    redundancy_transition,
+    redundancy_input_gain,
+    redundancy_gains,
     use_filter,
+    identification_steps,
     dt,
     table,
     residuals_out,
@@ -194,11 +297,17 @@ def advance_suite(
 ):
     """Run the suite over ``K = inputs.shape[1]`` steps for every env, updating states in place.
 
-    ``estimates_out`` is ``(N, K, estimators, 42)`` to record every estimator's variables, or
-    ``(N, 0, ...)`` not to.
+    ``estimates_out`` is ``(N, K, records, 42)`` to record every estimator's variables and the
+    filtered measurements (:attr:`SuiteConfig.record_names`), or
+    ``(N, 0, ...)`` not to.  ``identification_steps`` is the number of steps from the episode's
+    start that identify the motors (0: none); ``parameters`` rows get the identified values.
     """
     n_steps = inputs.shape[1]
     n_modules = modules.shape[0]
+    n_estimators = 3 + n_modules
+    redundant = 2 + n_modules
+    derivative_filtered = redundant + 1
+    redundancy_filtered = redundant + 2
     record = estimates_out.shape[1] > 0
     for env in prange(inputs.shape[0]):
         # Thread-local copies: views into the shared batch arrays would make both cores bump the
@@ -213,10 +322,16 @@ def advance_suite(
         voltage_steps = module_voltage_steps[env].copy()
         jacobians = module_jacobians[env].copy()
         filter_state = filter_states[env].copy()
+        redundancy_state = redundancy_states[env].copy()
+        coefficients = identified[env].copy()
+        covariance = identification_covariances[env].copy()
+        identification_filter = identification_filters[env].copy()
+        steps = steps_taken[env]
+        identification_work = np.empty(identification.N_COEFFICIENTS)
         scratch = np.empty((RK4_SCRATCH_ROWS, N_STATES))
         work = np.empty((N_GENISA_WORK_ROWS, N_STATES))
         next_state = np.empty(N_STATES)
-        values = np.full((2 + n_modules, N_VARIABLES), np.nan)
+        values = np.full((n_estimators + 2, N_VARIABLES), np.nan)
         zeros4 = np.zeros(N_MOTORS)
         zeros6 = np.zeros(6)
         side_voltage = np.empty(2)
@@ -252,21 +367,48 @@ def advance_suite(
             _fill_model_variables(
                 forward_state, side_voltage, env_parameters, zeros4, zeros6, values[FORWARD]
             )
+            # Model-free redundancy, and the identification it feeds.
+            redundant_estimates_row(
+                redundancy_state,
+                redundancy_transition,
+                redundancy_input_gain,
+                redundancy_gains,
+                measured,
+                side_voltage,
+                steps * dt,
+                dt,
+                values[redundant],
+                values[redundancy_filtered],
+            )
+            if steps < identification_steps:
+                identification_step_row(
+                    identification_filter,
+                    redundancy_state,
+                    side_voltage,
+                    redundancy_transition,
+                    redundancy_input_gain,
+                    coefficients,
+                    covariance,
+                    identification_work,
+                )
+                if steps + 1 == identification_steps:
+                    apply_coefficients_row(coefficients, env_parameters)
+            steps += 1
             # Measured driving quantities: exact rates, or the causal derivative filter.
             if use_filter:
+                for channel in range(N_FILTERED):
+                    if channel < N_OUTPUTS:
+                        sample = measured[channel]
+                    else:
+                        sample = side_voltage[channel - N_OUTPUTS]
+                    filter_step_row(
+                        filter_state[channel],
+                        derivative_transition,
+                        derivative_input_gain,
+                        sample,
+                    )
+                    values[derivative_filtered, channel] = filter_state[channel, 0]
                 for channel in range(N_OUTPUTS):
-                    value = filter_state[channel, 0]
-                    rate = filter_state[channel, 1]
-                    filter_state[channel, 0] = (
-                        filter_matrices[0] * value
-                        + filter_matrices[1] * rate
-                        + filter_matrices[4] * measured[channel]
-                    )
-                    filter_state[channel, 1] = (
-                        filter_matrices[2] * value
-                        + filter_matrices[3] * rate
-                        + filter_matrices[5] * measured[channel]
-                    )
                     filtered_value[channel] = filter_state[channel, 0]
                     filtered_rate[channel] = filter_state[channel, 1]
             # Each InvSim module: Genisa from its own accepted state.
@@ -315,15 +457,21 @@ def advance_suite(
                     values[estimate, variable] - values[reference, variable]
                 )
             if record:
-                for estimator in range(2 + n_modules):
+                for estimator in range(n_estimators + 2):
                     for variable in range(N_VARIABLES):
                         estimates_out[env, step, estimator, variable] = values[estimator, variable]
+        parameters[env] = env_parameters
         forward_states[env] = forward_state
         module_states[env] = states
         module_voltages[env] = voltages
         module_voltage_steps[env] = voltage_steps
         module_jacobians[env] = jacobians
         filter_states[env] = filter_state
+        redundancy_states[env] = redundancy_state
+        identified[env] = coefficients
+        identification_covariances[env] = covariance
+        identification_filters[env] = identification_filter
+        steps_taken[env] = steps
 
 
 @dataclass
@@ -348,22 +496,40 @@ class ResidualSuite:
         if int(n_envs) != n_envs or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
         self.n_envs = int(n_envs)
-        self.names, self._table = residual_table(self.config)
+        self.names, self.table = residual_table(self.config)  # rows index record_names
         self.estimator_names = self.config.estimator_names
+        self.record_names = self.config.record_names
         self.module_names = tuple(m.name for m in self.config.modules)
         self._modules = np.array(
             [m.to_vector() for m in self.config.modules], dtype=np.float64
         ).reshape(len(self.config.modules), N_MODULE_FIELDS)
         self._settings = self.config.newton.to_vector()
-        self._filter = derivative_filter_matrices(self.config.filter_bandwidth, self.config.dt)
+        self._derivative_filter = derivative_filter_matrices(
+            self.config.filter_bandwidth, self.config.dt
+        )
+        self._redundancy_constants = redundancy.redundancy_constants(
+            self.config.redundancy_bandwidth, self.config.dt
+        )
+        self._identification_steps = (
+            steps_in(self.config.identification_time, self.config.dt)
+            if self.config.identify_motors
+            else 0
+        )
         n, m = self.n_envs, len(self.config.modules)
-        self.parameters = np.tile(self.config.parameters.to_vector(), (n, 1))
+        self.nominal_parameters = np.tile(self.config.parameters.to_vector(), (n, 1))
+        self.parameters = self.nominal_parameters.copy()  # identified values replace nominal ones
         self.forward_states = np.zeros((n, N_STATES))
         self.module_states = np.zeros((n, m, N_STATES))
         self.module_voltages = np.zeros((n, m, 2))
         self.module_voltage_steps = np.zeros((n, m, 2))
         self.module_jacobians = np.full((n, m, 2, 2), np.nan)  # NaN: compute at the next step
-        self.filter_states = np.zeros((n, N_OUTPUTS, 2))
+        self.filter_states = np.zeros((n, N_FILTERED, 2))
+        self.redundancy_states = np.zeros((n, redundancy.N_ROWS, 3))
+        shape = (n, identification.N_COEFFICIENTS)
+        self.identified_coefficients = np.zeros(shape)  # (a0, a1, a2) per env
+        self.identification_covariances = np.zeros(shape + (identification.N_COEFFICIENTS,))
+        self.identification_filters = np.zeros((n, identification.N_FILTER_ROWS, 3))
+        self.steps_taken = np.zeros(n, dtype=np.int64)
         self.last_diagnostics = np.zeros((n, m, N_DIAGNOSTICS))
         self._is_reset = False
 
@@ -408,14 +574,28 @@ class ResidualSuite:
         initial_states = np.broadcast_to(np.asarray(initial_states, np.float64), (n, N_STATES))
         initial_outputs = np.broadcast_to(np.asarray(initial_outputs, np.float64), (n, N_OUTPUTS))
         if parameters is not None:
-            self.parameters[envs] = np.broadcast_to(parameters, (n, self.parameters.shape[1]))
+            self.nominal_parameters[envs] = np.broadcast_to(
+                parameters, (n, self.parameters.shape[1])
+            )
+        self.parameters[envs] = self.nominal_parameters[envs]
         self.forward_states[envs] = initial_states
         self.module_states[envs] = initial_states[:, None, :]
         self.module_voltages[envs] = 0.0
         self.module_voltage_steps[envs] = 0.0
         self.module_jacobians[envs] = np.nan
-        self.filter_states[envs, :, 0] = initial_outputs
-        self.filter_states[envs, :, 1] = 0.0
+        self.filter_states[envs] = 0.0  # the rover starts at rest: zero rates, zero voltage
+        self.filter_states[envs, :N_OUTPUTS, 0] = initial_outputs
+        redundant_states = self.redundancy_states[envs]
+        redundancy.reset_redundancy(redundant_states, initial_outputs)
+        self.redundancy_states[envs] = redundant_states
+        for env in envs:
+            identification.reset_identification_row(
+                self.parameters[env],
+                self.identified_coefficients[env],
+                self.identification_covariances[env],
+            )
+        self.identification_filters[envs] = 0.0  # at rest: no voltage
+        self.steps_taken[envs] = 0
         self.last_diagnostics[envs] = 0.0
         self._is_reset = True
 
@@ -446,7 +626,7 @@ class ResidualSuite:
                 )
             rates = np.zeros_like(outputs)
         rates = np.ascontiguousarray(rates, dtype=np.float64)
-        n_estimators = len(self.estimator_names)
+        n_estimators = len(self.record_names)
         residuals = np.empty((n, k, self.n_residuals))
         diagnostics = np.empty((n, k, len(self.module_names), N_DIAGNOSTICS))
         estimates = np.empty((n, k if record_estimates else 0, n_estimators, N_VARIABLES))
@@ -461,13 +641,20 @@ class ResidualSuite:
                 self.module_voltage_steps,
                 self.module_jacobians,
                 self.filter_states,
+                self.redundancy_states,
+                self.identified_coefficients,
+                self.identification_covariances,
+                self.identification_filters,
+                self.steps_taken,
                 self.parameters,
                 self._modules,
                 self._settings,
-                self._filter,
+                *self._derivative_filter,
+                *self._redundancy_constants,
                 use_filter,
+                self._identification_steps,
                 self.config.dt,
-                self._table,
+                self.table,
                 residuals,
                 diagnostics,
                 estimates,

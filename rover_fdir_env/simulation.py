@@ -37,7 +37,7 @@ class Run:
     inputs: np.ndarray  # (T, 2) commanded voltages [V]
     outputs: np.ndarray  # (T, 16) measurements
     true_states: np.ndarray  # (T, 20)
-    estimator_names: tuple[str, ...]
+    estimator_names: tuple[str, ...]  # the recorded rows: SuiteConfig.record_names
     estimates: np.ndarray | None  # (T, estimators, 42) when recorded
 
     def residual(self, name: str) -> np.ndarray:
@@ -77,11 +77,10 @@ class Run:
 
 
 def suite_config_for(scenario: Scenario, config: SuiteConfig | None = None) -> SuiteConfig:
-    """The suite settings a scenario needs: exact rates without noise, the filter with it."""
+    """The suite settings a scenario needs (:meth:`SuiteConfig.for_measurements`)."""
     if config is not None:
         return config
-    derivatives = "exact" if scenario.noise.is_silent else "filter"
-    return SuiteConfig(parameters=scenario.parameters, derivatives=derivatives)
+    return SuiteConfig.for_measurements(not scenario.noise.is_silent, scenario.parameters)
 
 
 def simulate_batch(
@@ -113,7 +112,7 @@ def simulate_batch(
     outputs = np.empty((n, n_steps, N_OUTPUTS))
     true_states = np.empty((n, n_steps, N_STATES))
     estimates = (
-        np.empty((n, n_steps, len(suite.estimator_names), len(VARIABLE_NAMES)))
+        np.empty((n, n_steps, len(suite.record_names), len(VARIABLE_NAMES)))
         if record_estimates
         else None
     )
@@ -140,7 +139,7 @@ def simulate_batch(
             inputs=inputs[env],
             outputs=outputs[env],
             true_states=true_states[env],
-            estimator_names=suite.estimator_names,
+            estimator_names=suite.record_names,
             estimates=None if estimates is None else estimates[env],
         )
         for env, scenario in enumerate(scenarios)

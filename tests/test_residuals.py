@@ -123,7 +123,13 @@ def test_names_follow_the_pattern():
     names = suite.names
     assert len(names) == len(set(names)) == suite.n_residuals
     estimators = set(suite.estimator_names)
-    assert suite.estimator_names == ("measured", "forward", "invsim_imu", "invsim_encoder")
+    assert suite.estimator_names == (
+        "measured",
+        "forward",
+        "invsim_imu",
+        "invsim_encoder",
+        "redundant",
+    )
     for name in names:
         match = NAME.match(name)
         assert match, name
@@ -161,10 +167,12 @@ def test_residual_is_estimate_minus_reference():
     suite = fresh_suite(scenarios, x0, y0)
     result = suite.advance(measured.inputs, measured.outputs, measured.rates, record_estimates=True)
     estimates = result.estimates[0]
-    for name in suite.names:
+    for name, (e, r, v) in zip(suite.names, suite.table, strict=True):
         group, variable, estimate, reference = NAME.match(name).groups()
-        e, r = suite.estimator_names.index(estimate), suite.estimator_names.index(reference)
-        v = VARIABLE_NAMES.index(variable)
+        # "measured" may name the measurement through a filter (like-with-like comparisons).
+        assert suite.record_names[e].startswith(estimate), name
+        assert suite.record_names[r].startswith(reference), name
+        assert v == VARIABLE_NAMES.index(variable), name
         np.testing.assert_array_equal(
             result.residuals[0, :, suite.index(name)],
             estimates[:, e, v] - estimates[:, r, v],
@@ -213,8 +221,7 @@ def test_suite_config_validation(kwargs, pattern):
 def test_derivative_filter_is_the_zoh_discretised_state_variable_filter():
     """Against python-control: w^2/(s+w)^2 (value) and w^2 s/(s+w)^2 (rate), ZOH at 10 ms."""
     w, dt = 40.0, 0.01
-    flat = derivative_filter_matrices(w, dt)
-    ad, bd = flat[:4].reshape(2, 2), flat[4:]
+    ad, bd = derivative_filter_matrices(w, dt)
     continuous = control.ss(
         [[0.0, 1.0], [-w * w, -2.0 * w]], [[0.0], [w * w]], np.eye(2), np.zeros((2, 1))
     )

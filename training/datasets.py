@@ -107,9 +107,8 @@ def episode_scenario(config: DatasetConfig, episode: int) -> Scenario:
 
 
 def suite_config(config: DatasetConfig) -> SuiteConfig:
-    """The residual suite a dataset is made with (the derivative filter once noise is on)."""
-    noisy = config.sampler.noise_level > 0.0
-    return SuiteConfig(derivatives="filter" if noisy else "exact")
+    """The residual suite a dataset is made with (:meth:`SuiteConfig.for_measurements`)."""
+    return SuiteConfig.for_measurements(config.sampler.noise_level > 0.0)
 
 
 def step_labels(scenario: Scenario, time: np.ndarray) -> np.ndarray:

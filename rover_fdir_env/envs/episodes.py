@@ -173,8 +173,7 @@ class EpisodeBatch:
         self.sampler = ScenarioSampler(sampler_config)
         self.horizon_steps(sampler_config.duration)  # refuses a duration off the decision grid
         if suite_config is None:
-            derivatives = "exact" if sampler_config.noise_level == 0.0 else "filter"
-            suite_config = SuiteConfig(derivatives=derivatives)
+            suite_config = SuiteConfig.for_measurements(sampler_config.noise_level > 0.0)
         if abs(suite_config.dt - DT) > 1e-12:
             raise ValueError(
                 f"suite_config.dt must be the kernel step {DT} s, not {suite_config.dt}"

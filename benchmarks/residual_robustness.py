@@ -1,0 +1,197 @@
+"""How well the residual suite stands up to model mismatch, loads and random paths.
+
+For the old suite (the paper's, run on filtered derivatives, as the project ran noisy episodes
+before the robust-residuals work) and the new default (:meth:`SuiteConfig.for_measurements`),
+in one run on the same episodes:
+
+* per residual, the nominal spread of its 2-s window means under noise only and under the full
+  training conditions (noise, +-5 % mismatch, loads on 20 % of runs, random paths), their ratio,
+  and the worst fault-free excursion in units of the full-condition spread;
+* the share of faults *buried* in nominal behaviour, overall, by class and by profile.
+
+The method is ``../shared/tools/buried_faults.py``'s: a residual's spread is the robust standard
+deviation (1.4826 x MAD) of its 2-s window means minus the run's own 1.0-2.5 s level over
+fault-free runs; each fault scenario is simulated with and without its fault, its response is the
+2-s window mean of the difference from onset + 0.5 s, and it is buried when its best
+``|response| / spread`` over all residuals is below 5.  Residuals that are identically zero in
+nominal runs (spread below ``1e-12``) are listed apart: their ratio is not defined.
+
+    python benchmarks/residual_robustness.py            # 1,000 nominal runs per condition
+    python benchmarks/residual_robustness.py --quick    # 128 nominal runs, 128 faults
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import sys
+from collections.abc import Callable, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from rover_fdir_env.fault_classes import fault_class
+from rover_fdir_env.residuals import SuiteConfig
+from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
+from rover_fdir_env.simulation import simulate_batch
+
+TRAINING_CONDITIONS = dict(
+    profiles=("step", "ramp", "stuck", "gain"),
+    output_magnitude=(0.2, 1.5),
+    input_magnitude=(0.2, 1.5),
+    process_magnitude=(0.2, 1.5),
+    gain_magnitude=(0.05, 0.3),
+    onset=(3.0, 20.0),
+    noise_level=1.0,
+    mismatch_level=0.05,
+    disturbance_probability=0.2,
+    disturbance_level=1.0,
+)
+"""The benchmark's training sampler, as the robust-residuals issue measured it."""
+NOISE_ONLY = dict(TRAINING_CONDITIONS, mismatch_level=0.0, disturbance_probability=0.0)
+BURIED_BELOW = 5.0
+SILENT_SPREAD = 1e-12
+
+SuiteFor = Callable[[Scenario], SuiteConfig]
+SUITES: dict[str, SuiteFor] = {
+    "old": lambda s: SuiteConfig(parameters=s.parameters, derivatives="filter"),
+    "new": lambda s: SuiteConfig.for_measurements(True, s.parameters),
+}
+NEW_ESTIMATORS = ("redundant",)
+"""Estimators the old suite did not have: its figures leave their residuals out."""
+
+
+def block_means(residuals: np.ndarray) -> np.ndarray:
+    """0.1 s block means ``(N, T/10, R)`` of ``(N, T, R)`` residuals; non-finite made huge."""
+    x = np.nan_to_num(residuals, nan=1e6, posinf=1e6, neginf=-1e6)
+    n = (x.shape[1] // 10) * 10
+    x = x[:, x.shape[1] - n :]
+    return x.reshape(x.shape[0], n // 10, 10, -1).mean(2)
+
+
+def simulate_blocks(scenarios: Sequence[Scenario], suite: SuiteFor) -> tuple[tuple, np.ndarray]:
+    """Residual names and 0.1 s block means of a batch of scenarios under one suite."""
+    runs = simulate_batch(list(scenarios), suite(scenarios[0]))
+    names = runs[0].names
+    if suite is SUITES["old"]:
+        keep = [i for i, n in enumerate(names) if n.rsplit("-", 1)[1] not in NEW_ESTIMATORS]
+    else:
+        keep = list(range(len(names)))
+    residuals = np.stack([run.residuals[:, keep] for run in runs])
+    return tuple(names[i] for i in keep), block_means(residuals)
+
+
+def nominal_windows(blocks: np.ndarray) -> np.ndarray:
+    """2-s window means minus each run's 1.0-2.5 s level: ``(runs, windows, R)``."""
+    reference = blocks[:, 10:25].mean(1, keepdims=True)
+    starts = range(30, blocks.shape[1] - 20, 20)
+    return np.stack([blocks[:, a : a + 20].mean(1) for a in starts], axis=1) - reference
+
+
+def robust_spread(windows: np.ndarray) -> np.ndarray:
+    flat = windows.reshape(-1, windows.shape[-1])
+    return 1.4826 * np.median(np.abs(flat - np.median(flat, 0)), 0)
+
+
+def run_nominal(conditions: dict, n_runs: int, batch: int, suite: SuiteFor, label: str):
+    sampler = ScenarioSampler(SamplerConfig(no_fault_probability=1.0, **conditions))
+    windows = []
+    for start in tqdm(range(0, n_runs, batch), desc=label, leave=False, file=sys.stderr):
+        scenarios = [sampler.sample(9000 + k) for k in range(start, min(start + batch, n_runs))]
+        names, blocks = simulate_blocks(scenarios, suite)
+        windows.append(nominal_windows(blocks))
+    return names, np.concatenate(windows)
+
+
+def run_faults(n_faults: int, batch: int, suite: SuiteFor, spread: np.ndarray, label: str):
+    """Per fault: its class, profile and best response/spread over the residuals."""
+    sampler = ScenarioSampler(SamplerConfig(no_fault_probability=0.0, **TRAINING_CONDITIONS))
+    usable = spread > SILENT_SPREAD
+    outcomes = []
+    for start in tqdm(range(0, n_faults, batch), desc=label, leave=False, file=sys.stderr):
+        scenarios = [sampler.sample(5000 + k) for k in range(start, min(start + batch, n_faults))]
+        clean = [dataclasses.replace(s, faults=()) for s in scenarios]
+        _, with_fault = simulate_blocks(scenarios, suite)
+        _, without = simulate_blocks(clean, suite)
+        for k, scenario in enumerate(scenarios):
+            fault = scenario.faults[0]
+            a = int(np.ceil((fault.onset + 0.5) * 10))
+            e = min(with_fault.shape[1], a + 20)
+            response = np.abs((with_fault[k, a:e] - without[k, a:e]).mean(0))
+            # A residual that never moves nominally shows any change: use the floor as spread.
+            ratio = response / np.where(usable, spread, SILENT_SPREAD)
+            outcomes.append((fault_class(fault), fault.profile, float(ratio.max())))
+    return outcomes
+
+
+def buried_table(outcomes) -> tuple[float, dict, dict]:
+    buried = [ratio < BURIED_BELOW for _, _, ratio in outcomes]
+    shares = {}
+    for key in (0, 1):
+        hits, counts = collections.Counter(), collections.Counter()
+        for outcome, hidden in zip(outcomes, buried, strict=True):
+            hits[outcome[key]] += hidden
+            counts[outcome[key]] += 1
+        shares[key] = {k: (hits[k] / counts[k], counts[k]) for k in sorted(counts)}
+    return float(np.mean(buried)), shares[0], shares[1]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--nominal", type=int, default=1000, help="fault-free runs per condition")
+    parser.add_argument("--faulty", type=int, default=256, help="fault scenarios")
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--quick", action="store_true", help="128 nominal runs, 128 faults")
+    parser.add_argument("--suites", nargs="+", default=list(SUITES), choices=list(SUITES))
+    args = parser.parse_args()
+    if args.quick:
+        args.nominal, args.faulty = 128, 128
+
+    results = {}
+    for suite_name in args.suites:
+        suite = SUITES[suite_name]
+        names, quiet = run_nominal(NOISE_ONLY, args.nominal, args.batch, suite, "noise only")
+        _, full = run_nominal(TRAINING_CONDITIONS, args.nominal, args.batch, suite, "training")
+        spread_quiet, spread_full = robust_spread(quiet), robust_spread(full)
+        excursion = np.abs(full).max(axis=(0, 1)) / np.maximum(spread_full, SILENT_SPREAD)
+        outcomes = run_faults(args.faulty, args.batch, suite, spread_full, "faults")
+        results[suite_name] = (names, spread_quiet, spread_full, excursion, outcomes)
+
+    print(
+        f"# Residual robustness: {args.nominal} fault-free runs per condition, "
+        f"{args.faulty} faults, training conditions {TRAINING_CONDITIONS}\n"
+    )
+    for suite_name, (names, quiet, full, excursion, outcomes) in results.items():
+        silent = full <= SILENT_SPREAD
+        ratio = np.where(silent, np.nan, full / np.maximum(quiet, SILENT_SPREAD))
+        print(f"## {suite_name} suite: {len(names)} residuals")
+        print(f"{'residual':55s} {'noise only':>11s} {'training':>11s} {'ratio':>8s} {'worst':>8s}")
+        for r in np.argsort(-np.nan_to_num(ratio, nan=-1.0)):
+            shown = "silent" if silent[r] else f"{ratio[r]:8.2f}"
+            print(
+                f"{names[r]:55s} {quiet[r]:11.3g} {full[r]:11.3g} {shown:>8s} "
+                f"{excursion[r] if not silent[r] else 0.0:8.1f}"
+            )
+        finite = ratio[~silent]
+        print(
+            f"\nratio training / noise-only spread: median {np.median(finite):.2f}, "
+            f"max {finite.max():.1f}; residuals within 3x: {(finite <= 3).sum()} of {finite.size}; "
+            f"worst excursion within 10x spread: {(excursion[~silent] <= 10).sum()} of "
+            f"{finite.size}; identically zero: {int(silent.sum())}\n"
+        )
+    for suite_name, (*_, outcomes) in results.items():
+        share, by_class, by_profile = buried_table(outcomes)
+        print(f"## {suite_name} suite: buried {share:.3f} of {len(outcomes)} faults")
+        for title, table in (("class", by_class), ("profile", by_profile)):
+            print(f"by {title}:")
+            for key, (value, count) in table.items():
+                print(f"  {key:28s} {value:.2f} of {count}")
+        print()
+    if {"old", "new"} <= results.keys():
+        old, new = (buried_table(results[k][4])[0] for k in ("old", "new"))
+        print(f"buried share: old {old:.3f}, new {new:.3f} (ratio {new / max(old, 1e-9):.2f})")
+
+
+if __name__ == "__main__":
+    main()
