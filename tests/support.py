@@ -12,9 +12,18 @@ import time
 import tomllib
 from pathlib import Path
 
+from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
+
 ROOT = Path(__file__).resolve().parents[1]
 _SCRIPT = Path(sys.executable).with_name("rover-fdir")
 ROVER_FDIR = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "rover_fdir_env.cli"]
+
+
+NOISY_NAMES = ResidualSuite(SuiteConfig.for_measurements(True)).names
+"""Residual names of the suite noisy runs get (the robust one)."""
+EXACT_NAMES = ResidualSuite().names
+"""Residual names of the paper's suite (exact sensors)."""
+N_NOISY = len(NOISY_NAMES)
 
 
 def files(folder: Path) -> dict[str, bytes]:

@@ -9,11 +9,14 @@ import pytest
 
 from classifiers.analytic import AnalyticConfig, AnalyticIsolator
 from classifiers.signatures import SignatureMatrix, empirical_signature, structural_signature
-from rover_fdir_env import Fault, ResidualSuite, Scenario, SensorNoise, simulate_batch
+from rover_fdir_env import Fault, ResidualSuite, Scenario, SensorNoise, SuiteConfig, simulate_batch
 from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT, fault_class
 from training.metrics import EpisodeRecord, evaluate
 
 NAMES = ResidualSuite().names
+MODEL_NAMES = tuple(n for n in NAMES if not n.endswith("-redundant"))
+"""The model-based residuals alone: the synthetic tests below exercise the decision logic on
+them, with the redundant estimator's rows (which also see encoder faults) left out."""
 PAPER_FAULTS = (
     Fault("output", "accel_x", 0.5, onset=15.0),
     Fault("input", "voltage_left", 1.0, onset=15.0),
@@ -40,7 +43,8 @@ def noisy_runs():
         for k, f in enumerate(PAPER_FAULTS)
         for s in range(2)
     ]
-    runs = simulate_batch(calibration + nominal + faulty)
+    # The paper's suite on filtered derivatives: the residual list the signatures are made for.
+    runs = simulate_batch(calibration + nominal + faulty, SuiteConfig(derivatives="filter"))
     return runs[:10], runs[10:]
 
 
@@ -74,15 +78,17 @@ def test_paper_faults_are_detected_and_isolated_with_noise(signatures, noisy_run
 
 
 def _synthetic(rng, n_steps=1500, offset=0.0):
-    return rng.standard_normal((n_steps, len(NAMES))) + offset
+    return rng.standard_normal((n_steps, len(MODEL_NAMES))) + offset
 
 
 @pytest.fixture(scope="module")
 def structural_isolator() -> AnalyticIsolator:
     rng = np.random.default_rng(0)
-    structural = structural_signature(NAMES)
-    runs = [_synthetic(rng, offset=rng.normal(0.0, 0.5, len(NAMES))) for _ in range(8)]
-    return AnalyticIsolator(structural, AnalyticConfig(decision="consistency")).fit(runs, NAMES)
+    structural = structural_signature(MODEL_NAMES)
+    runs = [_synthetic(rng, offset=rng.normal(0.0, 0.5, len(MODEL_NAMES))) for _ in range(8)]
+    return AnalyticIsolator(structural, AnalyticConfig(decision="consistency")).fit(
+        runs, MODEL_NAMES
+    )
 
 
 def _inject(residuals, signature_rows, onset_step, size=12.0):
@@ -97,7 +103,7 @@ def test_calibration_meets_its_own_runs_and_tolerates_offsets(structural_isolato
     assert np.all(iso.allowance > 0)
     rng = np.random.default_rng(1)
     # A new run with per-residual offsets as spread as the calibration's stays quiet.
-    run = _synthetic(rng, offset=rng.normal(0.0, 0.5, len(NAMES)))
+    run = _synthetic(rng, offset=rng.normal(0.0, 0.5, len(MODEL_NAMES)))
     diagnosis = iso.diagnose(run)
     assert not diagnosis.detected.any()
     assert set(diagnosis.decisions) == {NO_FAULT}
@@ -121,18 +127,18 @@ def test_consistency_rule_single_fault_and_minimal_hitting_sets(structural_isola
 
 def test_column_matching_exonerates_after_its_delay() -> None:
     rng = np.random.default_rng(3)
-    structural = structural_signature(NAMES)
+    structural = structural_signature(MODEL_NAMES)
     runs = [_synthetic(rng) for _ in range(4)]
     matching = AnalyticIsolator(
         structural, AnalyticConfig(decision="column_matching", exoneration_delay_s=1.0)
-    ).fit(runs, NAMES)
+    ).fit(runs, MODEL_NAMES)
     consistency = AnalyticIsolator(structural, AnalyticConfig(decision="consistency")).fit(
-        runs, NAMES
+        runs, MODEL_NAMES
     )
     # Only encoder_2's forward residual fires: both an encoder_2 sensor fault and a left
     # voltage fault explain it.  Once voltage_left's many other residuals have stayed silent
     # for the exoneration delay, it is exonerated; the consistency rule never exonerates.
-    rows = np.array([n == "output.encoder_2:measured-forward" for n in NAMES])
+    rows = np.array([n == "output.encoder_2:measured-forward" for n in MODEL_NAMES])
     residuals = _inject(_synthetic(rng), rows, 300)
     diagnosis = matching.diagnose(residuals)
     first = diagnosis.detection_step
@@ -148,12 +154,12 @@ def test_column_matching_exonerates_after_its_delay() -> None:
 
 
 def test_isolator_rejects_bad_input() -> None:
-    structural = structural_signature(NAMES)
+    structural = structural_signature(MODEL_NAMES)
     iso = AnalyticIsolator(structural)
     with pytest.raises(RuntimeError):
-        iso.diagnose(np.zeros((10, len(NAMES))))
+        iso.diagnose(np.zeros((10, len(MODEL_NAMES))))
     with pytest.raises(ValueError):
-        iso.fit([np.zeros((500, 3))], NAMES)
+        iso.fit([np.zeros((500, 3))], MODEL_NAMES)
     with pytest.raises(ValueError):
         AnalyticConfig(statistic="glr")
     with pytest.raises(ValueError):

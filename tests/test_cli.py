@@ -24,7 +24,7 @@ from training.datasets import DatasetConfig, generate_dataset, load_dataset, rea
 from training.reinforcement import RLConfig
 from training.supervised import SupervisedConfig, TrainedClassifier
 
-from support import ROOT, ROVER_FDIR
+from support import N_NOISY, ROOT, ROVER_FDIR
 
 
 def run_main(capsys, argv: list[str]) -> tuple[int, str, str]:
@@ -56,7 +56,7 @@ def test_simulate_writes_an_npz_that_loads_without_pickle(capsys, tmp_path):
             "--out", path]  # fmt: skip
     code, out, err = run_main(capsys, argv)
     assert code == 0, err
-    assert out.strip() == f"wrote {path}: 200 steps x 84 residuals"
+    assert out.strip() == f"wrote {path}: 200 steps x {N_NOISY} residuals"
     expected = simulate(
         [Fault("input", "voltage_left", 1.0, onset=1.0),
          Fault("output", "accel_x", 0.5, onset=1.5, profile="ramp")],
@@ -64,7 +64,7 @@ def test_simulate_writes_an_npz_that_loads_without_pickle(capsys, tmp_path):
     )  # fmt: skip
     with np.load(path, allow_pickle=False) as data:
         assert {"time", "residuals", "names", "diagnostics", "inputs", "outputs"} <= set(data.files)
-        assert data["time"].shape == (200,) and data["residuals"].shape == (200, 84)
+        assert data["time"].shape == (200,) and data["residuals"].shape == (200, N_NOISY)
         assert data["names"].dtype.kind == "U"
         assert tuple(data["names"]) == expected.names
         np.testing.assert_array_equal(data["time"], expected.time)
@@ -156,7 +156,7 @@ def test_generate_scenarios_only(capsys, tmp_path):
     assert manifest["config"]["scenarios_only"] is True
     assert manifest["config"]["sampler"]["locations"] == ["input", "process"]
     arrays = load_dataset(folder)  # simulated from the manifest
-    assert arrays.residuals.shape == (3, 30, 84)
+    assert arrays.residuals.shape == (3, 30, N_NOISY)
     assert all(e["fault_class"].split(".")[0] in ("input", "process", "no_fault")
                for e in arrays.episodes)  # fmt: skip
 

@@ -42,7 +42,7 @@ from training.datasets import (
     suite_config,
 )
 
-from support import ROOT, ROVER_FDIR, files
+from support import N_NOISY, ROOT, ROVER_FDIR, files
 
 SAMPLER = SamplerConfig(duration=4.0, onset=(1.0, 3.0))
 # Seed 0 gives: gain on torque_left, step on torque_4 (merged into torque_right), two fault-free
@@ -79,7 +79,7 @@ def test_generate_writes_manifest_shards_and_checksums(reference):
         assert content[f"{name}.sha256"].decode() == digest + "\n"
         table = pq.read_table(reference / name)
         assert table.column_names[:3] == ["episode", "time", "label"]
-        assert len(table.column_names) == 3 + 84
+        assert len(table.column_names) == 3 + N_NOISY
         assert all(table.schema.field(c).type == pa.float32() for c in table.column_names[3:])
 
 
@@ -93,7 +93,7 @@ def test_manifest_describes_the_dataset(reference):
     assert manifest["config"]["sampler"]["duration"] == 4.0
     assert manifest["config"]["seed"] == 0
     assert manifest["sample_period"] == pytest.approx(0.1)
-    assert manifest["residual_names"] == list(names) and len(names) == 84
+    assert manifest["residual_names"] == list(names) and len(names) == N_NOISY
     assert manifest["class_names"] == list(CLASSES_WITH_NO_FAULT)
     parameters = json.loads(json.dumps(dataclasses.asdict(RoverParameters())))
     assert manifest["parameters"] == parameters
@@ -122,7 +122,7 @@ def test_fingerprint_follows_the_config():
 
 
 def test_load_dataset_shapes(arrays):
-    assert arrays.residuals.shape == (5, 40, 84) and arrays.residuals.dtype == np.float32
+    assert arrays.residuals.shape == (5, 40, N_NOISY) and arrays.residuals.dtype == np.float32
     assert arrays.labels.shape == (5, 40) and arrays.labels.dtype == np.int64
     np.testing.assert_allclose(arrays.time, np.arange(1, 41) * 0.1, rtol=1e-6)
     assert arrays.residual_names == ResidualSuite(suite_config(CONFIG)).names
@@ -376,7 +376,7 @@ def test_scenarios_only_dataset_regenerates_the_stored_arrays(arrays, tmp_path):
     assert np.array_equal(np.stack([x.numpy() for x, _ in pairs]), arrays.residuals)
     assert np.array_equal(np.stack([y.numpy() for _, y in pairs]), arrays.labels)
     batched = list(torch.utils.data.DataLoader(RegeneratedEpisodes(folder), batch_size=5))
-    assert len(batched) == 1 and batched[0][0].shape == (5, 40, 84)
+    assert len(batched) == 1 and batched[0][0].shape == (5, 40, N_NOISY)
     assert np.array_equal(batched[0][0].numpy(), arrays.residuals)
 
 

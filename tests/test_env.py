@@ -18,6 +18,8 @@ from rover_fdir_env.envs.episodes import sanitise
 from rover_fdir_env.fault_classes import FAULT_CLASSES
 from rover_fdir_env.scenarios import SamplerConfig
 
+from support import EXACT_NAMES, NOISY_NAMES
+
 SHORT = {"duration": 4.0, "onset": (1.0, 3.0)}
 
 
@@ -68,12 +70,13 @@ def test_spaces_names_and_make_kwargs(recwarn) -> None:
     assert base.sampler_config == SamplerConfig(noise_level=0.0, mismatch_level=0.0)
     assert base.reward_config == RewardConfig(false_alarm_penalty=3.0)
     assert env.action_space == gym.spaces.Discrete(1 + len(FAULT_CLASSES))
-    assert env.observation_space.shape == (len(base.residual_names),) == (2 * 84,)
+    n_exact = len(EXACT_NAMES)
+    assert env.observation_space.shape == (len(base.residual_names),) == (2 * n_exact,)
     assert env.observation_space.dtype == np.float32
-    assert base.residual_names[84] == "output.position_x:measured-forward@-0"
+    assert base.residual_names[n_exact] == "output.position_x:measured-forward@-0"
     assert base.residual_names[0] == "output.position_x:measured-forward@-1"
     single = gym.make("RoverFDIR-v0").unwrapped
-    assert single.residual_names == rover_fdir_env.ResidualSuite().names
+    assert single.residual_names == NOISY_NAMES
     obs, _ = env.reset(seed=0)
     for _ in range(5):
         obs, *_ = env.step(0)  # through the passive checker
@@ -271,7 +274,7 @@ def test_window_stacks_the_latest_observations() -> None:
     stacked = RoverFDIREnv(decision_period=0.2, noise_level=0.0, window=3, **SHORT)
     history = [single.reset(seed=2)[0]] * 3
     obs, _ = stacked.reset(seed=2)
-    np.testing.assert_array_equal(obs, np.zeros(3 * 84, dtype=np.float32))
+    np.testing.assert_array_equal(obs, np.zeros(3 * len(EXACT_NAMES), dtype=np.float32))
     for _ in range(6):
         history.append(single.step(0)[0])
         obs = stacked.step(0)[0]

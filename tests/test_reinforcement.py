@@ -22,6 +22,8 @@ from rover_fdir_env.scenarios import SamplerConfig
 from training.datasets import DatasetConfig, simulate_episodes
 from training.reinforcement import RLConfig, _build, load_policy, train_policy
 
+from support import N_NOISY
+
 SAMPLER = SamplerConfig(duration=4.0, onset=(1.0, 3.0))
 TINY = RLConfig(
     total_timesteps=256,
@@ -39,7 +41,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 @pytest.fixture(scope="module")
 def observations() -> np.ndarray:
-    """Residual episodes ``(6, 40, 84)`` at the 0.1 s decision period, noise and faults on."""
+    """Residual episodes ``(6, 40, R)`` at the 0.1 s decision period, noise and faults on."""
     config = DatasetConfig(sampler=SAMPLER, n_episodes=6, seed=0, stride=10)
     runs, rows = simulate_episodes(config, range(6))
     return np.stack([run.residuals[rows] for run in runs])
@@ -58,13 +60,13 @@ def test_train_policy_saves_a_tensor_only_checkpoint(ppo):
     assert list((out / "tensorboard").rglob("events.out.tfevents.*"))
     tensors = torch.load(policy.checkpoint / "policy.pt", weights_only=True)
     assert set(tensors) == {"policy", "obs_mean", "obs_var"}
-    assert tensors["obs_mean"].shape == tensors["obs_var"].shape == (84,)
+    assert tensors["obs_mean"].shape == tensors["obs_var"].shape == (N_NOISY,)
     assert all(isinstance(v, torch.Tensor) for v in tensors["policy"].values())
     description = json.loads((policy.checkpoint / "policy.json").read_text())
     assert description["config"] == json.loads(json.dumps(dataclasses.asdict(TINY)))
     assert SamplerConfig.from_mapping(description["sampler"]) == SAMPLER
     assert description["residual_names"] == list(policy.residual_names)
-    assert len(policy.residual_names) == 84
+    assert len(policy.residual_names) == N_NOISY
     assert description["observation_clip"] == 10.0
     # 4 envs x 64 steps on 40-step episodes: several episodes ended, each with a bounded return
     assert len(policy.episode_rewards) >= 4

@@ -20,6 +20,8 @@ from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.rover import RoverBatch
 from rover_fdir_env.scenarios import ScenarioSampler
 
+from support import N_NOISY
+
 SHORT = {"duration": 3.0, "onset": (1.0, 2.5), "decision_period": 0.1}
 
 
@@ -39,7 +41,9 @@ def test_make_vec_builds_the_native_env(recwarn) -> None:
     assert envs.metadata["autoreset_mode"] is AutoresetMode.SAME_STEP
     assert envs.decision_period == 0.2 and envs.num_envs == 4
     assert envs.sampler_config.noise_level == 0.5
-    assert envs.observation_space.shape == (4, 84) and envs.observation_space.dtype == np.float32
+    assert (
+        envs.observation_space.shape == (4, N_NOISY) and envs.observation_space.dtype == np.float32
+    )
     assert envs.action_space == gym.spaces.MultiDiscrete([21] * 4)
     assert envs.unwrapped.residual_names == RoverFDIREnv().residual_names
     assert [str(w.message) for w in recwarn] == []
@@ -199,7 +203,7 @@ def test_sb3_adapter_follows_the_vecenv_convention() -> None:
     venv = RoverFDIRSB3VecEnv(num_envs=3, **SHORT)
     venv.seed(5)
     obs = venv.reset()
-    assert obs.shape == (3, 84) and venv.reset_infos[0]["outcome"] == "watching"
+    assert obs.shape == (3, N_NOISY) and venv.reset_infos[0]["outcome"] == "watching"
     assert venv.get_attr("decision_period") == [0.1] * 3
     native = RoverFDIRVectorEnv(3, **SHORT)
     native_obs, _ = native.reset(seed=5)
@@ -208,9 +212,9 @@ def test_sb3_adapter_follows_the_vecenv_convention() -> None:
     for step in range(40):
         actions = np.array([0, 0, 3 if step == 4 else 0])
         obs, rewards, dones, infos = venv.step(actions)
-        assert rewards.dtype == np.float32 and obs.shape == (3, 84)
+        assert rewards.dtype == np.float32 and obs.shape == (3, N_NOISY)
         for env in np.flatnonzero(dones):
-            assert infos[env]["terminal_observation"].shape == (84,)
+            assert infos[env]["terminal_observation"].shape == (N_NOISY,)
             assert infos[env]["outcome"] != "watching"
             assert venv.reset_infos[env]["time"] == 0.0
             saw_truncation |= infos[env]["TimeLimit.truncated"]

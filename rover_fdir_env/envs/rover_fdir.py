@@ -21,7 +21,9 @@ residuals and may, once, declare which fault class it sees.
 
 ## Observation Space
 
-``Box(-1000, 1000, (window * R,), float32)`` with ``R = 84`` residuals of the default suite:
+``Box(-1000, 1000, (window * R,), float32)`` with the ``R`` residuals of the suite
+:meth:`SuiteConfig.for_measurements` picks (88 robust residuals with sensor noise, the default;
+the paper's 94 with exact sensors):
 the residual vector at the end of the latest decision period, or with ``window > 1`` the last
 ``window`` of them, oldest first (zeros before the first step).  ``env.unwrapped.residual_names``
 names every entry (``output.accel_x:measured-forward``; with a window,
