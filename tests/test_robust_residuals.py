@@ -109,8 +109,8 @@ def test_redundant_residuals_ignore_mismatch_and_loads():
         "accel_y": 0.02,
         "gyro_z": 1e-4,  # rad/s
         "yaw": 1e-4,  # rad
-        "position_x": 1e-4,  # m: the tracker's lag on jerk, half the mocap noise
-        "position_y": 1e-4,
+        "position_x": 3e-4,  # m: the tracker's lag on jerk, below the 0.5 mm jump gate
+        "position_y": 3e-4,
         "encoder_1": 0.0,
         "encoder_4": 0.0,
     }
