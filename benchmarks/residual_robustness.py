@@ -162,7 +162,7 @@ def main() -> None:
         f"# Residual robustness: {args.nominal} fault-free runs per condition, "
         f"{args.faulty} faults, training conditions {TRAINING_CONDITIONS}\n"
     )
-    for suite_name, (names, quiet, full, excursion, outcomes) in results.items():
+    for suite_name, (names, quiet, full, excursion, _) in results.items():
         silent = full <= SILENT_SPREAD
         ratio = np.where(silent, np.nan, full / np.maximum(quiet, SILENT_SPREAD))
         print(f"## {suite_name} suite: {len(names)} residuals")

@@ -38,6 +38,8 @@ from rover_fdir_env.parameters import RoverParameters
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
 from rover_fdir_env.rover import RoverBatch
 
+ROBUST = SuiteConfig.for_measurements(True)
+
 DT = 0.01
 EPISODE = 30.0
 IVP = {"method": "RK45", "rtol": 1e-10, "atol": 1e-12}
@@ -181,13 +183,18 @@ def batch_scenarios(n: int, duration: float) -> list[Scenario]:
     return scenarios
 
 
-def suite_step_time(n_envs: int, n_steps: int, repeats: int) -> float:
-    """Seconds per 10 ms suite step per env, on measurements recorded beforehand."""
+def suite_step_time(
+    n_envs: int, n_steps: int, repeats: int, config: SuiteConfig | None = None
+) -> float:
+    """Seconds per 10 ms suite step per env, on measurements recorded beforehand.
+
+    ``config``: the paper's suite by default; the robust one's timing includes its first second
+    of motor identification."""
     scenarios = batch_scenarios(n_envs, n_steps * DT + 1.0)
     rovers = RoverBatch(scenarios)
     x0, y0 = rovers.states.copy(), rovers.measured_outputs.copy()
     measured = rovers.advance(n_steps)
-    suite = ResidualSuite(SuiteConfig(), n_envs=n_envs)
+    suite = ResidualSuite(config or SuiteConfig(), n_envs=n_envs)
 
     def run():
         suite.reset(x0, y0)
@@ -226,6 +233,7 @@ def main() -> None:
     simulate([Fault("input", "voltage_left", 1.0, onset=0.5)], duration=1.0)
     simulate_batch(batch_scenarios(2, 1.0))
     suite_step_time(2, 10, 1)
+    suite_step_time(2, 10, 1, ROBUST)
     print(f"  compile / warm-up: {time.perf_counter() - t:.1f} s (not counted)")
     print(
         f"  numba threads: {numba.get_num_threads()} (NUMBA_NUM_THREADS="
@@ -256,6 +264,10 @@ def main() -> None:
     suite_one = suite_step_time(1, steps, repeats)
     numba.set_num_threads(threads)
     suite_many = suite_step_time(batch, steps, repeats)
+    numba.set_num_threads(1)
+    robust_one = suite_step_time(1, steps, repeats, ROBUST)
+    numba.set_num_threads(threads)
+    robust_many = suite_step_time(batch, steps, repeats, ROBUST)
 
     # Baseline: a short stretch, with the input fault halfway, checked against the library.
     onset = round(baseline_seconds / 2, 2)
@@ -287,13 +299,19 @@ def main() -> None:
             suite_many * 1e6,
             base_suite_step * 1e6,
         ),
+        ("robust suite step per env, 1 env, 1 thread [us]", robust_one * 1e6, suite_one * 1e6),
+        (
+            f"robust suite step per env, {batch} envs, {threads} thr [us]",
+            robust_many * 1e6,
+            suite_many * 1e6,
+        ),
     ]
     print()
     print(f"  {'measure':<48} {'library':>12} {'baseline':>14} {'ratio':>10}")
     print(f"  {'-' * 48} {'-' * 12} {'-' * 14} {'-' * 10}")
     for label, library, base in rows:
         ratio = library / base if "wall s" in label else base / library
-        print(f"  {label:<48} {library:>12.4g} {base:>14.4g} {ratio:>9.0f}x")
+        print(f"  {label:<48} {library:>12.4g} {base:>14.4g} {ratio:>9.3g}x")
     print()
     print(
         f"  library: one episode {single * 1e3:.1f} ms wall "
@@ -314,6 +332,10 @@ def main() -> None:
         "to the batch"
     )
     print("  ratio = library speed / baseline speed (higher is better for the library)")
+    print(
+        "  robust suite rows: the baseline is the paper's suite in this run (ratio < 1: slower); "
+        "its suite runs the noisy episodes (SuiteConfig.for_measurements)"
+    )
     print(
         f"  check: baseline vs library input residuals agree to {agreement:.1e} V over the stretch"
     )

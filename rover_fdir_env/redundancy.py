@@ -91,9 +91,10 @@ SMALLEST_GATE = 5e-4  # m, so maneuvers alone never count as jumps with exact se
     WORLD_ACCEL_X,
     WORLD_ACCEL_Y,
 ) = range(6)
-ENCODERS = 6  # four rows
-VOLTAGES = ENCODERS + N_MOTORS  # left, right
-YAW_OBSERVER = VOLTAGES + 2  # yaw estimate [rad], gyro bias [rad/s], last gyro reading [rad/s]
+ENCODERS = 6  # four rows (also the motor identification's speeds)
+YAW_OBSERVER = (
+    ENCODERS + N_MOTORS
+)  # yaw estimate [rad], gyro bias [rad/s], last gyro reading [rad/s]
 TRACK_X = YAW_OBSERVER + 1  # position [m], velocity [m/s], acceleration [m/s^2]
 TRACK_Y = TRACK_X + 1
 JUMPS = TRACK_Y + 1  # accumulated jumps x, y [m], running innovation variance [m^2]
@@ -171,7 +172,7 @@ def _track_row(track, jumps, axis, variance, position, gains, dt) -> float:
 
 @inline_kernel
 def redundant_estimates_row(
-    states, transition, input_gain, gains, measured, side_voltage, time, dt, estimate, filtered
+    states, transition, input_gain, gains, measured, time, dt, estimate, filtered
 ) -> None:
     """Advance one rover's redundancy filters and observers by a sample; fill its estimates.
 
@@ -194,8 +195,6 @@ def redundant_estimates_row(
     filter_step_row(states[WORLD_ACCEL_Y], transition, input_gain, world_accel_y)
     for motor in range(N_MOTORS):
         filter_step_row(states[ENCODERS + motor], transition, input_gain, measured[ENCODER + motor])
-    for side in range(2):
-        filter_step_row(states[VOLTAGES + side], transition, input_gain, side_voltage[side])
     # Accelerations: world frame (filtered) back into the body frame at the filtered heading.
     cos_yaw = math.cos(states[YAW_ANGLE, 0])
     sin_yaw = math.sin(states[YAW_ANGLE, 0])

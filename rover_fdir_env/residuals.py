@@ -13,20 +13,17 @@ variable between two estimators, named ``<group>.<variable>:<estimate>-<referenc
 * ``state.<state>:<module>-forward`` for the states no sensor reads (surge and sway velocity,
   motor currents);
 * between every pair of modules, their inputs, process variables and those states;
-* ``output.<channel>:measured-redundant`` for ``accel_x``, ``accel_y``, ``gyro_z`` and the four
-  encoders (appended last, so the paper's residuals keep their positions).
+* ``output.<channel>:measured-redundant`` for the channels of
+  :data:`~rover_fdir_env.redundancy.REDUNDANT_CHANNELS` (appended last, so the paper's residuals
+  keep their positions).
 
 Comparisons that are identically zero (the forward model's input is the measured one) or mere
 sums of others (module-minus-forward outputs) are left out.
 
-The ``redundant`` estimator uses no model parameter, so neither mismatch nor an external load
-moves it: ``accel_x``/``accel_y`` from the motion-capture position's second derivative, rotated
-into the body frame by the measured yaw (for planar motion the specific force is exactly the
-body-frame acceleration); ``gyro_z`` from the rate of the measured yaw; each encoder from its
-twin on the same side (both motors of a side take one voltage and are built alike, so their
-speeds agree).  Value and derivatives come from one order-3 state-variable filter
-(:mod:`~rover_fdir_env.filters`, ``redundancy_bandwidth``) and the measurement it is compared
-with goes through the same filter, so the comparison is like with like.
+The ``redundant`` estimator (:mod:`~rover_fdir_env.redundancy`) uses no model parameter, so
+neither mismatch nor an external load moves it.  Noisy runs get the robust options of
+:meth:`SuiteConfig.for_measurements`: motor identification, like-with-like comparisons and no
+open-loop pose residuals.
 
 Timing: one suite step consumes ``(u_k, y_{k+1}, dy/dt_{k+1})`` and produces the residual row of
 time ``t_{k+1}``: outputs, states and torques at ``t_{k+1}``, inputs held over ``[t_k, t_{k+1})``.
@@ -374,7 +371,6 @@ def advance_suite(
                 redundancy_input_gain,
                 redundancy_gains,
                 measured,
-                side_voltage,
                 steps * dt,
                 dt,
                 values[redundant],

@@ -32,6 +32,11 @@ def supervised_sweep(ray_instance, tmp_path_factory) -> tuple[Path, dict]:
     return out, best
 
 
+def same_json(first, second) -> bool:
+    """Equal as JSON documents: a NaN metric (no isolated fault) equals a NaN read back."""
+    return json.dumps(first, sort_keys=True) == json.dumps(second, sort_keys=True)
+
+
 def test_sweep_draws_every_trial_within_its_search_space(supervised_sweep):
     out, best = supervised_sweep
     trials = json.loads((out / "trials.json").read_text())
@@ -49,7 +54,7 @@ def test_best_json_holds_the_best_trial_and_its_full_config(supervised_sweep):
     out, best = supervised_sweep
     trials = json.loads((out / "trials.json").read_text())
     values = [t["metrics"]["classification_accuracy"] for t in trials]
-    assert best == json.loads((out / "best.json").read_text())
+    assert same_json(best, json.loads((out / "best.json").read_text()))
     assert best["value"] == max(values)
     winner = next(t for t in trials if t["trial"] == best["trial"])
     assert winner["metrics"]["classification_accuracy"] == max(values)
@@ -105,7 +110,7 @@ def test_cli_sweep_prints_the_best_trial(supervised_sweep, tmp_path, capsys):
         f"best of 3 trials (0 failed): classification_accuracy {best['value']:.3f} "
         f"with {best['params']}"
     )
-    assert json.loads((out / "best.json").read_text()) == best
+    assert same_json(json.loads((out / "best.json").read_text()), best)
 
 
 def test_a_sweep_through_ray_client_is_refused(tmp_path):
@@ -124,7 +129,7 @@ def test_a_trial_whose_worker_is_killed_runs_again_to_the_same_score(supervised_
     )
     assert len(killed) == 1, "no trial was caught training"
     assert (out / "trials.json").read_bytes() == (supervised_sweep[0] / "trials.json").read_bytes()
-    assert json.loads((out / "best.json").read_text()) == supervised_sweep[1]
+    assert same_json(json.loads((out / "best.json").read_text()), supervised_sweep[1])
 
 
 def test_a_folder_holding_another_sweep_is_refused(supervised_sweep):
