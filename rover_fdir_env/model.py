@@ -132,6 +132,9 @@ OUTPUT_STATE = np.array([0, 1, 2, 3, 4, 5, -1, -1, -1, 9, 10, 11, 16, 17, 18, 19
 MOTOR_SIDE = np.array([1.0, 1.0, -1.0, -1.0])
 # Below this speed [m/s] the slip angle (eq 15) is undefined and taken as zero.
 SLIP_SPEED_THRESHOLD = 1e-6
+MAX_SLIP_ANGLE = 0.35
+"""Largest slip angle [rad] (20 deg) by which the traction force turns (see body_force_moment)."""
+MAX_SIN_SLIP = math.sin(MAX_SLIP_ANGLE)
 
 
 @inline_kernel
@@ -168,7 +171,17 @@ def body_force_moment(state, torque_gain, torque_offset, disturbance, parameters
     """Net body-frame force [N] and moment [N m] (eqs 13-15) plus an external disturbance.
 
     Returns ``(Fx, Fy, Fz, Mx, My, Mz)``.  ``disturbance`` holds a body-frame force (3) then
-    moment (3), e.g. soft soil or wind; it is not a fault.  Drag is written as
+    moment (3), e.g. soft soil or wind; it is not a fault.
+
+    The traction force turns with the slip angle ``beta = asin(v / |v|)`` (eqs 13-15), a
+    small-angle model of the tyres' lateral force, and the turn is capped at
+    :data:`MAX_SLIP_ANGLE`.  Taken literally the formula turns *all* traction sideways once the
+    rover moves sideways (``beta`` -> 90 deg): then a 0.2 N pull, a tenth of the drive's
+    traction, held a rover whose wheels spun forward at 5-6 rad/s still or drove it backwards,
+    because no force was left along the body.  Real tyres' lateral force saturates well before
+    that; with the cap the traction along the body never falls below ``cos(20 deg)`` of it, so a
+    pull slows the rover as it should.  On the paper's path ``|beta|`` stays under 0.17 rad, so
+    the paper's cases are untouched.  Drag is written as
     ``-1/2 rho Cd |v| (Ax u, Ay v)``, which equals eq 13's ``-1/2 rho Cd |v|^2 (Ax cos beta,
     Ay sin beta)`` in forward motion and still opposes the motion in reverse.
     """
@@ -177,8 +190,8 @@ def body_force_moment(state, torque_gain, torque_offset, disturbance, parameters
     w = state[VELOCITY + 2]
     speed = math.sqrt(u * u + v * v + w * w)
     if speed > SLIP_SPEED_THRESHOLD:
-        sin_slip = v / speed
-        cos_slip = math.sqrt(max(0.0, 1.0 - sin_slip * sin_slip))
+        sin_slip = min(max(v / speed, -MAX_SIN_SLIP), MAX_SIN_SLIP)
+        cos_slip = math.sqrt(1.0 - sin_slip * sin_slip)
     else:
         sin_slip = 0.0
         cos_slip = 1.0

@@ -17,7 +17,7 @@ from scipy.differentiate import jacobian
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq, minimize_scalar
 
-from rover_fdir_env import guidance, integrators, model
+from rover_fdir_env import Disturbance, guidance, integrators, model, simulate
 from rover_fdir_env.parameters import RoverParameters
 
 IVP = {"method": "RK45", "rtol": 1e-10, "atol": 1e-12}
@@ -302,3 +302,21 @@ def test_batched_model_matches_rows(pvec):
     heavy = RoverParameters(mass=4.296).to_vector()
     rows = model.state_derivative(np.repeat(states[:1], 2, 0), volts[:1], np.stack([pvec, heavy]))
     assert not np.array_equal(rows[0], rows[1])
+
+
+def test_a_pull_below_the_traction_limit_slows_the_rover_without_reversing_it():
+    """0.2 N along -x of the body, a tenth of the traction at cruise, on a path that starts with a
+    sharp turn: the rover still visits every waypoint, slower by the speed the pull costs against
+    the surge friction, ``0.2 / (m g sigma_u)`` (the slip cap of ``body_force_moment``)."""
+    waypoints = ((0.21, -2.44), (0.58, -4.28))
+    pull = Disturbance(body_force_x=-0.2)
+    free = simulate([], waypoints=waypoints)
+    pulled = simulate([], waypoints=waypoints, disturbance=pull)
+    final = np.hypot(*(pulled.true_states[:, :2] - np.array(waypoints[-1])).T)
+    assert final.min() < 0.2  # reached the last waypoint (acceptance radius 0.175 m)
+    cruise = (free.time > 5.0) & (free.time < 8.0)  # the straight leg after the turn
+    p = RoverParameters()
+    expected = 0.2 / (p.mass * p.gravity * p.friction_surge)
+    slower = free.true_states[cruise, 6].mean() - pulled.true_states[cruise, 6].mean()
+    assert pulled.true_states[cruise, 6].min() > 0.0
+    assert slower == pytest.approx(expected, rel=0.1)
