@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import os
+import stat
+import subprocess
+
 import numpy as np
 import pytest
 
 from rover_fdir_env.storage import atomic_path, save_npz, write_text
+
+from support import ROVER_FDIR
 
 
 class Boom(Exception):
@@ -63,3 +69,35 @@ def test_save_npz_refuses_object_arrays_and_writes_nothing(tmp_path, bad):
     with pytest.raises(ValueError, match="'names' has dtype object"):
         save_npz(path, values=np.zeros(3), names=bad)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(("umask", "mode"), [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_files_get_the_umask_mode_not_a_private_one(tmp_path, umask, mode):
+    previous = os.umask(umask)
+    try:
+        write_text(tmp_path / "a.txt", "x")
+        save_npz(tmp_path / "b.npz", x=np.zeros(2))
+    finally:
+        os.umask(previous)
+    for name in ("a.txt", "b.npz"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == mode, name
+
+
+def test_every_file_the_cli_writes_is_readable_by_others(tmp_path):
+    """umask 022: simulate, paper and generate leave 0644 files (mkstemp alone gave 0600)."""
+    commands = [
+        ["simulate", "--duration", "1", "--out", str(tmp_path / "run.npz")],
+        ["paper", "--out", str(tmp_path / "paper")],
+        ["generate", "--episodes", "2", "--shard-size", "2", "--out", str(tmp_path / "data")],
+    ]
+    for command in commands:
+        subprocess.run(
+            ROVER_FDIR + command,
+            check=True,
+            capture_output=True,
+            preexec_fn=lambda: os.umask(0o022),
+        )
+    written = [p for p in tmp_path.rglob("*") if p.is_file()]
+    assert len(written) >= 6
+    modes = {str(p.relative_to(tmp_path)): oct(stat.S_IMODE(p.stat().st_mode)) for p in written}
+    assert set(modes.values()) == {"0o644"}, modes
