@@ -9,6 +9,7 @@ finish) keeps what had finished, and running the command again completes it.
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -24,7 +25,7 @@ class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors (no usage dump)."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        raise UsageError(f"{self.prog}: {message}")
+        raise UsageError(f"{self.prog}: error: {message}")
 
 
 class UsageError(Exception):
@@ -100,7 +101,7 @@ def _generate(args: argparse.Namespace) -> None:
     )
     if args.backend == "local":
         if args.address is not None:
-            raise UsageError("rover-fdir generate: --address needs --backend ray")
+            raise UsageError("rover-fdir generate: error: --address needs --backend ray")
         folder = generate_dataset(args.out, config, workers=args.workers)
     else:
         from training.distributed import RayBackend, ray_session
@@ -249,6 +250,11 @@ RAY_ADDRESS_HELP = (
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
     parser = _Parser(prog="rover-fdir", description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--version",
+        action="version",
+        version=f"rover-fdir {importlib.metadata.version('rover-fdir')}",
+    )
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     simulate = commands.add_parser("simulate", help=COMMANDS["simulate"][0])
@@ -277,8 +283,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     generate = commands.add_parser("generate", help=COMMANDS["generate"][0])
     generate.add_argument("--out", type=Path, required=True, help="dataset folder")
-    generate.add_argument("--episodes", type=int, default=256)
-    generate.add_argument("--seed", type=int, default=0)
+    generate.add_argument("--episodes", type=int, default=256, help="episodes (default 256)")
+    generate.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="dataset seed: episode k draws from (seed, k) (default 0)",
+    )
     generate.add_argument("--sampler", type=Path, help="TOML file of SamplerConfig fields")
     generate.add_argument("--stride", type=int, default=10, help="store every N-th 0.01 s step")
     generate.add_argument("--shard-size", type=int, default=32, help="episodes per shard")
@@ -359,10 +370,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``rover-fdir`` console script."""
+    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv:  # a bare call: what the command takes, on one line
+        print(" ".join(parser.format_usage().split()), file=sys.stderr)
+        return 2
     try:
-        args = build_parser().parse_args(argv)
+        args = parser.parse_args(argv)
         COMMANDS[args.command][1](args)
-    except (UsageError, ValueError, OSError, MissingExtraError, ClusterError) as error:
+    except UsageError as error:
+        print(reason(error), file=sys.stderr)  # "rover-fdir <command>: error: ..."
+        return 2
+    except (ValueError, OSError, MissingExtraError, ClusterError) as error:
         print(f"rover-fdir: error: {reason(error)}", file=sys.stderr)  # one line, always
         return 2
     except KeyboardInterrupt:

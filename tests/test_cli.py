@@ -11,11 +11,13 @@ import json
 import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+import rover_fdir_env
 from rover_fdir_env import Fault, SensorNoise, cli, simulate
 from rover_fdir_env.envs.episodes import RewardConfig
 from rover_fdir_env.scenarios import SamplerConfig
@@ -38,12 +40,37 @@ def assert_one_line_refusal(code: int, out: str, err: str) -> None:
     assert out == ""
     lines = err.splitlines()
     assert len(lines) == 1, err
-    assert lines[0].startswith("rover-fdir: error: ")
+    # "rover-fdir: error: ..." or, for an option of a subcommand, "rover-fdir generate: error: ..."
+    assert re.match(r"rover-fdir( [a-z-]+)?: error: ", lines[0]), lines[0]
     assert "Traceback" not in err
 
 
 def listing(folder: Path) -> list[str]:
     return sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
+
+
+# --- the command itself ----------------------------------------------------------------------
+
+
+def test_bare_call_prints_the_usage_line(capsys):
+    code, out, err = run_main(capsys, [])
+    assert code == 2 and out == ""
+    assert len(err.splitlines()) == 1 and err.startswith("usage: rover-fdir ")
+    assert "simulate" in err and "benchmark" in err
+
+
+def test_version_and_module_entry_point():
+    version = subprocess.run(
+        [sys.executable, "-m", "rover_fdir_env", "--version"], capture_output=True, text=True
+    )
+    assert version.returncode == 0
+    assert version.stdout.strip() == f"rover-fdir {rover_fdir_env.__version__}"
+
+
+def test_a_bad_option_names_its_subcommand(capsys):
+    code, out, err = run_main(capsys, ["simulate", "--duration", "x", "--out", "run.npz"])
+    assert_one_line_refusal(code, out, err)
+    assert err.startswith("rover-fdir simulate: error: argument --duration: invalid float")
 
 
 # --- simulate --------------------------------------------------------------------------------
@@ -110,7 +137,7 @@ def test_simulate_without_out_is_refused(capsys, tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize(
-    "argv", [[], ["fly"], ["simulate", "--bogus", "1"]], ids=["no-command", "unknown", "option"]
+    "argv", [["fly"], ["simulate", "--bogus", "1"]], ids=["unknown", "option"]
 )
 def test_bad_command_lines_are_one_line(capsys, argv):
     assert_one_line_refusal(*run_main(capsys, argv))

@@ -246,7 +246,9 @@ def _clone(
 ) -> None:
     """Behaviour cloning: fit the policy's action distribution to the demonstrations' labels."""
     if config.algorithm != "ppo":
-        raise ValueError("demonstrations warm-start PPO policies only; use algorithm='ppo'")
+        raise ValueError(
+            "demonstrations warm-start PPO policies only: use algorithm 'ppo' (--algorithm ppo)"
+        )
     if tuple(demonstrations.residual_names) != names:
         raise ValueError("the demonstrations' residual names differ from the env's observation")
     period = float(demonstrations.time[1] - demonstrations.time[0])
