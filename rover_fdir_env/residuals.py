@@ -89,6 +89,41 @@ UNMEASURED_STATES = (
     "motor_current_3",
     "motor_current_4",
 )
+_UNITS_BY_PREFIX = (
+    ("position", "m"),
+    ("roll", "rad"),
+    ("pitch", "rad"),
+    ("yaw_rate", "rad/s"),
+    ("yaw", "rad"),
+    ("accel", "m/s^2"),
+    ("gyro", "rad/s"),
+    ("encoder", "rad/s"),
+    ("voltage", "V"),
+    ("torque", "N m"),
+    ("motor_current", "A"),
+    ("motor_speed", "rad/s"),
+    ("roll_rate", "rad/s"),
+    ("pitch_rate", "rad/s"),
+    ("surge_velocity", "m/s"),
+    ("sway_velocity", "m/s"),
+    ("heave_velocity", "m/s"),
+)
+
+
+def variable_unit(variable: str) -> str:
+    """SI unit of an output, input, process variable or state (``"m/s^2"`` for ``accel_x``)."""
+    for prefix, unit in sorted(_UNITS_BY_PREFIX, key=lambda pair: -len(pair[0])):
+        if variable.startswith(prefix):
+            return unit
+    raise ValueError(f"{variable!r} is not a variable of the suite; see VARIABLE_NAMES")
+
+
+def residual_unit(name: str) -> str:
+    """SI unit of a residual, from its name ``group.variable:estimate-reference``."""
+    head = name.split(":", 1)[0]
+    return variable_unit(head.split(".", 1)[-1])
+
+
 DERIVATIVE_SOURCES = ("exact", "filter")
 FILTERED_MEASUREMENTS = ("measured_derivative_filtered", "measured_redundancy_filtered")
 N_FILTERED = N_OUTPUTS + len(INPUT_NAMES)  # derivative filter: every output and both voltages

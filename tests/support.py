@@ -27,8 +27,12 @@ N_NOISY = len(NOISY_NAMES)
 
 
 def files(folder: Path) -> dict[str, bytes]:
-    """Every entry of a folder (hidden ones included) with its bytes."""
-    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+    """Every file under a folder (hidden ones included), by relative path, with its bytes."""
+    return {
+        p.relative_to(folder).as_posix(): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 def _parent(pid: int) -> int:

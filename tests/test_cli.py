@@ -136,9 +136,7 @@ def test_simulate_without_out_is_refused(capsys, tmp_path, monkeypatch):
     assert listing(tmp_path) == []
 
 
-@pytest.mark.parametrize(
-    "argv", [["fly"], ["simulate", "--bogus", "1"]], ids=["unknown", "option"]
-)
+@pytest.mark.parametrize("argv", [["fly"], ["simulate", "--bogus", "1"]], ids=["unknown", "option"])
 def test_bad_command_lines_are_one_line(capsys, argv):
     assert_one_line_refusal(*run_main(capsys, argv))
 
@@ -178,7 +176,7 @@ def test_generate_scenarios_only(capsys, tmp_path):
     code, out, err = run_main(capsys, argv)
     assert code == 0, err
     assert out.strip() == f"dataset in {folder}: 3 episodes in 1 shards (scenarios only)"
-    assert listing(folder) == ["manifest.json"]
+    assert listing(folder) == ["README.md", "SHA256SUMS", "episodes.parquet", "manifest.json"]
     manifest = read_manifest(folder)
     assert manifest["config"]["scenarios_only"] is True
     assert manifest["config"]["sampler"]["locations"] == ["input", "process"]

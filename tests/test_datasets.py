@@ -48,7 +48,16 @@ SAMPLER = SamplerConfig(duration=4.0, onset=(1.0, 3.0))
 # Seed 0 gives: gain on torque_left, step on torque_4 (merged into torque_right), two fault-free
 # episodes, an intermittent position_z fault; 3 shards, the last one holding a single episode.
 CONFIG = DatasetConfig(sampler=SAMPLER, n_episodes=5, seed=0, stride=10, shard_size=2)
-SHARDS = [f"shard-{k:05d}.parquet" for k in range(3)]
+SHARDS = [f"data/shard-{k:05d}.parquet" for k in range(3)]
+METADATA = ["README.md", "SHA256SUMS", "episodes.parquet", "manifest.json"]
+
+
+def set_checksum(folder: Path, name: str, digest: str | None = None) -> None:
+    """Put ``name``'s line in SHA256SUMS (its actual digest unless one is given)."""
+    path = folder / "SHA256SUMS"
+    lines = [line for line in path.read_text().splitlines() if not line.endswith(f"  {name}")]
+    digest = digest or hashlib.sha256((folder / name).read_bytes()).hexdigest()
+    path.write_text("".join(f"{line}\n" for line in sorted([*lines, f"{digest}  {name}"])))
 
 
 @pytest.fixture(scope="module")
@@ -69,18 +78,65 @@ def copy_of(reference: Path, tmp_path: Path) -> Path:
 # --- layout and manifest ---------------------------------------------------------------------
 
 
-def test_generate_writes_manifest_shards_and_checksums(reference):
+def test_generate_writes_manifest_card_episodes_shards_and_checksums(reference):
     content = files(reference)
-    assert sorted(content) == sorted(
-        ["manifest.json", *SHARDS, *(f"{name}.sha256" for name in SHARDS)]
-    )
+    assert sorted(content) == sorted([*METADATA, *SHARDS])
+    sums = dict(reversed(line.split("  ")) for line in content["SHA256SUMS"].decode().splitlines())
+    assert sorted(sums) == sorted([*METADATA[:1], *METADATA[2:], *SHARDS])
+    for name, digest in sums.items():
+        assert hashlib.sha256(content[name]).hexdigest() == digest
     for name in SHARDS:
-        digest = hashlib.sha256(content[name]).hexdigest()
-        assert content[f"{name}.sha256"].decode() == digest + "\n"
         table = pq.read_table(reference / name)
         assert table.column_names[:3] == ["episode", "time", "label"]
         assert len(table.column_names) == 3 + N_NOISY
         assert all(table.schema.field(c).type == pa.float32() for c in table.column_names[3:])
+        assert table.schema.field("time").metadata == {b"unit": b"s"}
+        assert table.schema.field("output.accel_x:measured-forward").metadata == {b"unit": b"m/s^2"}
+        assert table.schema.field("input.voltage_left:invsim_imu-measured").metadata == {
+            b"unit": b"V"
+        }
+
+
+def test_dataframe_tools_open_the_data_folder_in_one_call(reference, arrays):
+    """pandas, pyarrow.dataset and (if installed) polars read data/ as one table; the labels
+    table and sha256sum agree with the dataset."""
+    pandas = pytest.importorskip("pandas")
+    import pyarrow.dataset
+
+    frame = pandas.read_parquet(reference / "data")
+    assert len(frame) == arrays.residuals.shape[0] * arrays.residuals.shape[1]
+    assert list(frame.columns[3:]) == list(arrays.residual_names)
+    table = pyarrow.dataset.dataset(reference / "data").to_table()
+    assert table.num_rows == len(frame)
+    np.testing.assert_array_equal(
+        frame["output.accel_x:measured-forward"].to_numpy().reshape(arrays.labels.shape),
+        arrays.residuals[..., arrays.residual_names.index("output.accel_x:measured-forward")],
+    )
+    episodes = pandas.read_parquet(reference / "episodes.parquet")
+    assert episodes["episode"].tolist() == [e["episode"] for e in arrays.episodes]
+    assert episodes["fault_class"].tolist() == [e["fault_class"] for e in arrays.episodes]
+    faulty = episodes[episodes["fault_class"] != "no_fault"]
+    assert set(faulty["magnitude_unit"]) <= {"N m", "1", "m", "rad", "m/s^2", "rad/s", "V", ""}
+    checked = subprocess.run(
+        ["sha256sum", "-c", "SHA256SUMS"], cwd=reference, capture_output=True, text=True
+    )
+    assert checked.returncode == 0, checked.stdout + checked.stderr
+    card = (reference / "README.md").read_text()
+    assert fingerprint(CONFIG) in card and 'pandas.read_parquet(f"{folder}/data")' in card
+    try:
+        import polars
+    except ImportError:
+        return
+    assert polars.scan_parquet(reference / "data" / "*.parquet").collect().height == len(frame)
+
+
+def test_a_version_1_dataset_is_refused_naming_its_version(reference, tmp_path):
+    folder = copy_of(reference, tmp_path)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["format_version"] = 1
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match=r"format version 1; this rover-fdir reads version 2"):
+        load_dataset(folder)
 
 
 def test_manifest_describes_the_dataset(reference):
@@ -215,20 +271,24 @@ def test_killed_generation_resumes_to_identical_files(tmp_path):
     process = subprocess.Popen(
         command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
-    first = folder / "shard-00000.parquet.sha256"
+    sums = folder / "SHA256SUMS"
+
+    def complete() -> list[str]:
+        text = sums.read_text() if sums.exists() else ""
+        return [line for line in text.splitlines() if "  data/" in line]
+
     deadline = time.monotonic() + 300.0  # room for a cold numba cache
-    while not first.exists() and process.poll() is None and time.monotonic() < deadline:
+    while not complete() and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.002)
     process.send_signal(signal.SIGKILL)
     assert process.wait() == -signal.SIGKILL, "the generation ended before it could be killed"
-    complete = sorted(p.name for p in folder.glob("shard-*.parquet.sha256"))
-    assert 1 <= len(complete) < 12, "the kill should land mid-run"
+    assert 1 <= len(complete()) < 12, "the kill should land mid-run"
     # What a kill at a worse moment leaves: a temporary file, a shard without its checksum
     # and one whose checksum no longer matches.
-    (folder / ".shard-00009.parquet.k1ll3d.tmp").write_bytes(b"partial")
-    (folder / "shard-00010.parquet").write_bytes(b"half a shard")
-    (folder / "shard-00011.parquet").write_bytes(b"stale")
-    (folder / "shard-00011.parquet.sha256").write_text("0" * 64 + "\n")
+    (folder / "data" / ".shard-00009.parquet.k1ll3d.tmp").write_bytes(b"partial")
+    (folder / "data" / "shard-00010.parquet").write_bytes(b"half a shard")
+    (folder / "data" / "shard-00011.parquet").write_bytes(b"stale")
+    set_checksum(folder, "data/shard-00011.parquet", "0" * 64)
 
     finished = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True)
     assert finished.returncode == 0, finished.stderr
@@ -236,7 +296,7 @@ def test_killed_generation_resumes_to_identical_files(tmp_path):
 
     clean = generate_dataset(tmp_path / "clean", config, workers=1, progress=False)
     assert files(folder) == files(clean)  # same names (no .tmp left), same bytes
-    assert len(files(clean)) == 1 + 2 * 12
+    assert len(files(clean)) == len(METADATA) + 12
 
 
 # --- refusals --------------------------------------------------------------------------------
@@ -267,7 +327,7 @@ def test_unreadable_shard_with_a_matching_checksum_is_refused(reference, tmp_pat
     if content == "truncated":
         content = path.read_bytes()[: path.stat().st_size // 2]
     path.write_bytes(content)
-    (folder / f"{SHARDS[0]}.sha256").write_text(hashlib.sha256(content).hexdigest() + "\n")
+    set_checksum(folder, SHARDS[0])
     with pytest.raises(ValueError, match=r"shard-00000\.parquet is corrupted or not a rover-fdir"):
         load_dataset(folder)
 
@@ -276,9 +336,7 @@ def test_parquet_file_without_dataset_metadata_is_refused(reference, tmp_path):
     folder = copy_of(reference, tmp_path)
     path = folder / SHARDS[0]
     pq.write_table(pq.read_table(path).replace_schema_metadata({}), path)
-    (folder / f"{SHARDS[0]}.sha256").write_text(
-        hashlib.sha256(path.read_bytes()).hexdigest() + "\n"
-    )
+    set_checksum(folder, SHARDS[0])
     with pytest.raises(ValueError, match=r"shard-00000\.parquet is corrupted or not a rover-fdir"):
         load_dataset(folder)
 
@@ -288,8 +346,8 @@ def test_shard_of_another_dataset_is_refused(reference, tmp_path):
         tmp_path / "other", dataclasses.replace(CONFIG, seed=9), workers=1, progress=False
     )
     folder = copy_of(reference, tmp_path)
-    for name in (SHARDS[0], f"{SHARDS[0]}.sha256"):
-        shutil.copyfile(other / name, folder / name)
+    shutil.copyfile(other / SHARDS[0], folder / SHARDS[0])
+    set_checksum(folder, SHARDS[0])
     with pytest.raises(ValueError, match=r"shard-00000\.parquet belongs to another dataset"):
         load_dataset(folder)
 
@@ -354,7 +412,7 @@ def test_bad_dataset_config_is_refused():
 def test_scenarios_only_dataset_regenerates_the_stored_arrays(arrays, tmp_path):
     config = dataclasses.replace(CONFIG, scenarios_only=True)
     folder = generate_dataset(tmp_path / "scenarios", config, workers=1, progress=False)
-    assert sorted(files(folder)) == ["manifest.json"]
+    assert sorted(files(folder)) == METADATA
     regenerated = load_dataset(folder)
     assert np.array_equal(regenerated.residuals, arrays.residuals)
     assert np.array_equal(regenerated.labels, arrays.labels)
@@ -393,4 +451,4 @@ def test_a_worker_returning_the_wrong_shard_is_refused(tmp_path):
         store_shard(tmp_path, CONFIG, 0, b"not parquet")
     assert list(tmp_path.iterdir()) == []
     store_shard(tmp_path, CONFIG, 1, shard_1)
-    assert (tmp_path / "shard-00001.parquet").read_bytes() == shard_1
+    assert (tmp_path / "data" / "shard-00001.parquet").read_bytes() == shard_1

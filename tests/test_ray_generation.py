@@ -74,7 +74,7 @@ def test_a_worker_killed_mid_shard_is_retried_and_the_output_is_identical(
     with pytest.raises(ProcessLookupError):
         os.kill(killed[0], 0)  # it really died
     assert files(tmp_path / "ray") == files(longer_reference)  # nothing lost or duplicated
-    assert len(files(longer_reference)) == 1 + 2 * LONGER.n_shards
+    assert len(files(longer_reference)) == 4 + LONGER.n_shards  # and manifest, card, sums, labels
 
 
 def test_a_shard_out_of_retries_fails_the_run_but_keeps_every_other_shard(
@@ -84,16 +84,18 @@ def test_a_shard_out_of_retries_fails_the_run_but_keeps_every_other_shard(
     with pytest.raises(ClusterError, match=r"1 shard\(s\) lost their Ray worker more than 0 times"):
         _generatekilling_one_worker(folder, RayBackend(max_retries=0))
     stored = files(folder)
-    assert len(stored) == 1 + 2 * (LONGER.n_shards - 1)  # all but the lost shard, no .tmp
-    assert all(stored[name] == files(longer_reference)[name] for name in stored)
+    shards = [name for name in stored if name.startswith("data/")]
+    assert len(shards) == LONGER.n_shards - 1  # all but the lost shard, no .tmp
+    assert sorted(set(stored) - set(shards)) == ["SHA256SUMS", "manifest.json"]
+    assert all(stored[name] == files(longer_reference)[name] for name in shards)
     generate_dataset(folder, LONGER, backend=RayBackend(), progress=False)  # makes only that one
     assert files(folder) == files(longer_reference)
 
 
 def test_ray_backend_finishes_a_partial_local_dataset(ray_instance, small_reference, tmp_path):
     folder = Path(shutil.copytree(small_reference, tmp_path / "partial"))
-    (folder / "shard-00001.parquet").unlink()
-    (folder / "shard-00002.parquet").write_bytes(b"half a shard")
+    (folder / "data" / "shard-00001.parquet").unlink()
+    (folder / "data" / "shard-00002.parquet").write_bytes(b"half a shard")
     generate_dataset(folder, SMALL, backend=RayBackend(), progress=False)
     assert files(folder) == files(small_reference)
 
