@@ -130,7 +130,9 @@ def _train_supervised(args: argparse.Namespace) -> None:
     config = (
         SupervisedConfig() if args.config is None else read_best(args.config, "supervised").config
     )
-    config = _with_flags(config, model=args.model, epochs=args.epochs, seed=args.seed)
+    config = _with_flags(
+        config, model=args.model, epochs=args.epochs, seed=args.seed, window=args.window
+    )
     train, validation = load_dataset(args.train), load_dataset(args.validation)
     classifier = train_classifier(train, validation, config, log_dir=args.out / "tensorboard")
     path = args.out / f"classifier-{config.model}.pt"
@@ -324,6 +326,12 @@ def build_parser() -> argparse.ArgumentParser:
     supervised.add_argument("--model", choices=("cnn", "gru"), help=FROM_CONFIG % "Supervised")
     supervised.add_argument("--epochs", type=int, help=FROM_CONFIG % "Supervised")
     supervised.add_argument("--seed", type=int, help=FROM_CONFIG % "Supervised")
+    supervised.add_argument(
+        "--window",
+        type=int,
+        help="train on causal windows of this many samples, labelled at their last step "
+        "(default: whole episodes)",
+    )
     supervised.add_argument(
         "--out", type=Path, required=True, help="folder for checkpoint and logs"
     )

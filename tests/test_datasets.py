@@ -30,6 +30,7 @@ from rover_fdir_env.scenarios import SamplerConfig, ScenarioSampler
 from training.datasets import (
     DatasetConfig,
     RegeneratedEpisodes,
+    ResidualWindows,
     episode_record,
     episode_scenario,
     fingerprint,
@@ -452,3 +453,26 @@ def test_a_worker_returning_the_wrong_shard_is_refused(tmp_path):
     assert list(tmp_path.iterdir()) == []
     store_shard(tmp_path, CONFIG, 1, shard_1)
     assert (tmp_path / "data" / "shard-00001.parquet").read_bytes() == shard_1
+
+
+# --- windows -----------------------------------------------------------------------------------
+
+
+def test_windows_are_causal_and_labelled_at_their_last_step(reference, arrays):
+    windows = ResidualWindows(reference, window=8, stride=3)  # read from the stored shards
+    n_episodes, n_samples = arrays.labels.shape
+    ends = list(range(7, n_samples, 3))
+    assert isinstance(windows, torch.utils.data.Dataset) and len(windows) == n_episodes * len(ends)
+    for index in (0, 1, len(ends), len(windows) - 1):
+        episode, end = windows.episode_and_end(index)
+        assert end == ends[index % len(ends)] and episode == index // len(ends)
+        x, y = windows[index]
+        assert x.shape == (8, len(arrays.residual_names)) and x.dtype == torch.float32
+        np.testing.assert_array_equal(x.numpy(), arrays.residuals[episode, end - 7 : end + 1])
+        assert int(y) == arrays.labels[episode, end]
+    with pytest.raises(IndexError):
+        windows[len(windows)]
+    with pytest.raises(ValueError, match="ResidualWindows.window is 41 samples"):
+        ResidualWindows(arrays, window=41)
+    batch = next(iter(torch.utils.data.DataLoader(windows, batch_size=4)))
+    assert batch[0].shape == (4, 8, len(arrays.residual_names)) and batch[1].shape == (4,)

@@ -144,6 +144,15 @@ def test_training_is_deterministic_given_the_seed(trained):
     np.testing.assert_array_equal(again.probabilities(VALIDATION.residuals), expected)
 
 
+def test_training_on_windows_learns_and_is_deterministic():
+    """Causal windows labelled at their last step: the loss falls, and a seed repeats it."""
+    config = dataclasses.replace(CONFIG, window=20, window_stride=5, epochs=4, patience=4)
+    first = train_classifier(TRAIN, VALIDATION, config, progress=False)
+    again = train_classifier(TRAIN, VALIDATION, config, progress=False)
+    assert first.history == again.history
+    assert first.history[-1]["train_loss"] < 0.8 * first.history[0]["train_loss"]
+
+
 def test_training_writes_tensorboard_logs(tmp_path):
     config = dataclasses.replace(CONFIG, epochs=1)
     train_classifier(TRAIN, VALIDATION, config, log_dir=tmp_path / "tb", progress=False)
@@ -229,6 +238,9 @@ def test_checkpoint_of_another_shape_is_refused(trained, tmp_path):
         ("learning_rate", -1e-3),
         ("learning_rate", math.inf),
         ("weight_decay", -0.1),
+        ("window", 0),
+        ("window", 2.5),
+        ("window_stride", 0),
     ],
 )
 def test_bad_supervised_config_names_the_field(field, value):

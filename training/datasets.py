@@ -632,6 +632,49 @@ def load_dataset(folder: str | os.PathLike[str]) -> EpisodeArrays:
     )
 
 
+class ResidualWindows(torch.utils.data.Dataset):
+    """Causal windows of stored episodes, map-style: item ``k`` is ``(residuals (window, R)
+    float32, label int64)``, the label being the class at the window's *last* step.
+
+    Windows end at every ``stride``-th sample from the first full window on (window ``window``
+    samples, so the first ends at sample ``window - 1``); none crosses an episode boundary.
+    ``source`` is a dataset folder (read with :func:`load_dataset`, checksums verified) or
+    :class:`EpisodeArrays` already in memory.  ``episode_and_end(k)`` says where item ``k`` is.
+    """
+
+    def __init__(
+        self, source: str | os.PathLike[str] | EpisodeArrays, window: int, stride: int = 1
+    ) -> None:
+        super().__init__()
+        self.arrays = source if isinstance(source, EpisodeArrays) else load_dataset(source)
+        n_episodes, n_samples = self.arrays.labels.shape
+        check_count("ResidualWindows.window", window)
+        check_count("ResidualWindows.stride", stride)
+        if window > n_samples:
+            raise ValueError(
+                f"ResidualWindows.window is {window} samples; the episodes hold {n_samples}"
+            )
+        self.window, self.stride = int(window), int(stride)
+        self._ends = np.arange(window - 1, n_samples, stride)
+        self._residuals = torch.from_numpy(np.ascontiguousarray(self.arrays.residuals))
+        self._labels = torch.from_numpy(self.arrays.labels)
+
+    def __len__(self) -> int:
+        return self.arrays.labels.shape[0] * len(self._ends)
+
+    def episode_and_end(self, index: int) -> tuple[int, int]:
+        """Episode (position in the dataset) and last sample of item ``index``."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"window {index} out of range (0 to {len(self) - 1})")
+        episode, position = divmod(int(index), len(self._ends))
+        return episode, int(self._ends[position])
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        episode, end = self.episode_and_end(index)
+        start = end - self.window + 1
+        return self._residuals[episode, start : end + 1], self._labels[episode, end]
+
+
 class RegeneratedEpisodes(torch.utils.data.IterableDataset):
     """Episodes of a dataset simulated on the fly from its manifest (no shards needed).
 

@@ -1,9 +1,12 @@
 """Train the torch classifiers on residual datasets, with early stopping on whole episodes.
 
 Training minimises the per-step cross-entropy between the model's logits and the step labels
-(class 0 before onset and on fault-free episodes).  The validation split is made of whole
-episodes, never of steps of a training episode; the epoch with the lowest validation loss is
-kept.  Checkpoints hold only tensors and plain values and load with ``weights_only=True``.
+(class 0 before onset and on fault-free episodes), on whole episodes by default or, with
+``window``, on causal windows of ``window`` samples labelled at their last step
+(:class:`~training.datasets.ResidualWindows`, shuffled by a seeded ``DataLoader``).  The
+validation split is made of whole episodes, never of steps of a training episode; the epoch with
+the lowest validation loss is kept.  Checkpoints hold only tensors and plain values and load
+with ``weights_only=True``.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from tqdm import tqdm
 
 from classifiers.networks import MODEL_KINDS, build_model
 from rover_fdir_env.storage import atomic_path, reason
-from training.datasets import EpisodeArrays
+from training.datasets import EpisodeArrays, ResidualWindows
 
 
 @dataclass(frozen=True)
@@ -35,6 +38,8 @@ class SupervisedConfig:
     weight_decay: float = 1e-4
     patience: int = 6  # epochs without validation improvement before stopping
     seed: int = 0
+    window: int | None = None  # samples per training window; None: whole episodes
+    window_stride: int = 1  # samples between the ends of consecutive windows
 
     def __post_init__(self) -> None:
         if self.model not in MODEL_KINDS:
@@ -42,10 +47,18 @@ class SupervisedConfig:
                 f"SupervisedConfig.model must be one of {', '.join(MODEL_KINDS)}; "
                 f"got {self.model!r}"
             )
-        for name in ("epochs", "batch_size", "patience"):
+        for name in ("epochs", "batch_size", "patience", "window_stride"):
             value = getattr(self, name)
             if not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"SupervisedConfig.{name} must be an integer >= 1, got {value!r}")
+        if self.window is not None and (
+            isinstance(self.window, bool)
+            or not isinstance(self.window, int | np.integer)
+            or self.window < 1
+        ):
+            raise ValueError(
+                f"SupervisedConfig.window must be an integer >= 1 or None, got {self.window!r}"
+            )
         for name in ("learning_rate", "weight_decay"):
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0:
@@ -104,6 +117,34 @@ def _class_weights(labels: np.ndarray, n_classes: int) -> torch.Tensor:
     return torch.as_tensor(weights / weights[counts > 0].mean(), dtype=torch.float32)
 
 
+def _training_batches(train: EpisodeArrays, config: SupervisedConfig):
+    """A function of the epoch's generator yielding ``(inputs, targets)`` batches."""
+    if config.window is None:
+        x_train = torch.as_tensor(train.residuals, dtype=torch.float32)
+        y_train = torch.as_tensor(train.labels, dtype=torch.long)
+
+        def episodes(generator: np.random.Generator):
+            order = generator.permutation(len(x_train))
+            for start in range(0, len(order), config.batch_size):
+                batch = torch.as_tensor(order[start : start + config.batch_size])
+                yield x_train[batch], y_train[batch]
+
+        return episodes
+    windows = ResidualWindows(train, config.window, config.window_stride)
+
+    def shuffled_windows(generator: np.random.Generator):
+        seed = int(generator.integers(2**63))
+        loader = torch.utils.data.DataLoader(
+            windows,
+            batch_size=config.batch_size,
+            shuffle=True,
+            generator=torch.Generator().manual_seed(seed),
+        )
+        yield from loader
+
+    return shuffled_windows
+
+
 def train_classifier(
     train: EpisodeArrays,
     validation: EpisodeArrays,
@@ -123,8 +164,7 @@ def train_classifier(
         model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
     )
     loss_function = nn.CrossEntropyLoss(weight=_class_weights(train.labels, n_classes))
-    x_train = torch.as_tensor(train.residuals, dtype=torch.float32)
-    y_train = torch.as_tensor(train.labels, dtype=torch.long)
+    batches = _training_batches(train, config)
     x_val = torch.as_tensor(validation.residuals, dtype=torch.float32)
     y_val = torch.as_tensor(validation.labels, dtype=torch.long)
     writer = SummaryWriter(str(log_dir)) if log_dir is not None else None
@@ -134,16 +174,17 @@ def train_classifier(
     )
     for epoch in epochs:
         model.train()
-        order = generator.permutation(len(x_train))
-        total = 0.0
-        for start in range(0, len(order), config.batch_size):
-            batch = torch.as_tensor(order[start : start + config.batch_size])
-            logits = model(x_train[batch])
-            loss = loss_function(logits.reshape(-1, n_classes), y_train[batch].reshape(-1))
+        total = count = 0.0
+        for inputs, targets in batches(generator):
+            logits = model(inputs)
+            if config.window is not None:  # a window is judged at its last step
+                logits = logits[:, -1]
+            loss = loss_function(logits.reshape(-1, n_classes), targets.reshape(-1))
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
-            total += loss.item() * len(batch)
+            total += loss.item() * len(inputs)
+            count += len(inputs)
         model.eval()
         with torch.no_grad():
             val_logits = model(x_val)
@@ -151,7 +192,7 @@ def train_classifier(
             val_accuracy = float((val_logits.argmax(-1) == y_val).float().mean())
         record = {
             "epoch": epoch,
-            "train_loss": total / len(order),
+            "train_loss": total / count,
             "validation_loss": val_loss,
             "validation_step_accuracy": val_accuracy,
         }
