@@ -1,5 +1,8 @@
 """The ``rover-fdir`` command: a thin layer over the library.
 
+Messages go through :mod:`logging` (loggers ``rover_fdir_env``, ``classifiers``, ``training``) to
+stdout: ``--quiet`` keeps only warnings, ``--verbose`` adds debug messages.  Progress bars go to
+stderr and show only on a terminal unless ``--progress`` (or ``--no-progress``) says otherwise.
 Every failure a user can cause (a bad fault, a bad path, a bad option, a missing optional extra,
 a cluster that lost work) prints one line on stderr and exits with status 2.  Refused input
 writes nothing; work that fails midway (a shard lost for good, a sweep trial that did not
@@ -10,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
+import logging
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -32,6 +36,26 @@ class UsageError(Exception):
     """A mistake in the command line or its inputs, reported as one line."""
 
 
+log = logging.getLogger(__name__)
+LOGGERS = ("rover_fdir_env", "classifiers", "training")
+
+
+def _configure_output(args: argparse.Namespace) -> None:
+    """Route the packages' log messages to stdout at the chosen level; decide on progress bars."""
+    level = logging.WARNING if args.quiet else logging.DEBUG if args.verbose else logging.INFO
+    handler = logging.StreamHandler(sys.stdout)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    for name in LOGGERS:
+        logger = logging.getLogger(name)
+        for old in list(logger.handlers):
+            logger.removeHandler(old)
+        logger.addHandler(handler)
+        logger.setLevel(level)
+        logger.propagate = False
+    if args.progress is None:
+        args.progress = not args.quiet and sys.stderr.isatty()
+
+
 def _simulate(args: argparse.Namespace) -> None:
     from .faults import parse_fault
     from .noise import SensorNoise
@@ -52,7 +76,7 @@ def _simulate(args: argparse.Namespace) -> None:
         inputs=run.inputs,
         outputs=run.outputs,
     )
-    print(f"wrote {args.out}: {len(run.time)} steps x {len(run.names)} residuals")
+    log.info(f"wrote {args.out}: {len(run.time)} steps x {len(run.names)} residuals")
 
 
 def _paper(args: argparse.Namespace) -> None:
@@ -62,11 +86,11 @@ def _paper(args: argparse.Namespace) -> None:
     started = time.perf_counter()
     runs, merits = run_paper_cases()
     for merit in merits:
-        print(merit)
+        log.info(merit)
     for path in paper_figures(runs, args.out):
-        print(f"wrote {path}")
+        log.info(f"wrote {path}")
     failed = [m for m in merits if not m.passed]
-    print(
+    log.info(
         f"{len(merits) - len(failed)}/{len(merits)} figures of merit within bounds "
         f"({time.perf_counter() - started:.1f} s)"
     )
@@ -102,14 +126,14 @@ def _generate(args: argparse.Namespace) -> None:
     if args.backend == "local":
         if args.address is not None:
             raise UsageError("rover-fdir generate: error: --address needs --backend ray")
-        folder = generate_dataset(args.out, config, workers=args.workers)
+        folder = generate_dataset(args.out, config, workers=args.workers, progress=args.progress)
     else:
         from training.distributed import RayBackend, ray_session
 
         backend = RayBackend(address=args.address, workers=args.workers)
         with ray_session(args.address, args.workers):  # connect before writing anything
-            folder = generate_dataset(args.out, config, backend=backend)
-    print(
+            folder = generate_dataset(args.out, config, backend=backend, progress=args.progress)
+    log.info(
         f"dataset in {folder}: {config.n_episodes} episodes in {config.n_shards} shards"
         + (" (scenarios only)" if config.scenarios_only else "")
     )
@@ -134,11 +158,13 @@ def _train_supervised(args: argparse.Namespace) -> None:
         config, model=args.model, epochs=args.epochs, seed=args.seed, window=args.window
     )
     train, validation = load_dataset(args.train), load_dataset(args.validation)
-    classifier = train_classifier(train, validation, config, log_dir=args.out / "tensorboard")
+    classifier = train_classifier(
+        train, validation, config, log_dir=args.out / "tensorboard", progress=args.progress
+    )
     path = args.out / f"classifier-{config.model}.pt"
     classifier.save(path)
     best = min(classifier.history, key=lambda h: h["validation_loss"])
-    print(
+    log.info(
         f"wrote {path}: best validation loss {best['validation_loss']:.4f} at epoch {best['epoch']}"
     )
 
@@ -171,10 +197,13 @@ def _train_rl(args: argparse.Namespace) -> None:
         args.out,
         demonstrations=None if demonstrations is None else load_dataset(demonstrations),
         reward=None if best is None else best.reward,
+        progress=args.progress,
     )
     rewards = policy.episode_rewards[-200:]
     mean = sum(rewards) / len(rewards) if rewards else float("nan")
-    print(f"wrote {policy.checkpoint}: mean return of the last {len(rewards)} episodes {mean:.3f}")
+    log.info(
+        f"wrote {policy.checkpoint}: mean return of the last {len(rewards)} episodes {mean:.3f}"
+    )
 
 
 def _benchmark(args: argparse.Namespace) -> None:
@@ -192,14 +221,14 @@ def _benchmark(args: argparse.Namespace) -> None:
             if best.reward is not None:
                 changes["rl_reward"] = best.reward
     config = BenchmarkConfig.quick(**changes) if args.quick else BenchmarkConfig(**changes)
-    results = run_benchmark(args.out, config, workers=args.workers)
+    results = run_benchmark(args.out, config, workers=args.workers, progress=args.progress)
     for method, metrics in results["methods"].items():
-        print(
+        log.info(
             f"{method:<11} isolation accuracy {metrics['isolation_accuracy']:.3f}  "
             f"false alarms {metrics['false_alarm_rate']:.3f}  "
             f"missed {metrics['missed_detection_rate']:.3f}"
         )
-    print(
+    log.info(
         f"wrote {args.out / 'metrics.json'} and {args.out / 'report.md'} "
         f"({results['test_episodes']} test episodes, {results['timings_s']['total']:.0f} s)"
     )
@@ -209,12 +238,12 @@ def _sweep(args: argparse.Namespace) -> None:
     from training.sweep import read_sweep_file, run_sweep
 
     config = read_sweep_file(args.config)
-    best = run_sweep(args.out, config, address=args.address)
-    print(
+    best = run_sweep(args.out, config, address=args.address, progress=args.progress)
+    log.info(
         f"best of {best['n_trials']} trials ({best['n_failed']} failed): {best['metric']} "
         f"{best['value']:.3f} with {best['params']}"
     )
-    print(
+    log.info(
         f"wrote {args.out / 'best.json'}, {args.out / 'trials.json'} and {args.out / 'summary.png'}"
     )
 
@@ -223,7 +252,7 @@ def _signatures(args: argparse.Namespace) -> None:
     from classifiers.signatures import main as signatures_main
 
     signatures_main(["--plot", str(args.out)])
-    print(f"wrote the structural and empirical signature/isolability plots into {args.out}")
+    log.info(f"wrote the structural and empirical signature/isolability plots into {args.out}")
 
 
 COMMANDS: dict[str, tuple[str, Callable[[argparse.Namespace], None]]] = {
@@ -258,8 +287,20 @@ def build_parser() -> argparse.ArgumentParser:
         version=f"rover-fdir {importlib.metadata.version('rover-fdir')}",
     )
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    output = argparse.ArgumentParser(add_help=False)  # what every subcommand takes
+    loudness = output.add_mutually_exclusive_group()
+    loudness.add_argument(
+        "-q", "--quiet", action="store_true", help="print warnings and errors only"
+    )
+    loudness.add_argument("-v", "--verbose", action="store_true", help="print debug messages too")
+    output.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="progress bars on stderr (default: only when stderr is a terminal)",
+    )
 
-    simulate = commands.add_parser("simulate", help=COMMANDS["simulate"][0])
+    simulate = commands.add_parser("simulate", help=COMMANDS["simulate"][0], parents=[output])
     simulate.add_argument(
         "--fault",
         action="append",
@@ -277,13 +318,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     simulate.add_argument("--out", type=Path, required=True, help="output .npz file")
 
-    paper = commands.add_parser("paper", help=COMMANDS["paper"][0])
+    paper = commands.add_parser("paper", help=COMMANDS["paper"][0], parents=[output])
     paper.add_argument("--out", type=Path, default=Path("out/paper"), help="folder for the PNGs")
 
-    signatures = commands.add_parser("signatures", help=COMMANDS["signatures"][0])
+    signatures = commands.add_parser("signatures", help=COMMANDS["signatures"][0], parents=[output])
     signatures.add_argument("--out", type=Path, default=Path("out/signatures"), help="PNG folder")
 
-    generate = commands.add_parser("generate", help=COMMANDS["generate"][0])
+    generate = commands.add_parser("generate", help=COMMANDS["generate"][0], parents=[output])
     generate.add_argument("--out", type=Path, required=True, help="dataset folder")
     generate.add_argument("--episodes", type=int, default=256, help="episodes (default 256)")
     generate.add_argument(
@@ -317,7 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="store only the manifest; episodes are regenerated on the fly",
     )
 
-    supervised = commands.add_parser("train-supervised", help=COMMANDS["train-supervised"][0])
+    supervised = commands.add_parser(
+        "train-supervised", help=COMMANDS["train-supervised"][0], parents=[output]
+    )
     supervised.add_argument("--train", type=Path, required=True, help="training dataset folder")
     supervised.add_argument(
         "--validation", type=Path, required=True, help="validation dataset folder"
@@ -336,7 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", type=Path, required=True, help="folder for checkpoint and logs"
     )
 
-    rl = commands.add_parser("train-rl", help=COMMANDS["train-rl"][0])
+    rl = commands.add_parser("train-rl", help=COMMANDS["train-rl"][0], parents=[output])
     rl.add_argument(
         "--config",
         type=Path,
@@ -352,7 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rl.add_argument("--out", type=Path, required=True, help="folder for checkpoints and logs")
 
-    benchmark = commands.add_parser("benchmark", help=COMMANDS["benchmark"][0])
+    benchmark = commands.add_parser("benchmark", help=COMMANDS["benchmark"][0], parents=[output])
     benchmark.add_argument("--quick", action="store_true", help="the small default (< 10 min)")
     benchmark.add_argument("--scenarios", type=Path, help="TOML: [train] and [test.NAME] tables")
     benchmark.add_argument(
@@ -366,7 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     benchmark.add_argument("--out", type=Path, required=True, help="folder for the results")
 
-    sweep = commands.add_parser("sweep", help=COMMANDS["sweep"][0])
+    sweep = commands.add_parser("sweep", help=COMMANDS["sweep"][0], parents=[output])
     sweep.add_argument("--config", type=Path, required=True, help="sweep file (TOML)")
     sweep.add_argument("--out", type=Path, default=Path("out/sweep"), help="folder for results")
     sweep.add_argument(
@@ -385,6 +428,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         args = parser.parse_args(argv)
+        _configure_output(args)
         COMMANDS[args.command][1](args)
     except UsageError as error:
         print(reason(error), file=sys.stderr)  # "rover-fdir <command>: error: ..."

@@ -73,6 +73,21 @@ def test_a_bad_option_names_its_subcommand(capsys):
     assert err.startswith("rover-fdir simulate: error: argument --duration: invalid float")
 
 
+def test_quiet_progress_and_verbose(tmp_path):
+    """Messages on stdout unless --quiet; bars on stderr only on a terminal or with --progress;
+    a resumed dataset says what it kept."""
+    folder = tmp_path / "data"
+    base = [*ROVER_FDIR, "generate", "--episodes", "2", "--shard-size", "1", "--out", str(folder)]
+    plain = subprocess.run(base, capture_output=True, text=True, check=True)
+    assert plain.stdout.startswith("dataset in") and plain.stderr == ""  # no bar in a pipe
+    (folder / "data" / "shard-00001.parquet").unlink()
+    quiet = subprocess.run([*base, "--quiet"], capture_output=True, text=True, check=True)
+    assert quiet.stdout == "" and quiet.stderr == ""
+    (folder / "data" / "shard-00001.parquet").unlink()
+    shown = subprocess.run([*base, "--progress"], capture_output=True, text=True, check=True)
+    assert "shard" in shown.stderr and "1 of 2 shards already complete" in shown.stdout
+
+
 # --- simulate --------------------------------------------------------------------------------
 
 

@@ -40,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import multiprocessing
 import os
 from collections.abc import Iterator, Sequence
@@ -64,6 +65,7 @@ from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
 from rover_fdir_env.simulation import Run, simulate_batch
 from rover_fdir_env.storage import json_ready, write_bytes, write_text
 
+log = logging.getLogger(__name__)
 FORMAT = "rover-fdir-dataset"
 FORMAT_VERSION = 2
 MANIFEST = "manifest.json"
@@ -518,6 +520,14 @@ def generate_dataset(
         ]
     else:
         missing = [s for s in range(config.n_shards) if not _shard_complete(folder, s, checksums)]
+        if len(missing) < config.n_shards:
+            log.info(
+                "%s: %d of %d shards already complete, making the other %d",
+                folder,
+                config.n_shards - len(missing),
+                config.n_shards,
+                len(missing),
+            )
         with tqdm(
             total=config.n_shards,
             initial=config.n_shards - len(missing),
