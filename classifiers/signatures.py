@@ -40,10 +40,10 @@ import argparse
 import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import scipy.sparse
+from matplotlib.figure import Figure
 from scipy.sparse.csgraph import maximum_bipartite_matching
 
 from rover_fdir_env import Fault, Scenario, SensorNoise, SuiteConfig, simulate_batch
@@ -61,6 +61,7 @@ from rover_fdir_env.model import (
     state_derivative,
 )
 from rover_fdir_env.parameters import RoverParameters
+from rover_fdir_env.plots import new_figure, save_figure
 from rover_fdir_env.redundancy import SENSORS_READ
 
 MEASURED, FORWARD, REDUNDANT = "measured", "forward", "redundant"
@@ -645,26 +646,22 @@ def merged_classes(signature: SignatureMatrix, exoneration: bool = False) -> lis
     return [c for c in isolability_classes(signature, exoneration) if len(c) > 1]
 
 
-def plot_signatures(signature: SignatureMatrix, path: str, title: str = "") -> None:
-    """Signature matrix and isolability matrix side by side, as a PNG at ``path``."""
-    import matplotlib.pyplot as plt
-
-    from rover_fdir_env.plots import save_figure  # sets the Agg backend
-
+def signature_figure(signature: SignatureMatrix, title: str = "") -> Figure:
+    """Signature matrix and isolability matrix side by side, labels legible at 100 dpi."""
     im = isolability_matrix(signature)
     n_res, n_modes = signature.matrix.shape
-    fig, (left, right) = plt.subplots(
-        1, 2, figsize=(16, max(8, 0.17 * n_res)), gridspec_kw={"width_ratios": [1, 1.1]}
-    )
+    figure = new_figure(20, max(9.0, 0.16 * n_res + 3.0))
+    left, right = figure.subplots(1, 2, gridspec_kw={"width_ratios": [1, 1.1]})
     left.imshow(signature.matrix, aspect="auto", cmap="Greys", vmin=0, vmax=1, interpolation="none")
-    left.set_xticks(range(n_modes), signature.modes, rotation=90, fontsize=6)
-    left.set_yticks(range(n_res), signature.residual_names, fontsize=5)
-    left.set_title(f"fault signature matrix {title}".strip(), fontsize=9)
+    left.set_xticks(range(n_modes), signature.modes, rotation=90, fontsize=8)
+    left.set_yticks(range(n_res), signature.residual_names, fontsize=7.5)
+    left.set_title(f"fault signature matrix ({title})" if title else "fault signature matrix")
+    left.set_xlabel("fault mode (black: the residual responds)")
     right.imshow(im, cmap="Greys", vmin=0, vmax=1, interpolation="none")
-    right.set_xticks(range(n_modes - 1), signature.fault_modes, rotation=90, fontsize=6)
-    right.set_yticks(range(n_modes - 1), signature.fault_modes, fontsize=6)
-    right.set_title("isolability: 1 = row fault not isolable from column fault", fontsize=9)
-    save_figure(fig, Path(path), dpi=130)
+    right.set_xticks(range(n_modes - 1), signature.fault_modes, rotation=90, fontsize=8)
+    right.set_yticks(range(n_modes - 1), signature.fault_modes, fontsize=8)
+    right.set_title("isolability (black: row fault not isolable from column fault)")
+    return figure
 
 
 def signature_report(structural: SignatureMatrix, empirical: SignatureMatrix) -> str:
@@ -705,7 +702,7 @@ def main(argv: Sequence[str] | None = None, emit: Callable[[str], None] = print)
 
         Path(args.plot).mkdir(parents=True, exist_ok=True)
         for label, sig in (("structural", structural), ("empirical", empirical)):
-            plot_signatures(sig, str(Path(args.plot) / f"signature_{label}.png"), label)
+            save_figure(signature_figure(sig, label), Path(args.plot) / f"signature_{label}.png")
 
 
 if __name__ == "__main__":

@@ -1,26 +1,33 @@
-"""Figures: the paper's Figs 8-11 redrawn from runs.  Matplotlib stays out of the hot paths."""
+"""Figures: the paper's Figs 8-11 redrawn from runs.  Matplotlib stays out of the hot paths.
+
+Every function returns a :class:`matplotlib.figure.Figure` built without pyplot, so importing
+this module changes no global state (a notebook keeps its backend) and figures are not kept alive
+by pyplot's registry; :func:`save_figure` writes one as a PNG.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
 import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-from .simulation import Run  # noqa: E402
-from .storage import atomic_path  # noqa: E402
+from .simulation import Run
+from .storage import atomic_path
 
 
-def save_figure(figure: plt.Figure, path: Path, dpi: int = 120) -> Path:
-    """Lay the figure out, write it as a PNG atomically and close it; returns ``path``."""
-    figure.tight_layout()
+def save_figure(figure: Figure, path: str | Path, dpi: int = 120) -> Path:
+    """Write the figure as a PNG atomically (its layout engine arranges it); returns ``path``."""
+    path = Path(path)
     with atomic_path(path) as temporary:
         figure.savefig(temporary, format="png", dpi=dpi)
-    plt.close(figure)
     return path
+
+
+def new_figure(width: float, height: float) -> Figure:
+    """A pyplot-free figure of ``width`` x ``height`` inches, laid out by the constrained engine
+    (titles and labels stay inside the saved image)."""
+    return Figure(figsize=(width, height), layout="constrained")
 
 
 Line = tuple[np.ndarray, str, str]  # values, line style, legend label
@@ -28,15 +35,15 @@ Line = tuple[np.ndarray, str, str]  # values, line style, legend label
 
 def _estimates_and_residuals(
     run: Run,
-    path: Path,
     estimates: list[Line],
     estimate_label: str,
     what: str,
     residuals: list[Line],
     residual_label: str,
-) -> Path:
+) -> Figure:
     """The paper's two-panel figure: (a) system and estimated signals, (b) fault and residuals."""
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    fig = new_figure(7, 5.5)
+    top, bottom = fig.subplots(2, 1, sharex=True)
     for values, style, label in estimates:
         top.plot(run.time, values, style, label=label)
     top.set_ylabel(estimate_label)
@@ -50,14 +57,13 @@ def _estimates_and_residuals(
     for axis in (top, bottom):
         axis.legend(loc="best")
         axis.grid(alpha=0.3)
-    return save_figure(fig, path)
+    return fig
 
 
-def figure_8(run: Run, path: Path) -> Path:
+def figure_8(run: Run) -> Figure:
     """Output fault in accel_x: (a) measured vs model output, (b) fault vs residual."""
     return _estimates_and_residuals(
         run,
-        path,
         [
             (run.estimate("measured", "accel_x"), "-", "System"),
             (run.estimate("forward", "accel_x"), "--", "Model"),
@@ -69,9 +75,10 @@ def figure_8(run: Run, path: Path) -> Path:
     )
 
 
-def figure_9(run: Run, path: Path) -> Path:
+def figure_9(run: Run) -> Figure:
     """Input fault in the left voltage: the fault and the forward-model output residuals."""
-    fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
+    fig = new_figure(10, 6)
+    axes = fig.subplots(2, 2, sharex=True)
     axes[0, 0].plot(run.time, run.fault_signal())
     axes[0, 0].set_ylabel("f_Vl [V]")
     axes[0, 0].set_title("(a) Input fault in the left voltage")
@@ -96,14 +103,13 @@ def figure_9(run: Run, path: Path) -> Path:
             axis.legend(loc="best")
     for axis in axes[1]:
         axis.set_xlabel("Time [s]")
-    return save_figure(fig, path)
+    return fig
 
 
-def figure_10(run: Run, path: Path) -> Path:
+def figure_10(run: Run) -> Figure:
     """Input fault: (a) measured vs InvSim voltages, (b) fault vs InvSim input residuals."""
     return _estimates_and_residuals(
         run,
-        path,
         [
             (run.estimate("measured", "voltage_left"), "-", "System"),
             (run.estimate("invsim_imu", "voltage_left"), "--", "InvSim (IMU)"),
@@ -119,11 +125,10 @@ def figure_10(run: Run, path: Path) -> Path:
     )
 
 
-def figure_11(run: Run, path: Path) -> Path:
+def figure_11(run: Run) -> Figure:
     """Process fault in the left torques: (a) torque estimates, (b) fault vs process residuals."""
     return _estimates_and_residuals(
         run,
-        path,
         [
             (run.estimate("forward", "torque_1"), "-", "Forward sim"),
             (run.estimate("invsim_imu", "torque_1"), "--", "InvSim (IMU)"),
@@ -144,8 +149,8 @@ def paper_figures(runs: dict[str, Run], out_dir: str | Path) -> list[Path]:
     """Draw Figs 8-11 from the paper-case runs into ``out_dir``; returns the files."""
     out = Path(out_dir)
     return [
-        figure_8(runs["case1"], out / "fig08_output_fault.png"),
-        figure_9(runs["case2"], out / "fig09_input_fault_output_residuals.png"),
-        figure_10(runs["case2"], out / "fig10_input_residuals.png"),
-        figure_11(runs["case3"], out / "fig11_process_residuals.png"),
+        save_figure(figure_8(runs["case1"]), out / "fig08_output_fault.png"),
+        save_figure(figure_9(runs["case2"]), out / "fig09_input_fault_output_residuals.png"),
+        save_figure(figure_10(runs["case2"]), out / "fig10_input_residuals.png"),
+        save_figure(figure_11(runs["case3"]), out / "fig11_process_residuals.png"),
     ]

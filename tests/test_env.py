@@ -290,3 +290,17 @@ def test_rgb_array_render() -> None:
     assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
     assert frame.shape[0] > 200 and frame.shape[1] > 400 and frame.std() > 10.0
     assert pickle.loads(pickle.dumps(env.unwrapped)).render().shape == frame.shape
+    assert frame.shape == (675, 1200, 3)  # legible at its own size
+
+
+def test_frame_shows_no_ground_truth_before_the_onset() -> None:
+    from rover_fdir_env.envs.rendering import frame_figure
+
+    scenario = Scenario(faults=(Fault("input", "voltage_left", 1.0, onset=2.0),), duration=4.0)
+    history = {"position": [(0.0, 0.0)], "time": [0.5], "residuals": [[0.0]]}
+    names = ("input.voltage_left:invsim_imu-measured",)
+    before = frame_figure(scenario, history, names, "input.voltage_left", 1.0)
+    after = frame_figure(scenario, history, names, "input.voltage_left", 3.0)
+    assert before.axes[0].get_title() == "t = 1.00 s    truth: no fault yet"
+    assert after.axes[0].get_title() == "t = 3.00 s    truth: input.voltage_left since 2.00 s"
+    assert not before.axes[3].lines[1:] and len(after.axes[3].lines) == 2  # the onset line

@@ -15,13 +15,14 @@ from classifiers.signatures import (
     isolability_matrix,
     merged_classes,
     overdetermined_part,
-    plot_signatures,
+    signature_figure,
     signature_report,
     structural_signature,
 )
 from rover_fdir_env import ResidualSuite
 from rover_fdir_env.fault_classes import MERGED_MODES, NO_FAULT, all_fault_modes
 from rover_fdir_env.model import INPUT_NAMES, OUTPUT_NAMES
+from rover_fdir_env.plots import save_figure
 
 NAMES = ResidualSuite().names
 FORWARD_OUTPUTS = [n for n in NAMES if n.startswith("output.") and n.endswith(":measured-forward")]
@@ -168,5 +169,5 @@ def test_disagreements_are_reported(structural, empirical, tmp_path) -> None:
     assert f"{len(disagreements)} disagreements" in report
     assert "process.torque_1 ~ process.torque_2" in report
     path = tmp_path / "signature.png"
-    plot_signatures(structural, str(path), "structural")
+    save_figure(signature_figure(structural, "structural"), path)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
