@@ -5,13 +5,14 @@ from __future__ import annotations
 import os
 import stat
 import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 from rover_fdir_env.storage import atomic_path, save_npz, write_text
 
-from support import ROVER_FDIR
+from support import ROOT, ROVER_FDIR
 
 
 class Boom(Exception):
@@ -101,3 +102,15 @@ def test_every_file_the_cli_writes_is_readable_by_others(tmp_path):
     assert len(written) >= 6
     modes = {str(p.relative_to(tmp_path)): oct(stat.S_IMODE(p.stat().st_mode)) for p in written}
     assert set(modes.values()) == {"0o644"}, modes
+
+
+def test_importing_the_plotting_modules_leaves_the_matplotlib_backend_alone():
+    """A notebook's backend survives: nothing switches it to Agg on import."""
+    code = (
+        "import matplotlib; before = matplotlib.get_backend(); "
+        "import rover_fdir_env.plots, rover_fdir_env.envs.rendering, training.report, "
+        "training.sweep, classifiers.signatures; "
+        "assert matplotlib.get_backend() == before, (before, matplotlib.get_backend())"
+    )
+    env = {**os.environ, "MPLBACKEND": "svg"}
+    subprocess.run([sys.executable, "-c", code], check=True, env=env, cwd=ROOT)

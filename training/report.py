@@ -6,16 +6,15 @@ import math
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from scipy.stats import binomtest
+from sklearn.metrics import ConfusionMatrixDisplay
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from rover_fdir_env.fault_classes import NO_FAULT  # noqa: E402
-from rover_fdir_env.plots import save_figure  # noqa: E402
-from rover_fdir_env.scenarios import FAULT_SCALES  # noqa: E402
-from rover_fdir_env.storage import write_text  # noqa: E402
+from rover_fdir_env.fault_classes import NO_FAULT
+from rover_fdir_env.plots import new_figure, save_figure
+from rover_fdir_env.scenarios import FAULT_SCALES
+from rover_fdir_env.storage import write_text
 
 HEADLINE = (
     "isolation_accuracy",
@@ -27,7 +26,7 @@ HEADLINE = (
 )
 
 
-def _save(figure: plt.Figure, path: Path) -> str:
+def _save(figure: Figure, path: Path) -> str:
     return save_figure(figure, path, dpi=110).name
 
 
@@ -39,25 +38,46 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
-def plot_confusion(results: dict, out: Path) -> str:
+def wilson_interval(successes: int, trials: int) -> tuple[float, float]:
+    """95 % Wilson score interval of a proportion (``(nan, nan)`` without trials)."""
+    if trials == 0:
+        return math.nan, math.nan
+    interval = binomtest(int(successes), int(trials)).proportion_ci(0.95, method="wilson")
+    return float(interval.low), float(interval.high)
+
+
+def confusion_figure(results: dict) -> Figure:
+    """One confusion matrix per method with the episode count in every non-empty cell."""
     methods = list(results["methods"])
-    figure, axes = plt.subplots(1, len(methods), figsize=(6.5 * len(methods), 6.5))
-    for axis, method in zip(np.atleast_1d(axes), methods, strict=True):
+    figure = new_figure(8.5 * len(methods), 10.0)
+    for axis, method in zip(np.atleast_1d(figure.subplots(1, len(methods))), methods, strict=True):
         metrics = results["methods"][method]
-        matrix = np.array(metrics["confusion_matrix"], dtype=float)
-        rows = matrix / np.maximum(matrix.sum(axis=1, keepdims=True), 1.0)
-        axis.imshow(rows, cmap="Blues", vmin=0, vmax=1)
+        counts = np.array(metrics["confusion_matrix"], dtype=int)
         labels = [label.split(".")[-1] for label in metrics["confusion_labels"]]
-        axis.set_xticks(range(len(labels)), labels, rotation=90, fontsize=7)
-        axis.set_yticks(range(matrix.shape[0]), labels[: matrix.shape[0]], fontsize=7)
+        square = np.zeros((len(labels), len(labels)), dtype=int)  # no episode is truly unknown
+        square[: counts.shape[0], : counts.shape[1]] = counts
+        display = ConfusionMatrixDisplay(square, display_labels=labels)
+        display.plot(
+            ax=axis, cmap="Blues", colorbar=False, values_format="d", text_kw={"fontsize": 8}
+        )
+        for text, count in zip(display.text_.ravel(), square.ravel(), strict=True):
+            if count == 0:
+                text.set_text("")
+        axis.tick_params(axis="x", labelrotation=90, labelsize=8)
+        axis.tick_params(axis="y", labelsize=8)
         axis.set_xlabel("decision at the end of the episode")
         axis.set_ylabel("true class")
-        axis.set_title(f"{method}: isolation accuracy {_fmt(metrics['isolation_accuracy'])}")
-    return _save(figure, out / "confusion_matrices.png")
+        axis.set_title(
+            f"{method}: isolation accuracy {_fmt(metrics['isolation_accuracy'])} "
+            f"({counts.sum()} episodes)"
+        )
+    return figure
 
 
-def plot_tradeoff(results: dict, out: Path) -> str:
-    figure, axis = plt.subplots(figsize=(7, 4.5))
+def tradeoff_figure(results: dict) -> Figure:
+    """Mean detection delay against the false-alarm rate, thresholds swept on the test set."""
+    figure = new_figure(7.5, 5)
+    axis = figure.subplots()
     for method, curve in results["tradeoff_curves"].items():
         rate = np.array([np.nan if v is None else v for v in curve["false_alarm_rate"]], float)
         delay = np.array(
@@ -80,33 +100,61 @@ def plot_tradeoff(results: dict, out: Path) -> str:
     axis.set_xlabel("false-alarm rate [share of test episodes]")
     axis.set_ylabel("mean detection delay [s]")
     axis.set_title(
-        "Detection delay against false alarms (threshold sweep on test; o = operating point)"
+        "Detection delay against false alarms\n(threshold swept on test; o = operating point)"
     )
     axis.grid(alpha=0.3)
     axis.legend()
-    return _save(figure, out / "delay_vs_false_alarms.png")
+    return figure
 
 
-def plot_accuracy_by_ratio(results: dict, out: Path) -> str:
-    figure, axis = plt.subplots(figsize=(7, 4.5))
-    for method, table in results["accuracy_by_fault_to_noise"].items():
-        centres = [
-            math.sqrt(max(lo, 0.5) * (hi if hi is not None else 2 * lo))
-            for lo, hi in zip(table["bin_low"], table["bin_high"], strict=True)
-        ]
-        accuracy = [np.nan if a is None else a for a in table["isolation_accuracy"]]
-        axis.semilogx(centres, accuracy, "o-", label=method)
+def accuracy_by_ratio_figure(results: dict) -> Figure:
+    """Isolation accuracy per fault-to-noise bin, with its 95 % Wilson interval and count."""
+    figure = new_figure(7.5, 5)
+    axis = figure.subplots()
+    tables = results["accuracy_by_fault_to_noise"]
+    for offset, (method, table) in zip(
+        np.linspace(-0.06, 0.06, max(len(tables), 1)), tables.items(), strict=False
+    ):
+        centres, accuracy, low, high, counts = [], [], [], [], []
+        for lo, hi, n, a in zip(
+            table["bin_low"],
+            table["bin_high"],
+            table["episodes"],
+            table["isolation_accuracy"],
+            strict=True,
+        ):
+            if not n or a is None:
+                continue
+            centres.append(math.sqrt(max(lo, 0.5) * (hi if hi is not None else 2 * lo)))
+            accuracy.append(a)
+            interval = wilson_interval(round(a * n), n)
+            low.append(a - interval[0])
+            high.append(interval[1] - a)
+            counts.append(n)
+        x = np.array(centres) * 10**offset  # methods side by side on the log axis
+        bars = axis.errorbar(x, accuracy, yerr=[low, high], fmt="o-", capsize=3, label=method)
+        if offset == 0.06 or len(tables) == 1:  # counts once: every method has the same bins
+            for xi, yi, n in zip(x, accuracy, counts, strict=True):
+                axis.annotate(
+                    f"n={n}",
+                    (xi, yi),
+                    textcoords="offset points",
+                    xytext=(6, -12),
+                    fontsize=8,
+                    color=bars.lines[0].get_color(),
+                )
+    axis.set_xscale("log")
     axis.set_xlabel("fault-to-noise ratio (additive faults)")
-    axis.set_ylabel("isolation accuracy")
+    axis.set_ylabel("isolation accuracy (95 % Wilson interval)")
     axis.set_ylim(-0.02, 1.02)
     axis.grid(alpha=0.3, which="both")
-    axis.legend()
-    return _save(figure, out / "accuracy_vs_fault_to_noise.png")
+    axis.legend(loc="lower right")
+    return figure
 
 
-def plot_examples(tests: dict, outputs: dict, results: dict, out: Path) -> str:
-    """The largest additive fault of the first test condition: its residuals, and each method's
-    score, threshold and decision."""
+def example_figure(tests: dict, outputs: dict, results: dict) -> Figure:
+    """The largest additive fault of the first test condition: the residuals that respond most
+    to it, and each method's score, threshold and decision."""
     condition = next(iter(tests))
     arrays = tests[condition]
     faulty = [k for k, e in enumerate(arrays.episodes) if e["fault_class"] != NO_FAULT]
@@ -119,39 +167,44 @@ def plot_examples(tests: dict, outputs: dict, results: dict, out: Path) -> str:
     episode = faulty[int(np.argmax(sizes))] if faulty else 0  # the clearest additive fault
     record = arrays.episodes[episode]
     methods = list(outputs)
-    figure, axes = plt.subplots(
-        1 + len(methods), 1, figsize=(8, 2.4 * (1 + len(methods))), sharex=True
-    )
+    figure = new_figure(9, 2.6 * (1 + len(methods)))
+    axes = figure.subplots(1 + len(methods), 1, sharex=True)
     residuals = arrays.residuals[episode]
-    spread = np.abs(residuals).max(axis=0)
-    top = np.argsort(spread)[-4:]
-    for index in top:
+    onset = record["onset"] if math.isfinite(record["onset"] or math.nan) else None
+    before = arrays.time < (onset if onset is not None else arrays.time[len(arrays.time) // 2])
+    change = np.abs(residuals[~before].mean(0) - residuals[before].mean(0))
+    response = change / (residuals[before].std(0) + 1e-12)
+    for index in np.argsort(response)[-4:]:  # the residuals the fault moves most
         axes[0].plot(arrays.time, residuals[:, index], label=arrays.residual_names[index], lw=1)
     axes[0].set_title(
         f"test episode {record['episode']} ({condition}): {record['fault_mode']} "
-        f"{record['profile']} {record['magnitude']:.3g} from {record['onset']:.1f} s"
+        f"{record['profile']} {record['magnitude']:.3g} {record.get('magnitude_unit', '')} "
+        f"from {record['onset']:.1f} s"
     )
-    axes[0].legend(fontsize=6, loc="upper left")
-    axes[0].set_ylabel("residual")
+    axes[0].legend(fontsize=8, loc="best")
+    axes[0].set_ylabel("residual (own unit)")
     for axis, method in zip(axes[1:], methods, strict=True):
         output = outputs[method][condition]
-        axis.plot(arrays.time, output.scores[episode], label="score")
-        axis.axhline(
-            results["operating_points"][method]["threshold"], color="k", ls=":", label="threshold"
-        )
+        threshold = results["operating_points"][method]["threshold"]
+        score = np.asarray(output.scores[episode], dtype=float)
+        ceiling = 5.0 * abs(threshold) if threshold else np.inf
+        clipped = bool(np.any(score > ceiling))
+        label = "score (clipped at 5 x threshold)" if clipped else "score"
+        axis.plot(arrays.time, np.minimum(score, ceiling), label=label)
+        axis.axhline(threshold, color="k", ls=":", label="threshold")
         decisions = output.decisions[episode]
         declared = np.flatnonzero(decisions != NO_FAULT)
         if declared.size:
             t = arrays.time[declared[0]]
             axis.axvline(t, color="r", label=f"decides {decisions[-1].split('.')[-1]}")
-        axis.set_ylabel(method)
-        axis.legend(fontsize=7, loc="upper left")
+        axis.set_ylabel(f"{method} score")
+        axis.legend(fontsize=8, loc="best")
     for axis in axes:
-        if math.isfinite(record["onset"] or math.nan):
-            axis.axvline(record["onset"], color="grey", ls="--")
+        if onset is not None:
+            axis.axvline(onset, color="grey", ls="--")
         axis.grid(alpha=0.3)
     axes[-1].set_xlabel("time [s]")
-    return _save(figure, out / "example_episode.png")
+    return figure
 
 
 def _winner_lines(results: dict) -> list[str]:
@@ -202,10 +255,10 @@ def _false_alarm_lines(results: dict) -> list[str]:
 def write_report(out: Path, results: dict, tests: dict, outputs: dict) -> Path:
     """Draw the plots and write ``report.md``."""
     figures = {
-        "confusion": plot_confusion(results, out),
-        "tradeoff": plot_tradeoff(results, out),
-        "ratio": plot_accuracy_by_ratio(results, out),
-        "example": plot_examples(tests, outputs, results, out),
+        "confusion": _save(confusion_figure(results), out / "confusion_matrices.png"),
+        "tradeoff": _save(tradeoff_figure(results), out / "delay_vs_false_alarms.png"),
+        "ratio": _save(accuracy_by_ratio_figure(results), out / "accuracy_vs_fault_to_noise.png"),
+        "example": _save(example_figure(tests, outputs, results), out / "example_episode.png"),
     }
     methods = list(results["methods"])
     lines = [

@@ -65,7 +65,7 @@ import numpy as np
 from rover_fdir_env.checks import check_count, replace_checked
 from rover_fdir_env.envs.episodes import REWARD_FIELDS, RewardConfig
 from rover_fdir_env.errors import ClusterError, require_extra
-from rover_fdir_env.plots import save_figure
+from rover_fdir_env.plots import new_figure, save_figure
 from rover_fdir_env.scenarios import SamplerConfig
 from rover_fdir_env.storage import json_ready, write_json
 from training.benchmark import (
@@ -517,13 +517,11 @@ def _finite(value: Any) -> bool:
 def summary_plot(trials: list[dict], config: SweepConfig, best: dict, path: Path) -> Path:
     """The metric of every trial with the best so far, then the metric against each drawn
     parameter (best trial in red, failed or undefined trials left out)."""
-    import matplotlib.pyplot as plt  # after rover_fdir_env.plots chose the Agg backend
     from matplotlib.ticker import MaxNLocator, NullFormatter
 
     drawn = config.drawn
-    figure, axes = plt.subplots(
-        1, 1 + len(drawn), figsize=(4.0 * (1 + len(drawn)), 3.4), squeeze=False
-    )
+    figure = new_figure(4.2 * (1 + len(drawn)), 3.8)
+    axes = figure.subplots(1, 1 + len(drawn), squeeze=False)
     values = np.array(
         [
             t["metrics"][config.metric] if _finite(t["metrics"].get(config.metric)) else np.nan
