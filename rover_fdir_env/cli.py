@@ -306,7 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="LOCATION.CHANNEL=MAGNITUDE@ONSET[:PROFILE]",
-        help="a fault, e.g. input.voltage_left=1@15 (repeatable)",
+        help="a fault, e.g. input.voltage_left=1@15 (repeatable; default: none)",
     )
     simulate.add_argument("--duration", type=float, default=30.0, help="seconds (default 30)")
     simulate.add_argument("--seed", type=int, default=0, help="seed of the noise draws (default 0)")
@@ -319,10 +319,20 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--out", type=Path, required=True, help="output .npz file")
 
     paper = commands.add_parser("paper", help=COMMANDS["paper"][0], parents=[output])
-    paper.add_argument("--out", type=Path, default=Path("out/paper"), help="folder for the PNGs")
+    paper.add_argument(
+        "--out",
+        type=Path,
+        default=Path("out/paper"),
+        help="folder for the PNGs (default out/paper)",
+    )
 
     signatures = commands.add_parser("signatures", help=COMMANDS["signatures"][0], parents=[output])
-    signatures.add_argument("--out", type=Path, default=Path("out/signatures"), help="PNG folder")
+    signatures.add_argument(
+        "--out",
+        type=Path,
+        default=Path("out/signatures"),
+        help="PNG folder (default out/signatures)",
+    )
 
     generate = commands.add_parser("generate", help=COMMANDS["generate"][0], parents=[output])
     generate.add_argument("--out", type=Path, required=True, help="dataset folder")
@@ -334,8 +344,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="dataset seed: episode k draws from (seed, k) (default 0)",
     )
     generate.add_argument("--sampler", type=Path, help="TOML file of SamplerConfig fields")
-    generate.add_argument("--stride", type=int, default=10, help="store every N-th 0.01 s step")
-    generate.add_argument("--shard-size", type=int, default=32, help="episodes per shard")
+    generate.add_argument(
+        "--stride", type=int, default=10, help="store every N-th 0.01 s step (default 10)"
+    )
+    generate.add_argument(
+        "--shard-size", type=int, default=32, help="episodes per shard (default 32)"
+    )
     generate.add_argument(
         "--workers",
         type=int,
@@ -411,7 +425,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     sweep = commands.add_parser("sweep", help=COMMANDS["sweep"][0], parents=[output])
     sweep.add_argument("--config", type=Path, required=True, help="sweep file (TOML)")
-    sweep.add_argument("--out", type=Path, default=Path("out/sweep"), help="folder for results")
+    sweep.add_argument(
+        "--out", type=Path, default=Path("out/sweep"), help="folder for results (default out/sweep)"
+    )
     sweep.add_argument(
         "--address",
         help=RAY_ADDRESS_HELP,
