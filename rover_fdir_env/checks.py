@@ -9,10 +9,21 @@ from typing import Any
 import numpy as np
 
 
-def check_count(name: str, value: Any, minimum: int = 1) -> None:
-    """``value`` must be an integer (not a bool) >= ``minimum``."""
+def check_count(name: str, value: Any, minimum: int = 1, maximum: int | None = None) -> None:
+    """``value`` must be an integer (not a bool) >= ``minimum`` (and <= ``maximum``)."""
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise ValueError(f"{name} must be an integer <= {maximum}, got {value!r}")
+
+
+SEED_LIMIT = 2**63 - 1
+"""Largest seed: what numpy's SeedSequence and torch's manual_seed both take."""
+
+
+def check_seed(name: str, value: Any) -> None:
+    """A seed: an integer in ``[0, SEED_LIMIT]``."""
+    check_count(name, value, minimum=0, maximum=SEED_LIMIT)
 
 
 def replace_checked(base: Any, values: Mapping[str, Any], where: str) -> Any:

@@ -36,6 +36,19 @@ class UsageError(Exception):
     """A mistake in the command line or its inputs, reported as one line."""
 
 
+def _seed(text: str) -> int:
+    """A ``--seed`` value: an integer in [0, 2**63 - 1] (what numpy and torch both take)."""
+    from .checks import SEED_LIMIT
+
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= SEED_LIMIT:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2**63 - 1], got {text!r}")
+    return value
+
+
 log = logging.getLogger(__name__)
 LOGGERS = ("rover_fdir_env", "classifiers", "training")
 
@@ -62,9 +75,18 @@ def _simulate(args: argparse.Namespace) -> None:
     from .simulation import simulate
     from .storage import save_npz
 
+    if str(args.out) in ("", ".") or args.out.is_dir():
+        raise UsageError(
+            f"rover-fdir simulate: error: --out must name a file, got {str(args.out)!r}"
+        )
     faults = [parse_fault(text) for text in args.fault]
     noise = SensorNoise.realistic().scaled(args.noise) if args.noise != 0 else None
     run = simulate(faults, duration=args.duration, seed=args.seed, noise=noise)
+    if run.divergence_time is not None:
+        raise UsageError(
+            f"rover-fdir simulate: error: the simulated rover diverged at "
+            f"t = {run.divergence_time:.2f} s; nothing written"
+        )
     save_npz(
         args.out,
         time=run.time,
@@ -309,7 +331,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="a fault, e.g. input.voltage_left=1@15 (repeatable; default: none)",
     )
     simulate.add_argument("--duration", type=float, default=30.0, help="seconds (default 30)")
-    simulate.add_argument("--seed", type=int, default=0, help="seed of the noise draws (default 0)")
+    simulate.add_argument(
+        "--seed", type=_seed, default=0, help="seed of the noise draws (default 0)"
+    )
     simulate.add_argument(
         "--noise",
         type=float,
@@ -339,7 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
     generate.add_argument("--episodes", type=int, default=256, help="episodes (default 256)")
     generate.add_argument(
         "--seed",
-        type=int,
+        type=_seed,
         default=0,
         help="dataset seed: episode k draws from (seed, k) (default 0)",
     )
@@ -382,7 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
     supervised.add_argument("--config", type=Path, help=BEST_CONFIG_HELP)
     supervised.add_argument("--model", choices=("cnn", "gru"), help=FROM_CONFIG % "Supervised")
     supervised.add_argument("--epochs", type=int, help=FROM_CONFIG % "Supervised")
-    supervised.add_argument("--seed", type=int, help=FROM_CONFIG % "Supervised")
+    supervised.add_argument("--seed", type=_seed, help=FROM_CONFIG % "Supervised")
     supervised.add_argument(
         "--window",
         type=int,
@@ -402,7 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--algorithm", choices=("ppo", "dqn"), help=FROM_CONFIG % "RL")
     rl.add_argument("--timesteps", type=int, help=FROM_CONFIG % "RL")
     rl.add_argument("--num-envs", type=int, help=FROM_CONFIG % "RL")
-    rl.add_argument("--seed", type=int, help=FROM_CONFIG % "RL")
+    rl.add_argument("--seed", type=_seed, help=FROM_CONFIG % "RL")
     rl.add_argument("--sampler", type=Path, help="TOML file of SamplerConfig fields")
     rl.add_argument(
         "--demonstrations", type=Path, help="dataset folder to clone the policy from before PPO"

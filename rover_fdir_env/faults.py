@@ -21,6 +21,7 @@ column layout below; fault values are held over each 0.01 s step (zero-order hol
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -92,8 +93,16 @@ class Fault:
                 "allowed: "
                 f"{', '.join(PROFILES_BY_LOCATION[self.location])}"
             )
-        _require_finite("magnitude", self.magnitude)
-        _require_finite("onset", self.onset)
+        for name in ("magnitude", "onset", "ramp_time", "period", "duty_cycle"):
+            _require_finite(name, getattr(self, name))
+            object.__setattr__(self, name, float(getattr(self, name)))  # numpy scalars too
+        limit = magnitude_limit(self.name, self.profile)
+        if abs(self.magnitude) > limit:
+            unit = "relative" if self.profile == "gain" else "in the channel's unit"
+            raise ValueError(
+                f"Fault.magnitude {self.magnitude!r} of {self.name} ({self.profile}) is beyond "
+                f"what the model represents; allowed: |magnitude| <= {limit:g} ({unit})"
+            )
         if self.onset < 0.0:
             raise ValueError(f"Fault.onset must be >= 0 s, got {self.onset!r}")
         if self.duration is not None:
@@ -146,8 +155,37 @@ class Fault:
         return row
 
 
+MAGNITUDE_LIMITS: dict[str, float] = {
+    "position": 100.0,  # m
+    "roll": math.pi,  # rad
+    "pitch": math.pi,
+    "yaw": math.pi,
+    "accel": 100.0,  # m/s^2, ten g
+    "gyro": 50.0,  # rad/s
+    "encoder": 500.0,  # rad/s, twenty times the motors' top speed at the supply limit
+    "voltage": 24.0,  # V, twice the supply limit
+    "torque": 1.0,  # N m, four times a motor's peak torque
+}
+"""Largest additive fault magnitude per channel prefix the model represents: beyond them the
+simulated rover itself diverges (a 100 N m torque fault gave 46 % NaN residuals)."""
+GAIN_LIMIT = 10.0
+"""Largest |relative change| of a ``gain`` fault (+-1000 %)."""
+
+
+def magnitude_limit(fault_name: str, profile: str) -> float:
+    """Largest |magnitude| of a fault of mode ``location.channel`` and ``profile``."""
+    if profile == "gain":
+        return GAIN_LIMIT
+    channel = fault_name.split(".", 1)[1]
+    for prefix, limit in MAGNITUDE_LIMITS.items():
+        if channel.startswith(prefix):
+            return limit
+    raise ValueError(f"no magnitude limit for {fault_name!r}")
+
+
 def _require_finite(name: str, value: float) -> None:
-    if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
+    if not ok or not math.isfinite(value):
         raise ValueError(f"Fault.{name} must be a finite number, got {value!r}")
 
 

@@ -7,19 +7,22 @@ describes, one per seed (dataset generation, the Gymnasium env, the benchmark).
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
+from .checks import check_seed
 from .disturbances import Disturbance
 from .fault_classes import FAULT_CLASSES, MERGED_MODES
-from .faults import CHANNELS, LOCATIONS, PROFILES, PROFILES_BY_LOCATION, Fault
+from .faults import CHANNELS, LOCATIONS, PROFILES, PROFILES_BY_LOCATION, Fault, magnitude_limit
 from .guidance import DEFAULT_PATH, ControllerConfig
 from .model import INPUT_NAMES
 from .noise import SensorNoise
 from .parameters import PARAMETER_NAMES, RoverParameters
+from .timing import steps_in
 
 
 @dataclass(frozen=True)
@@ -47,17 +50,25 @@ class Scenario:
         object.__setattr__(self, "faults", tuple(self.faults))
         if not all(isinstance(f, Fault) for f in self.faults):
             raise ValueError("Scenario.faults must be a sequence of Fault objects")
-        if not math.isfinite(self.duration) or self.duration <= 0.0:
-            raise ValueError(f"Scenario.duration must be > 0 s, got {self.duration!r}")
+        top = SAMPLER_LIMITS["duration"]
+        if not _is_number(self.duration) or not 0.0 < self.duration <= top:
+            raise ValueError(
+                f"Scenario.duration must be in (0, {top:g}] s (an episode of {top:g} s already "
+                f"takes about 0.3 GB of residuals), got {self.duration!r}"
+            )
+        steps_in(self.duration)  # a whole number of kernel steps
         for fault in self.faults:
             if fault.onset >= self.duration:
                 raise ValueError(
                     f"Fault.onset {fault.onset} s of {fault.name} is past the end of the run "
                     f"({self.duration} s); allowed: 0 <= onset < duration"
                 )
-        if not isinstance(self.seed, int | np.integer) or self.seed < 0:
-            raise ValueError(f"Scenario.seed must be a non-negative integer, got {self.seed!r}")
+        check_seed("Scenario.seed", self.seed)
         waypoints = np.asarray(self.waypoints, dtype=float)
+        if len(waypoints) > MAX_WAYPOINTS:
+            raise ValueError(
+                f"Scenario.waypoints holds {len(waypoints)}; allowed: <= {MAX_WAYPOINTS}"
+            )
         if waypoints.ndim != 2 or waypoints.shape[1] != 2 or len(waypoints) == 0:
             raise ValueError("Scenario.waypoints must be a non-empty sequence of (x, y) pairs [m]")
         if not np.all(np.isfinite(waypoints)) or not np.all(np.isfinite(self.start_pose)):
@@ -120,6 +131,19 @@ DEFAULT_MISMATCH_PARAMETERS: tuple[str, ...] = (
 )
 """Parameters a sampled true rover differs in from the nominal model: the ones identified from
 tests (mass, inertia, friction, motor constants), not geometry or physical constants."""
+
+SAMPLER_LIMITS: dict[str, float] = {
+    "noise_level": 10.0,  # x SensorNoise.realistic()
+    "disturbance_level": 20.0,  # N, about the drive's whole traction
+    "mismatch_level": 0.5,  # relative: a parameter at half or one and a half times nominal
+    "duration": 3600.0,  # s, an hour of driving in one episode
+    "n_waypoints": 1000,
+}
+"""Largest values the sampler accepts: beyond them the simulated rover diverges or an episode no
+longer fits in memory (the magnitude ranges are bounded by ``faults.MAGNITUDE_LIMITS``)."""
+
+MAX_WAYPOINTS = 10_000
+"""Most waypoints a scenario may list (the controller scans them per step)."""
 
 MIN_FAULT_FREE_START = 1.0
 """Seconds every sampled episode runs fault-free at least (the estimators settle in the first)."""
@@ -223,13 +247,24 @@ class SamplerConfig:
                 )
         for name in ("no_fault_probability", "disturbance_probability"):
             _check_number(name, getattr(self, name), 0.0, 1.0)
-        for name in ("noise_level", "disturbance_level"):
-            _check_number(name, getattr(self, name), 0.0, math.inf)
-        _check_number("mismatch_level", self.mismatch_level, 0.0, 1.0, open_high=True)
+        for name in ("noise_level", "disturbance_level", "mismatch_level"):
+            _check_number(name, getattr(self, name), 0.0, SAMPLER_LIMITS[name])
         _check_number("max_turn_deg", self.max_turn_deg, 0.0, 180.0)
-        _check_number("duration", self.duration, 0.0, math.inf, open_low=True)
+        _check_number("duration", self.duration, 0.0, SAMPLER_LIMITS["duration"], open_low=True)
         for name in _RANGE_FIELDS:
             _check_range(name, getattr(self, name))
+        for location in LOCATIONS:
+            name = f"{location}_magnitude"
+            largest = min(
+                magnitude_limit(f"{location}.{c}", "step") / FAULT_SCALES[f"{location}.{c}"]
+                for c in CHANNELS[location]
+                if f"{location}.{c}" in FAULT_SCALES
+            )
+            if getattr(self, name)[1] > largest:
+                raise ValueError(
+                    f"SamplerConfig.{name} is in multiples of FAULT_SCALES and must stay <= "
+                    f"{largest:g} (faults.MAGNITUDE_LIMITS), got {getattr(self, name)!r}"
+                )
         if self.gain_magnitude[1] >= 1.0:
             raise ValueError(
                 f"SamplerConfig.gain_magnitude must stay below 1 (a gain of -100 % or less flips "
@@ -250,10 +285,11 @@ class SamplerConfig:
             )
         counts = self.n_waypoints if isinstance(self.n_waypoints, tuple) else ()
         integers = all(isinstance(v, int) and not isinstance(v, bool) for v in counts)
-        if len(counts) != 2 or not integers or not 1 <= counts[0] <= counts[1]:
+        top = SAMPLER_LIMITS["n_waypoints"]
+        if len(counts) != 2 or not integers or not 1 <= counts[0] <= counts[1] <= top:
             raise ValueError(
-                f"SamplerConfig.n_waypoints must be integers (low, high) with 1 <= low <= high, "
-                f"got {self.n_waypoints!r}"
+                f"SamplerConfig.n_waypoints must be integers (low, high) with "
+                f"1 <= low <= high <= {top}, got {self.n_waypoints!r}"
             )
 
     @classmethod
@@ -279,6 +315,11 @@ class SamplerConfig:
 
     @staticmethod
     def _check_choices(name: str, values: tuple, allowed, allow_empty: bool = False) -> None:
+        if not isinstance(values, tuple) or not all(isinstance(v, str) for v in values):
+            raise ValueError(
+                f"SamplerConfig.{name} must be a list of names from: {', '.join(allowed)}; "
+                f"got {values!r}"
+            )
         bad = [v for v in values if v not in allowed]
         if bad or len(set(values)) != len(values) or (not values and not allow_empty):
             raise ValueError(
@@ -296,6 +337,12 @@ def _applicable_profiles(mode: str) -> tuple[str, ...]:
     return tuple(p for p in PROFILES_BY_LOCATION[location] if p not in excluded)
 
 
+def _is_number(value: Any) -> bool:
+    """A finite real number (numpy scalars included), not a bool."""
+    real = isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
+    return real and math.isfinite(value)
+
+
 def _check_number(
     name: str,
     value: Any,
@@ -304,7 +351,7 @@ def _check_number(
     open_low: bool = False,
     open_high: bool = False,
 ) -> None:
-    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    ok = _is_number(value)
     ok = ok and (value > low if open_low else value >= low)
     ok = ok and (value < high if open_high else value <= high)
     if not ok:
@@ -315,10 +362,7 @@ def _check_number(
 
 
 def _check_range(name: str, value: Any) -> None:
-    ok = isinstance(value, tuple) and len(value) == 2
-    ok = ok and all(
-        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in value
-    )
+    ok = isinstance(value, tuple) and len(value) == 2 and all(_is_number(v) for v in value)
     if not ok or not 0.0 < value[0] <= value[1]:
         raise ValueError(
             f"SamplerConfig.{name} must be a range (low, high) of finite numbers with "

@@ -16,6 +16,7 @@ from .noise import SensorNoise
 from .residuals import VARIABLE_NAMES, ResidualSuite, SuiteConfig
 from .rover import RoverBatch
 from .scenarios import Scenario
+from .timing import steps_in
 
 CHUNK_STEPS = 500  # steps per kernel call: bounds memory for large batches
 
@@ -39,6 +40,13 @@ class Run:
     true_states: np.ndarray  # (T, 20)
     estimator_names: tuple[str, ...]  # the recorded rows: SuiteConfig.record_names
     estimates: np.ndarray | None  # (T, estimators, 42) when recorded
+
+    @property
+    def divergence_time(self) -> float | None:
+        """First time [s] the simulated rover's state is not finite (or beyond ``1e6``), None
+        when it stayed sound: a diverged run is no result and is flagged, never stored as one."""
+        bad = ~np.all(np.isfinite(self.true_states) & (np.abs(self.true_states) < 1e6), axis=1)
+        return float(self.time[np.argmax(bad)]) if bad.any() else None
 
     def residual(self, name: str) -> np.ndarray:
         """One residual's time series ``(T,)``."""
@@ -97,7 +105,7 @@ def simulate_batch(
     if suite_config is None and len({s.noise.is_silent for s in scenarios}) > 1:
         raise ValueError("mixing noisy and exact scenarios needs an explicit suite_config")
     config = replace(config, dt=dt)
-    n_steps = int(round(durations.pop() / dt))
+    n_steps = steps_in(durations.pop(), dt)  # refuses a duration off the step grid
     rovers = RoverBatch(list(scenarios), dt=dt)
     suite = ResidualSuite(config, n_envs=len(scenarios))
     suite.reset(

@@ -75,7 +75,7 @@ def test_a_bad_option_names_its_subcommand(capsys):
 
 def test_quiet_progress_and_verbose(tmp_path):
     """Messages on stdout unless --quiet; bars on stderr only on a terminal or with --progress;
-    a resumed dataset says what it kept."""
+    with --verbose a resumed dataset says what it kept."""
     folder = tmp_path / "data"
     base = [*ROVER_FDIR, "generate", "--episodes", "2", "--shard-size", "1", "--out", str(folder)]
     plain = subprocess.run(base, capture_output=True, text=True, check=True)
@@ -84,7 +84,9 @@ def test_quiet_progress_and_verbose(tmp_path):
     quiet = subprocess.run([*base, "--quiet"], capture_output=True, text=True, check=True)
     assert quiet.stdout == "" and quiet.stderr == ""
     (folder / "data" / "shard-00001.parquet").unlink()
-    shown = subprocess.run([*base, "--progress"], capture_output=True, text=True, check=True)
+    shown = subprocess.run(
+        [*base, "--progress", "--verbose"], capture_output=True, text=True, check=True
+    )
     assert "shard" in shown.stderr and "1 of 2 shards already complete" in shown.stdout
 
 
@@ -341,7 +343,8 @@ def test_train_supervised_takes_a_sweeps_best_config(capsys, tmp_path, tiny_data
     code, out, err = run_main(capsys, argv)
     assert code == 0, err
     trained = TrainedClassifier.load(tmp_path / "run" / "classifier-gru.pt")
-    assert dataclasses.asdict(trained.config) == {**config, "epochs": 1}  # the flag overrides
+    expected = {**config, "epochs": 1, "window": None, "window_stride": 1}  # the flag overrides
+    assert dataclasses.asdict(trained.config) == expected
     assert len(trained.history) == 1
 
 

@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from rover_fdir_env import cli
+from rover_fdir_env.storage import json_ready
 from training.datasets import load_dataset
 from training.sweep import REPORTED, SweepConfig, run_sweep, run_trial
 
@@ -33,8 +34,10 @@ def supervised_sweep(ray_instance, tmp_path_factory) -> tuple[Path, dict]:
 
 
 def same_json(first, second) -> bool:
-    """Equal as JSON documents: a NaN metric (no isolated fault) equals a NaN read back."""
-    return json.dumps(first, sort_keys=True) == json.dumps(second, sort_keys=True)
+    """Equal as the JSON documents the sweep writes (a NaN metric is written as null)."""
+    return json.dumps(json_ready(first), sort_keys=True) == json.dumps(
+        json_ready(second), sort_keys=True
+    )
 
 
 def test_sweep_draws_every_trial_within_its_search_space(supervised_sweep):

@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import time
 import tomllib
 from collections.abc import Mapping
@@ -103,6 +104,10 @@ DEFAULT_CONDITIONS: dict[str, dict[str, Any]] = {
 """Held-out test conditions, as overrides of the training sampler."""
 
 
+CONDITION_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+"""A held-out condition's name: it becomes a folder name, so no separators, dots or spaces."""
+
+
 @dataclass(frozen=True)
 class BenchmarkConfig:
     """Sizes and settings of one benchmark run."""
@@ -139,6 +144,12 @@ class BenchmarkConfig:
         if not self.conditions:
             raise ValueError("BenchmarkConfig.conditions must name at least one held-out condition")
         for name in self.conditions:
+            if not isinstance(name, str) or not CONDITION_NAME.fullmatch(name):
+                raise ValueError(
+                    f"BenchmarkConfig.conditions: {name!r} is not a condition name; allowed: "
+                    "1-64 letters, digits, '_' or '-', starting with a letter or digit (it names "
+                    "a folder under --out)"
+                )
             self.condition_sampler(name)  # validates every override now, not mid-run
 
     @classmethod
@@ -450,6 +461,11 @@ def run_benchmark(
     same settings.
     """
     out = Path(out_dir)
+    if out.is_dir() and any(out.iterdir()) and not (out / "datasets").is_dir():
+        raise ValueError(
+            f"{out} is not empty and holds no benchmark run; choose an empty folder (a folder a "
+            "benchmark wrote is reused: its datasets are kept)"
+        )
     started = time.perf_counter()
     timings: dict[str, float] = {}
 

@@ -57,13 +57,14 @@ from tqdm import tqdm
 
 import rover_fdir_env
 from classifiers.signatures import structural_signature
-from rover_fdir_env.checks import check_count
+from rover_fdir_env.checks import check_count, check_seed
 from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, NO_FAULT, fault_class
 from rover_fdir_env.faults import Fault
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig, residual_unit, variable_unit
 from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
 from rover_fdir_env.simulation import Run, simulate_batch
 from rover_fdir_env.storage import json_ready, write_bytes, write_text
+from rover_fdir_env.timing import KERNEL_STEP, steps_in
 
 log = logging.getLogger(__name__)
 FORMAT = "rover-fdir-dataset"
@@ -74,6 +75,13 @@ EPISODES = "episodes.parquet"
 CHECKSUMS = "SHA256SUMS"
 DATA = "data"
 METADATA_KEY = b"rover_fdir"
+
+
+MAX_EPISODES = 10_000_000
+"""Most episodes a dataset may hold (30 s episodes at 0.1 s: about 1 TB)."""
+MAX_SHARD_BYTES = 4e9
+"""Memory one shard may take to simulate: its episodes are one kernel batch."""
+DT = KERNEL_STEP  # s
 
 
 @dataclass(frozen=True)
@@ -92,9 +100,24 @@ class DatasetConfig:
     scenarios_only: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("n_episodes", "stride", "shard_size"):
-            check_count(f"DatasetConfig.{name}", getattr(self, name))
-        check_count("DatasetConfig.seed", self.seed, minimum=0)
+        check_count("DatasetConfig.n_episodes", self.n_episodes, maximum=MAX_EPISODES)
+        check_count("DatasetConfig.stride", self.stride)
+        check_count("DatasetConfig.shard_size", self.shard_size)
+        check_seed("DatasetConfig.seed", self.seed)
+        steps = steps_in(self.sampler.duration, DT)
+        if self.stride > steps:
+            raise ValueError(
+                f"DatasetConfig.stride {self.stride} leaves no sample in an episode of {steps} "
+                f"steps ({self.sampler.duration} s); allowed: 1 to {steps}"
+            )
+        n_residuals = 100  # about the suite's width
+        shard_bytes = self.shard_size * steps * n_residuals * 8 * 2  # residuals + estimates
+        if shard_bytes > MAX_SHARD_BYTES:
+            raise ValueError(
+                f"DatasetConfig.shard_size {self.shard_size} of {self.sampler.duration} s episodes "
+                f"would take about {shard_bytes / 1e9:.1f} GB to simulate at once; allowed: "
+                f"<= {MAX_SHARD_BYTES / 1e9:g} GB (fewer episodes per shard)"
+            )
 
     @property
     def n_shards(self) -> int:
@@ -160,6 +183,7 @@ def episode_record(scenario: Scenario, episode: int) -> dict:
         "onset": float(fault.onset) if fault else float("nan"),
         "n_faults": len(scenario.faults),
         "load": not scenario.disturbance.is_none,
+        "diverged": None,  # unknown until simulated (scenarios-only datasets)
         "largest_mismatch": max(map(abs, scenario.parameter_mismatch.values()), default=0.0),
         "scenario": json.dumps(dataclasses.asdict(scenario), default=_json_default, sort_keys=True),
     }
@@ -169,9 +193,6 @@ def _json_default(value: object) -> object:
     if isinstance(value, np.generic):
         return value.item()
     return str(value)
-
-
-DT = 0.01  # s, the kernels' step
 
 
 def sample_rows(config: DatasetConfig) -> np.ndarray:
@@ -216,7 +237,8 @@ def _shard_table(config: DatasetConfig, shard: int) -> pa.Table:
         "fingerprint": fingerprint(config),
         "shard": shard,
         "episodes": [
-            episode_record(run.scenario, k) for run, k in zip(runs, episodes, strict=True)
+            episode_record(run.scenario, k) | {"diverged": run.divergence_time is not None}
+            for run, k in zip(runs, episodes, strict=True)
         ],
     }
     schema = pa.schema(
@@ -521,7 +543,7 @@ def generate_dataset(
     else:
         missing = [s for s in range(config.n_shards) if not _shard_complete(folder, s, checksums)]
         if len(missing) < config.n_shards:
-            log.info(
+            log.debug(
                 "%s: %d of %d shards already complete, making the other %d",
                 folder,
                 config.n_shards - len(missing),
@@ -543,6 +565,11 @@ def generate_dataset(
             for shard in range(config.n_shards)
             for record in _shard_metadata(shard_path(folder, shard))["episodes"]
         ]
+    diverged = [e["episode"] for e in episodes if e["diverged"]]
+    if diverged:  # flagged, never passed off as ordinary episodes
+        log.warning("%s: %d episodes diverged: %s", folder, len(diverged), diverged[:20])
+        manifest["diverged_episodes"] = diverged
+        write_text(manifest_path, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     write_bytes(folder / EPISODES, episodes_table(episodes))
     write_text(folder / CARD, dataset_card(manifest))
     for name in (MANIFEST, EPISODES, CARD):

@@ -23,6 +23,8 @@ from ..residuals import ResidualSuite, SuiteConfig
 from ..rover import RoverBatch
 from ..scenarios import SAMPLER_FIELDS, SamplerConfig, Scenario, ScenarioSampler
 
+MAX_ENVS = 100_000
+"""Most envs one batch may hold."""
 DT = 0.01
 """Kernel step [s]: the rover's control period and the residual suite's sample time."""
 OBSERVATION_BOUND = 1000.0
@@ -163,6 +165,11 @@ class EpisodeBatch:
     ) -> None:
         if isinstance(n_envs, bool) or not isinstance(n_envs, int | np.integer) or n_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {n_envs!r}")
+        if n_envs > MAX_ENVS:
+            raise ValueError(
+                f"num_envs {n_envs} is more than one batch holds; allowed: <= {MAX_ENVS} "
+                f"(about {MAX_ENVS * 20_000 / 1e9:g} GB of batch state)"
+            )
         if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1:
             raise ValueError(f"window must be a positive integer (decision steps), got {window!r}")
         self.n_envs = int(n_envs)

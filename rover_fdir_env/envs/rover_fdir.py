@@ -164,6 +164,7 @@ class RoverFDIREnv(gym.Env[np.ndarray, np.int64]):
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.decision_period}
         self.observation_space = observation_space(self._batch)
         self.action_space = spaces.Discrete(1 + len(FAULT_CLASSES))
+        self._is_reset = False  # step() before reset() is refused, as Gymnasium's envs do
 
     @property
     def decision_period(self) -> float:
@@ -192,9 +193,12 @@ class RoverFDIREnv(gym.Env[np.ndarray, np.int64]):
         if scenario is None:
             scenario = self._batch.sample(self.np_random)
         self._batch.start([0], [scenario])
+        self._is_reset = True
         return self._batch.observations()[0], self._batch.info(0)
 
     def step(self, action: int | np.integer) -> tuple[np.ndarray, float, bool, bool, dict]:
+        if not self._is_reset:
+            raise gym.error.ResetNeeded("call reset() before step()")
         if not self.action_space.contains(action):
             raise ValueError(
                 f"action must be an integer in [0, {self.action_space.n}), got {action!r}"

@@ -118,8 +118,11 @@ class RoverFDIRVectorEnv(VectorEnv):
         if self._rngs[0] is None:
             raise RuntimeError("call reset() before step()")
         actions = np.asarray(actions)
-        if actions.shape != (self.num_envs,) or not self.action_space.contains(
-            actions.astype(self.action_space.dtype)
+        integral = actions.dtype.kind in "iu"  # 1.7 or True is no action (the single env agrees)
+        if (
+            not integral
+            or actions.shape != (self.num_envs,)
+            or not self.action_space.contains(actions.astype(self.action_space.dtype))
         ):
             raise ValueError(
                 f"actions must be {self.num_envs} integers in [0, {self.single_action_space.n}), "
