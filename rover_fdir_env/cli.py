@@ -125,13 +125,9 @@ def _sampler(path: Path | None):
 
     if path is None:
         return SamplerConfig()
-    import tomllib
+    from .storage import read_toml
 
-    try:
-        with open(path, "rb") as file:
-            return SamplerConfig.from_mapping(tomllib.load(file))
-    except tomllib.TOMLDecodeError as error:
-        raise ValueError(f"{path} is not valid TOML: {error}") from None
+    return SamplerConfig.from_mapping(read_toml(path))
 
 
 def _generate(args: argparse.Namespace) -> None:

@@ -7,6 +7,7 @@ import json
 import math
 import os
 import tempfile
+import tomllib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -85,6 +86,29 @@ def json_ready(value: Any) -> Any:
 def write_json(path: str | os.PathLike[str], value: Any) -> None:
     """Write ``json_ready(value)`` as indented JSON, atomically."""
     write_text(path, json.dumps(json_ready(value), indent=1, allow_nan=False) + "\n")
+
+
+def read_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A TOML file as a dict; a file that is no TOML, not UTF-8 or nested too deeply to read is a
+    ValueError naming it (never a 3,000-line RecursionError)."""
+    try:
+        with open(path, "rb") as file:
+            return tomllib.load(file)
+    except tomllib.TOMLDecodeError as error:
+        raise ValueError(f"{path} is not valid TOML: {error}") from None
+    except RecursionError:
+        raise ValueError(f"{path} is nested too deeply to read") from None
+
+
+def read_json(path: str | os.PathLike[str], what: str = "JSON") -> Any:
+    """A JSON file's value; unreadable, not UTF-8 or nested too deeply is a ValueError naming
+    the file and ``what`` it should have been."""
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise ValueError(f"{path} is not {what} (unreadable JSON)") from None
+    except RecursionError:
+        raise ValueError(f"{path} is nested too deeply to read") from None
 
 
 def reason(error: BaseException) -> str:

@@ -401,7 +401,7 @@ def test_train_rl_repeats_a_sweeps_winner(capsys, tmp_path, tiny_datasets, monke
 @pytest.mark.parametrize(
     ("content", "message"),
     [
-        ("{ not json", r"is not a sweep's best.json \(not JSON\)"),
+        ("{ not json", r"is not a sweep's best.json \(unreadable JSON\)"),
         ('{"config": {}}', r"is not a sweep's best.json \(it names no method and config\)"),
         ('{"method": "rl", "config": {}}', r"holds the best rl config; this command trains super"),
         ('{"method": "supervised", "config": {"lr": 1}}', r"config: unknown fields \['lr'\]"),

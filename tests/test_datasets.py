@@ -359,8 +359,8 @@ def test_shard_of_another_dataset_is_refused(reference, tmp_path):
         ('{"hello": "world"}\n', "is not a rover-fdir dataset manifest"),
         ('{"format": "rover-fdir-dataset", "format_version": 99}', "format version 99"),
         ("[1, 2, 3]", "is not a rover-fdir dataset manifest"),
-        ("{ not json", "is corrupted or not a rover-fdir manifest"),
-        (b"\xff\xfe\x00garbage", "is corrupted or not a rover-fdir manifest"),
+        ("{ not json", "is not a rover-fdir manifest"),
+        (b"\xff\xfe\x00garbage", "is not a rover-fdir manifest"),
     ],
     ids=["other-json", "future-version", "json-list", "broken-json", "binary"],
 )

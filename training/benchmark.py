@@ -36,7 +36,6 @@ import math
 import os
 import re
 import time
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,7 +48,7 @@ from classifiers.signatures import EmpiricalConfig, empirical_signature, structu
 from rover_fdir_env.envs.episodes import RewardConfig
 from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from rover_fdir_env.scenarios import FAULT_SCALES, SamplerConfig
-from rover_fdir_env.storage import json_ready, write_json
+from rover_fdir_env.storage import json_ready, read_toml, write_json
 from training.datasets import (
     DatasetConfig,
     EpisodeArrays,
@@ -181,11 +180,7 @@ def _sampler_mapping(sampler: SamplerConfig) -> dict[str, Any]:
 
 def read_scenarios_file(path: str | os.PathLike[str]) -> dict[str, Any]:
     """``BenchmarkConfig`` changes from a TOML file (``[train]`` and ``[test.NAME]`` tables)."""
-    try:
-        with open(path, "rb") as file:
-            document = tomllib.load(file)
-    except tomllib.TOMLDecodeError as error:
-        raise ValueError(f"{path} is not valid TOML: {error}") from None
+    document = read_toml(path)
     unknown = sorted(set(document) - {"train", "test"})
     if unknown:
         raise ValueError(f"{path}: unknown tables {unknown}; allowed: train, test")

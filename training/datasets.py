@@ -63,7 +63,7 @@ from rover_fdir_env.faults import Fault
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig, residual_unit, variable_unit
 from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
 from rover_fdir_env.simulation import Run, simulate_batch
-from rover_fdir_env.storage import json_ready, write_bytes, write_text
+from rover_fdir_env.storage import json_ready, read_json, write_bytes, write_text
 from rover_fdir_env.timing import KERNEL_STEP, steps_in
 
 log = logging.getLogger(__name__)
@@ -183,7 +183,6 @@ def episode_record(scenario: Scenario, episode: int) -> dict:
         "onset": float(fault.onset) if fault else float("nan"),
         "n_faults": len(scenario.faults),
         "load": not scenario.disturbance.is_none,
-        "diverged": None,  # unknown until simulated (scenarios-only datasets)
         "largest_mismatch": max(map(abs, scenario.parameter_mismatch.values()), default=0.0),
         "scenario": json.dumps(dataclasses.asdict(scenario), default=_json_default, sort_keys=True),
     }
@@ -237,8 +236,10 @@ def _shard_table(config: DatasetConfig, shard: int) -> pa.Table:
         "fingerprint": fingerprint(config),
         "shard": shard,
         "episodes": [
-            episode_record(run.scenario, k) | {"diverged": run.divergence_time is not None}
-            for run, k in zip(runs, episodes, strict=True)
+            episode_record(run.scenario, k) for run, k in zip(runs, episodes, strict=True)
+        ],
+        "diverged": [  # flagged: no ordinary result
+            k for run, k in zip(runs, episodes, strict=True) if run.divergence_time is not None
         ],
     }
     schema = pa.schema(
@@ -316,10 +317,20 @@ def _write_checksums(folder: Path, checksums: dict[str, str]) -> None:
     write_text(folder / CHECKSUMS, lines)
 
 
-def _shard_complete(folder: Path, shard: int, checksums: dict[str, str]) -> bool:
+def _shard_complete(
+    folder: Path, shard: int, checksums: dict[str, str], expected_fingerprint: str
+) -> bool:
+    """The shard's file is there, matches its checksum, and says it is this dataset's shard
+    ``shard`` (a shard copied over another, checksum and all, is not)."""
     path = shard_path(folder, shard)
     name = path.relative_to(folder).as_posix()
-    return path.exists() and checksums.get(name) == _sha256(path)
+    if not path.exists() or checksums.get(name) != _sha256(path):
+        return False
+    try:
+        metadata = _shard_metadata(path)
+    except ValueError:
+        return False
+    return metadata.get("shard") == shard and metadata.get("fingerprint") == expected_fingerprint
 
 
 def store_shard(
@@ -538,10 +549,14 @@ def generate_dataset(
     checksums = read_checksums(folder)
     if config.scenarios_only:
         episodes = [
-            episode_record(episode_scenario(config, k), k) for k in range(config.n_episodes)
+            episode_record(episode_scenario(config, k), k) | {"diverged": None}  # not simulated
+            for k in range(config.n_episodes)
         ]
     else:
-        missing = [s for s in range(config.n_shards) if not _shard_complete(folder, s, checksums)]
+        expected = fingerprint(config)
+        missing = [
+            s for s in range(config.n_shards) if not _shard_complete(folder, s, checksums, expected)
+        ]
         if len(missing) < config.n_shards:
             log.debug(
                 "%s: %d of %d shards already complete, making the other %d",
@@ -560,10 +575,12 @@ def generate_dataset(
             for shard, data in backend.make_shards(config, missing):
                 store_shard(folder, config, shard, data, checksums)
                 bar.update()
+        metadata = [_shard_metadata(shard_path(folder, s)) for s in range(config.n_shards)]
+        diverged_set = {k for m in metadata for k in m.get("diverged", [])}
         episodes = [
-            record
-            for shard in range(config.n_shards)
-            for record in _shard_metadata(shard_path(folder, shard))["episodes"]
+            record | {"diverged": record["episode"] in diverged_set}
+            for m in metadata
+            for record in m["episodes"]
         ]
     diverged = [e["episode"] for e in episodes if e["diverged"]]
     if diverged:  # flagged, never passed off as ordinary episodes
@@ -590,11 +607,9 @@ def read_manifest(folder: str | os.PathLike[str]) -> dict:
     """The manifest of a dataset folder, refused with a clear message if it is not one."""
     path = Path(folder) / MANIFEST
     try:
-        manifest = json.loads(path.read_text())
+        manifest = read_json(path, "a rover-fdir manifest")
     except FileNotFoundError:
         raise ValueError(f"{folder} is not a rover-fdir dataset (no {MANIFEST})") from None
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise ValueError(f"{path} is corrupted or not a rover-fdir manifest") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise ValueError(f"{path} is not a rover-fdir dataset manifest")
     if manifest.get("format_version") != FORMAT_VERSION:
@@ -603,7 +618,34 @@ def read_manifest(folder: str | os.PathLike[str]) -> dict:
             f"version {FORMAT_VERSION} (shards in data/, checksums in SHA256SUMS): generate the "
             "dataset again"
         )
+    missing = [
+        k for k in ("config", "fingerprint", "residual_names", "class_names") if k not in manifest
+    ]
+    if missing:
+        raise ValueError(f"{path} is not a complete rover-fdir manifest (no {', '.join(missing)})")
     return manifest
+
+
+def manifest_config(folder: str | os.PathLike[str], manifest: dict) -> DatasetConfig:
+    """The config a manifest describes, after checking the manifest is what generation wrote:
+    its checksum in ``SHA256SUMS``, its fingerprint, residual and class names all agree (a
+    hand-edited manifest would otherwise load the wrong episodes silently)."""
+    path = Path(folder) / MANIFEST
+    listed = read_checksums(Path(folder)).get(MANIFEST)
+    if listed is not None and listed != _sha256(path):
+        raise ValueError(f"{path} was changed after generation (checksum mismatch in {CHECKSUMS})")
+    try:
+        config = DatasetConfig.from_mapping(manifest["config"])
+    except (TypeError, ValueError, AttributeError) as error:
+        raise ValueError(f"{path}: config is not a DatasetConfig ({error})") from None
+    if fingerprint(config) != manifest["fingerprint"]:
+        raise ValueError(f"{path}: its config does not match its fingerprint (edited by hand?)")
+    names = ResidualSuite(suite_config(config)).names
+    if tuple(manifest["residual_names"]) != names:
+        raise ValueError(f"{path}: residual_names are not those of the dataset's suite")
+    if tuple(manifest["class_names"]) != CLASSES_WITH_NO_FAULT:
+        raise ValueError(f"{path}: class_names are not rover-fdir's classes")
+    return config
 
 
 @dataclass
@@ -634,7 +676,7 @@ def load_dataset(folder: str | os.PathLike[str]) -> EpisodeArrays:
     """Read every shard of a dataset, verifying checksums and fingerprints."""
     folder = Path(folder)
     manifest = read_manifest(folder)
-    config = DatasetConfig.from_mapping(manifest["config"])
+    config = manifest_config(folder, manifest)
     if config.scenarios_only:
         return regenerate_arrays(folder)
     names = tuple(manifest["residual_names"])
@@ -642,7 +684,7 @@ def load_dataset(folder: str | os.PathLike[str]) -> EpisodeArrays:
     residuals, labels, episodes = [], [], []
     for shard in range(config.n_shards):
         path = shard_path(folder, shard)
-        if not _shard_complete(folder, shard, checksums):
+        if not path.exists() or checksums.get(path.relative_to(folder).as_posix()) != _sha256(path):
             raise ValueError(
                 f"{path} is missing, incomplete or corrupted (checksum mismatch); "
                 "run the generation again to finish it"
@@ -654,6 +696,8 @@ def load_dataset(folder: str | os.PathLike[str]) -> EpisodeArrays:
             raise ValueError(f"{path} is corrupted or not a rover-fdir shard") from None
         if metadata.get("fingerprint") != manifest["fingerprint"]:
             raise ValueError(f"{path} belongs to another dataset (fingerprint mismatch)")
+        if metadata.get("shard") != shard:
+            raise ValueError(f"{path} holds shard {metadata.get('shard')!r} of this dataset")
         n_episodes = len(metadata["episodes"])
         values = np.stack([table.column(name).to_numpy() for name in names], axis=-1)
         residuals.append(values.reshape(n_episodes, -1, len(names)))
@@ -722,7 +766,7 @@ class RegeneratedEpisodes(torch.utils.data.IterableDataset):
     def __init__(self, folder: str | os.PathLike[str], batch_size: int = 32) -> None:
         super().__init__()
         self.manifest = read_manifest(folder)
-        self.config = DatasetConfig.from_mapping(self.manifest["config"])
+        self.config = manifest_config(folder, self.manifest)
         self.batch_size = batch_size
 
     def __len__(self) -> int:

@@ -155,6 +155,14 @@ def train_classifier(
     """Train one classifier; the best validation epoch is returned (early stopping)."""
     if train.residual_names != validation.residual_names:
         raise ValueError("train and validation sets have different residual names")
+    for split, arrays in (("training", train), ("validation", validation)):
+        finite = np.isfinite(arrays.residuals).all(axis=(1, 2))
+        if not finite.all():  # refused before anything is written
+            bad = [arrays.episodes[k]["episode"] for k in np.flatnonzero(~finite)][:10]
+            raise ValueError(
+                f"the {split} data hold non-finite residuals in {int((~finite).sum())} episodes "
+                f"(e.g. {bad}); drop or regenerate them"
+            )
     torch.manual_seed(config.seed)
     generator = np.random.default_rng(config.seed)
     n_classes = len(train.class_names)

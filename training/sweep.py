@@ -54,7 +54,6 @@ import dataclasses
 import json
 import math
 import os
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -67,7 +66,7 @@ from rover_fdir_env.envs.episodes import REWARD_FIELDS, RewardConfig
 from rover_fdir_env.errors import ClusterError, require_extra
 from rover_fdir_env.plots import new_figure, save_figure
 from rover_fdir_env.scenarios import SamplerConfig
-from rover_fdir_env.storage import json_ready, write_json
+from rover_fdir_env.storage import json_ready, read_json, read_toml, write_json
 from training.benchmark import (
     FINE_TUNING,
     TRAIN_SAMPLER,
@@ -248,11 +247,7 @@ class SweepConfig:
 
 def read_sweep_file(path: str | os.PathLike[str]) -> SweepConfig:
     """Read and check a sweep file."""
-    try:
-        with open(path, "rb") as file:
-            return SweepConfig.from_mapping(tomllib.load(file))
-    except tomllib.TOMLDecodeError as error:
-        raise ValueError(f"{path} is not valid TOML: {error}") from None
+    return SweepConfig.from_mapping(read_toml(path))
 
 
 def _table(name: str, value: Any) -> Mapping[str, Any]:
@@ -436,10 +431,7 @@ def read_best(path: str | os.PathLike[str], method: str) -> BestConfig:
     """The ``method``'s winner in a sweep's ``best.json``, to train with it
     (``rover-fdir train-supervised --config best.json``)."""
     path = Path(path)
-    try:
-        best = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise ValueError(f"{path} is not a sweep's best.json (not JSON)") from None
+    best = read_json(path, "a sweep's best.json")
     name = best.get("method") if isinstance(best, dict) else None
     if not isinstance(name, str) or name not in METHODS or not isinstance(best.get("config"), dict):
         raise ValueError(f"{path} is not a sweep's best.json (it names no method and config)")
