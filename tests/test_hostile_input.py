@@ -306,3 +306,44 @@ def test_the_vector_env_refuses_what_the_single_env_refuses(action):
 def test_stepping_before_reset_raises():
     with pytest.raises(gym.error.ResetNeeded):
         RoverFDIREnv(sampler=SHORT).step(0)
+
+
+# --- validation before any work --------------------------------------------------------------
+
+
+def test_benchmark_refuses_episodes_off_the_decision_grid_before_any_work(capsys, tmp_path):
+    scenarios = tmp_path / "s.toml"
+    scenarios.write_text("[train]\nduration = 30.05\n")
+    one_line_refusal(
+        capsys,
+        ["benchmark", "--quick", "--scenarios", scenarios, "--out", tmp_path / "o"],
+        "not a whole number of RLConfig.decision_period",
+    )
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("net_arch", ["abc", (64, 0), (True,)])
+def test_a_bad_network_shape_is_refused_at_once(net_arch):
+    from training.reinforcement import RLConfig
+
+    with pytest.raises(ValueError, match="RLConfig.net_arch must be a list of layer widths"):
+        RLConfig(net_arch=net_arch)
+
+
+def test_train_rl_refuses_a_file_as_out_before_training(capsys, tmp_path):
+    out = tmp_path / "file"
+    out.write_text("x")
+    one_line_refusal(
+        capsys, ["train-rl", "--timesteps", "10", "--out", out], "is a file; the policy"
+    )
+
+
+def test_sweep_bounds_are_checked_before_ray_starts(tmp_path):
+    from training.sweep import SweepConfig
+
+    with pytest.raises(ValueError, match="randint needs integer bounds within 64 bits"):
+        SweepConfig.from_mapping(
+            {"method": "supervised", "search": {"epochs": {"randint": [1, 2**70]}}}
+        )
+    with pytest.raises(ValueError, match="sweep samples must be an integer <= 10000"):
+        SweepConfig.from_mapping({"method": "supervised", "samples": 10**22})

@@ -142,6 +142,7 @@ class BenchmarkConfig:
                 )
         if not self.conditions:
             raise ValueError("BenchmarkConfig.conditions must name at least one held-out condition")
+        self.rl.check_episodes(self.train_sampler)  # now, not after datasets and training
         for name in self.conditions:
             if not isinstance(name, str) or not CONDITION_NAME.fullmatch(name):
                 raise ValueError(
@@ -149,7 +150,7 @@ class BenchmarkConfig:
                     "1-64 letters, digits, '_' or '-', starting with a letter or digit (it names "
                     "a folder under --out)"
                 )
-            self.condition_sampler(name)  # validates every override now, not mid-run
+            self.rl.check_episodes(self.condition_sampler(name))  # every override, now
 
     @classmethod
     def quick(cls, **changes: Any) -> BenchmarkConfig:

@@ -40,6 +40,7 @@ from rover_fdir_env.envs.episodes import RewardConfig, sanitise
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.scenarios import SamplerConfig
 from rover_fdir_env.storage import atomic_path, json_ready, reason, write_text
+from rover_fdir_env.timing import steps_in
 from training.datasets import EpisodeArrays
 
 OBSERVATION_CLIP = 10.0
@@ -95,6 +96,24 @@ class RLConfig:
         if not math.isfinite(self.decision_period) or self.decision_period <= 0:
             raise ValueError(
                 f"RLConfig.decision_period must be > 0 s, got {self.decision_period!r}"
+            )
+        steps_in(self.decision_period)  # a whole number of kernel steps
+        layers = self.net_arch
+        if not isinstance(layers, tuple | list) or not all(
+            isinstance(n, int | np.integer) and not isinstance(n, bool) and n >= 1 for n in layers
+        ):
+            raise ValueError(
+                f"RLConfig.net_arch must be a list of layer widths (integers >= 1), got {layers!r}"
+            )
+        object.__setattr__(self, "net_arch", tuple(int(n) for n in layers))
+
+    def check_episodes(self, sampler: SamplerConfig) -> None:
+        """Refuse, before any work, episodes the env cannot cut into decision periods."""
+        steps = steps_in(sampler.duration)
+        if steps % steps_in(self.decision_period):
+            raise ValueError(
+                f"SamplerConfig.duration {sampler.duration} s is not a whole number of "
+                f"RLConfig.decision_period {self.decision_period} s"
             )
 
 
@@ -295,6 +314,9 @@ def train_policy(
     outcomes (default ``RewardConfig()``).
     """
     out = Path(out_dir) if out_dir is not None else None
+    if out is not None and out.exists() and not out.is_dir():
+        raise ValueError(f"{out} is a file; the policy and its logs need a folder")
+    config.check_episodes(sampler)
     base = RoverFDIRSB3VecEnv(
         num_envs=config.num_envs,
         sampler=sampler,

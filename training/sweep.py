@@ -97,6 +97,8 @@ REPORTED = (*METRICS, "false_alarm_rate")
 """What every trial reports."""
 
 DISTRIBUTIONS = ("uniform", "loguniform", "randint", "choice", "grid")
+MAX_TRIALS = 10_000
+"""Most ``samples`` a sweep takes (each is a trial that trains a model)."""
 REWARD_PREFIX = "reward."
 NON_SWEEPABLE = ("seed", "net_arch")  # the seed is the sweep's; tuples do not come from TOML
 
@@ -128,13 +130,8 @@ class SweepConfig:
             raise ValueError(
                 f"sweep metric must be one of {', '.join(METRICS)}; got {self.metric!r}"
             )
-        for name in (
-            "samples",
-            "cpus_per_trial",
-            "persistence",
-            "train_episodes",
-            "validation_episodes",
-        ):
+        check_count("sweep samples", self.samples, maximum=MAX_TRIALS)
+        for name in ("cpus_per_trial", "persistence", "train_episodes", "validation_episodes"):
             check_count(f"sweep {name}", getattr(self, name))
         if self.max_concurrent_trials is not None:
             check_count("sweep max_concurrent_trials", self.max_concurrent_trials)
@@ -295,8 +292,11 @@ def _spec_values(name: str, spec: Any) -> list[Any]:
             + f", got {values!r}"
         )
     if kind == "randint":
-        if not all(isinstance(v, int) for v in values):
-            raise ValueError(f"sweep search {name!r}: randint needs integer bounds, got {values!r}")
+        if not all(isinstance(v, int) and -(2**63) <= v < 2**63 for v in values):
+            raise ValueError(
+                f"sweep search {name!r}: randint needs integer bounds within 64 bits, "
+                f"got {values!r}"
+            )
         return [low, high - 1]
     return [float(low), float(high)]
 
