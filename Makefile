@@ -31,6 +31,8 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/residual_suite.py
 	$(BIN)/python benchmarks/env_throughput.py
 	$(BIN)/python benchmarks/generation_backends.py
+	$(BIN)/python benchmarks/residual_robustness.py --quick
+	$(BIN)/python benchmarks/soak.py --quick
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

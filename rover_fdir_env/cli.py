@@ -36,6 +36,13 @@ class UsageError(Exception):
     """A mistake in the command line or its inputs, reported as one line."""
 
 
+def _folder(path: Path, command: str) -> Path:
+    """An output folder: refused at once if it is a file (not after the work it would hold)."""
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"rover-fdir {command}: error: --out {path} is a file, not a folder")
+    return path
+
+
 def _seed(text: str) -> int:
     """A ``--seed`` value: an integer in [0, 2**63 - 1] (what numpy and torch both take)."""
     from .checks import SEED_LIMIT
@@ -102,6 +109,7 @@ def _simulate(args: argparse.Namespace) -> None:
 
 
 def _paper(args: argparse.Namespace) -> None:
+    _folder(args.out, "paper")
     from .paper import run_paper_cases
     from .plots import paper_figures
 
@@ -131,6 +139,7 @@ def _sampler(path: Path | None):
 
 
 def _generate(args: argparse.Namespace) -> None:
+    _folder(args.out, "generate")
     from training.datasets import DatasetConfig, generate_dataset
 
     config = DatasetConfig(
@@ -165,6 +174,7 @@ def _with_flags(config, **flags):
 
 
 def _train_supervised(args: argparse.Namespace) -> None:
+    _folder(args.out, "train-supervised")
     from training.datasets import load_dataset
     from training.supervised import SupervisedConfig, train_classifier
     from training.sweep import read_best
@@ -225,6 +235,7 @@ def _train_rl(args: argparse.Namespace) -> None:
 
 
 def _benchmark(args: argparse.Namespace) -> None:
+    _folder(args.out, "benchmark")
     from training.benchmark import BenchmarkConfig, read_scenarios_file, run_benchmark
 
     changes = read_scenarios_file(args.scenarios) if args.scenarios else {}
@@ -253,6 +264,7 @@ def _benchmark(args: argparse.Namespace) -> None:
 
 
 def _sweep(args: argparse.Namespace) -> None:
+    _folder(args.out, "sweep")
     from training.sweep import read_sweep_file, run_sweep
 
     config = read_sweep_file(args.config)
@@ -267,6 +279,7 @@ def _sweep(args: argparse.Namespace) -> None:
 
 
 def _signatures(args: argparse.Namespace) -> None:
+    _folder(args.out, "signatures")
     from classifiers.signatures import main as signatures_main
 
     signatures_main(["--plot", str(args.out)])

@@ -347,3 +347,25 @@ def test_sweep_bounds_are_checked_before_ray_starts(tmp_path):
         )
     with pytest.raises(ValueError, match="sweep samples must be an integer <= 10000"):
         SweepConfig.from_mapping({"method": "supervised", "samples": 10**22})
+
+
+def test_a_second_generate_into_the_same_folder_is_refused(tmp_path):
+    """While one generation holds the folder, another is refused (it used to delete the first
+    one's temporary files)."""
+    from training.datasets import _writing
+
+    config = DatasetConfig(sampler=SHORT, n_episodes=2, shard_size=2)
+    folder = generate_dataset(tmp_path / "d", config, progress=False)
+    with _writing(folder):
+        (folder / "data" / ".shard-00000.parquet.x.tmp").write_bytes(b"in flight")
+        with pytest.raises(ValueError, match="another rover-fdir generate is writing into"):
+            generate_dataset(folder, config, progress=False)
+        assert (folder / "data" / ".shard-00000.parquet.x.tmp").exists()
+
+
+@pytest.mark.parametrize("command", ["paper", "signatures"])
+def test_an_out_that_is_a_file_is_one_line(capsys, tmp_path, command):
+    out = tmp_path / "file"
+    out.write_text("x")
+    code, stdout, err = run_cli(capsys, [command, "--out", out])
+    assert code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err

@@ -37,7 +37,9 @@ the same episodes on the fly.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import hashlib
 import json
 import logging
@@ -533,8 +535,33 @@ def generate_dataset(
     manifest_path = folder / MANIFEST
     if folder.is_dir() and not manifest_path.exists() and any(folder.iterdir()):
         raise ValueError(f"{folder} is not empty and holds no dataset; choose an empty folder")
-    folder.mkdir(parents=True, exist_ok=True)
+    episode_scenario(config, 0)  # the sampler works: checked before anything is written
     manifest = _manifest(config)
+    folder.mkdir(parents=True, exist_ok=True)
+    with _writing(folder):
+        _generate_into(folder, config, manifest, backend, progress)
+    return folder
+
+
+@contextlib.contextmanager
+def _writing(folder: Path) -> Iterator[None]:
+    """Hold the folder's exclusive lock while generating into it, so a second ``generate``
+    into the same folder is refused instead of deleting the first one's temporary files."""
+    handle = os.open(folder, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ValueError(f"another rover-fdir generate is writing into {folder}") from None
+        yield
+    finally:
+        os.close(handle)  # closing releases the lock
+
+
+def _generate_into(
+    folder: Path, config: DatasetConfig, manifest: dict, backend: ShardBackend, progress: bool
+) -> None:
+    manifest_path = folder / MANIFEST
     if manifest_path.exists():
         existing = read_manifest(folder)
         if existing["fingerprint"] != manifest["fingerprint"]:
@@ -592,7 +619,6 @@ def generate_dataset(
     for name in (MANIFEST, EPISODES, CARD):
         checksums[name] = _sha256(folder / name)
     _write_checksums(folder, checksums)
-    return folder
 
 
 def _shard_metadata(path: Path) -> dict:
