@@ -35,21 +35,11 @@ from rover_fdir_env.fault_classes import fault_class
 from rover_fdir_env.residuals import SuiteConfig
 from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
 from rover_fdir_env.simulation import simulate_batch
+from training.benchmark import TRAIN_SAMPLER
 
-TRAINING_CONDITIONS = dict(
-    profiles=("step", "ramp", "stuck", "gain"),
-    output_magnitude=(0.2, 1.5),
-    input_magnitude=(0.2, 1.5),
-    process_magnitude=(0.2, 1.5),
-    gain_magnitude=(0.05, 0.3),
-    onset=(3.0, 20.0),
-    noise_level=1.0,
-    mismatch_level=0.05,
-    disturbance_probability=0.2,
-    disturbance_level=1.0,
-)
+TRAINING = TRAIN_SAMPLER
 """The benchmark's training sampler, as the robust-residuals issue measured it."""
-NOISE_ONLY = dict(TRAINING_CONDITIONS, mismatch_level=0.0, disturbance_probability=0.0)
+NOISE_ONLY = dataclasses.replace(TRAIN_SAMPLER, mismatch_level=0.0, disturbance_probability=0.0)
 BURIED_BELOW = 5.0
 SILENT_SPREAD = 1e-12
 
@@ -94,8 +84,8 @@ def robust_spread(windows: np.ndarray) -> np.ndarray:
     return 1.4826 * np.median(np.abs(flat - np.median(flat, 0)), 0)
 
 
-def run_nominal(conditions: dict, n_runs: int, batch: int, suite: SuiteFor, label: str):
-    sampler = ScenarioSampler(SamplerConfig(no_fault_probability=1.0, **conditions))
+def run_nominal(conditions: SamplerConfig, n_runs: int, batch: int, suite: SuiteFor, label: str):
+    sampler = ScenarioSampler(dataclasses.replace(conditions, no_fault_probability=1.0))
     windows = []
     for start in tqdm(range(0, n_runs, batch), desc=label, leave=False, file=sys.stderr):
         scenarios = [sampler.sample(9000 + k) for k in range(start, min(start + batch, n_runs))]
@@ -106,7 +96,7 @@ def run_nominal(conditions: dict, n_runs: int, batch: int, suite: SuiteFor, labe
 
 def run_faults(n_faults: int, batch: int, suite: SuiteFor, spread: np.ndarray, label: str):
     """Per fault: its class, profile and best response/spread over the residuals."""
-    sampler = ScenarioSampler(SamplerConfig(no_fault_probability=0.0, **TRAINING_CONDITIONS))
+    sampler = ScenarioSampler(dataclasses.replace(TRAINING, no_fault_probability=0.0))
     usable = spread > SILENT_SPREAD
     outcomes = []
     for start in tqdm(range(0, n_faults, batch), desc=label, leave=False, file=sys.stderr):
@@ -152,7 +142,7 @@ def main() -> None:
     for suite_name in args.suites:
         suite = SUITES[suite_name]
         names, quiet = run_nominal(NOISE_ONLY, args.nominal, args.batch, suite, "noise only")
-        _, full = run_nominal(TRAINING_CONDITIONS, args.nominal, args.batch, suite, "training")
+        _, full = run_nominal(TRAINING, args.nominal, args.batch, suite, "training")
         spread_quiet, spread_full = robust_spread(quiet), robust_spread(full)
         excursion = np.abs(full).max(axis=(0, 1)) / np.maximum(spread_full, SILENT_SPREAD)
         outcomes = run_faults(args.faulty, args.batch, suite, spread_full, "faults")
@@ -160,7 +150,7 @@ def main() -> None:
 
     print(
         f"# Residual robustness: {args.nominal} fault-free runs per condition, "
-        f"{args.faulty} faults, training conditions {TRAINING_CONDITIONS}\n"
+        f"{args.faulty} faults, training conditions {TRAINING}\n"
     )
     for suite_name, (names, quiet, full, excursion, _) in results.items():
         silent = full <= SILENT_SPREAD

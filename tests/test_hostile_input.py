@@ -369,3 +369,24 @@ def test_an_out_that_is_a_file_is_one_line(capsys, tmp_path, command):
     out.write_text("x")
     code, stdout, err = run_cli(capsys, [command, "--out", out])
     assert code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
+
+
+def test_a_training_error_does_not_land_on_the_progress_bars_line(capsys, monkeypatch, tmp_path):
+    """The bar is closed (its line ended) however training stops, so the CLI's one-line error
+    starts a line of its own."""
+    import training.reinforcement as reinforcement
+
+    class Failing:
+        tensorboard_log = None
+
+        def learn(self, total, callback, tb_log_name):
+            callback.bar.update(5)
+            callback.bar.refresh()
+            raise ValueError("boom")
+
+    monkeypatch.setattr(reinforcement, "_build", lambda config, venv: Failing())
+    config = reinforcement.RLConfig(num_envs=2, total_timesteps=100)
+    with pytest.raises(ValueError, match="boom"):
+        reinforcement.train_policy(SHORT, config, tmp_path / "rl", progress=True)
+    err = capsys.readouterr().err
+    assert "train rl" in err and err.endswith("\n")

@@ -346,6 +346,7 @@ def train_policy(
         model.learn(config.total_timesteps, callback=callback, tb_log_name=config.algorithm)
     finally:
         numba.set_num_threads(threads)
+        callback.bar.close()  # ends the bar's line, so an error prints on a line of its own
     save()
     normaliser = ObservationNormaliser.from_running(venv.obs_rms, OBSERVATION_CLIP)
     venv.close()
