@@ -99,6 +99,8 @@ TRACK_X = YAW_OBSERVER + 1  # position [m], velocity [m/s], acceleration [m/s^2]
 TRACK_Y = TRACK_X + 1
 JUMPS = TRACK_Y + 1  # accumulated jumps x, y [m], running innovation variance [m^2]
 N_ROWS = JUMPS + 1
+# Layout of the observer gains vector.
+YAW_BANDWIDTH, TRACKER_GAINS, FORGETTING = 0, 1, 4
 
 
 def tracker_gains(bandwidth: float, dt: float) -> np.ndarray:
@@ -120,13 +122,14 @@ def tracker_gains(bandwidth: float, dt: float) -> np.ndarray:
 def redundancy_constants(bandwidth: float, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(filter transition, filter input gain, observer gains)`` the kernel reads.
 
-    Observer gains: yaw observer bandwidth (1), unused (1), tracker (3), innovation forgetting
-    factor (1).
+    Observer gains: the yaw observer's settled bandwidth, the tracker's three gains and the
+    innovation variance's forgetting factor (indices ``YAW_BANDWIDTH``, ``TRACKER_GAINS``,
+    ``FORGETTING``).
     """
     transition, input_gain = state_variable_filter(3, bandwidth, dt)
     gains = np.concatenate(
         [
-            [YAW_OBSERVER_BANDWIDTH, 0.0],
+            [YAW_OBSERVER_BANDWIDTH],
             tracker_gains(TRACKER_BANDWIDTH, dt),
             [dt / INNOVATION_TIME_CONSTANT],
         ]
@@ -164,10 +167,10 @@ def _track_row(track, jumps, axis, variance, position, gains, dt) -> float:
         if math.isfinite(innovation):
             jumps[axis] += innovation  # a jump of the sensor, not a move of the rover
         return variance
-    track[0] += gains[2] * innovation
-    track[1] += gains[3] * innovation
-    track[2] += gains[4] * innovation
-    return variance + gains[5] * (innovation * innovation - variance)
+    track[0] += gains[TRACKER_GAINS] * innovation
+    track[1] += gains[TRACKER_GAINS + 1] * innovation
+    track[2] += gains[TRACKER_GAINS + 2] * innovation
+    return variance + gains[FORGETTING] * (innovation * innovation - variance)
 
 
 @inline_kernel
@@ -215,7 +218,8 @@ def redundant_estimates_row(
     predicted = observer[0] + dt * (mean_rate - observer[1])
     yaw_error = measured[YAW] - predicted
     if math.isfinite(yaw_error):
-        bandwidth = gains[0] * (1.0 + YAW_OBSERVER_BOOST * math.exp(-time / YAW_OBSERVER_SETTLING))
+        boost = 1.0 + YAW_OBSERVER_BOOST * math.exp(-time / YAW_OBSERVER_SETTLING)
+        bandwidth = gains[YAW_BANDWIDTH] * boost
         observer[0] = predicted + dt * 2.0 * bandwidth * yaw_error
         observer[1] -= dt * bandwidth * bandwidth * yaw_error
         observer[2] = measured[GYRO_Z]
