@@ -37,10 +37,11 @@ from rover_fdir_env.model import N_STATES, OUTPUT_NAMES, sensor_outputs, state_d
 from rover_fdir_env.parameters import RoverParameters
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
 from rover_fdir_env.rover import RoverBatch
+from rover_fdir_env.timing import KERNEL_STEP
 
 ROBUST = SuiteConfig.for_measurements(True)
 
-DT = 0.01
+DT = KERNEL_STEP
 EPISODE = 30.0
 IVP = {"method": "RK45", "rtol": 1e-10, "atol": 1e-12}
 RATE_STATE = np.array([0, 1, 2, 3, 4, 5, -1, -1, -1, 9, 10, 11, 16, 17, 18, 19])

@@ -12,7 +12,7 @@ import numpy as np
 from numba import prange
 
 from .jit import kernel
-from .model import N_STATES, _batch_inputs, state_derivative_row
+from .model import N_STATES, batch_inputs, state_derivative_row
 
 # Rows of the per-rover scratch array that rk4_step_row needs: four slopes and one stage state.
 RK4_SCRATCH_ROWS = 5
@@ -78,7 +78,7 @@ def rk4_step(
     disturbance: np.ndarray | None = None,
 ) -> np.ndarray:
     """One RK4 step of ``dt`` seconds for a batch of states ``(N, 20)`` and voltages ``(N, 2)``."""
-    args = _batch_inputs(states, side_voltages, parameters, torque_gain, torque_offset, disturbance)
+    args = batch_inputs(states, side_voltages, parameters, torque_gain, torque_offset, disturbance)
     states, side_voltages, parameters, torque_gain, torque_offset, disturbance = args
     return _rk4_step_batch(
         states, side_voltages, torque_gain, torque_offset, disturbance, parameters, float(dt)

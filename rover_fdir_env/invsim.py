@@ -54,6 +54,7 @@ from .model import (
     sensor_outputs_row,
     state_derivative_row,
 )
+from .timing import KERNEL_STEP
 
 # Layout of a compiled module row and of the Newton settings vector.
 CHANNEL_0, CHANNEL_1, ORDER_0, ORDER_1, GAIN_0, GAIN_1 = range(6)
@@ -446,7 +447,7 @@ def genisa_step(
     targets: np.ndarray,
     module: InvSimModule,
     parameters: np.ndarray,
-    dt: float = 0.01,
+    dt: float = KERNEL_STEP,
     settings: NewtonSettings | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One Genisa step for a batch: states ``(N, 20)``, guesses and targets ``(N, 2)``.
@@ -472,7 +473,7 @@ def one_step_driving_quantities(
     voltages: np.ndarray,
     module: InvSimModule,
     parameters: np.ndarray,
-    dt: float = 0.01,
+    dt: float = KERNEL_STEP,
 ) -> np.ndarray:
     """The map Newton inverts: voltages held over one RK4 step -> driving quantities at its end."""
     states = np.atleast_2d(states)

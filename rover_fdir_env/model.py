@@ -330,7 +330,9 @@ def batch_rows(values, n: int, width: int) -> np.ndarray:
     return np.array(np.broadcast_to(values, (n, width)), dtype=np.float64, order="C")
 
 
-def _batch_inputs(states, side_voltages, parameters, torque_gain, torque_offset, disturbance):
+def batch_inputs(states, side_voltages, parameters, torque_gain, torque_offset, disturbance):
+    """The batched functions' arguments as C-contiguous float64 rows, faults and loads zero
+    where not given (:func:`batch_rows` for each)."""
     states = np.array(np.atleast_2d(states), dtype=np.float64, order="C")
     n = states.shape[0]
     return (
@@ -388,7 +390,7 @@ def state_derivative(
     (``torque_gain``, ``torque_offset``, ``(N, 4)``) and a body-frame ``disturbance`` ``(N, 6)``
     default to none.
     """
-    args = _batch_inputs(states, side_voltages, parameters, torque_gain, torque_offset, disturbance)
+    args = batch_inputs(states, side_voltages, parameters, torque_gain, torque_offset, disturbance)
     states, side_voltages, parameters, torque_gain, torque_offset, disturbance = args
     return _state_derivative_batch(
         states, side_voltages, torque_gain, torque_offset, disturbance, parameters
@@ -403,6 +405,6 @@ def sensor_outputs(
     disturbance: np.ndarray | None = None,
 ) -> np.ndarray:
     """Noise-free, fault-free sensor readings ``(N, 16)`` of a batch of states ``(N, 20)``."""
-    args = _batch_inputs(states, np.zeros(2), parameters, torque_gain, torque_offset, disturbance)
+    args = batch_inputs(states, np.zeros(2), parameters, torque_gain, torque_offset, disturbance)
     states, _, parameters, torque_gain, torque_offset, disturbance = args
     return _sensor_outputs_batch(states, torque_gain, torque_offset, disturbance, parameters)

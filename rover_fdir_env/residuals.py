@@ -73,7 +73,7 @@ from .model import (
 )
 from .parameters import RoverParameters
 from .redundancy import redundant_estimates_row
-from .timing import steps_in
+from .timing import KERNEL_STEP, steps_in
 
 MEASURED, FORWARD = 0, 1
 FIRST_INPUT_VARIABLE = N_OUTPUTS
@@ -166,7 +166,7 @@ class SuiteConfig:
     identification_time: float = 1.0  # s
     open_loop_pose: bool = True
     redundancy_bandwidth: float = 10.0  # rad/s
-    dt: float = 0.01  # s
+    dt: float = KERNEL_STEP  # s
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "modules", tuple(self.modules))

@@ -49,6 +49,7 @@ from .model import (
 )
 from .parameters import N_PARAMETERS
 from .scenarios import Scenario
+from .timing import KERNEL_STEP
 
 
 @kernel
@@ -281,7 +282,7 @@ class RoverBatch:
     on, so a vector env can autoreset one episode without rebuilding the batch.
     """
 
-    def __init__(self, scenarios: Sequence[Scenario], dt: float = 0.01) -> None:
+    def __init__(self, scenarios: Sequence[Scenario], dt: float = KERNEL_STEP) -> None:
         if not scenarios:
             raise ValueError("RoverBatch needs at least one scenario")
         if not np.isfinite(dt) or dt <= 0.0:

@@ -16,7 +16,7 @@ from .noise import SensorNoise
 from .residuals import VARIABLE_NAMES, ResidualSuite, SuiteConfig
 from .rover import RoverBatch
 from .scenarios import Scenario
-from .timing import steps_in
+from .timing import KERNEL_STEP, steps_in
 
 CHUNK_STEPS = 500  # steps per kernel call: bounds memory for large batches
 
@@ -95,7 +95,7 @@ def simulate_batch(
     scenarios: Sequence[Scenario],
     suite_config: SuiteConfig | None = None,
     record_estimates: bool = False,
-    dt: float = 0.01,
+    dt: float = KERNEL_STEP,
 ) -> list[Run]:
     """Simulate several scenarios in one batch (they must share a duration)."""
     durations = {s.duration for s in scenarios}
@@ -164,7 +164,7 @@ def simulate(
     waypoints: Sequence[tuple[float, float]] = DEFAULT_PATH,
     suite_config: SuiteConfig | None = None,
     record_estimates: bool = False,
-    dt: float = 0.01,
+    dt: float = KERNEL_STEP,
 ) -> Run:
     """Simulate one episode and its full residual suite.
 

@@ -14,8 +14,8 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 import rover_fdir_env  # noqa: F401  (registers RoverFDIR-v0)
 from rover_fdir_env import Fault, Scenario, SensorNoise
 from rover_fdir_env.envs import OBSERVATION_BOUND, RewardConfig, RoverFDIREnv
-from rover_fdir_env.envs.episodes import sanitise
 from rover_fdir_env.fault_classes import FAULT_CLASSES
+from rover_fdir_env.observations import sanitise
 from rover_fdir_env.scenarios import SamplerConfig
 
 from support import EXACT_NAMES, NOISY_NAMES

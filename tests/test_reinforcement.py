@@ -15,9 +15,9 @@ import pytest
 import torch
 
 from classifiers.policies import ObservationNormaliser, PolicyIsolator
-from rover_fdir_env.envs.episodes import sanitise
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.fault_classes import FAULT_CLASSES
+from rover_fdir_env.observations import sanitise
 from rover_fdir_env.scenarios import SamplerConfig
 from training.datasets import DatasetConfig, simulate_episodes
 from training.reinforcement import RLConfig, _build, load_policy, train_policy

@@ -8,7 +8,8 @@ it pulls in torch).
 
 from gymnasium.envs.registration import register, registry
 
-from .episodes import OBSERVATION_BOUND, OUTCOMES, RewardConfig
+from ..observations import OBSERVATION_BOUND
+from .episodes import OUTCOMES, RewardConfig
 from .rover_fdir import RoverFDIREnv
 from .vector import RoverFDIRVectorEnv
 

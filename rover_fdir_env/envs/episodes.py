@@ -19,17 +19,16 @@ from typing import Any
 import numpy as np
 
 from ..fault_classes import FAULT_CLASSES, NO_FAULT, fault_class
+from ..observations import sanitise
 from ..residuals import ResidualSuite, SuiteConfig
 from ..rover import RoverBatch
 from ..scenarios import SAMPLER_FIELDS, SamplerConfig, Scenario, ScenarioSampler
+from ..timing import KERNEL_STEP
 
 MAX_ENVS = 100_000
 """Most envs one batch may hold."""
-DT = 0.01
+DT = KERNEL_STEP
 """Kernel step [s]: the rover's control period and the residual suite's sample time."""
-OBSERVATION_BOUND = 1000.0
-"""Residual entries are clipped to ``+-OBSERVATION_BOUND`` (in the residual's own unit); NaN reads
-``+OBSERVATION_BOUND``.  Both are counted in ``info`` (``non_finite``, ``clipped``)."""
 OUTCOMES = ("watching", "correct", "wrong_class", "false_alarm", "missed", "no_alarm")
 """``info["outcome"]``: still running, or how the episode ended."""
 WATCHING, CORRECT, WRONG_CLASS, FALSE_ALARM, MISSED, NO_ALARM = range(len(OUTCOMES))
@@ -118,23 +117,6 @@ def steps_per_decision(decision_period: float) -> int:
 def episode_seed(rng: np.random.Generator) -> int:
     """The sampler seed of an env's next episode, drawn from its ``np_random``."""
     return int(rng.integers(2**63 - 1))
-
-
-def sanitise(residuals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Residuals ``(N, R)`` as float32 observations within ``+-OBSERVATION_BOUND``.
-
-    Returns the values and, per row, the number of non-finite entries (NaN reads
-    ``+OBSERVATION_BOUND``, +-inf the bound of its sign) and of finite entries clipped.
-    """
-    finite = np.isfinite(residuals)
-    non_finite = residuals.shape[1] - np.count_nonzero(finite, axis=1)
-    clipped = np.count_nonzero(finite & (np.abs(residuals) > OBSERVATION_BOUND), axis=1)
-    values = np.clip(
-        np.where(np.isnan(residuals), OBSERVATION_BOUND, residuals),
-        -OBSERVATION_BOUND,
-        OBSERVATION_BOUND,
-    )
-    return values.astype(np.float32), non_finite, clipped
 
 
 @dataclass

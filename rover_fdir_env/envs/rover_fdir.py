@@ -92,10 +92,10 @@ import numpy as np
 from gymnasium import spaces
 
 from ..fault_classes import FAULT_CLASSES
+from ..observations import OBSERVATION_BOUND
 from ..residuals import SuiteConfig
 from ..scenarios import SamplerConfig, Scenario
 from .episodes import (
-    OBSERVATION_BOUND,
     EpisodeBatch,
     RewardConfig,
     resolve_configs,
