@@ -265,7 +265,8 @@ def _benchmark(args: argparse.Namespace) -> None:
 
 def _sweep(args: argparse.Namespace) -> None:
     _folder(args.out, "sweep")
-    from training.sweep import read_sweep_file, run_sweep
+    from training.sweep import run_sweep
+    from training.trials import read_sweep_file
 
     config = read_sweep_file(args.config)
     best = run_sweep(args.out, config, address=args.address, progress=args.progress)

@@ -339,7 +339,7 @@ def test_train_rl_refuses_a_file_as_out_before_training(capsys, tmp_path):
 
 
 def test_sweep_bounds_are_checked_before_ray_starts(tmp_path):
-    from training.sweep import SweepConfig
+    from training.trials import SweepConfig
 
     with pytest.raises(ValueError, match="randint needs integer bounds within 64 bits"):
         SweepConfig.from_mapping(

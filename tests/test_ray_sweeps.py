@@ -19,7 +19,8 @@ import torch
 from rover_fdir_env import cli
 from rover_fdir_env.storage import json_ready
 from training.datasets import load_dataset
-from training.sweep import REPORTED, SweepConfig, run_sweep, run_trial
+from training.sweep import run_sweep
+from training.trials import REPORTED, SweepConfig, run_trial
 
 from support import SUPERVISED_SWEEP, TOML_OF_SUPERVISED_SWEEP, killing_one_worker
 

@@ -1,4 +1,4 @@
-"""Sweep files (training.sweep.SweepConfig): what they may say, checked before Ray starts.
+"""Sweep files (training.trials.SweepConfig): what they may say, checked before Ray starts.
 
 The sweeps themselves run on Ray in ``test_ray_sweeps.py``; nothing here needs Ray.
 """
@@ -12,7 +12,7 @@ import pytest
 from rover_fdir_env import cli
 from rover_fdir_env.envs.episodes import RewardConfig
 from training.benchmark import FINE_TUNING, TRAIN_SAMPLER
-from training.sweep import SweepConfig, read_sweep_file
+from training.trials import SweepConfig, read_sweep_file
 
 from support import ROOT
 

@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from training.datasets import EpisodeArrays
 from training.distributed import environment
-from training.sweep import REPORTED, SweepConfig, finished_trials, record_trial, run_trial
+from training.trials import REPORTED, SweepConfig, finished_trials, record_trial, run_trial
 
 
 def param_space(config: SweepConfig) -> dict[str, Any]:
@@ -39,7 +39,7 @@ def param_space(config: SweepConfig) -> dict[str, Any]:
             space[name] = tune.randint(values[0], values[1])
         elif kind == "choice":
             space[name] = tune.choice(values)
-        else:  # "grid", the last of training.sweep.DISTRIBUTIONS
+        else:  # "grid", the last of training.trials.DISTRIBUTIONS
             space[name] = tune.grid_search(values)
     return space
 
