@@ -2,6 +2,6 @@
 
 import sys
 
-from .cli import main
+from training.cli import main  # the entry script names the application; no module imports it
 
 sys.exit(main())

@@ -16,7 +16,7 @@ from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 _SCRIPT = Path(sys.executable).with_name("rover-fdir")
-ROVER_FDIR = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "rover_fdir_env.cli"]
+ROVER_FDIR = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "training.cli"]
 
 
 NOISY_NAMES = ResidualSuite(SuiteConfig.for_measurements(True)).names

@@ -18,9 +18,10 @@ import numpy as np
 import pytest
 
 import rover_fdir_env
-from rover_fdir_env import Fault, SensorNoise, cli, simulate
+from rover_fdir_env import Fault, SensorNoise, simulate
 from rover_fdir_env.envs.episodes import RewardConfig
 from rover_fdir_env.scenarios import SamplerConfig
+from training import cli
 from training.benchmark import BenchmarkConfig
 from training.datasets import DatasetConfig, generate_dataset, load_dataset, read_manifest
 from training.reinforcement import RLConfig

@@ -14,9 +14,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from rover_fdir_env import Fault, SamplerConfig, Scenario, cli, simulate
+from rover_fdir_env import Fault, SamplerConfig, Scenario, simulate
 from rover_fdir_env.envs import RoverFDIREnv
 from rover_fdir_env.envs.vector import RoverFDIRVectorEnv
+from training import cli
 from training.benchmark import BenchmarkConfig
 from training.datasets import DatasetConfig, generate_dataset, load_dataset
 from training.supervised import SupervisedConfig, train_classifier

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import torch
 
-from rover_fdir_env import cli
 from rover_fdir_env.storage import json_ready
+from training import cli
 from training.datasets import load_dataset
 from training.sweep import run_sweep
 from training.trials import REPORTED, SweepConfig, run_trial

@@ -9,8 +9,8 @@ import copy
 
 import pytest
 
-from rover_fdir_env import cli
 from rover_fdir_env.envs.episodes import RewardConfig
+from training import cli
 from training.benchmark import FINE_TUNING, TRAIN_SAMPLER
 from training.trials import SweepConfig, read_sweep_file
 

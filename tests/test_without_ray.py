@@ -27,7 +27,7 @@ def without_ray(code: str) -> subprocess.CompletedProcess:
 
 
 def cli(argv: list[str]) -> subprocess.CompletedProcess:
-    return without_ray(f"from rover_fdir_env.cli import main\nsys.exit(main({argv!r}))")
+    return without_ray(f"from training.cli import main\nsys.exit(main({argv!r}))")
 
 
 @pytest.mark.parametrize(
@@ -54,7 +54,7 @@ def test_everything_else_works(tmp_path):
     result = without_ray(
         f"""
         import training.distributed, training.sweep  # importable, Ray or not
-        from rover_fdir_env.cli import main
+        from training.cli import main
         code = main(["generate", "--out", {str(out)!r}, "--episodes", "2", "--shard-size", "1"])
         from training.datasets import load_dataset
         assert load_dataset({str(out)!r}).residuals.shape[0] == 2

@@ -1,4 +1,7 @@
-"""The ``rover-fdir`` command: a thin layer over the library.
+"""The ``rover-fdir`` command: the application layer over all three packages.
+
+It sits in the top package (``rover_fdir_env`` < ``classifiers`` < ``training``), so no library
+module imports upward to reach it.
 
 Messages go through :mod:`logging` (loggers ``rover_fdir_env``, ``classifiers``, ``training``) to
 stdout: ``--quiet`` keeps only warnings, ``--verbose`` adds debug messages.  Progress bars go to
@@ -21,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ClusterError, MissingExtraError
-from .storage import reason
+from rover_fdir_env.errors import ClusterError, MissingExtraError
+from rover_fdir_env.storage import reason
 
 
 class _Parser(argparse.ArgumentParser):
@@ -45,7 +48,7 @@ def _folder(path: Path, command: str) -> Path:
 
 def _seed(text: str) -> int:
     """A ``--seed`` value: an integer in [0, 2**63 - 1] (what numpy and torch both take)."""
-    from .checks import SEED_LIMIT
+    from rover_fdir_env.checks import SEED_LIMIT
 
     try:
         value = int(text)
@@ -77,10 +80,10 @@ def _configure_output(args: argparse.Namespace) -> None:
 
 
 def _simulate(args: argparse.Namespace) -> None:
-    from .faults import parse_fault
-    from .noise import SensorNoise
-    from .simulation import simulate
-    from .storage import save_npz
+    from rover_fdir_env.faults import parse_fault
+    from rover_fdir_env.noise import SensorNoise
+    from rover_fdir_env.simulation import simulate
+    from rover_fdir_env.storage import save_npz
 
     if str(args.out) in ("", ".") or args.out.is_dir():
         raise UsageError(
@@ -110,8 +113,8 @@ def _simulate(args: argparse.Namespace) -> None:
 
 def _paper(args: argparse.Namespace) -> None:
     _folder(args.out, "paper")
-    from .paper import run_paper_cases
-    from .plots import paper_figures
+    from rover_fdir_env.paper import run_paper_cases
+    from rover_fdir_env.plots import paper_figures
 
     started = time.perf_counter()
     runs, merits = run_paper_cases()
@@ -129,11 +132,11 @@ def _paper(args: argparse.Namespace) -> None:
 
 
 def _sampler(path: Path | None):
-    from .scenarios import SamplerConfig
+    from rover_fdir_env.scenarios import SamplerConfig
 
     if path is None:
         return SamplerConfig()
-    from .storage import read_toml
+    from rover_fdir_env.storage import read_toml
 
     return SamplerConfig.from_mapping(read_toml(path))
 
