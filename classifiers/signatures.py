@@ -36,9 +36,8 @@ large enough to trip the calibrated detector (only such a residual, staying sile
 
 from __future__ import annotations
 
-import argparse
 import itertools
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,8 +60,9 @@ from rover_fdir_env.model import (
     state_derivative,
 )
 from rover_fdir_env.parameters import RoverParameters
-from rover_fdir_env.plots import new_figure, save_figure
+from rover_fdir_env.plots import new_figure
 from rover_fdir_env.redundancy import SENSORS_READ
+from rover_fdir_env.residuals import parse_residual_name
 
 MEASURED, FORWARD, REDUNDANT = "measured", "forward", "redundant"
 
@@ -418,19 +418,6 @@ def driving_equations(module: InvSimModule, model: StructuralModel) -> tuple[Equ
     )
 
 
-def parse_residual_name(name: str) -> tuple[str, str, str, str]:
-    """``group.variable:estimate-reference`` -> ``(group, variable, estimate, reference)``."""
-    try:
-        head, pair = name.split(":")
-        group, variable = head.split(".", 1)
-        estimate, reference = pair.split("-")
-    except ValueError:
-        raise ValueError(
-            f"residual name {name!r} is not 'group.variable:estimate-reference'"
-        ) from None
-    return group, variable, estimate, reference
-
-
 def residual_equations(
     name: str, model: StructuralModel, modules: Sequence[InvSimModule]
 ) -> tuple[Equation, ...]:
@@ -687,23 +674,3 @@ def signature_report(structural: SignatureMatrix, empirical: SignatureMatrix) ->
         evidence = "" if d.strength is None else f"  [{d.strength:.3g}]"
         lines.append(f"  S={d.structural} E={d.empirical}  {d.mode:24s} {d.residual}{evidence}")
     return "\n".join(lines)
-
-
-def main(argv: Sequence[str] | None = None, emit: Callable[[str], None] = print) -> None:
-    """``python -m classifiers.signatures [--plot DIR]``: both matrices, the report, the PNGs."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
-    parser.add_argument("--plot", metavar="DIR", help="write the signature/isolability PNGs here")
-    args = parser.parse_args(argv)
-    empirical = empirical_signature()
-    structural = structural_signature(empirical.residual_names)
-    emit(signature_report(structural, empirical))
-    if args.plot:
-        from pathlib import Path
-
-        Path(args.plot).mkdir(parents=True, exist_ok=True)
-        for label, sig in (("structural", structural), ("empirical", empirical)):
-            save_figure(signature_figure(sig, label), Path(args.plot) / f"signature_{label}.png")
-
-
-if __name__ == "__main__":
-    main()

@@ -120,8 +120,7 @@ def variable_unit(variable: str) -> str:
 
 def residual_unit(name: str) -> str:
     """SI unit of a residual, from its name ``group.variable:estimate-reference``."""
-    head = name.split(":", 1)[0]
-    return variable_unit(head.split(".", 1)[-1])
+    return variable_unit(parse_residual_name(name)[1])
 
 
 DERIVATIVE_SOURCES = ("exact", "filter")
@@ -277,6 +276,19 @@ def residual_table(config: SuiteConfig) -> tuple[tuple[str, ...], np.ndarray]:
     names = tuple(r[0] for r in rows)
     table = np.array([r[1:] for r in rows], dtype=np.int64)
     return names, table
+
+
+def parse_residual_name(name: str) -> tuple[str, str, str, str]:
+    """``group.variable:estimate-reference`` -> ``(group, variable, estimate, reference)``."""
+    try:
+        head, pair = name.split(":")
+        group, variable = head.split(".", 1)
+        estimate, reference = pair.split("-")
+    except ValueError:
+        raise ValueError(
+            f"residual name {name!r} is not 'group.variable:estimate-reference'"
+        ) from None
+    return group, variable, estimate, reference
 
 
 def derivative_filter_matrices(bandwidth: float, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -284,9 +284,20 @@ def _sweep(args: argparse.Namespace) -> None:
 
 def _signatures(args: argparse.Namespace) -> None:
     _folder(args.out, "signatures")
-    from classifiers.signatures import main as signatures_main
+    from classifiers.signatures import (
+        empirical_signature,
+        signature_figure,
+        signature_report,
+        structural_signature,
+    )
+    from rover_fdir_env.plots import save_figure
 
-    signatures_main(["--plot", str(args.out)])
+    empirical = empirical_signature()
+    structural = structural_signature(empirical.residual_names)
+    log.info(signature_report(structural, empirical))
+    args.out.mkdir(parents=True, exist_ok=True)
+    for label, signature in (("structural", structural), ("empirical", empirical)):
+        save_figure(signature_figure(signature, label), args.out / f"signature_{label}.png")
     log.info(f"wrote the structural and empirical signature/isolability plots into {args.out}")
 
 
