@@ -53,7 +53,7 @@ def bare_kernel(n_envs: int) -> Callable[[], None]:
     sampler = ScenarioSampler(env.sampler_config)
     scenarios = [sampler.sample(seed) for seed in range(n_envs)]
     rovers = RoverBatch(scenarios, dt=DT)
-    suite = ResidualSuite(env._batch.suite.config, n_envs=n_envs)
+    suite = ResidualSuite(env._batch.rover.suite.config, n_envs=n_envs)
     suite.reset(
         rovers.states,
         rovers.measured_outputs,

@@ -13,8 +13,8 @@ from .guidance import DEFAULT_PATH
 from .invsim import DIAGNOSTIC_NAMES
 from .model import N_OUTPUTS, N_STATES
 from .noise import SensorNoise
-from .residuals import VARIABLE_NAMES, ResidualSuite, SuiteConfig
-from .rover import RoverBatch
+from .residuals import VARIABLE_NAMES, ResidualSuite, SuiteConfig, SuiteOutput
+from .rover import Measurements, RoverBatch
 from .scenarios import Scenario
 from .timing import KERNEL_STEP, steps_in
 
@@ -84,6 +84,45 @@ class Run:
         return self.scenario.faults[fault_index].value(self.time)
 
 
+class DiagnosedRover:
+    """Rovers in closed loop and the residual suite that watches them, reset and stepped as one.
+
+    :func:`simulate_batch` runs whole episodes through it and the env batch a decision period at a
+    time, so both assemble the rover and its suite in one place.  ``rovers`` and ``suite`` are the
+    parts (:class:`~rover_fdir_env.rover.RoverBatch`, :class:`ResidualSuite`).
+    """
+
+    def __init__(self, scenarios: Sequence[Scenario], suite_config: SuiteConfig) -> None:
+        scenarios = list(scenarios)
+        self.rovers = RoverBatch(scenarios, dt=suite_config.dt)
+        self.suite = ResidualSuite(suite_config, n_envs=len(scenarios))
+        self.suite.reset(
+            self.rovers.states,
+            self.rovers.measured_outputs,
+            parameters=np.stack([s.parameters.to_vector() for s in scenarios]),
+        )
+
+    def reset_envs(self, envs: np.ndarray, scenarios: Sequence[Scenario]) -> None:
+        """New episodes on rows ``envs`` (one scenario each); the other rows carry on."""
+        self.rovers.reset_envs(envs, list(scenarios))
+        self.suite.reset_envs(
+            envs,
+            self.rovers.states[envs],
+            self.rovers.measured_outputs[envs],
+            parameters=np.stack([s.parameters.to_vector() for s in scenarios]),
+        )
+
+    def advance(
+        self, n_steps: int, record_estimates: bool = False
+    ) -> tuple[Measurements, SuiteOutput]:
+        """``n_steps`` kernel steps of every rover, and the suite's residuals for them."""
+        measured = self.rovers.advance(n_steps)
+        result = self.suite.advance(
+            measured.inputs, measured.outputs, measured.rates, record_estimates
+        )
+        return measured, result
+
+
 def suite_config_for(scenario: Scenario, config: SuiteConfig | None = None) -> SuiteConfig:
     """The suite settings a scenario needs (:meth:`SuiteConfig.for_measurements`)."""
     if config is not None:
@@ -106,13 +145,8 @@ def simulate_batch(
         raise ValueError("mixing noisy and exact scenarios needs an explicit suite_config")
     config = replace(config, dt=dt)
     n_steps = steps_in(durations.pop(), dt)  # refuses a duration off the step grid
-    rovers = RoverBatch(list(scenarios), dt=dt)
-    suite = ResidualSuite(config, n_envs=len(scenarios))
-    suite.reset(
-        rovers.states,
-        rovers.measured_outputs,
-        parameters=np.stack([s.parameters.to_vector() for s in scenarios]),
-    )
+    rover = DiagnosedRover(scenarios, config)
+    suite = rover.suite
     n = len(scenarios)
     residuals = np.empty((n, n_steps, suite.n_residuals))
     diagnostics = np.empty((n, n_steps, len(suite.module_names), len(DIAGNOSTIC_NAMES)))
@@ -126,8 +160,7 @@ def simulate_batch(
     )
     for start in range(0, n_steps, CHUNK_STEPS):
         stop = min(start + CHUNK_STEPS, n_steps)
-        measured = rovers.advance(stop - start)
-        result = suite.advance(measured.inputs, measured.outputs, measured.rates, record_estimates)
+        measured, result = rover.advance(stop - start, record_estimates)
         residuals[:, start:stop] = result.residuals
         diagnostics[:, start:stop] = result.diagnostics
         inputs[:, start:stop] = measured.inputs

@@ -248,7 +248,7 @@ def test_infeasible_invsim_stays_finite_and_flags_clipping() -> None:
         obs, reward, *_, info = env.step(0)
         assert np.all(np.isfinite(obs)) and np.all(np.abs(obs) <= OBSERVATION_BOUND)
         assert math.isfinite(reward) and info["non_finite"] == 0
-        converged.append(env._batch.suite.last_diagnostics[0, 0, 1])
+        converged.append(env._batch.rover.suite.last_diagnostics[0, 0, 1])
     assert min(converged) == 0.0  # the IMU InvSim said it could not match
 
 

@@ -181,7 +181,7 @@ def test_ten_thousand_random_steps_stay_finite() -> None:
         assert np.all(np.isfinite(obs)) and np.all(np.abs(obs) <= OBSERVATION_BOUND)
         assert np.all(np.isfinite(rewards))
         assert np.all(infos["non_finite"] == 0)
-        unconverged += int(np.sum(envs._batch.suite.last_diagnostics[:, 0, 1] == 0.0))
+        unconverged += int(np.sum(envs._batch.rover.suite.last_diagnostics[:, 0, 1] == 0.0))
     assert unconverged > 0  # some steps asked the IMU InvSim for the impossible
 
 

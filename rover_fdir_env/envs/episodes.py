@@ -1,7 +1,7 @@
 """The batch of RoverFDIR episodes behind both the single env (N = 1) and the vector env.
 
-One :class:`~rover_fdir_env.rover.RoverBatch` and one
-:class:`~rover_fdir_env.residuals.ResidualSuite` hold every episode; a decision step advances all of
+One :class:`~rover_fdir_env.simulation.DiagnosedRover` (the rovers and their residual suite)
+holds every episode; a decision step advances all of
 them ``decision_period / dt`` kernel steps in one call, keeps the latest residual vector of each
 (sanitised, see :func:`sanitise`), and scores declarations with :class:`RewardConfig`.  Episodes
 restart row by row (:meth:`EpisodeBatch.start`), so a vector env autoresets without rebuilding
@@ -20,9 +20,9 @@ import numpy as np
 
 from ..fault_classes import FAULT_CLASSES, NO_FAULT, fault_class
 from ..observations import sanitise
-from ..residuals import ResidualSuite, SuiteConfig
-from ..rover import RoverBatch
+from ..residuals import SuiteConfig
 from ..scenarios import SAMPLER_FIELDS, SamplerConfig, Scenario, ScenarioSampler
+from ..simulation import DiagnosedRover
 from ..timing import KERNEL_STEP
 
 MAX_ENVS = 100_000
@@ -168,10 +168,8 @@ class EpisodeBatch:
                 f"suite_config.dt must be the kernel step {DT} s, not {suite_config.dt}"
             )
         placeholder = [Scenario(duration=sampler_config.duration)] * self.n_envs
-        self.rovers = RoverBatch(placeholder, dt=DT)
-        self.suite = ResidualSuite(suite_config, n_envs=self.n_envs)
-        self.suite.reset(self.rovers.states, self.rovers.measured_outputs)
-        self.step_names = self.suite.names
+        self.rover = DiagnosedRover(placeholder, suite_config)
+        self.step_names = self.rover.suite.names
         n, r = self.n_envs, len(self.step_names)
         self.observation_names = (
             self.step_names
@@ -197,7 +195,7 @@ class EpisodeBatch:
     @property
     def scenarios(self) -> list[Scenario]:
         """The scenario each episode runs."""
-        return self.rovers.scenarios
+        return self.rover.rovers.scenarios
 
     def horizon_steps(self, duration: float) -> int:
         """Decision steps in ``duration`` [s], which must be a multiple of the decision period."""
@@ -224,13 +222,7 @@ class EpisodeBatch:
         if not all(isinstance(s, Scenario) for s in scenarios):
             raise ValueError("a forced scenario must be a rover_fdir_env.Scenario")
         horizons = [self.horizon_steps(s.duration) for s in scenarios]
-        self.rovers.reset_envs(envs, scenarios)
-        self.suite.reset_envs(
-            envs,
-            self.rovers.states[envs],
-            self.rovers.measured_outputs[envs],
-            parameters=np.stack([s.parameters.to_vector() for s in scenarios]),
-        )
+        self.rover.reset_envs(envs, scenarios)
         self.windows[envs] = 0.0
         self.decisions[envs] = 0
         self.horizons[envs] = horizons
@@ -264,8 +256,7 @@ class EpisodeBatch:
         non_finite = np.zeros(n, dtype=np.int64)
         clipped = np.zeros(n, dtype=np.int64)
         if watch.any():
-            measured = self.rovers.advance(self.steps_per_decision)
-            result = self.suite.advance(measured.inputs, measured.outputs, measured.rates)
+            measured, result = self.rover.advance(self.steps_per_decision)
             values, bad, big = sanitise(result.residuals[:, -1])
             non_finite[watch] = bad[watch]
             clipped[watch] = big[watch]
