@@ -7,14 +7,11 @@ import pytest
 
 from classifiers.signatures import (
     EmpiricalConfig,
-    Equation,
     SignatureMatrix,
     compare_signatures,
-    derive_structural_model,
     empirical_signature,
     isolability_matrix,
     merged_classes,
-    overdetermined_part,
     signature_figure,
     signature_report,
     structural_signature,
@@ -23,6 +20,7 @@ from rover_fdir_env import ResidualSuite
 from rover_fdir_env.fault_classes import MERGED_MODES, NO_FAULT, all_fault_modes
 from rover_fdir_env.model import INPUT_NAMES, OUTPUT_NAMES
 from rover_fdir_env.plots import save_figure
+from rover_fdir_env.structure import Equation, derive_structural_model, overdetermined_part
 
 NAMES = ResidualSuite().names
 FORWARD_OUTPUTS = [n for n in NAMES if n.startswith("output.") and n.endswith(":measured-forward")]
