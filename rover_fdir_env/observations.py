@@ -1,7 +1,11 @@
-"""What an observation may hold: residuals as bounded float32, non-finite entries counted.
+"""What an observation holds: the residuals' mean over a decision period, as bounded float32.
 
-The env, the SB3 adapter, the policies and RL training all turn residuals into observations
-through :func:`sanitise`, so no NaN or inf ever reaches a policy silently.
+A decision (an env step, a dataset sample) sees the *block mean* of the 100 Hz residuals over
+the period that ends there (:func:`block_means`), not the last sample: a 0.1 s mean cuts white
+sensor noise by about sqrt(10) at a lag of half a period, and it is the same in the env and the
+datasets, so a classifier trained on one reads the other.  The env, the SB3 adapter, the
+policies and RL training all turn residuals into observations through :func:`sanitise`, so no
+NaN or inf ever reaches a policy silently.
 """
 
 from __future__ import annotations
@@ -11,6 +15,19 @@ import numpy as np
 OBSERVATION_BOUND = 1000.0
 """Residual entries are clipped to ``+-OBSERVATION_BOUND`` (in the residual's own unit); NaN reads
 ``+OBSERVATION_BOUND``.  Both are counted in ``info`` (``non_finite``, ``clipped``)."""
+
+
+def block_means(residuals: np.ndarray, block: int) -> np.ndarray:
+    """Means of consecutive blocks of ``block`` rows along the time axis (``-2``):
+    ``(..., T, R)`` to ``(..., T // block, R)``; block ``k`` ends at row ``(k + 1) block - 1``.
+    A non-finite entry makes its block's mean non-finite (:func:`sanitise` then counts it)."""
+    n_blocks = residuals.shape[-2] // block
+    if n_blocks < 1:
+        raise ValueError(
+            f"block_means: block is {block} rows, the array holds {residuals.shape[-2]}"
+        )
+    shape = (*residuals.shape[:-2], n_blocks, block, residuals.shape[-1])
+    return residuals[..., : n_blocks * block, :].reshape(shape).mean(axis=-2)
 
 
 def sanitise(residuals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

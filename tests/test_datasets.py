@@ -136,7 +136,7 @@ def test_a_version_1_dataset_is_refused_naming_its_version(reference, tmp_path):
     manifest = json.loads((folder / "manifest.json").read_text())
     manifest["format_version"] = 1
     (folder / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(ValueError, match=r"format version 1; this rover-fdir reads version 2"):
+    with pytest.raises(ValueError, match=r"format version 1; this rover-fdir reads version 3"):
         load_dataset(folder)
 
 
@@ -214,12 +214,16 @@ def test_labels_agree_with_episode_records(arrays):
 
 
 def test_stored_residuals_equal_a_fresh_simulation(arrays):
-    """A shard batches two episodes; simulating one alone gives the same numbers."""
+    """A shard batches two episodes; simulating one alone gives the same numbers, each sample
+    the mean of the 100 Hz residuals over the stride that ends at its time."""
     for k in (0, 3, 4):
         runs, rows = simulate_episodes(CONFIG, [k])
-        np.testing.assert_array_equal(
-            arrays.residuals[k], runs[0].residuals[rows].astype(np.float32)
-        )
+        run = runs[0]
+        for sample in (0, 7, len(rows) - 1):
+            block = run.residuals[rows[sample] - CONFIG.stride + 1 : rows[sample] + 1]
+            np.testing.assert_allclose(
+                arrays.residuals[k, sample], block.mean(axis=0), rtol=1e-6, atol=1e-7
+            )
 
 
 # --- determinism -----------------------------------------------------------------------------

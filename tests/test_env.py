@@ -236,6 +236,26 @@ def test_sanitise_clips_and_counts() -> None:
     assert values.dtype == np.float32 and non_finite[0] == 3 and clipped[0] == 2
 
 
+def test_observation_is_the_residual_mean_over_the_decision_period() -> None:
+    """Against an independent whole-episode simulation of the same scenario: each observation is
+    the mean of the 100 Hz residuals over the 0.2 s that ended at it."""
+    from rover_fdir_env.simulation import simulate_batch
+
+    scenario = Scenario(
+        faults=(Fault("output", "gyro_z", 0.05, onset=1.0),),
+        duration=4.0,
+        noise=SensorNoise.realistic(),
+        seed=5,
+    )
+    env = RoverFDIREnv(noise_level=1.0, decision_period=0.2, **SHORT)
+    env.reset(options={"scenario": scenario})
+    run = simulate_batch([scenario])[0]
+    for decision in range(1, 15):
+        obs, *_ = env.step(0)
+        block = run.residuals[(decision - 1) * 20 : decision * 20]
+        np.testing.assert_allclose(obs, block.mean(axis=0), rtol=1e-5, atol=1e-6)
+
+
 def test_infeasible_invsim_stays_finite_and_flags_clipping() -> None:
     """A 10 m/s^2 accel_x bias asks InvSim for more torque than the motors have."""
     env = RoverFDIREnv(noise_level=1.0, decision_period=0.5, duration=10.0, onset=(1.0, 5.0))

@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
 
 from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, FAULT_CLASSES
-from training.metrics import DECISION_LABELS, EpisodeRecord, evaluate, tradeoff_curve
+from training.metrics import (
+    DECISION_LABELS,
+    EpisodeRecord,
+    evaluate,
+    poisson_rate_interval,
+    tradeoff_curve,
+    wilson_interval,
+)
 
 TIME = np.arange(10.0)  # s, one step per second: steps 0..9
 N, U = "no_fault", "unknown"
@@ -138,3 +146,42 @@ def test_records_are_validated() -> None:
         _record([N] * 10, (AX,))  # a fault needs its onset
     with pytest.raises(ValueError):
         evaluate([])
+
+
+# --- intervals -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("successes", "trials"), [(0, 10), (7, 13), (330, 350), (50, 50)])
+def test_wilson_interval_against_its_closed_form(successes, trials):
+    z = 1.959963984540054  # the 97.5 % normal quantile
+    p = successes / trials
+    centre = (p + z * z / (2 * trials)) / (1 + z * z / trials)
+    half = z / (1 + z * z / trials) * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials**2))
+    low, high = wilson_interval(successes, trials)
+    assert low == pytest.approx(max(0.0, centre - half), abs=1e-12)
+    assert high == pytest.approx(min(1.0, centre + half), abs=1e-12)
+
+
+def test_poisson_rate_interval_matches_known_values():
+    # no event in 10 h: the upper bound is -ln(0.025) / 10 h, the textbook "rule of 3.69"
+    assert poisson_rate_interval(0, 10.0) == pytest.approx((0.0, -math.log(0.025) / 10.0))
+    # 10 events in 10 h: Garwood's interval for a count of 10 is [4.795, 18.39]
+    low, high = poisson_rate_interval(10, 10.0)
+    assert low == pytest.approx(0.4795, abs=1e-4) and high == pytest.approx(1.8390, abs=1e-4)
+
+
+def test_evaluate_reports_each_rate_with_its_interval():
+    time = np.arange(1, 11) * 1.0
+    records = [
+        EpisodeRecord(time, ["no_fault"] * 4 + ["output.yaw"] * 6, ("output.yaw",), 3.5)
+        for _ in range(7)
+    ] + [EpisodeRecord(time, ["no_fault"] * 10) for _ in range(3)]
+    metrics = evaluate(records)
+    assert metrics["isolation_accuracy"] == 1.0
+    assert metrics["isolation_accuracy_ci95"] == pytest.approx(list(wilson_interval(7, 7)))
+    assert metrics["false_alarm_rate_ci95"] == pytest.approx(list(wilson_interval(0, 10)))
+    hours = (7 * 3 + 3 * 10) / 3600.0
+    assert metrics["fault_free_hours"] == pytest.approx(hours)
+    assert metrics["false_alarms_per_hour_ci95"] == pytest.approx(
+        list(poisson_rate_interval(0, hours))
+    )

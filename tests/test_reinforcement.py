@@ -19,7 +19,7 @@ from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.fault_classes import FAULT_CLASSES
 from rover_fdir_env.observations import sanitise
 from rover_fdir_env.scenarios import SamplerConfig
-from training.datasets import DatasetConfig, simulate_episodes
+from training.datasets import DatasetConfig, sample_residuals, simulate_episodes
 from training.reinforcement import RLConfig, _build, load_policy, train_policy
 
 from support import N_NOISY
@@ -43,8 +43,8 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def observations() -> np.ndarray:
     """Residual episodes ``(6, 40, R)`` at the 0.1 s decision period, noise and faults on."""
     config = DatasetConfig(sampler=SAMPLER, n_episodes=6, seed=0, stride=10)
-    runs, rows = simulate_episodes(config, range(6))
-    return np.stack([run.residuals[rows] for run in runs])
+    runs, _ = simulate_episodes(config, range(6))
+    return np.stack([sample_residuals(config, run) for run in runs])
 
 
 @pytest.fixture(scope="module")
@@ -169,13 +169,19 @@ def test_bad_rl_config_names_the_field(field, value):
 def _demonstrations(n_episodes: int, seed: int):
     """A tiny dataset at the decision period (as the benchmark clones from), in memory."""
     from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT
-    from training.datasets import EpisodeArrays, episode_record, sample_times, step_labels
+    from training.datasets import (
+        EpisodeArrays,
+        episode_record,
+        sample_residuals,
+        sample_times,
+        step_labels,
+    )
 
     config = DatasetConfig(sampler=SAMPLER, n_episodes=n_episodes, seed=seed, stride=10)
-    runs, rows = simulate_episodes(config, range(n_episodes))
+    runs, _ = simulate_episodes(config, range(n_episodes))
     time = sample_times(config)
     return EpisodeArrays(
-        residuals=np.stack([run.residuals[rows] for run in runs]).astype(np.float32),
+        residuals=np.stack([sample_residuals(config, run) for run in runs]),
         labels=np.stack([step_labels(run.scenario, time) for run in runs]).astype(np.int64),
         time=time,
         residual_names=runs[0].names,

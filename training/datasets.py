@@ -62,6 +62,7 @@ from classifiers.signatures import structural_signature
 from rover_fdir_env.checks import check_count, check_seed
 from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, NO_FAULT, fault_class
 from rover_fdir_env.faults import Fault
+from rover_fdir_env.observations import block_means
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig, residual_unit, variable_unit
 from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
 from rover_fdir_env.simulation import Run, simulate_batch
@@ -70,7 +71,7 @@ from rover_fdir_env.timing import KERNEL_STEP, steps_in
 
 log = logging.getLogger(__name__)
 FORMAT = "rover-fdir-dataset"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 MANIFEST = "manifest.json"
 CARD = "README.md"
 EPISODES = "episodes.parquet"
@@ -91,7 +92,8 @@ class DatasetConfig:
     """What to generate: ``n_episodes`` scenarios from ``sampler``, seeded by ``seed``.
 
     Residuals are stored every ``stride`` control steps (10 x 0.01 s = 0.1 s by default, the
-    env's decision period), ``shard_size`` episodes per file.
+    env's decision period) as their mean over that stride (:func:`sample_residuals`, what the
+    env observes), ``shard_size`` episodes per file.
     """
 
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
@@ -206,6 +208,12 @@ def sample_times(config: DatasetConfig) -> np.ndarray:
     return (sample_rows(config) + 1) * DT
 
 
+def sample_residuals(config: DatasetConfig, run: Run) -> np.ndarray:
+    """A run's stored residuals ``(samples, R)`` float32: the mean over each stride that ends at a
+    stored row (:func:`~rover_fdir_env.observations.block_means`, as the env observes them)."""
+    return block_means(run.residuals, config.stride).astype(np.float32)
+
+
 def simulate_episodes(
     config: DatasetConfig, episodes: Sequence[int]
 ) -> tuple[list[Run], np.ndarray]:
@@ -226,7 +234,7 @@ def _shard_table(config: DatasetConfig, shard: int) -> pa.Table:
     runs, rows = simulate_episodes(config, episodes)
     names = runs[0].names
     time = runs[0].time[rows]
-    residuals = np.concatenate([run.residuals[rows] for run in runs]).astype(np.float32)
+    residuals = np.concatenate([sample_residuals(config, run) for run in runs])
     columns = {
         "episode": pa.array(np.repeat(np.array(episodes, dtype=np.int32), len(rows))),
         "time": pa.array(np.tile(time, len(runs)).astype(np.float32)),
@@ -278,7 +286,12 @@ def make_shard(config_mapping: dict, shard: int, threads: int | None = None) -> 
 def fingerprint(config: DatasetConfig) -> str:
     """Hash of everything that determines the data (config and project version)."""
     text = json.dumps(
-        {"config": config.to_mapping(), "version": rover_fdir_env.__version__}, sort_keys=True
+        {
+            "config": config.to_mapping(),
+            "version": rover_fdir_env.__version__,
+            "format": FORMAT_VERSION,
+        },
+        sort_keys=True,
     )
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -698,13 +711,14 @@ class EpisodeArrays:
         )
 
 
-def load_dataset(folder: str | os.PathLike[str]) -> EpisodeArrays:
-    """Read every shard of a dataset, verifying checksums and fingerprints."""
+def load_dataset(folder: str | os.PathLike[str], progress: bool = False) -> EpisodeArrays:
+    """Read every shard of a dataset, verifying checksums and fingerprints (a scenarios-only
+    dataset is simulated from its manifest, with a progress bar when ``progress``)."""
     folder = Path(folder)
     manifest = read_manifest(folder)
     config = manifest_config(folder, manifest)
     if config.scenarios_only:
-        return regenerate_arrays(folder)
+        return regenerate_arrays(folder, progress=progress)
     names = tuple(manifest["residual_names"])
     checksums = read_checksums(folder)
     residuals, labels, episodes = [], [], []
@@ -782,6 +796,10 @@ class ResidualWindows(torch.utils.data.Dataset):
         return self._residuals[episode, start : end + 1], self._labels[episode, end]
 
 
+REGENERATION_BATCH = 256
+"""Episodes simulated in one batch when a whole dataset is regenerated into memory."""
+
+
 class RegeneratedEpisodes(torch.utils.data.IterableDataset):
     """Episodes of a dataset simulated on the fly from its manifest (no shards needed).
 
@@ -808,22 +826,28 @@ class RegeneratedEpisodes(torch.utils.data.IterableDataset):
             runs, rows = simulate_episodes(self.config, chunk)
             for run in runs:
                 yield (
-                    torch.from_numpy(run.residuals[rows].astype(np.float32)),
+                    torch.from_numpy(sample_residuals(self.config, run)),
                     torch.from_numpy(step_labels(run.scenario, run.time[rows]).astype(np.int64)),
                 )
 
 
-def regenerate_arrays(folder: str | os.PathLike[str]) -> EpisodeArrays:
+def regenerate_arrays(folder: str | os.PathLike[str], progress: bool = False) -> EpisodeArrays:
     """All episodes of a dataset, simulated from its manifest, as arrays."""
-    dataset = RegeneratedEpisodes(folder)
-    pairs = list(dataset)
+    dataset = RegeneratedEpisodes(folder, batch_size=REGENERATION_BATCH)
     config = dataset.config
+    names = tuple(dataset.manifest["residual_names"])
+    times = sample_times(config)
+    residuals = np.empty((config.n_episodes, len(times), len(names)), dtype=np.float32)
+    labels = np.empty((config.n_episodes, len(times)), dtype=np.int64)
+    bar = tqdm(dataset, desc=f"simulate {Path(folder).name}", unit="episode", disable=not progress)
+    for k, (values, steps) in enumerate(bar):  # filled in place: no second copy of the set
+        residuals[k], labels[k] = values.numpy(), steps.numpy()
     episodes = [episode_record(episode_scenario(config, k), k) for k in range(config.n_episodes)]
     return EpisodeArrays(
-        np.stack([p[0].numpy() for p in pairs]),
-        np.stack([p[1].numpy() for p in pairs]),
-        sample_times(config),
-        tuple(dataset.manifest["residual_names"]),
+        residuals,
+        labels,
+        times,
+        names,
         tuple(dataset.manifest["class_names"]),
         episodes,
     )

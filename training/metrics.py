@@ -17,15 +17,19 @@ same way: for each episode an :class:`EpisodeRecord` holds the time grid, the pe
   ``classification_accuracy`` also counts fault-free episodes that end at ``no_fault``.
 * **classification error**: the Hamming distance between the final diagnosed and true sets.
 
-Delays are in seconds; undefined figures (no episode to average) are ``None``.
+Delays are in seconds; undefined figures (no episode to average) are ``None``.  Every rate comes
+with its 95 % interval (``<name>_ci95``, ``[low, high]``): Wilson's for a share of episodes,
+Garwood's exact Poisson interval for alarms per hour.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import binomtest, chi2
 from sklearn.metrics import confusion_matrix
 
 from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, FAULT_CLASSES, NO_FAULT
@@ -33,6 +37,30 @@ from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, FAULT_CLASSES, N
 UNKNOWN = "unknown"
 DECISION_LABELS: tuple[str, ...] = (*CLASSES_WITH_NO_FAULT, UNKNOWN)
 """Columns of the confusion matrix: no fault, every class, unknown."""
+
+
+def wilson_interval(successes: int, trials: int) -> tuple[float, float]:
+    """95 % Wilson score interval of a proportion (``(nan, nan)`` without trials)."""
+    if trials == 0:
+        return math.nan, math.nan
+    interval = binomtest(int(successes), int(trials)).proportion_ci(0.95, method="wilson")
+    return float(interval.low), float(interval.high)
+
+
+def poisson_rate_interval(events: int, exposure: float) -> tuple[float, float]:
+    """95 % exact (Garwood) interval of a rate: ``events`` counted over ``exposure`` (e.g. h)."""
+    if exposure <= 0:
+        return math.nan, math.nan
+    low = 0.0 if events == 0 else chi2.ppf(0.025, 2 * events) / 2.0
+    high = chi2.ppf(0.975, 2 * events + 2) / 2.0
+    return float(low / exposure), float(high / exposure)
+
+
+def _share(flags: Sequence[bool]) -> tuple[float | None, list[float] | None]:
+    """A share of episodes and its Wilson interval (None, None without episodes)."""
+    if not flags:
+        return None, None
+    return float(np.mean(flags)), list(wilson_interval(int(sum(flags)), len(flags)))
 
 
 @dataclass(frozen=True)
@@ -181,25 +209,28 @@ def evaluate(records: Sequence[EpisodeRecord]) -> dict:
         (s.isolated if s.detected is not None else s.final_label == NO_FAULT) for s in scores
     ]
     matrix = confusion_matrix(truth, final, labels=list(DECISION_LABELS))
+    false_alarm_rate, false_alarm_rate_ci = _share([s.false_alarm for s in scores])
+    missed, missed_ci = _share([not s.detected for s in faulty])
+    isolated, isolated_ci = _share([bool(s.isolated) for s in faulty])
+    events = sum(s.false_alarm_events for s in scores)
     return {
         "n_episodes": len(records),
         "n_faulty": n_faulty,
-        "false_alarm_rate": float(np.mean([s.false_alarm for s in scores])),
-        "false_alarms_per_hour": (
-            None
-            if fault_free_hours == 0
-            else sum(s.false_alarm_events for s in scores) / fault_free_hours
+        "false_alarm_rate": false_alarm_rate,
+        "false_alarm_rate_ci95": false_alarm_rate_ci,
+        "false_alarms_per_hour": None if fault_free_hours == 0 else events / fault_free_hours,
+        "false_alarms_per_hour_ci95": (
+            None if fault_free_hours == 0 else list(poisson_rate_interval(events, fault_free_hours))
         ),
+        "n_false_alarm_events": events,
         "fault_free_hours": fault_free_hours,
-        "missed_detection_rate": None
-        if not n_faulty
-        else float(np.mean([not s.detected for s in faulty])),
+        "missed_detection_rate": missed,
+        "missed_detection_rate_ci95": missed_ci,
         "n_missed_detections": sum(1 for s in faulty if not s.detected),
         "n_delay_undefined": sum(1 for s in faulty if s.detected and s.detection_delay_s is None),
         **_summary(detection, "detection_delay"),
-        "isolation_accuracy": None
-        if not n_faulty
-        else float(np.mean([s.isolated for s in faulty])),
+        "isolation_accuracy": isolated,
+        "isolation_accuracy_ci95": isolated_ci,
         "n_not_isolated": sum(1 for s in faulty if not s.isolated),
         **_summary(isolation, "isolation_delay"),
         "classification_accuracy": float(np.mean(correct)),

@@ -31,6 +31,7 @@ import numba
 import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecNormalize
 from tqdm import tqdm
 
@@ -329,6 +330,8 @@ def train_policy(
     model = _build(config, venv)
     if out is not None:
         model.tensorboard_log = str(out / "tensorboard")
+    else:  # SB3's default logger would make an empty SB3-<date> folder in the temp directory
+        model.set_logger(Logger(folder=None, output_formats=[]))
     names = tuple(base.env.residual_names)
     if demonstrations is not None:
         _clone(model, venv, demonstrations, names, config, progress)

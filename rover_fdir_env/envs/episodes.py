@@ -1,11 +1,11 @@
 """The batch of RoverFDIR episodes behind both the single env (N = 1) and the vector env.
 
 One :class:`~rover_fdir_env.simulation.DiagnosedRover` (the rovers and their residual suite)
-holds every episode; a decision step advances all of
-them ``decision_period / dt`` kernel steps in one call, keeps the latest residual vector of each
-(sanitised, see :func:`sanitise`), and scores declarations with :class:`RewardConfig`.  Episodes
-restart row by row (:meth:`EpisodeBatch.start`), so a vector env autoresets without rebuilding
-the batch.
+holds every episode; a decision step advances all of them ``decision_period / dt`` kernel steps
+in one call, keeps the mean residual vector of each over that period
+(:func:`~rover_fdir_env.observations.block_means`, sanitised), and scores declarations with
+:class:`RewardConfig`.  Episodes restart row by row (:meth:`EpisodeBatch.start`), so a vector
+env autoresets without rebuilding the batch.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..fault_classes import FAULT_CLASSES, NO_FAULT, fault_class
-from ..observations import sanitise
+from ..observations import block_means, sanitise
 from ..residuals import SuiteConfig
 from ..scenarios import SAMPLER_FIELDS, SamplerConfig, Scenario, ScenarioSampler
 from ..simulation import DiagnosedRover
@@ -257,7 +257,9 @@ class EpisodeBatch:
         clipped = np.zeros(n, dtype=np.int64)
         if watch.any():
             measured, result = self.rover.advance(self.steps_per_decision)
-            values, bad, big = sanitise(result.residuals[:, -1])
+            values, bad, big = sanitise(
+                block_means(result.residuals, self.steps_per_decision)[:, 0]
+            )
             non_finite[watch] = bad[watch]
             clipped[watch] = big[watch]
             self.decisions[watch] += 1
