@@ -35,7 +35,7 @@ from rover_fdir_env.fault_classes import fault_class
 from rover_fdir_env.residuals import SuiteConfig
 from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
 from rover_fdir_env.simulation import simulate_batch
-from training.benchmark import TRAIN_SAMPLER
+from training.presets import TRAIN_SAMPLER
 
 TRAINING = TRAIN_SAMPLER
 """The benchmark's training sampler, as the robust-residuals issue measured it."""

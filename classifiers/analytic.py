@@ -1,354 +1,555 @@
-"""The analytic baseline: residual evaluation (thresholds, CUSUM) and signature-matrix decisions.
+"""The analytic baseline: a structured-residual scheme that learned methods are measured against.
 
-:class:`AnalyticIsolator` consumes plain residual arrays ``(T, R)`` and the residual names, so it
-scores simulated runs and stored datasets alike.
+:class:`AnalyticBaseline` is an isolator (``classifiers.protocol``): fitted on the training
+episodes, it gives at every sample a detection score, the fault class it would name and, for
+input and process faults, the fault's size.  Everything is causal (sample ``t`` reads samples
+``0..t``) and vectorised over episodes.  The scheme, per residual ``i``:
 
-1. **Normalisation** from fault-free calibration runs: per residual, location = median and
-   scale = 1.4826 x MAD of the pooled samples after the warm-up.
-2. **Run offsets.**  Sensor biases are drawn once per run, so a residual's level differs from run
-   to run (gyro_x reads its bias; the IMU InvSim turns the accelerometer's into an offset of
-   about bias / k in velocity and what follows from it).  The spread
-   of the calibration runs' medians, ``sigma_b``, gives each residual an allowance of
-   ``bias_allowance * sigma_b`` that a level may sit off zero without being a fault.
-3. **Evaluation**, on ``z = (r - location) / scale``: either a fixed threshold on
-   ``|EWMA(z)| - allowance`` with a persistence counter (``persistence_steps`` consecutive
-   exceedances), or a two-sided CUSUM ``g+ = max(0, g+ + z - k)``, ``g- = max(0, g- - z - k)``
-   with ``k = cusum_drift + allowance``.  Either statistic on a run whose offset is within the
-   allowance is bounded by the same statistic, without allowance, on the de-biased run.
-4. **Thresholds** for a target false-alarm rate of the whole detector, from calibration runs only:
-   the de-biased statistic's maxima get Gumbel fits per residual, once over blocks of ``block_s``
-   (the tail within a run) and once over whole runs (what varies between runs beyond an
-   offset, such as a drift), and each residual gets ``1 / R`` of the rate (Bonferroni); a
-   threshold is the larger of the two and never below the largest calibration value.
-5. **Decisions** over the fault classes of :data:`~rover_fdir_env.fault_classes.FAULT_CLASSES`
-   (the signature's modes are merged into them), from a ternary view of each column: a residual
-   *cannot* respond to a class (0 in ``signature``), *may* respond (1 in ``signature``), or is
-   *expected* to trip the calibrated detector (``response``: the empirical deviation of a
-   moderate fault, converted to this detector's units, clears the residual's trip level):
-
-   * ``column_matching`` (with exoneration): the candidates are the classes nearest the latched
-     alarm pattern, counting alarms a class cannot explain plus, once ``exoneration_delay_s``
-     has passed since the detection, expected residuals that stayed silent.
-   * ``consistency`` (without exoneration): a class survives while every alarmed residual may
-     respond to it; when none does, the minimal hitting sets of the conflicts (up to
-     ``max_cardinality`` classes) are the multiple-fault diagnoses.
-
-   Pass ``signature`` = structural OR empirical (a zero must be safe in both views, since any
-   alarm there rejects) and ``response`` = the empirical matrix (only a residual the fault
-   visibly moves may exonerate it).  Both rules give a diagnosis set per step (the classes of
-   every minimal diagnosis) and a decision: ``no_fault`` before detection, a class once the set
-   has been the same singleton for ``isolation_persistence_steps``, ``unknown`` otherwise.
+1. **Deviation from the run's own level.**  Sensor biases and model mismatch are drawn once per
+   run, so a residual's level differs from run to run by more than it moves within a run (a gyro
+   residual reads the gyro's bias; the IMU InvSim turns an accelerometer bias into an offset of
+   the velocity and of all that follows from it).  Each run is referred to its level ``L_i``,
+   the mean of the residual over the early **reference stretch** ``[warmup_s, reference_end_s)``
+   (while the stretch lasts, the mean of its samples so far; frozen after):
+   ``d_i = r_i - w_i L_i``.  The weight ``w_i`` in ``[0, 1]`` is the least-squares coefficient
+   of ``L_i`` on the residual's later fault-free samples: the share of the early level that
+   persists (about 1 for a bias, about 0 where the stretch, the rover starting off, says nothing
+   of the rest of the run).  The stretch must be fault-free: the datasets' faults start at 3 s
+   or later; a fault inside it is partly absorbed into the level.
+2. **Normalisation at the operating point.**  ``z_i = (d_i - mu_i) / sigma_i``, with ``mu_i``
+   the median and ``sigma_i`` the robust spread (1.4826 x MAD) of the fault-free samples after
+   the reference stretch (the rover driving, not starting off).  ``z`` is zero in the warm-up
+   and bounded by ``+-z_limit`` (NaN, a failed estimate, reads as ``+z_limit``); a residual that
+   never moves without a fault (the redundant encoder pairs) gets ``sigma = min_scale``.
+3. **A two-sided test per residual**, in normalised units: the CUSUM
+   ``g+ = max(0, g+ + z - k)``, ``g- = max(0, g- - z - k)``, statistic ``max(g+, g-)``
+   (``statistic="cusum"``, ``k = cusum_drift``), or the windowed GLR of a change in mean,
+   ``|sum of z over the last window_s| / sqrt(samples in it)`` (``statistic="window"``).
+4. **Trips allocated jointly.**  Every residual's trip is the value its fault-free statistic
+   reaches equally rarely: its ``j``-th largest over the fault-free samples of the training
+   episodes, one ``j`` for all residuals.  The **detection score** is
+   ``max_i statistic_i / trip_i``, and ``j`` is the largest at which that score, held for
+   ``hold_samples`` samples, alarms at most ``target_false_alarms_per_hour`` times per hour of
+   the training's fault-free driving.  So the score is about 1 at the target rate, and the
+   benchmark's one threshold on it scales every trip together without upsetting the allocation.
+5. **Isolation by the response pattern.**  The **response vector** ``x`` is ``z`` averaged over
+   the last ``response_window_s``.  An additive fault moves it along a direction of its class,
+   scaled by the fault's size and sign; a gain or a stuck sensor turns the direction with the
+   operating point.  A class's empirical signature is the second moment ``S_c`` of its training
+   response vectors scaled to unit length (taken from ``settle_s`` after the onset where the
+   detection score exceeds 1, i.e. where the detector sees the fault), plus a ridge
+   (``pattern_ridge``): the zero-mean Gaussian ``N(0, S_c)`` of which only the direction counts
+   (the angular central Gaussian, so a fault's size and sign do not matter).  The class named is
+   the most likely one, ``argmax_c -log det(S_c) / 2 - R / 2 log(x' S_c^-1 x)``: a pattern that
+   moves residuals the class never moves is unlikely under it, and so is one that leaves silent
+   residuals it always moves (exoneration, learned rather than assumed).  The structural
+   signature (``classifiers.signatures.structural_signature``) is no mask here: it is generic
+   (it misses numerical leaks and gives a residual of one sensor alone no response), and
+   restricting the learned patterns to its columns named 0.74 of the detected validation faults
+   right from their final response vectors, against 0.92 without; it does say which faults
+   each residual must catch (:meth:`AnalyticBaseline.trip_levels`).
+6. **Magnitude** of input and process faults, from the InvSim residuals' deviations averaged
+   over ``response_window_s``: a voltage fault is the deviation of
+   ``input.voltage_<side>:invsim_encoder-measured`` (V; gain 1.00 on the training steps); a
+   torque fault is the summed deviation of its side's ``process.torque_<k>:invsim_imu-forward``
+   (N m; the body sees only a side's sum, which the IMU InvSim splits evenly, so a fault of m on
+   one wheel reads m, and one of m on each wheel of the side reads 2m).  A gain fault reads as
+   its present additive equivalent.  Sensor classes get NaN.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
-from scipy.signal import lfilter
-from scipy.stats import chi2
 
-from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
+from rover_fdir_env.fault_classes import FAULT_CLASSES, MERGED_MODES, NO_FAULT
 
-from .signatures import SignatureMatrix, robust_scale
+from .protocol import Episodes, IsolatorOutput
+from .signatures import structural_signature
 
-UNKNOWN = "unknown"
-STATISTICS = ("cusum", "threshold")
-DECISIONS = ("column_matching", "consistency")
-EULER_GAMMA = 0.5772156649015329
+STATISTICS = ("cusum", "window")
+CHUNK = 256
+"""Episodes evaluated at once (bounds the memory of ``fit`` and ``output``)."""
+PATTERN_ROWS = 8192
+"""Response vectors whose class likelihoods are evaluated at once (bounds memory)."""
+MAX_EXCEEDANCE = 0.05
+"""Largest share of fault-free samples a trip may sit below (the allocation searches above)."""
+MIN_TRIP = 1.0
+"""Smallest trip, in normalised units: a residual that never moves without a fault (at
+``min_scale``) trips on a deviation of its floor, not on zero."""
+VOLTAGE_ESTIMATE = "invsim_encoder-measured"
+TORQUE_ESTIMATE = "invsim_imu-forward"
+"""The residuals whose deviation is a voltage or torque fault's size (see the module docstring)."""
+
+
+def _check_number(name: str, value: object, low: float, strict: bool) -> None:
+    """Raise unless ``value`` is a finite number above ``low`` (``strict``) or at least it."""
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | float)
+        or not math.isfinite(value)
+        or (value <= low if strict else value < low)
+    ):
+        bound = f"> {low:g}" if strict else f">= {low:g}"
+        raise ValueError(f"AnalyticConfig.{name} must be a finite number {bound}, got {value!r}")
 
 
 @dataclass(frozen=True)
 class AnalyticConfig:
-    """Settings of the analytic baseline (times in s; statistics in units of the robust scale)."""
+    """Settings of :class:`AnalyticBaseline` (times in s, statistics in normalised units).
 
-    statistic: str = "threshold"
-    decision: str = "column_matching"
-    target_false_alarms_per_hour: float = 1.0  # whole detector, extrapolated from calibration
-    dt: float = 0.01  # s, residual sample period
-    warmup_s: float = 1.0  # s ignored at the start of every run (estimators settle)
-    bias_allowance: float = 3.0  # run offsets tolerated, in units of the run-median spread
-    smoothing_s: float = 0.05  # s, EWMA time constant before the fixed threshold
-    persistence_steps: int = 10  # consecutive exceedances the fixed threshold needs
-    cusum_drift: float = 1.0  # k of the CUSUM before the allowance
-    block_s: float = 5.0  # s, block length of the extreme-value fit
-    exoneration_delay_s: float = 2.0  # s after detection before a silent residual exonerates
-    isolation_persistence_steps: int = 50  # steps a singleton must last to become a decision
-    max_cardinality: int = 2  # largest multiple-fault diagnosis of the consistency rule
-    latch: bool = True  # a residual that alarmed stays alarmed
-    min_scale: float = 1e-9  # floor of the robust scale (exact, noise-free runs)
+    * ``statistic``: the per-residual two-sided test, ``"cusum"`` or ``"window"`` (windowed GLR
+      of a mean change).
+    * ``cusum_drift``: the CUSUM's ``k``, half the shift it is quickest for.
+    * ``window_s``: the GLR's window; for either test, the time within which the step reported
+      as a residual's trip level trips it (:meth:`AnalyticBaseline.trip_levels`).
+    * ``warmup_s``: the start of every run, ignored (the estimators settle).
+    * ``reference_end_s``: end of the fault-free reference stretch that fixes each run's level
+      (``> warmup_s``; faults must start after it).
+    * ``target_false_alarms_per_hour``: the joint rate the trips are allocated for.
+    * ``hold_samples``: samples the score must stay at 1 or above to count as an alarm in that
+      allocation (the benchmark's persistence).
+    * ``response_window_s``: the average that makes the response vector and the magnitude.
+    * ``settle_s``: time after a training fault's onset before its response joins its class.
+    * ``pattern_ridge``: added to each class's second moment of unit response vectors, as a
+      share of its trace (a direction no training fault took stays possible, if unlikely).
+    * ``z_limit``: bound on ``|z|``.
+    * ``min_scale``: floor of every residual's spread, in the residual's unit.
+    """
+
+    statistic: str = "cusum"
+    cusum_drift: float = 2.0
+    window_s: float = 3.0
+    warmup_s: float = 1.0
+    reference_end_s: float = 3.0
+    target_false_alarms_per_hour: float = 1.0
+    hold_samples: int = 3
+    response_window_s: float = 5.0
+    settle_s: float = 1.0
+    pattern_ridge: float = 1e-4
+    z_limit: float = 1e3
+    min_scale: float = 1e-9
 
     def __post_init__(self) -> None:
         if self.statistic not in STATISTICS:
             raise ValueError(
                 f"AnalyticConfig.statistic must be one of {STATISTICS}, got {self.statistic!r}"
             )
-        if self.decision not in DECISIONS:
+        for name in (
+            "window_s",
+            "target_false_alarms_per_hour",
+            "response_window_s",
+            "pattern_ridge",
+            "z_limit",
+            "min_scale",
+        ):
+            _check_number(name, getattr(self, name), 0.0, strict=True)
+        for name in ("cusum_drift", "warmup_s", "settle_s"):
+            _check_number(name, getattr(self, name), 0.0, strict=False)
+        _check_number("reference_end_s", self.reference_end_s, self.warmup_s, strict=True)
+        if (
+            isinstance(self.hold_samples, bool)
+            or not isinstance(self.hold_samples, int)
+            or self.hold_samples < 1
+        ):
             raise ValueError(
-                f"AnalyticConfig.decision must be one of {DECISIONS}, got {self.decision!r}"
+                f"AnalyticConfig.hold_samples must be an integer >= 1, got {self.hold_samples!r}"
             )
-        for name in ("target_false_alarms_per_hour", "dt", "smoothing_s", "block_s", "min_scale"):
-            value = getattr(self, name)
-            if not math.isfinite(value) or value <= 0.0:
-                raise ValueError(f"AnalyticConfig.{name} must be positive, got {value!r}")
-        for name in ("warmup_s", "bias_allowance", "cusum_drift", "exoneration_delay_s"):
-            value = getattr(self, name)
-            if not math.isfinite(value) or value < 0.0:
-                raise ValueError(f"AnalyticConfig.{name} must be >= 0, got {value!r}")
-        for name in ("persistence_steps", "isolation_persistence_steps", "max_cardinality"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"AnalyticConfig.{name} must be an integer >= 1")
-
-    @property
-    def warmup_steps(self) -> int:
-        """Samples ignored at the start of a run."""
-        return int(round(self.warmup_s / self.dt))
 
 
-@dataclass(frozen=True)
-class Diagnosis:
-    """Per-step output of :meth:`AnalyticIsolator.diagnose` for one run of ``T`` steps."""
-
-    classes: tuple[str, ...]  # the columns of ``candidates``
-    score: np.ndarray  # (T,) largest statistic / threshold over the residuals (> 1: alarm)
-    alarms: np.ndarray  # (T, R) bool
-    detected: np.ndarray  # (T,) bool
-    candidates: np.ndarray  # (T, C) bool, the diagnosis set
-    decisions: np.ndarray  # (T,) str: no_fault, unknown or a class
-
-    @property
-    def detection_step(self) -> int | None:
-        """First alarmed step, or None."""
-        hits = np.flatnonzero(self.detected)
-        return int(hits[0]) if hits.size else None
-
-
-def _class_columns(
-    signature: SignatureMatrix, names: Sequence[str]
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """``(R, C)`` 0/1 columns and strengths of the classes, rows in the order of ``names``."""
-    merged = signature.merged().for_residuals(names)
-    missing = set(FAULT_CLASSES) - set(merged.modes)
-    if missing:
-        raise ValueError(f"the signature lacks the classes {sorted(missing)}")
-    columns = [merged.modes.index(c) for c in FAULT_CLASSES]
-    strength = None if merged.strength is None else merged.strength[:, columns]
-    return merged.matrix[:, columns].astype(bool), strength
+def cusum(z: np.ndarray, drift: float) -> np.ndarray:
+    """Two-sided CUSUM along axis 1 of ``z`` ``(E, T, R)``: ``max(g+, g-)`` with
+    ``g+ = max(0, g+ + z - drift)``, ``g- = max(0, g- - z - drift)``, both starting at 0."""
+    steps = np.ascontiguousarray(np.moveaxis(z, 1, 0))  # (T, E, R): one row per sample
+    up = np.zeros(steps.shape[1:], dtype=steps.dtype)
+    down = np.zeros_like(up)
+    out = np.empty_like(steps)
+    for t, row in enumerate(steps):
+        up += row
+        up -= drift
+        np.maximum(up, 0.0, out=up)
+        down -= row
+        down -= drift
+        np.maximum(down, 0.0, out=down)
+        np.maximum(up, down, out=out[t])
+    return np.moveaxis(out, 0, 1)
 
 
-def _gumbel_quantile(maxima: np.ndarray, p_exceed: float) -> np.ndarray:
-    """Level a Gumbel fit (by moments) of ``maxima`` ``(n, R)`` exceeds with probability
-    ``p_exceed``."""
-    beta = np.sqrt(6.0) / math.pi * maxima.std(axis=0)
-    mu = maxima.mean(axis=0) - EULER_GAMMA * beta
-    return mu - beta * math.log(-math.log1p(-min(p_exceed, 0.5)))
+def window_sum(x: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Causal sums of ``x`` ``(E, T, R)`` over the last ``n`` samples along axis 1 (accumulated
+    in float64), and the number of samples each holds ``(T,)`` (fewer than ``n`` at the start)."""
+    total = np.cumsum(x, axis=1, dtype=np.float64)
+    out = total.copy()
+    out[:, n:] -= total[:, :-n]
+    return out, np.minimum(np.arange(1, x.shape[1] + 1), n).astype(np.float64)
 
 
-def _offset_spread(offsets: np.ndarray) -> np.ndarray:
-    """Spread of the runs' offsets ``(n_runs, R)``: their standard deviation, raised to its 95 %
-    upper confidence bound (chi-square, n - 1 degrees of freedom) since a few runs are few draws
-    of the sensor biases."""
-    n = len(offsets)
-    if n < 2:
-        return np.zeros(offsets.shape[1])
-    return offsets.std(axis=0, ddof=1) * math.sqrt((n - 1) / chi2.ppf(0.05, n - 1))
+def window_glr(z: np.ndarray, n: int) -> np.ndarray:
+    """Windowed GLR of a mean change ``(E, T, R)``: ``|sum of the last n samples of z|`` over
+    the square root of the samples summed."""
+    total, count = window_sum(z, n)
+    return (np.abs(total) / np.sqrt(count)[None, :, None]).astype(z.dtype)
 
 
-class AnalyticIsolator:
-    """Residual evaluation and signature-matrix isolation, calibrated on fault-free runs.
+def window_mean(x: np.ndarray, n: int) -> np.ndarray:
+    """Causal mean of ``x`` ``(E, T, R)`` over the last ``n`` samples along axis 1."""
+    total, count = window_sum(x, n)
+    return (total / count[None, :, None]).astype(x.dtype)
 
-    ``signature``: which residuals may respond to each mode (0/1); ``response``: an empirical
-    matrix with ``strength`` and ``scale`` saying how far a moderate fault moves each residual
-    (default: every possible response is expected).
-    """
 
-    def __init__(
-        self,
-        signature: SignatureMatrix,
-        config: AnalyticConfig | None = None,
-        response: SignatureMatrix | None = None,
-    ) -> None:
+def _chunks(n: int) -> list[slice]:
+    """Slices of ``CHUNK`` episodes covering ``n``."""
+    return [slice(start, min(start + CHUNK, n)) for start in range(0, n, CHUNK)]
+
+
+def _sample_period(time: np.ndarray) -> float:
+    """The grid's sample period [s]."""
+    if time.ndim != 1 or len(time) < 2 or not np.all(np.diff(time) > 0):
+        raise ValueError("time must be an increasing (T,) grid of at least two samples")
+    return float(np.median(np.diff(time)))
+
+
+def _onsets(episodes: list[dict]) -> np.ndarray:
+    """``(E,)`` fault onsets [s], inf for a fault-free episode."""
+    return np.array([e["onset"] if e["fault_class"] != NO_FAULT else np.inf for e in episodes])
+
+
+class AnalyticBaseline:
+    """Structured-residual isolation: deviations from each run's level, normalised at the
+    operating point, a two-sided test per residual, jointly allocated trips, and each class's
+    response pattern (see the module docstring)."""
+
+    name = "analytic"
+
+    def __init__(self, config: AnalyticConfig | None = None) -> None:
         self.config = config or AnalyticConfig()
-        if response is not None and (response.strength is None or response.scale is None):
+        self.residual_names: tuple[str, ...] = ()  # empty until fitted
+        self.sample_period = 0.0  # s
+        self.weight = np.empty(0)  # (R,) share of the reference level subtracted
+        self.location = np.empty(0)  # (R,) median of d, residual units
+        self.scale = np.empty(0)  # (R,) robust spread of d, residual units
+        self.trips = np.empty(0)  # (R,) trips of the statistic, normalised units
+        self.factors = np.empty((0, 0))  # (R, C * R): [L_1 ... L_C], L_c L_c' = S_c^-1
+        self.log_det = np.empty(0)  # (C,) log det S_c
+        self.seen = np.empty(0, dtype=bool)  # (C,) classes with a pattern (others never named)
+        self.magnitude_rows: dict[int, list[int]] = {}  # class -> residuals summed for its size
+        self._trip_rows: list[dict] = []
+
+    # -- fitting ----------------------------------------------------------------------------
+
+    def fit(self, train: Episodes, validation: Episodes) -> None:
+        """Calibrate on ``train``: its fault-free samples fix weights, locations, spreads and
+        trips; its faulty episodes give each class's response pattern.  ``validation`` is not
+        read: the benchmark matches its operating point there, an independent check of the
+        trips."""
+        config = self.config
+        residuals = np.asarray(train.residuals)
+        labels = np.asarray(train.labels)
+        names = tuple(train.residual_names)
+        if residuals.ndim != 3 or labels.shape != residuals.shape[:2]:
+            raise ValueError("fit needs residuals (E, T, R) and labels (E, T)")
+        if len(names) != residuals.shape[2]:
+            raise ValueError("train.residual_names must name every residual column")
+        time = np.asarray(train.time, dtype=np.float64)
+        self.residual_names = ()
+        self.sample_period = _sample_period(time)
+        quiet = labels == 0
+        usable = quiet[:, self._reference_mask(time)].all(axis=1)  # fault-free reference
+        later = quiet & usable[:, None] & (time >= config.reference_end_s)[None, :]
+        if not later.any():
             raise ValueError(
-                "AnalyticIsolator.response needs an empirical matrix with strength and scale"
+                "fit needs training episodes fault-free through the reference stretch "
+                f"(to {config.reference_end_s} s) and beyond"
             )
-        self.signature = signature
-        self.response = response
-        self.names: tuple[str, ...] = ()
-        self.location = self.scale = self.allowance = self.thresholds = np.empty(0)
-        self.may = np.empty((0, 0), dtype=bool)
+        self._fit_normalisation(residuals, time, later)
+        onsets = _onsets(train.episodes)
+        acting = (labels > 0) & (time[None, :] >= onsets[:, None] + config.settle_s)
+        statistic, response, deviation_end = self._evaluate_all(residuals, time, acting)
+        self.trips = self._allocate_trips(statistic, quiet)
+        detected = self._score(statistic)[acting] > 1.0
+        self._fit_patterns(response, labels[acting] - 1, detected)
+        self.magnitude_rows = _magnitude_rows(names)
+        self._trip_rows = self._trip_level_rows(names, deviation_end, train.episodes)
+        self.residual_names = names
 
-    # -- calibration ------------------------------------------------------------------------
+    def _reference_mask(self, time: np.ndarray) -> np.ndarray:
+        """``(T,)`` the samples of the reference stretch."""
+        reference = (time >= self.config.warmup_s) & (time < self.config.reference_end_s)
+        if not reference.any():
+            raise ValueError(
+                f"no sample lies in the reference stretch [{self.config.warmup_s}, "
+                f"{self.config.reference_end_s}) s"
+            )
+        return reference
 
-    def fit(
-        self, nominal_residuals: Sequence[np.ndarray], names: Sequence[str]
-    ) -> AnalyticIsolator:
-        """Calibrate location, scale, allowances and thresholds on fault-free runs ``(T_n, R)``."""
-        names = tuple(names)
-        runs = [np.asarray(r, dtype=np.float64) for r in nominal_residuals]
-        if not runs or any(r.ndim != 2 or r.shape[1] != len(names) for r in runs):
-            raise ValueError(f"fit needs a list of (T, {len(names)}) residual arrays")
-        warm = self.config.warmup_steps
-        if any(len(r) <= warm for r in runs):
-            raise ValueError("every calibration run must be longer than the warm-up")
-        samples = np.concatenate([r[warm:] for r in runs])
-        if not np.all(np.isfinite(samples)):
-            raise ValueError("calibration residuals must be finite")
-        self.names = names
-        self.location = np.median(samples, axis=0)
-        self.scale = robust_scale(samples, floor=self.config.min_scale)
-        z_runs = [self.normalise(r) for r in runs]
-        offsets = np.array([np.median(z[warm:], axis=0) for z in z_runs])
-        self.allowance = self.config.bias_allowance * _offset_spread(offsets)
-        block = max(1, int(round(self.config.block_s / self.config.dt)))
-        block_maxima, run_maxima, run_steps = [], [], []
-        for z, offset in zip(z_runs, offsets, strict=True):
-            stat = self._statistic(z - offset, np.zeros(len(names)))[warm:]
-            n_blocks = len(stat) // block
-            block_maxima.append(stat[: n_blocks * block].reshape(n_blocks, block, -1).max(axis=1))
-            run_maxima.append(stat.max(axis=0))
-            run_steps.append(len(stat))
-        block_maxima = np.concatenate(block_maxima)
-        if len(block_maxima) < 2 or len(runs) < 2:
-            raise ValueError("calibration needs two runs and two blocks of block_s")
-        rate = self.config.target_false_alarms_per_hour / len(names)  # per residual, per hour
-        hours = self.config.dt / 3600.0
-        self.thresholds = np.maximum.reduce(
+    def _steps(self, seconds: float) -> int:
+        """Samples in ``seconds`` (at least one)."""
+        return max(1, int(round(seconds / self.sample_period)))
+
+    def _fit_normalisation(
+        self, residuals: np.ndarray, time: np.ndarray, later: np.ndarray
+    ) -> None:
+        """Weights ``w`` (least squares of each ``later`` fault-free sample on its run's
+        reference level), then median and robust spread of ``r - w L`` over those samples."""
+        rows = np.flatnonzero(later.any(axis=1))
+        level = residuals[:, self._reference_mask(time)][rows].mean(axis=1, dtype=np.float64)
+        counts = later[rows].sum(axis=1).astype(np.float64)  # (E',)
+        sums = np.stack([residuals[e][later[e]].sum(axis=0, dtype=np.float64) for e in rows])
+        n = counts.sum()
+        mean_r = sums.sum(axis=0) / n
+        mean_level = (counts[:, None] * level).sum(axis=0) / n
+        covariance = (level * sums).sum(axis=0) / n - mean_level * mean_r
+        variance = (counts[:, None] * level**2).sum(axis=0) / n - mean_level**2
+        ratio = np.divide(covariance, variance, out=np.zeros_like(covariance), where=variance > 0)
+        self.weight = np.clip(ratio, 0.0, 1.0)
+        samples = np.concatenate(  # (R, N): a residual's samples contiguous, for the medians
             [
-                _gumbel_quantile(block_maxima, rate * block * hours),
-                _gumbel_quantile(np.array(run_maxima), rate * np.mean(run_steps) * hours),
-                block_maxima.max(axis=0),
-                np.full(len(names), 1e-12),
-            ]
+                (residuals[e][later[e]] - self.weight * level[k]).astype(np.float32).T
+                for k, e in enumerate(rows)
+            ],
+            axis=1,
         )
-        self.may, _ = _class_columns(self.signature, self.names)
-        return self
+        if not np.all(np.isfinite(samples)):
+            raise ValueError("the fault-free training residuals must be finite")
+        location = np.median(samples, axis=1)
+        spread = 1.4826 * np.median(np.abs(samples - location[:, None]), axis=1)
+        self.location = location.astype(np.float64)
+        self.scale = np.maximum(np.nan_to_num(spread), self.config.min_scale)
 
-    @property
-    def expected(self) -> np.ndarray:
-        """``(R, C)`` residuals expected to trip the detector under each class (from
-        ``response`` and the current thresholds); every possible one without ``response``."""
-        if self.response is None:
-            return self.may
-        _, strength = _class_columns(self.response, self.names)
-        scale = self.response.for_residuals(self.names).scale
-        shift = strength * (scale / self.scale)[:, None]
-        return self.may & (shift > self.trip_level()[:, None])
+    def _deviation(self, residuals: np.ndarray, time: np.ndarray) -> np.ndarray:
+        """``d - mu`` ``(E, T, R)`` float32, in the residuals' units (causal)."""
+        residuals = np.asarray(residuals, dtype=np.float64)
+        reference = self._reference_mask(time).astype(np.float64)
+        level = np.cumsum(residuals * reference[None, :, None], axis=1)
+        level /= np.maximum(np.cumsum(reference), 1.0)[None, :, None]
+        return (residuals - self.weight * level - self.location).astype(np.float32)
 
-    def trip_level(self) -> np.ndarray:
-        """Size of a step in ``z`` [robust-scale units] that trips each residual's detector
-        within ``exoneration_delay_s``."""
-        if self.config.statistic == "threshold":
-            return self.allowance + self.thresholds
-        steps = max(1.0, self.config.exoneration_delay_s / self.config.dt)
-        return self.config.cusum_drift + self.allowance + self.thresholds / steps
+    def _normalised(self, deviation: np.ndarray, time: np.ndarray) -> np.ndarray:
+        """``z`` from the deviation: zero in the warm-up, NaN -> ``+z_limit``, clipped."""
+        limit = self.config.z_limit
+        z = np.nan_to_num(deviation / self.scale.astype(np.float32), nan=limit)
+        z[:, time < self.config.warmup_s] = 0.0
+        return np.clip(z, -limit, limit, out=z)
+
+    def _statistic(self, z: np.ndarray) -> np.ndarray:
+        """The per-residual test statistic ``(E, T, R)``, normalised units."""
+        if self.config.statistic == "cusum":
+            return cusum(z, self.config.cusum_drift)
+        return window_glr(z, self._steps(self.config.window_s))
+
+    def _score(self, statistic: np.ndarray, trips: np.ndarray | None = None) -> np.ndarray:
+        """``max_i statistic_i / trip_i`` ``(E, T)``."""
+        trips = (self.trips if trips is None else trips).astype(np.float32)
+        score = np.empty(statistic.shape[:2])
+        for part in _chunks(len(statistic)):
+            score[part] = (statistic[part] / trips).max(axis=2)
+        return score
+
+    def _evaluate_all(
+        self, residuals: np.ndarray, time: np.ndarray, acting: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The statistic ``(E, T, R)`` (float32) of every episode, the response vectors at the
+        ``acting`` samples ``(N, R)``, and the deviation averaged over the last response window
+        ``(E, R)`` (residual units)."""
+        statistic = np.empty(residuals.shape, dtype=np.float32)
+        response = []
+        deviation_end = np.empty((residuals.shape[0], residuals.shape[2]))
+        n_response = self._steps(self.config.response_window_s)
+        for part in _chunks(len(residuals)):
+            deviation = self._deviation(residuals[part], time)
+            z = self._normalised(deviation, time)
+            statistic[part] = self._statistic(z)
+            response.append(window_mean(z, n_response)[acting[part]])
+            deviation_end[part] = deviation[:, -n_response:].mean(axis=1)
+        return statistic, np.concatenate(response), deviation_end
+
+    def _allocate_trips(self, statistic: np.ndarray, quiet: np.ndarray) -> np.ndarray:
+        """Trips at one exceedance count for every residual: the largest count at which the
+        held score alarms at most at the target rate on the ``quiet`` (fault-free) samples."""
+        hold = self.config.hold_samples
+        values = np.ascontiguousarray(statistic[quiet].T)  # (R, N)
+        n = values.shape[1]
+        n_top = max(1, min(n, math.ceil(MAX_EXCEEDANCE * n)))
+        values.partition(n - n_top, axis=1)
+        tail = -np.sort(-values[:, -n_top:].T, axis=0)  # each residual's n_top largest, descending
+        hours = quiet.sum() * self.sample_period / 3600.0
+        allowed = self.config.target_false_alarms_per_hour * hours
+
+        def trips_at(count: int) -> np.ndarray:
+            """Each residual's trip with ``count`` fault-free samples at or above it."""
+            top = np.nextafter(tail[0], np.inf) if count == 0 else tail[count - 1]
+            return np.maximum(top, MIN_TRIP)
+
+        def alarms(count: int) -> int:
+            """Runs whose held score reaches 1 while no fault acts."""
+            score = np.where(quiet, self._score(statistic, trips_at(count)), -np.inf)
+            held = score[:, hold - 1 :]
+            for lag in range(1, hold):
+                held = np.minimum(held, score[:, hold - 1 - lag : -lag])
+            return int((held >= 1.0).any(axis=1).sum())
+
+        low, high = 0, n_top  # alarms(low) == 0: no fault-free sample reaches its trip
+        if alarms(high) <= allowed:
+            low = high
+        while high - low > 1:
+            middle = (low + high) // 2
+            low, high = (middle, high) if alarms(middle) <= allowed else (low, middle)
+        return trips_at(low)
+
+    def _fit_patterns(self, vectors: np.ndarray, classes: np.ndarray, detected: np.ndarray) -> None:
+        """Each class's second moment of its unit response ``vectors`` ``(N, R)`` (those the
+        detector sees, or all where it sees none), kept as the precision factor and
+        log-determinant of its angular Gaussian; ``classes`` ``(N,)`` index ``FAULT_CLASSES``."""
+        n_residuals = vectors.shape[1]
+        norms = np.linalg.norm(vectors, axis=1)
+        keep = norms > 0
+        vectors, classes, detected = (
+            vectors[keep] / norms[keep, None],
+            classes[keep],
+            detected[keep],
+        )
+        factors = np.zeros((len(FAULT_CLASSES), n_residuals, n_residuals))
+        self.log_det = np.zeros(len(FAULT_CLASSES))
+        self.seen = np.zeros(len(FAULT_CLASSES), dtype=bool)
+        ridge = self.config.pattern_ridge / n_residuals * np.eye(n_residuals)
+        for c in range(len(FAULT_CLASSES)):
+            mine = classes == c
+            chosen = vectors[mine & detected] if (mine & detected).any() else vectors[mine]
+            if not len(chosen):
+                continue
+            moment = chosen.T.astype(np.float64) @ chosen / len(chosen) + ridge
+            factors[c] = np.linalg.cholesky(np.linalg.inv(moment))
+            self.log_det[c] = np.linalg.slogdet(moment)[1]
+            self.seen[c] = True
+        if not self.seen.any():
+            raise ValueError("fit needs faulty training episodes (labels > 0) beyond settle_s")
+        self.factors = factors.transpose(1, 0, 2).reshape(n_residuals, -1)
+
+    def _trip_level_rows(
+        self, names: Sequence[str], deviation_end: np.ndarray, episodes: list[dict]
+    ) -> list[dict]:
+        """Each residual's trip level beside the smallest training step fault it must catch,
+        both in its unit: among the classes whose structural column holds it and whose training
+        steps move it by more than its nominal spread (median; the empirical signature's rule),
+        the least deviation a class's smallest step causes there (that step's size times the
+        residual's median deviation per unit of fault over the class's steps)."""
+        signature = structural_signature(names).merged()
+        holds = signature.matrix[:, [signature.modes.index(c) for c in FAULT_CLASSES]] > 0
+        smallest = np.full((len(names), len(FAULT_CLASSES)), np.nan)
+        for c, fault in enumerate(FAULT_CLASSES):
+            steps = [
+                k
+                for k, e in enumerate(episodes)
+                if e["fault_class"] == fault and e.get("profile") == "step" and e["magnitude"]
+            ]
+            if not steps:
+                continue
+            size = np.abs([episodes[k]["magnitude"] for k in steps])
+            moved = np.abs(deviation_end[steps])
+            responds = holds[:, c] & (np.median(moved, axis=0) > self.scale)
+            per_unit = np.median(moved / size[:, None], axis=0)
+            smallest[:, c] = np.where(responds, per_unit * size.min(), np.nan)
+        trip_level = self._step_trip() * self.scale
+        rows = []
+        for i, name in enumerate(names):
+            known = np.flatnonzero(np.isfinite(smallest[i]))
+            least = int(known[np.argmin(smallest[i, known])]) if known.size else None
+            rows.append(
+                {
+                    "name": name,
+                    "trip_level": float(trip_level[i]),
+                    "smallest_fault": None if least is None else float(smallest[i, least]),
+                    "smallest_fault_class": None if least is None else FAULT_CLASSES[least],
+                }
+            )
+        return rows
+
+    def _step_trip(self) -> np.ndarray:
+        """``(R,)`` the sustained step of ``z`` [normalised units] that brings each residual's
+        statistic to its trip ``window_s`` after it starts."""
+        n = self._steps(self.config.window_s)
+        if self.config.statistic == "cusum":
+            return self.config.cusum_drift + self.trips / n
+        return self.trips / math.sqrt(n)
 
     # -- evaluation -------------------------------------------------------------------------
 
-    def normalise(self, residuals: np.ndarray) -> np.ndarray:
-        """``(r - location) / scale``, zero during the warm-up (NaN -> inf: a failed estimate
-        is an alarm)."""
-        z = (np.asarray(residuals, dtype=np.float64) - self.location) / self.scale
-        z[: self.config.warmup_steps] = 0.0
-        return np.nan_to_num(z, nan=np.inf)
+    def trip_levels(self) -> list[dict]:
+        """Per residual: ``name``; ``trip_level``, the sustained step of its deviation that
+        trips it within ``window_s`` at score 1 (the benchmark's threshold on the score scales
+        it); ``smallest_fault``, the deviation there of the smallest training step fault it must
+        catch (of the classes its structural column holds that visibly move it; None where
+        none does); and that fault's ``smallest_fault_class``.  Both in the residual's unit."""
+        if not self.residual_names:
+            raise RuntimeError("call AnalyticBaseline.fit() before trip_levels()")
+        return [dict(row) for row in self._trip_rows]
 
-    def _statistic(self, z: np.ndarray, allowance: np.ndarray) -> np.ndarray:
-        config = self.config
-        if config.statistic == "threshold":
-            alpha = 1.0 - math.exp(-config.dt / config.smoothing_s)
-            smooth = np.abs(lfilter([alpha], [1.0, alpha - 1.0], z, axis=0)) - allowance
-            n = config.persistence_steps
-            padded = np.concatenate([np.zeros((n - 1, z.shape[1])), smooth])
-            return np.maximum(sliding_window_view(padded, n, axis=0).min(axis=-1), 0.0)
-        k = config.cusum_drift + allowance
-        up = np.zeros(z.shape[1])
-        down = np.zeros(z.shape[1])
-        out = np.empty_like(z)
-        for t, row in enumerate(z):
-            up = np.maximum(0.0, up + row - k)
-            down = np.maximum(0.0, down - row - k)
-            out[t] = np.maximum(up, down)
-        return out
+    def name_classes(self, response: np.ndarray) -> np.ndarray:
+        """The most likely class (index into ``FAULT_CLASSES``) of each response vector ``x``
+        ``(..., R)`` under the classes' angular Gaussians,
+        ``argmax_c -log det(S_c) / 2 - R / 2 log(x' S_c^-1 x)``."""
+        if not self.seen.any():
+            raise RuntimeError("call AnalyticBaseline.fit() before name_classes()")
+        flat = np.asarray(response, dtype=np.float32).reshape(-1, response.shape[-1])
+        factors = self.factors.astype(np.float32)  # float32 names the same classes, faster
+        n_residuals = flat.shape[1]
+        prior = -0.5 * self.log_det
+        named = np.empty(len(flat), dtype=np.int64)
+        for start in range(0, len(flat), PATTERN_ROWS):
+            rows = flat[start : start + PATTERN_ROWS]
+            projected = (rows @ factors).reshape(len(rows), len(FAULT_CLASSES), n_residuals)
+            quadratic = np.square(projected, out=projected).sum(axis=-1, dtype=np.float64)
+            with np.errstate(divide="ignore", invalid="ignore"):  # x = 0: the classes tie
+                likelihood = prior - 0.5 * n_residuals * np.log(quadratic)
+            likelihood[:, ~self.seen] = -np.inf
+            named[start : start + PATTERN_ROWS] = np.argmax(likelihood, axis=1)
+        return named.reshape(response.shape[:-1])
 
-    def statistic(self, residuals: np.ndarray) -> np.ndarray:
-        """The per-residual detection statistic ``(T, R)``, compared with ``thresholds``."""
-        return self._statistic(self.normalise(residuals), self.allowance)
+    def output(self, arrays: Episodes) -> IsolatorOutput:
+        """Causal score ``(E, T)`` (``max_i statistic_i / trip_i``), the most likely class of
+        the response vector, and the magnitude of input and process classes (V, N m; NaN for
+        sensor classes)."""
+        if not self.residual_names:
+            raise RuntimeError("call AnalyticBaseline.fit() before output()")
+        residuals = np.asarray(arrays.residuals)
+        if residuals.ndim != 3 or tuple(arrays.residual_names) != self.residual_names:
+            raise ValueError("output needs (E, T, R) residuals named as the training ones")
+        time = np.asarray(arrays.time, dtype=np.float64)
+        if not math.isclose(_sample_period(time), self.sample_period, rel_tol=1e-6):
+            raise ValueError(
+                f"output needs the training's sample period {self.sample_period} s, got "
+                f"{_sample_period(time)} s"
+            )
+        shape = residuals.shape[:2]
+        score, classes = np.empty(shape), np.empty(shape, dtype=np.int64)
+        magnitude = np.full(shape, np.nan)
+        n_response = self._steps(self.config.response_window_s)
+        for part in _chunks(len(residuals)):
+            deviation = self._deviation(residuals[part], time)
+            z = self._normalised(deviation, time)
+            score[part] = self._score(self._statistic(z))
+            classes[part] = named = self.name_classes(window_mean(z, n_response))
+            for c, rows in self.magnitude_rows.items():
+                size = window_mean(deviation[..., rows], n_response).sum(axis=-1)
+                magnitude[part] = np.where(named == c, size, magnitude[part])
+        return IsolatorOutput(score, classes, magnitude)
 
-    def detection_score(self, residuals: np.ndarray) -> np.ndarray:
-        """``max_i statistic_i / threshold_i`` per step ``(T,)``: the detector alarms above 1."""
-        return (self.statistic(residuals) / self.thresholds).max(axis=1)
 
-    # -- decisions --------------------------------------------------------------------------
-
-    def diagnose(self, residuals: np.ndarray) -> Diagnosis:
-        """Alarms, diagnosis sets and decisions for one run ``(T, R)`` of residuals."""
-        if not self.names:
-            raise RuntimeError("call AnalyticIsolator.fit() before diagnose()")
-        residuals = np.asarray(residuals, dtype=np.float64)
-        if residuals.ndim != 2 or residuals.shape[1] != len(self.names):
-            raise ValueError(f"diagnose needs a (T, {len(self.names)}) residual array")
-        ratio = self.statistic(residuals) / self.thresholds
-        alarms = ratio > 1.0
-        if self.config.latch:
-            alarms = np.logical_or.accumulate(alarms, axis=0)
-        detected = alarms.any(axis=1)
-        n_steps = len(residuals)
-        candidates = np.zeros((n_steps, len(FAULT_CLASSES)), dtype=bool)
-        first = np.flatnonzero(detected)
-        delay = int(round(self.config.exoneration_delay_s / self.config.dt))
-        exonerate_from = first[0] + delay if first.size else n_steps
-        expected = self.expected
-        cache: dict[tuple[bytes, bool], np.ndarray] = {}
-        for t in first:
-            key = (alarms[t].tobytes(), bool(t >= exonerate_from))
-            if key not in cache:
-                cache[key] = self._candidates(alarms[t], expected if key[1] else None)
-            candidates[t] = cache[key]
-        decisions = np.where(detected, UNKNOWN, NO_FAULT).astype(object)
-        run_length = 0
-        for t in range(n_steps):
-            single = candidates[t].sum() == 1
-            same = t > 0 and np.array_equal(candidates[t], candidates[t - 1])
-            run_length = run_length + 1 if single and same else int(single)
-            if run_length >= self.config.isolation_persistence_steps:
-                decisions[t] = FAULT_CLASSES[int(np.argmax(candidates[t]))]
-        return Diagnosis(
-            classes=FAULT_CLASSES,
-            score=ratio.max(axis=1),
-            alarms=alarms,
-            detected=detected,
-            candidates=candidates,
-            decisions=decisions.astype(str),
-        )
-
-    def _candidates(self, alarmed: np.ndarray, expected: np.ndarray | None) -> np.ndarray:
-        """Diagnosis set for one alarm pattern; ``expected`` is given once exoneration applies."""
-        if self.config.decision == "column_matching":
-            distance = (~self.may[alarmed]).sum(axis=0)
-            if expected is not None:
-                distance = distance + expected[~alarmed].sum(axis=0)
-            return distance == distance.min()
-        consistent = self.may[alarmed].all(axis=0)
-        if consistent.any():
-            return consistent
-        return self._hitting_set_classes(self.may[alarmed])
-
-    def _hitting_set_classes(self, conflicts: np.ndarray) -> np.ndarray:
-        """Classes in any minimal hitting set (<= max_cardinality) of the conflict rows."""
-        conflicts = np.unique(conflicts, axis=0)
-        found: list[tuple[int, ...]] = []
-        for size in range(1, self.config.max_cardinality + 1):
-            for combo in itertools.combinations(range(conflicts.shape[1]), size):
-                if any(set(f) <= set(combo) for f in found):
-                    continue
-                if conflicts[:, list(combo)].any(axis=1).all():
-                    found.append(combo)
-        out = np.zeros(conflicts.shape[1], dtype=bool)
-        for combo in found:
-            out[list(combo)] = True
-        return out
+def _magnitude_rows(names: Sequence[str]) -> dict[int, list[int]]:
+    """Per input or process class (index into ``FAULT_CLASSES``), the residuals whose summed
+    deviation is its size (classes whose residuals are missing from ``names`` get none)."""
+    rows = {}
+    for c, fault in enumerate(FAULT_CLASSES):
+        if fault.startswith("input."):
+            wanted = [f"{fault}:{VOLTAGE_ESTIMATE}"]
+        elif fault.startswith("process."):
+            modes = [m for m, merged in MERGED_MODES.items() if merged == fault] or [fault]
+            wanted = [f"{mode}:{TORQUE_ESTIMATE}" for mode in modes]
+        else:
+            continue
+        if all(name in names for name in wanted):
+            rows[c] = [list(names).index(name) for name in wanted]
+    return rows

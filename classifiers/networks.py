@@ -95,10 +95,10 @@ class RecurrentClassifier(nn.Module):
         return self.head(features)
 
 
-def build_model(kind: str, n_residuals: int, n_classes: int) -> nn.Module:
-    """A fresh model of ``kind`` (``cnn`` or ``gru``)."""
+def build_model(kind: str, n_residuals: int, n_classes: int, width: int = 64) -> nn.Module:
+    """A fresh model of ``kind`` (``cnn`` or ``gru``), ``width`` channels or state units."""
     if kind == "cnn":
-        return CausalConvClassifier(n_residuals, n_classes)
+        return CausalConvClassifier(n_residuals, n_classes, channels=width)
     if kind == "gru":
-        return RecurrentClassifier(n_residuals, n_classes)
+        return RecurrentClassifier(n_residuals, n_classes, hidden=width)
     raise ValueError(f"model kind must be one of {', '.join(MODEL_KINDS)}; got {kind!r}")

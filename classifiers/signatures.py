@@ -29,10 +29,9 @@ zero).  It is derived two ways:
 :func:`compare_signatures` lists where they disagree; :func:`signature_report` prints it.
 
 Which view each decision uses: isolability and the class merges use the structural matrix
-(magnitude-free, and a structural zero is a guarantee).  ``classifiers.analytic`` reads a column
-as "cannot / may / is expected to respond": *may* is structural OR empirical (any alarm outside
-it rejects a fault, so a zero must be safe in both views), *expected* is the empirical response
-large enough to trip the calibrated detector (only such a residual, staying silent, exonerates).
+(magnitude-free, and a structural zero is a guarantee); it also says which faults each residual
+must catch in the analytic baseline's trip report.  ``classifiers.analytic`` isolates by response
+patterns learned from training faults, not by these 0/1 columns (its docstring says why).
 """
 
 from __future__ import annotations

@@ -1,166 +1,306 @@
-"""The analytic baseline: calibration, evaluation, both decision rules, the paper's faults."""
+"""The analytic baseline (classifiers.analytic), against independent references, on synthetic
+residual arrays built here (white noise of a known spread per residual, with run offsets and
+faults that shift exactly the residuals of their structural column)."""
 
 from __future__ import annotations
 
-import json
+import math
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from scipy.optimize import brentq
+from scipy.stats import binom, norm
 
-from classifiers.analytic import AnalyticConfig, AnalyticIsolator
-from classifiers.signatures import SignatureMatrix, empirical_signature, structural_signature
-from rover_fdir_env import Fault, ResidualSuite, Scenario, SensorNoise, SuiteConfig, simulate_batch
-from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT, fault_class
-from training.metrics import EpisodeRecord, evaluate
-
-NAMES = ResidualSuite().names
-MODEL_NAMES = tuple(n for n in NAMES if not n.endswith("-redundant"))
-"""The model-based residuals alone: the synthetic tests below exercise the decision logic on
-them, with the redundant estimator's rows (which also see encoder faults) left out."""
-PAPER_FAULTS = (
-    Fault("output", "accel_x", 0.5, onset=15.0),
-    Fault("input", "voltage_left", 1.0, onset=15.0),
-    Fault("process", "torque_left", 0.05, onset=15.0),
+from classifiers.analytic import (
+    TORQUE_ESTIMATE,
+    VOLTAGE_ESTIMATE,
+    AnalyticBaseline,
+    AnalyticConfig,
+    cusum,
+    window_glr,
+    window_mean,
 )
-# Stated figures (realistic sensor noise, 10 fault-free calibration runs, 30 s episodes).
-DETECTION_DELAY_S = 0.2
-ISOLATION_DELAY_S = 1.0
+from classifiers.protocol import Isolator
+from classifiers.signatures import structural_signature
+from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
+from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
+from training.operating_point import decisions, persistent
+
+NAMES = ResidualSuite(SuiteConfig.for_measurements(True)).names  # the datasets' residuals
+R = len(NAMES)
+PERIOD = 0.1  # s, the datasets' sample period
+TIME = PERIOD * np.arange(1, 301)  # a 30 s episode
+SCALE = 10.0 ** np.random.default_rng(0).uniform(-4.0, 0.0, R)  # each residual's spread
+SIGNATURE = structural_signature(NAMES).merged()
+COLUMNS = SIGNATURE.matrix[:, [SIGNATURE.modes.index(c) for c in FAULT_CLASSES]].astype(bool)
+TWINS = {"output.position_x", "output.position_y"}  # the one pair of equal structural columns
 
 
-@pytest.fixture(scope="module")
-def signatures() -> tuple[SignatureMatrix, SignatureMatrix]:
-    empirical = empirical_signature()
-    return structural_signature(NAMES).union(empirical), empirical
+@dataclass
+class Arrays:
+    """Episodes as isolators read them (``classifiers.protocol.Episodes``)."""
+
+    residuals: np.ndarray
+    labels: np.ndarray
+    time: np.ndarray
+    residual_names: tuple[str, ...]
+    episodes: list[dict]
 
 
-@pytest.fixture(scope="module")
-def noisy_runs():
-    noise = SensorNoise.realistic()
-    calibration = [Scenario(duration=30.0, seed=s, noise=noise) for s in range(1, 11)]
-    nominal = [Scenario(duration=30.0, seed=500 + s, noise=noise) for s in range(6)]
-    faulty = [
-        Scenario(faults=(f,), duration=30.0, seed=300 + 10 * k + s, noise=noise)
-        for k, f in enumerate(PAPER_FAULTS)
-        for s in range(2)
-    ]
-    # The paper's suite on filtered derivatives: the residual list the signatures are made for.
-    runs = simulate_batch(calibration + nominal + faulty, SuiteConfig(derivatives="filter"))
-    return runs[:10], runs[10:]
+def synthetic(
+    rng: np.random.Generator,
+    faults: list[str | None],
+    offset: np.ndarray | None = None,
+    sizes: tuple[float, float] = (4.0, 10.0),
+    rows: np.ndarray | None = None,
+) -> Arrays:
+    """One episode per entry of ``faults`` (a class, or None for none) over the residuals
+    ``rows`` (default all): white noise of spread ``SCALE``, plus a run offset ``N(0, offset)``
+    spreads per residual; a fault, from an onset in [5, 20) s, shifts exactly its structural
+    column by ``s`` spreads, ``|s|`` uniform in ``sizes``, random sign (``magnitude = s``)."""
+    rows = np.arange(R) if rows is None else rows
+    n, width = len(faults), len(rows)
+    offset = np.zeros(width) if offset is None else offset
+    z = rng.standard_normal((n, len(TIME), width)) + offset * rng.standard_normal((n, 1, width))
+    labels = np.zeros((n, len(TIME)), dtype=np.int64)
+    episodes = []
+    for k, fault in enumerate(faults):
+        if fault is None:
+            episodes.append({"fault_class": NO_FAULT, "onset": None, "magnitude": 0.0})
+            continue
+        c = FAULT_CLASSES.index(fault)
+        onset = rng.uniform(5.0, 20.0)
+        size = rng.choice([-1.0, 1.0]) * rng.uniform(*sizes)
+        acting = onset <= TIME
+        z[k, acting] += size * COLUMNS[rows, c]
+        labels[k, acting] = c + 1
+        episodes.append(
+            {
+                "fault_class": fault,
+                "fault_mode": fault,
+                "onset": onset,
+                "magnitude": size,
+                "profile": "step",
+            }
+        )
+    names = tuple(NAMES[i] for i in rows)
+    return Arrays((z * SCALE[rows]).astype(np.float32), labels, TIME, names, episodes)
 
 
-def _record(run, diagnosis) -> EpisodeRecord:
-    faults = run.scenario.faults
-    classes = tuple(fault_class(f) for f in faults)
-    return EpisodeRecord(
-        run.time, diagnosis.decisions, classes, faults[0].onset if faults else None
-    )
+def _some_faults(n_each: int) -> list[str | None]:
+    return [c for c in FAULT_CLASSES for _ in range(n_each)]
 
 
-@pytest.mark.parametrize("statistic", ["threshold", "cusum"])
-def test_paper_faults_are_detected_and_isolated_with_noise(signatures, noisy_runs, statistic):
-    may, empirical = signatures
-    calibration, tests = noisy_runs
-    config = AnalyticConfig(statistic=statistic, target_false_alarms_per_hour=1.0)
-    isolator = AnalyticIsolator(may, config, response=empirical)
-    isolator.fit([r.residuals for r in calibration], NAMES)
-    records = [_record(run, isolator.diagnose(run.residuals)) for run in tests]
-    metrics = evaluate(records)
-    json.dumps(metrics, allow_nan=False)
-    assert metrics["false_alarm_rate"] == 0.0
-    assert metrics["missed_detection_rate"] == 0.0
-    assert metrics["p95_detection_delay_s"] <= DETECTION_DELAY_S
-    assert metrics["isolation_accuracy"] == 1.0
-    assert metrics["p95_isolation_delay_s"] <= ISOLATION_DELAY_S + (
-        2.5 if statistic == "cusum" else 0.0  # CUSUM: accel_x needs the exoneration delay
-    )
-    torque = [r for r in records if r.true_classes == ("process.torque_left",)]
-    assert all(r.decisions[-1] == "process.torque_left" for r in torque)
+def test_cusum_matches_the_recursion_by_hand() -> None:
+    z = np.random.default_rng(1).normal(0.5, 2.0, (2, 60, 3))
+    drift = 0.7
+    expected = np.empty_like(z)
+    for e in range(2):
+        for i in range(3):
+            up = down = 0.0
+            for t in range(60):
+                up = max(0.0, up + z[e, t, i] - drift)
+                down = max(0.0, down - z[e, t, i] - drift)
+                expected[e, t, i] = max(up, down)
+    np.testing.assert_allclose(cusum(z, drift), expected, rtol=1e-12)
 
 
-def _synthetic(rng, n_steps=1500, offset=0.0):
-    return rng.standard_normal((n_steps, len(MODEL_NAMES))) + offset
+def test_windowed_glr_and_mean_match_the_sums_by_hand() -> None:
+    z = np.random.default_rng(2).standard_normal((2, 40, 3))
+    n = 7
+    for t in range(40):
+        window = z[:, max(0, t - n + 1) : t + 1]
+        np.testing.assert_allclose(window_mean(z, n)[:, t], window.mean(axis=1), atol=1e-12)
+        np.testing.assert_allclose(
+            window_glr(z, n)[:, t], np.abs(window.sum(axis=1)) / math.sqrt(window.shape[1])
+        )
 
 
-@pytest.fixture(scope="module")
-def structural_isolator() -> AnalyticIsolator:
-    rng = np.random.default_rng(0)
-    structural = structural_signature(MODEL_NAMES)
-    runs = [_synthetic(rng, offset=rng.normal(0.0, 0.5, len(MODEL_NAMES))) for _ in range(8)]
-    return AnalyticIsolator(structural, AnalyticConfig(decision="consistency")).fit(
-        runs, MODEL_NAMES
-    )
-
-
-def _inject(residuals, signature_rows, onset_step, size=12.0):
-    out = residuals.copy()
-    out[onset_step:, signature_rows] += size
-    return out
-
-
-def test_calibration_meets_its_own_runs_and_tolerates_offsets(structural_isolator) -> None:
-    iso = structural_isolator
-    assert np.all(np.isfinite(iso.thresholds)) and np.all(iso.thresholds > 0)
-    assert np.all(iso.allowance > 0)
-    rng = np.random.default_rng(1)
-    # A new run with per-residual offsets as spread as the calibration's stays quiet.
-    run = _synthetic(rng, offset=rng.normal(0.0, 0.5, len(MODEL_NAMES)))
-    diagnosis = iso.diagnose(run)
-    assert not diagnosis.detected.any()
-    assert set(diagnosis.decisions) == {NO_FAULT}
-    assert diagnosis.score.max() <= 1.0
-
-
-def test_consistency_rule_single_fault_and_minimal_hitting_sets(structural_isolator) -> None:
-    iso = structural_isolator
-    rng = np.random.default_rng(2)
-    column = iso.may[:, FAULT_CLASSES.index("input.voltage_left")]
-    diagnosis = iso.diagnose(_inject(_synthetic(rng), column, 600))
-    assert not diagnosis.detected[:600].any()
-    assert diagnosis.decisions[-1] == "input.voltage_left"
-    # Two faults no single class explains: the minimal hitting set is the pair.
-    pair = [FAULT_CLASSES.index(c) for c in ("output.position_z", "output.gyro_x")]
-    both = iso.may[:, pair[0]] | iso.may[:, pair[1]]
-    diagnosis = iso.diagnose(_inject(_synthetic(rng), both, 600))
-    assert np.flatnonzero(diagnosis.candidates[-1]).tolist() == sorted(pair)
-    assert diagnosis.decisions[-1] == "unknown"
-
-
-def test_column_matching_exonerates_after_its_delay() -> None:
+def test_trips_meet_the_joint_rate_on_gaussian_noise() -> None:
+    """With the statistic |z| (a one-sample window, no hold) on independent Gaussian residuals,
+    every trip is the |N(0, 1)| quantile of the per-sample share p at which the runs alarm at
+    the target rate: the sum over runs of 1 - (1 - p)^(residuals x samples) = allowed alarms."""
     rng = np.random.default_rng(3)
-    structural = structural_signature(MODEL_NAMES)
-    runs = [_synthetic(rng) for _ in range(4)]
-    matching = AnalyticIsolator(
-        structural, AnalyticConfig(decision="column_matching", exoneration_delay_s=1.0)
-    ).fit(runs, MODEL_NAMES)
-    consistency = AnalyticIsolator(structural, AnalyticConfig(decision="consistency")).fit(
-        runs, MODEL_NAMES
+    rows = np.array([NAMES.index(f"output.gyro_{a}:measured-forward") for a in "xyz"])
+    faults = ["output.gyro_x", "output.gyro_y", "output.gyro_z"]
+    train = synthetic(rng, [None] * 400 + faults, rows=rows)
+    config = AnalyticConfig(
+        statistic="window", window_s=PERIOD, hold_samples=1, target_false_alarms_per_hour=40.0
     )
-    # Only encoder_2's forward residual fires: both an encoder_2 sensor fault and a left
-    # voltage fault explain it.  Once voltage_left's many other residuals have stayed silent
-    # for the exoneration delay, it is exonerated; the consistency rule never exonerates.
-    rows = np.array([n == "output.encoder_2:measured-forward" for n in MODEL_NAMES])
-    residuals = _inject(_synthetic(rng), rows, 300)
-    diagnosis = matching.diagnose(residuals)
-    first = diagnosis.detection_step
-    both = {"output.encoder_2", "input.voltage_left"}
-    assert {FAULT_CLASSES[i] for i in np.flatnonzero(diagnosis.candidates[first])} == both
-    assert diagnosis.decisions[first + 50] == "unknown"
-    assert diagnosis.decisions[-1] == "output.encoder_2"
-    exonerated = first + int(round(1.0 / 0.01))
-    classes = [{FAULT_CLASSES[i] for i in np.flatnonzero(c)} for c in diagnosis.candidates]
-    assert classes[exonerated - 1] == both and classes[exonerated] == {"output.encoder_2"}
-    late = consistency.diagnose(residuals).candidates[-1]
-    assert {FAULT_CLASSES[i] for i in np.flatnonzero(late)} == both
+    iso = AnalyticBaseline(config)
+    iso.fit(train, train)
+    live = (train.labels == 0) & (config.warmup_s <= TIME)  # samples where z is not held at 0
+    hours = (train.labels == 0).sum() * PERIOD / 3600.0
+    allowed = math.floor(config.target_false_alarms_per_hour * hours)
+    per_run = live.sum(axis=1) * len(rows)
+
+    def excess(p: float) -> float:
+        return float(np.sum(1.0 - (1.0 - p) ** per_run)) - allowed
+
+    p = brentq(excess, 1e-12, 0.1)
+    np.testing.assert_allclose(iso.trips, norm.isf(p / 2.0), rtol=0.05)
+    # Fresh fault-free runs alarm at the rate the allocation predicts.
+    fresh = synthetic(rng, [None] * 400, rows=rows)
+    alarmed = int((iso.output(fresh).score >= 1.0).any(axis=1).sum())
+    expected = 1.0 - (1.0 - p) ** ((config.warmup_s <= TIME).sum() * len(rows))
+    low, high = binom.interval(0.999, 400, expected)
+    assert low <= alarmed <= high
 
 
-def test_isolator_rejects_bad_input() -> None:
-    structural = structural_signature(MODEL_NAMES)
-    iso = AnalyticIsolator(structural)
-    with pytest.raises(RuntimeError):
-        iso.diagnose(np.zeros((10, len(MODEL_NAMES))))
-    with pytest.raises(ValueError):
-        iso.fit([np.zeros((500, 3))], MODEL_NAMES)
-    with pytest.raises(ValueError):
-        AnalyticConfig(statistic="glr")
-    with pytest.raises(ValueError):
-        AnalyticIsolator(structural, response=structural)  # no strength, no scale
+def test_run_offsets_are_referred_to_the_early_level() -> None:
+    """Residuals with per-run offsets of 30 spreads get weight 1 (their early level is
+    subtracted), the others about 0; fresh runs with such offsets stay below their trips."""
+    rng = np.random.default_rng(4)
+    biased = np.zeros(R)
+    biased[::3] = 30.0
+    train = synthetic(rng, [None] * 200 + _some_faults(1), offset=biased)
+    iso = AnalyticBaseline()
+    iso.fit(train, train)
+    assert np.all(iso.weight[biased > 0] > 0.95)
+    assert np.median(iso.weight[biased == 0]) < 0.2
+    # The spread is the noise's (sqrt(1 + 1/20) with the level's noise), not the offsets'.
+    np.testing.assert_allclose(iso.scale[biased > 0] / SCALE[biased > 0], 1.025, rtol=0.05)
+    fresh = synthetic(rng, [None] * 100, offset=biased)
+    assert (persistent(iso.output(fresh).score, 3) >= 1.0).any(axis=1).mean() <= 0.05
+    pooled = train.residuals[train.labels == 0]  # the spread without the run's own level
+    pooled_spread = 1.4826 * np.median(np.abs(pooled - np.median(pooled, axis=0)), axis=0)
+    assert np.all(pooled_spread[biased > 0] / SCALE[biased > 0] > 10.0)
+
+
+WEAK = NAMES.index("output.gyro_x:invsim_encoder-measured")
+"""A residual of the gyro_x column that gyro_x faults move by less than its spread below."""
+
+
+def _weaken(arrays: Arrays) -> Arrays:
+    """Gyro_x faults shift ``WEAK`` by a tenth of their size (under one spread)."""
+    for k, episode in enumerate(arrays.episodes):
+        if episode["fault_class"] == "output.gyro_x":
+            acting = arrays.labels[k] > 0
+            arrays.residuals[k, acting, WEAK] -= 0.9 * episode["magnitude"] * SCALE[WEAK]
+    return arrays
+
+
+@pytest.fixture(scope="module")
+def fitted() -> tuple[AnalyticBaseline, Arrays, Arrays]:
+    rng = np.random.default_rng(5)
+    train = _weaken(synthetic(rng, [None] * 200 + _some_faults(12)))
+    iso = AnalyticBaseline()
+    iso.fit(train, train)
+    test = _weaken(synthetic(rng, [None] * 40 + _some_faults(4)))
+    return iso, train, test
+
+
+def test_isolates_a_fault_that_shifts_exactly_its_signature_residuals(fitted) -> None:
+    iso, _, test = fitted
+    assert isinstance(iso, Isolator)
+    decided = decisions(iso.output(test), 1.0, 3, declares_once=False)
+    onsets = [e["onset"] if e["fault_class"] != NO_FAULT else math.inf for e in test.episodes]
+    false_alarms = (decided != NO_FAULT) & (TIME[None, :] < np.array(onsets)[:, None])
+    assert false_alarms.any(axis=1).sum() <= 2  # 1/h: about one in 120 runs of 30 s
+    for k, episode in enumerate(test.episodes):
+        truth = episode["fault_class"]
+        if truth == NO_FAULT:
+            continue
+        if truth in TWINS:  # equal columns: structurally not isolable from each other
+            assert decided[k, -1] in TWINS
+        else:
+            assert decided[k, -1] == truth
+
+
+def test_magnitude_is_the_invsim_voltage_and_torque_deviation(fitted) -> None:
+    iso, _, test = fitted
+    output = iso.output(test)
+    estimated = 0
+    for k, episode in enumerate(test.episodes):
+        named = FAULT_CLASSES[output.fault_class[k, -1]]
+        if episode["fault_class"] != named:  # fault-free, or a twin named for the other
+            continue
+        if named.startswith("input."):
+            rows = [NAMES.index(f"{named}:{VOLTAGE_ESTIMATE}")]
+        elif named.startswith("process."):
+            wheels = (1, 2) if named.endswith("left") else (3, 4)
+            rows = [NAMES.index(f"process.torque_{w}:{TORQUE_ESTIMATE}") for w in wheels]
+        else:
+            assert np.isnan(output.magnitude[k, -1])
+            continue
+        shift = episode["magnitude"] * SCALE[rows].sum()
+        noise = 5.0 * np.sqrt((SCALE[rows] ** 2).sum() / 50.0)  # 5 sd of a 5 s mean
+        assert output.magnitude[k, -1] == pytest.approx(shift, abs=noise)
+        estimated += 1
+    assert estimated == 16  # every input and process fault (4 classes x 4 runs)
+
+
+def test_output_is_causal(fitted) -> None:
+    iso, _, test = fitted
+    full = iso.output(test)
+    for stop in (25, 123, 250):
+        head = Arrays(
+            test.residuals[:, :stop], test.labels[:, :stop], TIME[:stop], NAMES, test.episodes
+        )
+        part = iso.output(head)
+        np.testing.assert_allclose(part.score, full.score[:, :stop], rtol=1e-6)
+        np.testing.assert_array_equal(part.fault_class, full.fault_class[:, :stop])
+        np.testing.assert_allclose(part.magnitude, full.magnitude[:, :stop], rtol=1e-6)
+
+
+def test_trip_levels_sit_below_the_faults_they_must_catch(fitted) -> None:
+    iso, train, _ = fitted
+    rows = iso.trip_levels()
+    assert [row["name"] for row in rows] == list(NAMES)
+    steps = round(iso.config.window_s / PERIOD)
+    smallest_step = np.array(  # per class, the smallest training step [spreads]
+        [
+            min(abs(e["magnitude"]) for e in train.episodes if e["fault_class"] == c)
+            for c in FAULT_CLASSES
+        ]
+    )
+    must_catch = COLUMNS.copy()
+    must_catch[WEAK, FAULT_CLASSES.index("output.gyro_x")] = False  # moved under one spread
+    for i, row in enumerate(rows):
+        step = iso.config.cusum_drift + iso.trips[i] / steps  # CUSUM: k + h / n
+        assert row["trip_level"] == pytest.approx(step * iso.scale[i])
+        if not must_catch[i].any():
+            assert row["smallest_fault"] is None and row["smallest_fault_class"] is None
+            continue
+        smallest = smallest_step[must_catch[i]].min() * SCALE[i]
+        assert row["smallest_fault"] == pytest.approx(smallest, rel=0.05)
+        assert must_catch[i, FAULT_CLASSES.index(row["smallest_fault_class"])]
+        assert row["trip_level"] < row["smallest_fault"]
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("statistic", "glr"),
+        ("cusum_drift", -1.0),
+        ("window_s", 0.0),
+        ("reference_end_s", 0.5),
+        ("hold_samples", 0),
+        ("hold_samples", 2.5),
+        ("pattern_ridge", math.nan),
+        ("target_false_alarms_per_hour", True),
+    ],
+)
+def test_config_names_the_bad_field(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=f"AnalyticConfig.{field} must"):
+        AnalyticConfig(**{field: value})
+
+
+def test_rejects_misuse() -> None:
+    rng = np.random.default_rng(6)
+    iso = AnalyticBaseline()
+    nominal = synthetic(rng, [None] * 4)
+    with pytest.raises(RuntimeError, match="fit"):
+        iso.output(nominal)
+    with pytest.raises(RuntimeError, match="fit"):
+        iso.trip_levels()
+    with pytest.raises(ValueError, match="faulty training episodes"):
+        iso.fit(nominal, nominal)
+    iso.fit(synthetic(rng, [None] * 4 + _some_faults(1)), nominal)
+    renamed = Arrays(nominal.residuals, nominal.labels, TIME, NAMES[::-1], nominal.episodes)
+    with pytest.raises(ValueError, match="named as the training"):
+        iso.output(renamed)
+    slower = Arrays(nominal.residuals, nominal.labels, 2.0 * TIME, NAMES, nominal.episodes)
+    with pytest.raises(ValueError, match="sample period"):
+        iso.output(slower)

@@ -1,7 +1,8 @@
-"""The learned-vs-analytic benchmark (training.benchmark, training.report).
+"""The learned-vs-analytic benchmark (training.benchmark, training.presets, training.report).
 
 One tiny end-to-end run (12 s episodes, a few dozen of them, two supervised epochs, 2000 PPO
-steps) checks the files and their form; the threshold helpers are checked on hand-made scores.
+steps, and a user's isolator loaded as ``module:Class``) checks the files and their form; the
+frozen split is checked for what makes it frozen.
 """
 
 from __future__ import annotations
@@ -11,31 +12,25 @@ import json
 import math
 import re
 
-import numpy as np
 import pytest
 
 import training.reinforcement
+from classifiers.features import FeatureConfig
 from rover_fdir_env.envs.episodes import RewardConfig
-from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, FAULT_CLASSES, NO_FAULT
+from rover_fdir_env.fault_classes import NO_FAULT
 from rover_fdir_env.scenarios import SamplerConfig
 from training.benchmark import (
-    DEFAULT_CONDITIONS,
-    TRAIN_SAMPLER,
     BenchmarkConfig,
-    _records,
     fault_to_noise_ratio,
-    latched_decisions,
-    matched_threshold,
-    persistent,
     read_scenarios_file,
     run_benchmark,
 )
-from training.datasets import EpisodeArrays
-from training.metrics import evaluate
+from training.datasets import episode_record, episode_scenario
+from training.presets import DEFAULT_CONDITIONS, TRAIN_SAMPLER, TestSplit
 from training.reinforcement import RLConfig
 from training.supervised import SupervisedConfig
 
-SHORT_TRAIN = dataclasses.replace(TRAIN_SAMPLER, duration=12.0, onset=(2.0, 9.0))
+SHORT_TRAIN = dataclasses.replace(TRAIN_SAMPLER, duration=12.0, onset=(3.0, 9.0))
 CONDITIONS = {
     "in_distribution": {},
     "double_noise": {"noise_level": 2.0},
@@ -44,10 +39,13 @@ CONDITIONS = {
 HEADLINE = (
     "isolation_accuracy",
     "false_alarm_rate",
+    "false_alarms_per_hour",
     "missed_detection_rate",
     "mean_detection_delay_s",
     "mean_isolation_delay_s",
 )
+METHODS = ("analytic", "features", "supervised", "rl", "examples.centroid_isolator:Centroid")
+NAMES = ("analytic", "features", "supervised", "rl", "centroid")
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -63,10 +61,14 @@ def benchmark(tmp_path_factory):
     config = BenchmarkConfig.quick(
         train_episodes=24,
         validation_episodes=16,
-        test_episodes_per_condition=2,
-        supervised=SupervisedConfig(epochs=2),
+        validation_driving_hours=0.05,
+        faulty_per_condition=2,
+        methods=METHODS,
+        features=FeatureConfig(detector_max_iter=10, isolator_max_iter=10),
+        supervised=SupervisedConfig(model="gru", epochs=2),
         rl=RLConfig(total_timesteps=2000, num_envs=8),
         rl_reward=REWARD,
+        rl_demonstrations=16,
         train_sampler=SHORT_TRAIN,
         conditions=CONDITIONS,
     )
@@ -101,26 +103,43 @@ def test_metrics_json_is_strict_and_complete(benchmark):
     out, config, results = benchmark
     metrics = strict_json((out / "metrics.json").read_text())
     assert metrics == results
-    assert metrics["test_episodes"] == 3 * 2 == config.test_episodes
-    assert set(metrics["methods"]) == {"analytic", "supervised", "rl"}
+    split = config.split
+    sizes = [split.dataset_config(c, SHORT_TRAIN).n_episodes for c in CONDITIONS]
+    assert metrics["test_episodes"] == sum(sizes)
+    assert metrics["n_faulty"] == 2 * len(CONDITIONS)  # the split's size is counted in faults
+    assert tuple(metrics["methods"]) == NAMES
     for method, values in metrics["methods"].items():
-        assert values["n_episodes"] == 6
+        assert values["n_episodes"] == sum(sizes) and values["n_faulty"] == 6
         for key in HEADLINE:
             assert key in values, (method, key)
         for key in ("isolation_accuracy", "false_alarm_rate", "missed_detection_rate"):
-            assert values[key] is None or 0.0 <= values[key] <= 1.0, (method, key)
+            low, high = values[f"{key}_ci95"]
+            assert 0.0 <= low <= values[key] <= high <= 1.0, (method, key)
+        assert values["false_alarms_per_hour"] >= 0.0
         for key in ("mean_detection_delay_s", "mean_isolation_delay_s"):
             assert values[key] is None or values[key] >= 0.0, (method, key)
-        assert set(metrics["conditions"][method]) == set(CONDITIONS)
-    assert metrics["target_false_alarm_rate"] == 0.05
+    assert set(metrics["conditions"]) == set(CONDITIONS)
+    for condition in CONDITIONS:
+        assert set(metrics["conditions"][condition]) == set(NAMES)
+        assert metrics["conditions"][condition]["analytic"]["n_faulty"] == 2
+    point = metrics["operating_point"]
+    assert point["target_false_alarms_per_hour"] == 1.0
+    assert point["split"] == {
+        "name": "custom",
+        "version": 1,
+        "fingerprint": split.fingerprint(SHORT_TRAIN),
+        "faulty_per_condition": 2,
+    }
     assert metrics["config"]["train_sampler"]["duration"] == 12.0
-    assert set(metrics["config"]["conditions"]) == set(CONDITIONS)
 
 
-def test_thresholds_meet_the_false_alarm_target_on_validation(benchmark):
+def test_thresholds_meet_the_hourly_target_on_validation(benchmark):
     _, config, results = benchmark
-    for method, point in results["operating_points"].items():
-        assert point["validation_false_alarm_rate"] <= config.target_false_alarm_rate, method
+    point = results["operating_point"]
+    # 16 mixed episodes and 0.05 h of fault-free 12 s episodes
+    assert point["validation_hours"] > config.validation_driving_hours
+    for method, values in point["methods"].items():
+        assert values["validation_false_alarms"] <= 1.0 * point["validation_hours"], method
 
 
 def test_report_references_png_files_that_exist(benchmark):
@@ -133,18 +152,62 @@ def test_report_references_png_files_that_exist(benchmark):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     for condition in CONDITIONS:
         assert f"| {condition} |" in report
-    for method in ("analytic", "supervised", "rl"):
+    for method in NAMES:
         assert method in report
+    assert "trip level" in report  # the analytic trips beside the faults they must catch
     assert not re.search(r"\bnan\b|\binf\b", report, flags=re.IGNORECASE)
 
 
 def test_benchmark_keeps_its_datasets_and_checkpoints(benchmark):
     out, _, _ = benchmark
     names = {p.name for p in (out / "datasets").iterdir()}
-    assert names == {"train", "validation", *(f"test-{c}" for c in CONDITIONS)}
+    tests = {f"test-{c}" for c in CONDITIONS}
+    assert names == {"train", "validation", "validation-driving", *tests}
     assert all((out / "datasets" / n / "manifest.json").exists() for n in names)
-    assert (out / "supervised" / "classifier-cnn.pt").exists()
+    assert not (out / "datasets" / "train" / "data").exists()  # simulated on the fly
+    assert (out / "supervised" / "classifier-gru.pt").exists()
     assert (out / "rl" / "policy" / "policy.pt").exists()
+
+
+# --- the frozen split ----------------------------------------------------------------------------
+
+
+def test_the_split_holds_the_faulty_episodes_it_promises():
+    split = TestSplit(faulty_per_condition=20)
+    for condition in ("in_distribution", "double_noise"):
+        config = split.dataset_config(condition, TRAIN_SAMPLER)
+        faulty = [
+            episode_record(episode_scenario(config, k), k)["fault_class"] != NO_FAULT
+            for k in range(config.n_episodes)
+        ]
+        assert sum(faulty) == 20 and faulty[-1]  # the fewest episodes that hold 20
+
+
+def test_the_split_ignores_training_seeds_and_its_quick_form_is_a_prefix():
+    quick = BenchmarkConfig.quick(seed=7).split
+    full = BenchmarkConfig().split
+    assert quick.name == full.name == "rover-fdir-test"
+    short = quick.dataset_config("larger_faults", TRAIN_SAMPLER)
+    long = full.dataset_config("larger_faults", TRAIN_SAMPLER)
+    assert short.seed == long.seed and short.n_episodes < long.n_episodes
+    for k in (0, 5, short.n_episodes - 1):
+        assert episode_scenario(short, k) == episode_scenario(long, k)
+    assert quick.fingerprint(TRAIN_SAMPLER) != full.fingerprint(TRAIN_SAMPLER)
+    assert full.fingerprint(TRAIN_SAMPLER) == BenchmarkConfig(seed=3).split.fingerprint(
+        TRAIN_SAMPLER
+    )
+    other = dataclasses.replace(TRAIN_SAMPLER, noise_level=0.5)
+    assert full.fingerprint(other) != full.fingerprint(TRAIN_SAMPLER)
+
+
+def test_default_sizes_meet_the_protocol():
+    full, quick = BenchmarkConfig(), BenchmarkConfig.quick()
+    assert full.faulty_per_condition >= 350 and quick.faulty_per_condition >= 100
+    for config in (full, quick):
+        assert config.validation_episodes >= 512
+        assert config.driving_episodes * config.train_sampler.duration >= 10 * 3600
+        assert config.false_alarms_per_hour == 1.0
+    assert full.train_episodes >= 16_384
 
 
 # --- scenarios files -----------------------------------------------------------------------------
@@ -189,7 +252,9 @@ profiles = ["intermittent"]
     assert config.condition_sampler("double_noise").profiles == ("step", "ramp")
     assert config.condition_sampler("unseen_intermittent").profiles == ("intermittent",)
     assert config.condition_sampler("unseen_intermittent").noise_level == 0.5
-    assert config.test_episodes == 2 * config.test_episodes_per_condition
+    assert config.split.name == "custom" and set(config.split.conditions) == set(
+        changes["conditions"]
+    )
 
 
 def test_scenarios_file_without_tables_changes_nothing(tmp_path):
@@ -229,8 +294,8 @@ def test_bad_scenarios_files_are_refused(tmp_path, text, message):
 
 
 def test_bad_benchmark_configs_are_refused():
-    with pytest.raises(ValueError, match="target_false_alarm_rate"):
-        BenchmarkConfig(target_false_alarm_rate=1.5)
+    with pytest.raises(ValueError, match="false_alarms_per_hour"):
+        BenchmarkConfig(false_alarms_per_hour=0.0)
     with pytest.raises(ValueError, match="BenchmarkConfig.persistence"):
         BenchmarkConfig(persistence=0)
     with pytest.raises(ValueError, match="at least one held-out condition"):
@@ -239,117 +304,24 @@ def test_bad_benchmark_configs_are_refused():
         BenchmarkConfig(train_sampler=SHORT_TRAIN, conditions={"late": {"onset": (20.0, 27.0)}})
     with pytest.raises(ValueError, match="unknown SamplerConfig keys"):
         BenchmarkConfig(conditions={"typo": {"noise": 2.0}})
+    with pytest.raises(ValueError, match="unknown method 'cnn'; allowed: analytic, features"):
+        BenchmarkConfig(methods=("cnn",))
 
 
-# --- thresholds on hand-made scores --------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("spec", "message"),
+    [
+        ("nothing", "write it as module:Class"),
+        ("no_such_module_here:X", "cannot import 'no_such_module_here'"),
+        ("examples.centroid_isolator:Nope", "has no 'Nope'"),
+        ("json:JSONDecoder", "lacks name, fit, output"),
+    ],
+)
+def test_bad_user_methods_are_refused_by_name(spec, message):
+    from classifiers.protocol import load_isolator
 
-TIME = np.arange(1, 21) * 0.1  # 20 samples, 0.1 .. 2.0 s
-
-
-def hand_made(onsets: list[float | None]) -> EpisodeArrays:
-    """Episodes on TIME, fault-free where the onset is None (residuals are not used)."""
-    n = len(onsets)
-    episodes = [
-        {
-            "episode": k,
-            "fault_class": NO_FAULT if onset is None else FAULT_CLASSES[k % len(FAULT_CLASSES)],
-            "onset": math.nan if onset is None else onset,
-        }
-        for k, onset in enumerate(onsets)
-    ]
-    return EpisodeArrays(
-        np.zeros((n, len(TIME), 1), np.float32),
-        np.zeros((n, len(TIME)), np.int64),
-        TIME,
-        ("r",),
-        CLASSES_WITH_NO_FAULT,
-        episodes,
-    )
-
-
-def false_alarm_share(scores: np.ndarray, arrays: EpisodeArrays, threshold: float) -> float:
-    alarms = []
-    for row, episode in zip(scores, arrays.episodes, strict=True):
-        faulty = episode["fault_class"] != NO_FAULT
-        quiet = episode["onset"] > TIME if faulty else np.ones(len(TIME), dtype=bool)
-        alarms.append(bool(np.any(row[quiet] >= threshold)))
-    return float(np.mean(alarms))
-
-
-@pytest.mark.parametrize("ties", [False, True], ids=["continuous", "tied"])
-def test_matched_threshold_meets_the_target_and_is_the_lowest(ties):
-    rng = np.random.default_rng(3)
-    onsets = [None] * 10 + list(rng.uniform(0.3, 1.7, 29)) + [0.05]  # the last: no quiet sample
-    arrays = hand_made(onsets)
-    scores = rng.gamma(2.0, 1.0, (len(onsets), len(TIME)))
-    if ties:
-        scores = np.round(scores)
-    classes = rng.integers(0, len(FAULT_CLASSES), scores.shape)
-    for target in (0.0, 0.05, 0.1, 0.25, 0.5, 0.9):
-        threshold = matched_threshold(scores, arrays, target)
-        share = false_alarm_share(scores, arrays, threshold)
-        assert share <= target + 1e-12, (target, threshold, share)
-        # the same rate as the metrics count it, from the benchmark's own decisions
-        decisions = latched_decisions(scores, classes, threshold, follow=True)
-        assert evaluate(_records(arrays, decisions))["false_alarm_rate"] == pytest.approx(share)
-        if not ties:
-            # any lower threshold (down to the next pre-fault peak) would break the target
-            lower = np.nextafter(threshold, -np.inf)
-            assert false_alarm_share(scores, arrays, lower) > target
-    assert matched_threshold(scores, arrays, 1.0) == -np.inf
-
-
-def test_matched_threshold_ignores_scores_after_the_onset():
-    arrays = hand_made([None, 1.0])
-    scores = np.zeros((2, len(TIME)))
-    scores[1, TIME >= 1.0] = 100.0  # the fault: not a false alarm
-    scores[0, 4] = 0.5
-    threshold = matched_threshold(scores, arrays, 0.0)
-    assert 0.5 < threshold < 0.5 + 1e-9
-    decisions = latched_decisions(scores, np.zeros_like(scores, dtype=int), threshold, False)
-    assert np.all(decisions[0] == NO_FAULT)
-    assert np.all(decisions[1][TIME < 1.0] == NO_FAULT)
-    assert np.all(decisions[1][TIME >= 1.0] == FAULT_CLASSES[0])
-
-
-def test_latched_decisions_follow_or_latch_the_class():
-    scores = np.array([[0.1, 0.2, 0.9, 0.3, 0.95, 0.4], [0.0, 0.1, 0.2, 0.3, 0.4, 0.45]])
-    classes = np.array([[0, 1, 2, 3, 4, 5], [5, 4, 3, 2, 1, 0]])
-    names = np.array(FAULT_CLASSES)
-    latched = latched_decisions(scores, classes, 0.5, follow=False)
-    followed = latched_decisions(scores, classes, 0.5, follow=True)
-    assert latched.shape == followed.shape == scores.shape
-    # episode 0 first passes 0.5 at step 2, and stays alarmed even where the score drops
-    assert list(latched[0]) == [NO_FAULT, NO_FAULT, *[names[2]] * 4]
-    assert list(followed[0]) == [NO_FAULT, NO_FAULT, *names[[2, 3, 4, 5]]]
-    # episode 1 never passes it
-    assert list(latched[1]) == list(followed[1]) == [NO_FAULT] * 6
-
-
-def brute_force_persistent(scores: np.ndarray, persistence: int) -> np.ndarray:
-    out = np.full(scores.shape, -np.inf)
-    for t in range(persistence - 1, scores.shape[1]):
-        out[:, t] = scores[:, t - persistence + 1 : t + 1].min(axis=1)
-    return out
-
-
-@pytest.mark.parametrize("persistence", [1, 2, 3, 7])
-def test_persistent_is_the_causal_sliding_minimum(persistence):
-    rng = np.random.default_rng(persistence)
-    scores = rng.normal(size=(4, 15))
-    result = persistent(scores, persistence)
-    np.testing.assert_array_equal(result, brute_force_persistent(scores, persistence))
-    if persistence == 1:
-        np.testing.assert_array_equal(result, scores)
-    changed = scores.copy()
-    changed[:, 9:] = 50.0  # the future does not move the past
-    np.testing.assert_array_equal(persistent(changed, persistence)[:, :9], result[:, :9])
-
-
-def test_persistent_needs_the_score_held_for_persistence_samples():
-    scores = np.array([[0.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0]])
-    held = persistent(scores, 3)
-    assert list(held[0] >= 1.0) == [False] * 6 + [True]
+    with pytest.raises(ValueError, match=message):
+        load_isolator(spec)
 
 
 def test_fault_to_noise_ratio():

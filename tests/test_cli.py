@@ -344,7 +344,7 @@ def test_train_supervised_takes_a_sweeps_best_config(capsys, tmp_path, tiny_data
     code, out, err = run_main(capsys, argv)
     assert code == 0, err
     trained = TrainedClassifier.load(tmp_path / "run" / "classifier-gru.pt")
-    expected = {**config, "epochs": 1, "window": None, "window_stride": 1}  # the flag overrides
+    expected = {**config, "epochs": 1, "width": 64, "window": None, "window_stride": 1}  # flag wins
     assert dataclasses.asdict(trained.config) == expected
     assert len(trained.history) == 1
 
@@ -440,7 +440,9 @@ class _Reached(Exception):
     """run_benchmark was called (with the config the test inspects)."""
 
 
-def test_benchmark_trains_with_sweeps_best_configs(capsys, tmp_path, monkeypatch):
+@pytest.fixture
+def benchmark_config(monkeypatch) -> dict:
+    """Stops the CLI at run_benchmark; the dict then holds the config it was called with."""
     import training.benchmark
 
     seen = {}
@@ -450,6 +452,11 @@ def test_benchmark_trains_with_sweeps_best_configs(capsys, tmp_path, monkeypatch
         raise _Reached
 
     monkeypatch.setattr(training.benchmark, "run_benchmark", capture)
+    return seen
+
+
+def test_benchmark_trains_with_sweeps_best_configs(capsys, tmp_path, benchmark_config):
+    seen = benchmark_config
     supervised = dataclasses.asdict(SupervisedConfig(model="gru", epochs=7, learning_rate=1e-3))
     rl = dataclasses.asdict(RLConfig(learning_rate=2e-5, clip_range=0.05))
     reward = dataclasses.asdict(RewardConfig(false_alarm_penalty=3.0))
@@ -465,3 +472,21 @@ def test_benchmark_trains_with_sweeps_best_configs(capsys, tmp_path, monkeypatch
     assert config.train_episodes == BenchmarkConfig.quick().train_episodes  # the rest is --quick's
     wrong = ["benchmark", "--out", str(tmp_path / "b"), "--rl-config", str(tmp_path / "s.json")]
     assert_one_line_refusal(*run_main(capsys, wrong))
+
+
+def test_benchmark_takes_methods_and_the_operating_point(capsys, tmp_path, benchmark_config):
+    seen = benchmark_config
+    mine = "examples.centroid_isolator:Centroid"
+    argv = ["benchmark", "--quick", "--out", str(tmp_path / "bench"), "--method", "analytic",
+            "--method", mine, "--false-alarms-per-hour", "0.5"]  # fmt: skip
+    with pytest.raises(_Reached):
+        cli.main(argv)
+    assert seen["config"].methods == ("analytic", mine)
+    assert seen["config"].false_alarms_per_hour == 0.5
+    for bad, message in (
+        (["--method", "cnn"], "unknown method 'cnn'"),
+        (["--false-alarms-per-hour", "-1"], "false_alarms_per_hour must be a number > 0"),
+    ):
+        code, out, err = run_main(capsys, ["benchmark", "--out", str(tmp_path / "b"), *bad])
+        assert_one_line_refusal(code, out, err)
+        assert message in err

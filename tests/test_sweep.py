@@ -11,7 +11,7 @@ import pytest
 
 from rover_fdir_env.envs.episodes import RewardConfig
 from training import cli
-from training.benchmark import FINE_TUNING, TRAIN_SAMPLER
+from training.presets import FINE_TUNING, TRAIN_SAMPLER
 from training.trials import SweepConfig, read_sweep_file
 
 from support import ROOT
@@ -106,7 +106,7 @@ def test_the_config_round_trips_through_its_mapping():
         (("data",), 3, r"sweep \[data\] must be a table, got 3"),
         (("search", "reward"), 3, r"sweep reward \(a table of RewardConfig weights\) must be"),
         (("seed",), True, r"sweep seed must be an integer >= 0, got True"),
-        (("target_false_alarm_rate",), "x", r"target_false_alarm_rate must be in \[0, 1\]"),
+        (("false_alarms_per_hour",), "x", r"false_alarms_per_hour must be a number > 0"),
         (("search", "learning_rate"), {"uniform": [True, 2]}, r"uniform needs \[low, high\]"),
     ],
 )

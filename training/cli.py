@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import importlib.metadata
 import logging
+import math
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -252,12 +253,17 @@ def _benchmark(args: argparse.Namespace) -> None:
             changes["rl"] = best.config
             if best.reward is not None:
                 changes["rl_reward"] = best.reward
+    if args.methods:
+        changes["methods"] = tuple(args.methods)
+    if args.false_alarms_per_hour is not None:
+        changes["false_alarms_per_hour"] = args.false_alarms_per_hour
     config = BenchmarkConfig.quick(**changes) if args.quick else BenchmarkConfig(**changes)
     results = run_benchmark(args.out, config, workers=args.workers, progress=args.progress)
     for method, metrics in results["methods"].items():
+        low, high = metrics["isolation_accuracy_ci95"] or (math.nan, math.nan)
         log.info(
-            f"{method:<11} isolation accuracy {metrics['isolation_accuracy']:.3f}  "
-            f"false alarms {metrics['false_alarm_rate']:.3f}  "
+            f"{method:<11} isolation accuracy {metrics['isolation_accuracy']:.3f} "
+            f"[{low:.3f}, {high:.3f}]  false alarms {metrics['false_alarms_per_hour']:.2f}/h  "
             f"missed {metrics['missed_detection_rate']:.3f}"
         )
     log.info(
@@ -468,6 +474,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     benchmark.add_argument(
         "--rl-config", type=Path, help="an RL sweep's best.json (config and reward weights)"
+    )
+    benchmark.add_argument(
+        "--method",
+        action="append",
+        dest="methods",
+        metavar="NAME",
+        help="a method to score (repeat for several): analytic, features, supervised, rl, or "
+        "module:Class for your own isolator (default: the four built-in ones)",
+    )
+    benchmark.add_argument(
+        "--false-alarms-per-hour",
+        type=float,
+        help="the operating point every threshold is matched to on validation driving (default 1)",
     )
     benchmark.add_argument("--out", type=Path, required=True, help="folder for the results")
 

@@ -8,22 +8,25 @@ from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
-from scipy.stats import binomtest
 from sklearn.metrics import ConfusionMatrixDisplay
 
+from classifiers.signatures import isolability_classes, structural_signature
 from rover_fdir_env.fault_classes import NO_FAULT
 from rover_fdir_env.plots import new_figure, save_figure
 from rover_fdir_env.scenarios import FAULT_SCALES
 from rover_fdir_env.storage import write_text
+from training.metrics import wilson_interval
 
 HEADLINE = (
     "isolation_accuracy",
+    "false_alarms_per_hour",
     "false_alarm_rate",
     "missed_detection_rate",
     "mean_detection_delay_s",
     "mean_isolation_delay_s",
     "classification_accuracy",
 )
+"""Rows of the report's main table; a figure with an interval shows it as ``x [low, high]``."""
 
 
 def _save(figure: Figure, path: Path) -> str:
@@ -31,19 +34,19 @@ def _save(figure: Figure, path: Path) -> str:
 
 
 def _fmt(value: Any) -> str:
-    if value is None:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return "–"
     if isinstance(value, float):
         return f"{value:.3f}"
     return str(value)
 
 
-def wilson_interval(successes: int, trials: int) -> tuple[float, float]:
-    """95 % Wilson score interval of a proportion (``(nan, nan)`` without trials)."""
-    if trials == 0:
-        return math.nan, math.nan
-    interval = binomtest(int(successes), int(trials)).proportion_ci(0.95, method="wilson")
-    return float(interval.low), float(interval.high)
+def _with_interval(metrics: dict, key: str) -> str:
+    """A figure and, where the metrics hold one, its 95 % interval."""
+    interval = metrics.get(f"{key}_ci95")
+    if metrics.get(key) is None or not interval:
+        return _fmt(metrics.get(key))
+    return f"{_fmt(metrics[key])} [{interval[0]:.2f}, {interval[1]:.2f}]"
 
 
 def confusion_figure(results: dict) -> Figure:
@@ -75,34 +78,32 @@ def confusion_figure(results: dict) -> Figure:
 
 
 def tradeoff_figure(results: dict) -> Figure:
-    """Mean detection delay against the false-alarm rate, thresholds swept on the test set."""
+    """Mean detection delay against false alarms per hour, thresholds swept on the test set."""
     figure = new_figure(7.5, 5)
     axis = figure.subplots()
     for method, curve in results["tradeoff_curves"].items():
-        rate = np.array([np.nan if v is None else v for v in curve["false_alarm_rate"]], float)
-        delay = np.array(
-            [np.nan if v is None else v for v in curve["mean_detection_delay_s"]], float
-        )
-        (line,) = axis.plot(rate, delay, ".-", label=method)
+        rate = np.array([np.nan if v is None else v for v in curve["false_alarms_per_hour"]])
+        delay = np.array([np.nan if v is None else v for v in curve["mean_detection_delay_s"]])
+        (line,) = axis.plot(np.maximum(rate, 0.01), delay, ".-", label=method)
         point = results["methods"][method]
-        if point["mean_detection_delay_s"] is not None:
+        if None not in (point["mean_detection_delay_s"], point["false_alarms_per_hour"]):
             axis.plot(
-                point["false_alarm_rate"],
+                max(point["false_alarms_per_hour"], 0.01),
                 point["mean_detection_delay_s"],
                 "o",
                 ms=10,
                 mfc="none",
                 color=line.get_color(),
             )
-    axis.axvline(
-        results["target_false_alarm_rate"], color="grey", ls=":", label="target (validation)"
-    )
-    axis.set_xlabel("false-alarm rate [share of test episodes]")
+    target = results["operating_point"]["target_false_alarms_per_hour"]
+    axis.axvline(target, color="grey", ls=":", label="target (matched on validation)")
+    axis.set_xscale("log")
+    axis.set_xlabel("false alarms per hour of fault-free test driving (0 drawn at 0.01)")
     axis.set_ylabel("mean detection delay [s]")
     axis.set_title(
         "Detection delay against false alarms\n(threshold swept on test; o = operating point)"
     )
-    axis.grid(alpha=0.3)
+    axis.grid(alpha=0.3, which="both")
     axis.legend()
     return figure
 
@@ -152,7 +153,7 @@ def accuracy_by_ratio_figure(results: dict) -> Figure:
     return figure
 
 
-def example_figure(tests: dict, outputs: dict, results: dict) -> Figure:
+def example_figure(tests: dict, methods: dict) -> Figure:
     """The largest additive fault of the first test condition: the residuals that respond most
     to it, and each method's score, threshold and decision."""
     condition = next(iter(tests))
@@ -166,7 +167,6 @@ def example_figure(tests: dict, outputs: dict, results: dict) -> Figure:
     ]
     episode = faulty[int(np.argmax(sizes))] if faulty else 0  # the clearest additive fault
     record = arrays.episodes[episode]
-    methods = list(outputs)
     figure = new_figure(9, 2.6 * (1 + len(methods)))
     axes = figure.subplots(1 + len(methods), 1, sharex=True)
     residuals = arrays.residuals[episode]
@@ -183,16 +183,15 @@ def example_figure(tests: dict, outputs: dict, results: dict) -> Figure:
     )
     axes[0].legend(fontsize=8, loc="best")
     axes[0].set_ylabel("residual (own unit)")
-    for axis, method in zip(axes[1:], methods, strict=True):
-        output = outputs[method][condition]
-        threshold = results["operating_points"][method]["threshold"]
-        score = np.asarray(output.scores[episode], dtype=float)
+    for axis, (method, result) in zip(axes[1:], methods.items(), strict=True):
+        threshold = result.point.threshold
+        score = np.asarray(result.outputs[condition].score[episode], dtype=float)
         ceiling = 5.0 * abs(threshold) if threshold else np.inf
         clipped = bool(np.any(score > ceiling))
         label = "score (clipped at 5 x threshold)" if clipped else "score"
         axis.plot(arrays.time, np.minimum(score, ceiling), label=label)
         axis.axhline(threshold, color="k", ls=":", label="threshold")
-        decisions = output.decisions[episode]
+        decisions = result.decisions[condition][episode]
         declared = np.flatnonzero(decisions != NO_FAULT)
         if declared.size:
             t = arrays.time[declared[0]]
@@ -209,100 +208,208 @@ def example_figure(tests: dict, outputs: dict, results: dict) -> Figure:
 
 def _winner_lines(results: dict) -> list[str]:
     lines = []
-    conditions = next(iter(results["conditions"].values())).keys()
-    for condition in conditions:
-        accuracy = {
-            m: results["conditions"][m][condition]["isolation_accuracy"] for m in results["methods"]
-        }
-        known = {m: a for m, a in accuracy.items() if a is not None}
+    for condition, by_method in results["conditions"].items():
+        known = {m: v for m, v in by_method.items() if v["isolation_accuracy"] is not None}
         if not known:
             continue
-        best = max(known.values())
-        winners = [m for m, a in known.items() if a == best]
+        best = max(v["isolation_accuracy"] for v in known.values())
+        winners = [m for m, v in known.items() if v["isolation_accuracy"] == best]
+        each = "; ".join(f"{m} {v['isolation_accuracy']:.2f}" for m, v in known.items())
         lines.append(
             f"- **{condition}**: best isolation accuracy {best:.2f} by {', '.join(winners)} "
-            f"({'; '.join(f'{m} {a:.2f}' for m, a in known.items())})."
+            f"({each})."
         )
     return lines
 
 
 def _sample_size_line(results: dict) -> str:
     """How coarse the per-condition figures are."""
-    conditions = next(iter(results["conditions"].values()))
-    faulty = [m["n_faulty"] for m in conditions.values()]
-    episodes = [m["n_episodes"] for m in conditions.values()]
+    faulty = [next(iter(c.values()))["n_faulty"] for c in results["conditions"].values()]
+    episodes = [next(iter(c.values()))["n_episodes"] for c in results["conditions"].values()]
     return (
         f"Each condition holds {min(episodes)}-{max(episodes)} episodes, {min(faulty)}-"
-        f"{max(faulty)} of them faulty: one episode moves a condition's accuracy by up to "
-        f"{1 / max(min(faulty), 1):.2f}, so read small differences as ties."
+        f"{max(faulty)} of them faulty; brackets are 95 % Wilson intervals: read overlapping "
+        "ones as ties."
     )
 
 
 def _false_alarm_lines(results: dict) -> list[str]:
-    """How far each method's test false-alarm rate moved from the validation target, and where."""
-    target = results["target_false_alarm_rate"]
-    lines = [f"False alarms on the test episodes, against the {target:.2f} set on validation:", ""]
+    """Alarms per hour measured on the test driving against the target set on validation."""
+    point = results["operating_point"]
+    target = point["target_false_alarms_per_hour"]
+    lines = [
+        f"Every threshold was matched to {target:g} false alarm(s) per hour on "
+        f"{point['validation_hours']:.1f} h of fault-free validation driving.  Measured on the "
+        "test set:",
+        "",
+    ]
     for method, metrics in results["methods"].items():
-        rates = {c: m["false_alarm_rate"] for c, m in results["conditions"][method].items()}
-        worst = max(rates, key=rates.get)
+        rates = {
+            c: v[method]["false_alarms_per_hour"]
+            for c, v in results["conditions"].items()
+            if v[method]["false_alarms_per_hour"] is not None
+        }
+        worst = max(rates, key=rates.get) if rates else None
+        on_validation = point["methods"][method]["validation_false_alarms_per_hour"]
         lines.append(
-            f"- {method}: {metrics['false_alarm_rate']:.2f} overall; worst in {worst} "
-            f"({rates[worst]:.2f})"
+            f"- {method}: {_with_interval(metrics, 'false_alarms_per_hour')} per hour over "
+            f"{metrics['fault_free_hours']:.1f} h (validation {on_validation:.2f})"
+            + (f"; worst in {worst} ({rates[worst]:.2f})" if worst else "")
         )
     return lines
 
 
-def write_report(out: Path, results: dict, tests: dict, outputs: dict) -> Path:
-    """Draw the plots and write ``report.md``."""
+def _trip_lines(results: dict) -> list[str]:
+    """The analytic baseline's trip levels beside the smallest fault each residual must catch."""
+    rows = results["methods"].get("analytic", {}).get("trip_levels")
+    if not rows:
+        return []
+    lines = [
+        "## Analytic trip levels against the faults they must catch",
+        "",
+        "| residual | trip level | smallest fault of its column | ratio |",
+        "|---|---|---|---|",
+    ]
+    for row in rows:
+        smallest = row.get("smallest_fault")
+        ratio = None if not smallest else row["trip_level"] / smallest
+        lines.append(
+            f"| {row['name']} | {_fmt(row['trip_level'])} | {_fmt(smallest)} | {_fmt(ratio)} |"
+        )
+    return ["", *lines]
+
+
+def class_accuracy(metrics: dict) -> dict[str, tuple[float | None, int]]:
+    """Isolation accuracy and episode count per true fault class, from a confusion matrix (the
+    diagonal over the row: an episode is isolated when its final decision is its class)."""
+    labels = metrics["confusion_labels"]
+    out = {}
+    for row, label in zip(metrics["confusion_matrix"], labels, strict=False):
+        if label == NO_FAULT:
+            continue
+        n = int(sum(row))
+        out[label] = (row[labels.index(label)] / n if n else None, n)
+    return out
+
+
+def _ambiguity(residual_names: tuple[str, ...]) -> dict[str, str]:
+    """Why a class may be physically ambiguous in this residual suite: it shares its
+    structural signature with another class, or no residual can see it."""
+    signature = structural_signature(residual_names).merged()
+    notes = {}
+    for group in isolability_classes(signature, exoneration=True):
+        if len(group) > 1:
+            for mode in group:
+                others = ", ".join(m for m in group if m != mode)
+                notes[mode] = f"same structural signature as {others}"
+    for mode in signature.fault_modes:
+        if not signature.column(mode).any():
+            notes[mode] = "no residual is structurally sensitive to it"
+    return notes
+
+
+def _class_lines(results: dict, residual_names: tuple[str, ...]) -> list[str]:
+    """Per-class isolation accuracy of every method, and each condition's weakest classes for
+    its best method with the isolability analysis beside them."""
+    names = list(results["methods"])
+    per_method = {m: class_accuracy(results["methods"][m]) for m in names}
+    notes = _ambiguity(residual_names)
+    lines = [
+        "## By fault class (isolation accuracy, all test episodes)",
+        "",
+        "| class | n | " + " | ".join(names) + " | isolability |",
+        "|---|---|" + "---|" * len(names) + "---|",
+    ]
+    for label, (_, n) in per_method[names[0]].items():
+        cells = " | ".join(_fmt(per_method[m][label][0]) for m in names)
+        lines.append(f"| {label} | {n} | {cells} | {notes.get(label, '')} |")
+    lines += [
+        "",
+        "Conditions below 0.75 for their best method, and the classes that hold them back:",
+        "",
+    ]
+    for condition, by_method in results["conditions"].items():
+        known = {m: v for m, v in by_method.items() if v["isolation_accuracy"] is not None}
+        if not known:
+            continue
+        best = max(known, key=lambda m: known[m]["isolation_accuracy"])
+        if known[best]["isolation_accuracy"] >= 0.75:
+            continue
+        worst = sorted(
+            ((a, label, n) for label, (a, n) in class_accuracy(known[best]).items() if n),
+            key=lambda item: item[0],
+        )[:4]
+        listed = "; ".join(
+            f"{label} {a:.2f} of {n}" + (f" ({notes[label]})" if label in notes else "")
+            for a, label, n in worst
+        )
+        lines.append(
+            f"- **{condition}** ({best} {known[best]['isolation_accuracy']:.2f}): {listed}"
+        )
+    return ["", *lines]
+
+
+def write_report(out: Path, results: dict, tests: dict, methods: dict) -> Path:
+    """Draw the plots and write ``report.md`` (``methods``: name to the benchmark's
+    ``MethodResult``, for the example episode)."""
     figures = {
         "confusion": _save(confusion_figure(results), out / "confusion_matrices.png"),
         "tradeoff": _save(tradeoff_figure(results), out / "delay_vs_false_alarms.png"),
         "ratio": _save(accuracy_by_ratio_figure(results), out / "accuracy_vs_fault_to_noise.png"),
-        "example": _save(example_figure(tests, outputs, results), out / "example_episode.png"),
+        "example": _save(example_figure(tests, methods), out / "example_episode.png"),
     }
-    methods = list(results["methods"])
+    names = list(results["methods"])
+    split = results["operating_point"]["split"]
     lines = [
         "# rover-fdir benchmark: learned against analytic isolation",
         "",
-        f"{results['test_episodes']} held-out test episodes in {len(tests)} conditions; every "
-        f"method's threshold was set on validation episodes for a false-alarm rate of at most "
-        f"{results['target_false_alarm_rate']:.2f}, never on test faults.",
+        f"{results['test_episodes']} held-out test episodes ({results['n_faulty']} faulty) in "
+        f"{len(tests)} conditions of the split {split['name']} v{split['version']} (fingerprint "
+        f"`{split['fingerprint']}`).  Every method's threshold was set on validation driving for "
+        f"{results['operating_point']['target_false_alarms_per_hour']:g} false alarm(s) per "
+        "hour, never on test faults.  Brackets: 95 % intervals (Wilson for shares, exact "
+        "Poisson for alarms per hour).",
         "",
         "## All test episodes",
         "",
-        "| metric | " + " | ".join(methods) + " |",
-        "|---|" + "---|" * len(methods),
+        "| metric | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
     ]
     for key in HEADLINE:
         lines.append(
-            f"| {key} | " + " | ".join(_fmt(results["methods"][m][key]) for m in methods) + " |"
+            f"| {key} | "
+            + " | ".join(_with_interval(results["methods"][m], key) for m in names)
+            + " |"
         )
-    lines += ["", "Operating points (threshold, false-alarm rate on validation):", ""]
-    for method, point in results["operating_points"].items():
-        lines.append(
-            f"- {method}: threshold {_fmt(point['threshold'])}, validation false-alarm "
-            f"rate {_fmt(point['validation_false_alarm_rate'])}"
+    lines.append(
+        "| magnitude: median relative error (step faults isolated) | "
+        + " | ".join(
+            _fmt(results["methods"][m]["magnitude"]["median_relative_error"])
+            + f" (n={results['methods'][m]['magnitude']['n_estimated']})"
+            for m in names
         )
-    lines += (
-        ["", "## Who wins where", ""] + _winner_lines(results) + ["", *_false_alarm_lines(results)]
+        + " |"
     )
+    lines += ["", "## False alarms", "", *_false_alarm_lines(results)]
+    lines += ["", "## Who wins where", "", *_winner_lines(results)]
     lines += [
         "",
-        "## By condition (isolation accuracy / false-alarm rate)",
+        "## By condition (isolation accuracy [95 % interval] / false alarms per hour)",
         "",
         _sample_size_line(results),
         "",
-        "| condition | " + " | ".join(methods) + " |",
-        "|---|" + "---|" * len(methods),
+        "| condition | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
     ]
-    for condition in tests:
-        cells = []
-        for method in methods:
-            metrics = results["conditions"][method][condition]
-            cells.append(
-                f"{_fmt(metrics['isolation_accuracy'])} / {_fmt(metrics['false_alarm_rate'])}"
-            )
+    for condition, by_method in results["conditions"].items():
+        cells = [
+            f"{_with_interval(by_method[m], 'isolation_accuracy')} / "
+            f"{_fmt(by_method[m]['false_alarms_per_hour'])}"
+            for m in names
+        ]
         lines.append(f"| {condition} | " + " | ".join(cells) + " |")
+    lines += _class_lines(results, next(iter(tests.values())).residual_names)
+    lines += _trip_lines(results)
     lines += [
         "",
         "## Plots",

@@ -32,6 +32,7 @@ class SupervisedConfig:
     """Hyper-parameters of supervised training."""
 
     model: str = "cnn"
+    width: int = 64  # CNN channels or GRU state units
     epochs: int = 40
     batch_size: int = 16
     learning_rate: float = 3e-3
@@ -47,7 +48,7 @@ class SupervisedConfig:
                 f"SupervisedConfig.model must be one of {', '.join(MODEL_KINDS)}; "
                 f"got {self.model!r}"
             )
-        for name in ("epochs", "batch_size", "patience", "window_stride"):
+        for name in ("width", "epochs", "batch_size", "patience", "window_stride"):
             value = getattr(self, name)
             if not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"SupervisedConfig.{name} must be an integer >= 1, got {value!r}")
@@ -101,7 +102,7 @@ class TrainedClassifier:
             payload = torch.load(path, weights_only=True)
             config = SupervisedConfig(**payload["config"])
             names, classes = tuple(payload["residual_names"]), tuple(payload["class_names"])
-            model = build_model(config.model, len(names), len(classes))
+            model = build_model(config.model, len(names), len(classes), config.width)
             model.load_state_dict(payload["state_dict"])
         except (KeyError, TypeError, RuntimeError, pickle.UnpicklingError, EOFError) as error:
             raise ValueError(
@@ -166,7 +167,7 @@ def train_classifier(
     torch.manual_seed(config.seed)
     generator = np.random.default_rng(config.seed)
     n_classes = len(train.class_names)
-    model = build_model(config.model, train.residuals.shape[-1], n_classes)
+    model = build_model(config.model, train.residuals.shape[-1], n_classes, config.width)
     model.scaler.fit(train.residuals)
     optimiser = torch.optim.AdamW(
         model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay

@@ -2,8 +2,8 @@
 
 A sweep trains one method (the supervised classifier or the RL policy) once per trial, each
 with hyper-parameters drawn from a search space, and scores every trial the way the benchmark
-scores a method: its threshold is matched on the *validation* episodes to the target false-alarm
-rate, then ``training.metrics.evaluate`` scores those episodes, and ``metric`` picks the best
+scores a method: its threshold is matched on the *validation* episodes to the target alarms per
+hour, then ``training.metrics.evaluate`` scores those episodes, and ``metric`` picks the best
 trial.  The same episodes stop the supervised training early, so the best score is optimistic;
 the benchmark's test conditions are never touched, so a sweep cannot tune on them.
 
@@ -15,7 +15,7 @@ The sweep file (TOML)::
     seed = 0                         # draws of the search and the data
     cpus_per_trial = 1
     max_concurrent_trials = 2        # default: as many as the cluster's CPUs allow
-    target_false_alarm_rate = 0.05
+    false_alarms_per_hour = 1.0      # alarm onsets per hour of fault-free validation driving
     persistence = 3
 
     [data]                           # episodes, generated once and shared by every trial

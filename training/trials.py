@@ -21,14 +21,11 @@ from rover_fdir_env.checks import check_count, replace_checked
 from rover_fdir_env.envs.episodes import REWARD_FIELDS, RewardConfig
 from rover_fdir_env.scenarios import SamplerConfig
 from rover_fdir_env.storage import json_ready, read_toml, write_json
-from training.benchmark import (
-    FINE_TUNING,
-    TRAIN_SAMPLER,
-    ReinforcementMethod,
-    SupervisedMethod,
-    calibrated_metrics,
-)
 from training.datasets import EpisodeArrays
+from training.isolators import ReinforcementIsolator, SupervisedIsolator
+from training.metrics import evaluate
+from training.operating_point import decisions, episode_records, match_alarm_rate, persistent
+from training.presets import FINE_TUNING, TRAIN_SAMPLER
 from training.reinforcement import RLConfig
 from training.supervised import SupervisedConfig
 
@@ -68,7 +65,7 @@ class SweepConfig:
     seed: int = 0
     cpus_per_trial: int = 1
     max_concurrent_trials: int | None = None
-    target_false_alarm_rate: float = 0.05
+    false_alarms_per_hour: float = 1.0
     persistence: int = 3
     train_episodes: int = 128
     validation_episodes: int = 64
@@ -89,12 +86,9 @@ class SweepConfig:
         if self.max_concurrent_trials is not None:
             check_count("sweep max_concurrent_trials", self.max_concurrent_trials)
         check_count("sweep seed", self.seed, minimum=0)
-        rate = self.target_false_alarm_rate
-        if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0.0 <= rate <= 1.0:
-            raise ValueError(
-                f"sweep target_false_alarm_rate must be in [0, 1], "
-                f"got {self.target_false_alarm_rate!r}"
-            )
+        rate = self.false_alarms_per_hour
+        if isinstance(rate, bool) or not isinstance(rate, int | float) or not rate > 0.0:
+            raise ValueError(f"sweep false_alarms_per_hour must be a number > 0, got {rate!r}")
         if not self.drawn:
             raise ValueError(
                 "sweep search must draw at least one field ({kind = [...]}); plain values "
@@ -268,20 +262,18 @@ def run_trial(
     returns every figure of ``REPORTED`` (NaN where undefined, e.g. no isolated fault)."""
     method_config, reward = config.trial_configs(params)
     if config.method == "supervised":
-        method = SupervisedMethod(
-            train, validation, method_config, out, config.persistence, progress=False
-        )
+        isolator = SupervisedIsolator(method_config, out, progress=False)
     else:
-        method = ReinforcementMethod(
-            config.sampler,
-            method_config,
-            out,
-            config.persistence,
-            progress=False,
-            demonstrations=train,
-            reward=reward,
+        isolator = ReinforcementIsolator(
+            config.sampler, method_config, reward, out, False, len(train.residuals)
         )
-    metrics = calibrated_metrics(method, validation, config.target_false_alarm_rate)
+    isolator.fit(train, validation)
+    output = isolator.output(validation)
+    held = persistent(output.score, config.persistence)
+    point = match_alarm_rate([held], [validation], config.false_alarms_per_hour)
+    once = bool(getattr(isolator, "declares_once", False))
+    decided = decisions(output, point.threshold, config.persistence, once)
+    metrics = evaluate(episode_records(validation, decided))
     return {name: math.nan if metrics[name] is None else float(metrics[name]) for name in REPORTED}
 
 

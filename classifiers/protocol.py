@@ -1,0 +1,125 @@
+"""The isolator protocol: what any fault isolation method must do to be benchmarked.
+
+An **isolator** is fitted on the training and validation datasets, then reads a set of episodes
+and gives, at every sample, a *detection score* (higher: more sure a fault acts), the fault class
+it would name, and optionally an estimate of the fault's magnitude (:class:`IsolatorOutput`).
+Outputs must be **causal**: sample ``t`` may use residuals up to ``t`` only (the tests check the
+built-in methods by truncating episodes).  The benchmark turns every method's output into
+decisions the same way, at one matched false-alarm rate (``training.operating_point``), so
+methods differ only in what they compute.
+
+A user's method is any class with ``name``, ``fit`` and ``output`` (and an optional
+``declares_once``); ``rover-fdir benchmark --method my_module:MyIsolator`` loads it
+(:func:`load_isolator`) and scores it beside the built-in ones on the same split.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from rover_fdir_env.fault_classes import FAULT_CLASSES
+
+
+@runtime_checkable
+class Episodes(Protocol):
+    """A set of ``E`` episodes of ``T`` samples, as isolators read them
+    (``training.datasets.EpisodeArrays`` is one; the classifiers layer does not import it).
+
+    ``residuals`` ``(E, T, R)`` float32, each sample the residuals' mean over the sample period;
+    ``labels`` ``(E, T)`` index into ``CLASSES_WITH_NO_FAULT`` (0: no fault acts);
+    ``time`` ``(T,)`` s; ``residual_names`` ``(R,)``; ``episodes``: one dict per episode
+    (``fault_class``, ``fault_mode``, ``onset`` s, ``magnitude``, ``profile``, ...).
+    """
+
+    residuals: np.ndarray
+    labels: np.ndarray
+    time: np.ndarray
+    residual_names: tuple[str, ...]
+    episodes: list[dict]
+
+
+@dataclass(frozen=True)
+class IsolatorOutput:
+    """What an isolator says about a set of ``E`` episodes of ``T`` samples.
+
+    ``score`` ``(E, T)`` float: detection score, compared with the benchmark's threshold.
+    ``fault_class`` ``(E, T)`` int: index into ``FAULT_CLASSES`` of the class it would name.
+    ``magnitude`` ``(E, T)`` float or None: estimated fault magnitude in the fault's own unit
+    (NaN where it has none).
+    """
+
+    score: np.ndarray
+    fault_class: np.ndarray
+    magnitude: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        score = np.asarray(self.score, dtype=np.float64)
+        classes = np.asarray(self.fault_class)
+        if score.ndim != 2 or classes.shape != score.shape:
+            raise ValueError(
+                f"IsolatorOutput.score and .fault_class must be (episodes, samples) arrays of one "
+                f"shape, got {score.shape} and {classes.shape}"
+            )
+        if not np.issubdtype(classes.dtype, np.integer) or (
+            classes.size and not (classes.min() >= 0 and classes.max() < len(FAULT_CLASSES))
+        ):
+            raise ValueError(
+                f"IsolatorOutput.fault_class must hold indices 0..{len(FAULT_CLASSES) - 1} into "
+                "FAULT_CLASSES"
+            )
+        if np.isnan(score).any():
+            raise ValueError("IsolatorOutput.score holds NaN; a score must be a number or +-inf")
+        object.__setattr__(self, "score", score)
+        object.__setattr__(self, "fault_class", classes.astype(np.int64))
+        if self.magnitude is not None:
+            magnitude = np.asarray(self.magnitude, dtype=np.float64)
+            if magnitude.shape != score.shape:
+                raise ValueError("IsolatorOutput.magnitude must have the shape of .score")
+            object.__setattr__(self, "magnitude", magnitude)
+
+
+@runtime_checkable
+class Isolator(Protocol):
+    """A fault isolator the benchmark can score (see the module docstring)."""
+
+    name: str
+
+    def fit(self, train: Episodes, validation: Episodes) -> None:
+        """Learn from the training episodes; the validation episodes may stop or tune it."""
+        ...
+
+    def output(self, arrays: Episodes) -> IsolatorOutput:
+        """Causal per-sample scores, classes and (optionally) magnitudes."""
+        ...
+
+
+def load_isolator(spec: str) -> Isolator:
+    """An isolator from ``module:Class`` (the class built without arguments); a clear error
+    names what is wrong.  As ``uvicorn module:app`` does, the working directory is importable,
+    so ``examples.centroid_isolator:Centroid`` works from a checkout."""
+    module_name, _, class_name = spec.partition(":")
+    if os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())
+    if not module_name or not class_name:
+        raise ValueError(f"--method {spec!r}: write it as module:Class, e.g. my_isolators:Mine")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as error:
+        raise ValueError(f"--method {spec!r}: cannot import {module_name!r} ({error})") from None
+    factory = getattr(module, class_name, None)
+    if factory is None:
+        raise ValueError(f"--method {spec!r}: {module_name} has no {class_name!r}")
+    isolator = factory()
+    missing = [n for n in ("name", "fit", "output") if not hasattr(isolator, n)]
+    if missing:
+        raise ValueError(
+            f"--method {spec!r}: {class_name} lacks {', '.join(missing)}; an isolator needs "
+            "name, fit(train, validation) and output(arrays) (training.protocol.Isolator)"
+        )
+    return isolator

@@ -1,0 +1,132 @@
+"""The built-in isolators the benchmark scores, each behind ``classifiers.protocol.Isolator``.
+
+* ``analytic``: the structured-residual baseline (``classifiers.analytic.AnalyticBaseline``).
+* ``features``: gradient boosting on causal window features (``classifiers.features``).
+* ``supervised``: a torch classifier trained here (:class:`SupervisedIsolator`).
+* ``rl``: an SB3 policy cloned from the training episodes, then fine-tuned by PPO on
+  ``RoverFDIR-v0`` (:class:`ReinforcementIsolator`); it declares once, as in the env.
+
+:func:`build_isolator` makes one by name from a :class:`~training.benchmark.BenchmarkConfig`;
+anything else ``benchmark --method`` names is loaded as ``module:Class``
+(:func:`classifiers.protocol.load_isolator`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from classifiers.analytic import AnalyticBaseline
+from classifiers.features import FeatureIsolator
+from classifiers.protocol import Episodes, Isolator, IsolatorOutput, load_isolator
+from rover_fdir_env.envs.episodes import RewardConfig
+from rover_fdir_env.scenarios import SamplerConfig
+from training.reinforcement import RLConfig, TrainedPolicy, train_policy
+from training.supervised import SupervisedConfig, TrainedClassifier, train_classifier
+
+if TYPE_CHECKING:
+    from training.benchmark import BenchmarkConfig
+
+BUILT_IN = ("analytic", "features", "supervised", "rl")
+"""The methods ``rover-fdir benchmark`` runs unless told otherwise."""
+OUTPUT_BATCH = 256
+"""Episodes per forward pass when a torch model reads a test set (bounds memory)."""
+
+
+class SupervisedIsolator:
+    """A torch classifier (``training.supervised``): score ``1 - p(no_fault)``, class the most
+    probable fault at each sample; the checkpoint is written to ``out``."""
+
+    name = "supervised"
+
+    def __init__(self, config: SupervisedConfig, out: Path | None, progress: bool) -> None:
+        self.config, self.out, self.progress = config, out, progress
+        self.classifier: TrainedClassifier | None = None
+
+    def fit(self, train: Episodes, validation: Episodes) -> None:
+        log_dir = None if self.out is None else self.out / "tensorboard"
+        self.classifier = train_classifier(
+            train, validation, self.config, log_dir=log_dir, progress=self.progress
+        )
+        if self.out is not None:
+            self.classifier.save(self.out / f"classifier-{self.config.model}.pt")
+
+    def output(self, arrays: Episodes) -> IsolatorOutput:
+        if self.classifier is None:
+            raise RuntimeError("SupervisedIsolator.output before fit")
+        probabilities = np.concatenate(
+            [
+                self.classifier.probabilities(arrays.residuals[start : start + OUTPUT_BATCH])
+                for start in range(0, len(arrays.residuals), OUTPUT_BATCH)
+            ]
+        )
+        return IsolatorOutput(1.0 - probabilities[..., 0], probabilities[..., 1:].argmax(-1))
+
+
+class ReinforcementIsolator:
+    """An SB3 policy replayed offline: score P(declare), class its most probable declaration.
+
+    ``fit`` clones the policy from (at most ``config.demonstrations``) training episodes, then
+    PPO fine-tunes it on the env with ``sampler`` and ``reward``.
+    """
+
+    name = "rl"
+    declares_once = True  # an env declaration ends the episode
+
+    def __init__(
+        self,
+        sampler: SamplerConfig,
+        config: RLConfig,
+        reward: RewardConfig,
+        out: Path | None,
+        progress: bool,
+        demonstrations: int,
+    ) -> None:
+        self.sampler, self.config, self.reward = sampler, config, reward
+        self.out, self.progress, self.demonstrations = out, progress, demonstrations
+        self.policy: TrainedPolicy | None = None
+
+    def fit(self, train: Episodes, validation: Episodes) -> None:
+        shown = train.subset(np.arange(min(self.demonstrations, len(train.residuals))))
+        self.policy = train_policy(
+            self.sampler,
+            self.config,
+            self.out,
+            progress=self.progress,
+            demonstrations=shown,
+            reward=self.reward,
+        )
+
+    def output(self, arrays: Episodes) -> IsolatorOutput:
+        if self.policy is None:
+            raise RuntimeError("ReinforcementIsolator.output before fit")
+        score, classes = self.policy.isolator.scores(arrays.residuals)
+        return IsolatorOutput(score, classes)
+
+
+def build_isolator(
+    method: str, config: BenchmarkConfig, out: Path | None, progress: bool
+) -> Isolator:
+    """A built-in isolator by name, or a user's ``module:Class``."""
+    if method == "analytic":
+        return AnalyticBaseline(config.analytic)
+    if method == "features":
+        return FeatureIsolator(config.features)
+    if method == "supervised":
+        return SupervisedIsolator(config.supervised, out, progress)
+    if method == "rl":
+        return ReinforcementIsolator(
+            config.train_sampler,
+            config.rl,
+            config.rl_reward,
+            out,
+            progress,
+            config.rl_demonstrations,
+        )
+    if ":" in method:
+        return load_isolator(method)
+    raise ValueError(
+        f"unknown method {method!r}; allowed: {', '.join(BUILT_IN)}, or module:Class for your own"
+    )

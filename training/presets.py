@@ -1,0 +1,151 @@
+"""The benchmark's presets: the training distribution, the frozen test split, the default sizes.
+
+The **test split** is frozen and versioned: a named set of held-out conditions (overrides of the
+training sampler), each sized to hold at least ``faulty_per_condition`` faulty episodes from a
+fixed seed that no training setting moves.  Its fingerprint (name, version, every condition's
+sampler, seed and size) goes into ``metrics.json``, so two runs with one fingerprint scored the
+very same episodes.  Episode ``k`` of a condition is a function of the split seed and ``k``
+alone, so the quick split (100 faulty per condition) is a prefix of the default one (350).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from rover_fdir_env.fault_classes import NO_FAULT
+from rover_fdir_env.scenarios import SamplerConfig
+from training.datasets import DatasetConfig, episode_record, episode_scenario
+from training.reinforcement import RLConfig
+
+TRAIN_SAMPLER = SamplerConfig(
+    profiles=("step", "ramp", "stuck", "gain"),
+    output_magnitude=(0.2, 1.5),
+    input_magnitude=(0.2, 1.5),
+    process_magnitude=(0.2, 1.5),
+    gain_magnitude=(0.05, 0.3),
+    onset=(3.0, 20.0),
+    noise_level=1.0,
+    mismatch_level=0.05,
+    disturbance_probability=0.2,
+    disturbance_level=1.0,
+)
+"""The training (and validation) distribution; intermittent faults are left out on purpose."""
+
+FINE_TUNING = RLConfig(
+    total_timesteps=100_000, num_envs=32, learning_rate=3e-5, clip_range=0.1, ent_coef=0.0
+)
+"""PPO after cloning the training episodes: small steps (``training.reinforcement``)."""
+
+DEFAULT_CONDITIONS: dict[str, dict[str, Any]] = {
+    "in_distribution": {},
+    "smaller_faults": {
+        "output_magnitude": (0.05, 0.2),
+        "input_magnitude": (0.05, 0.2),
+        "process_magnitude": (0.05, 0.2),
+        "gain_magnitude": (0.02, 0.05),
+    },
+    "larger_faults": {
+        "output_magnitude": (1.5, 4.0),
+        "input_magnitude": (1.5, 3.0),
+        "process_magnitude": (1.5, 3.0),
+        "gain_magnitude": (0.3, 0.6),
+    },
+    "late_onset_paper_path": {"onset": (20.0, 27.0), "random_paths": False},
+    "double_noise": {"noise_level": 2.0},
+    "mismatch_10_percent": {"mismatch_level": 0.10},
+    "disturbances": {"disturbance_probability": 1.0, "disturbance_level": 2.0},
+    "unseen_profile_intermittent": {"profiles": ("intermittent",)},
+}
+"""Held-out test conditions, as overrides of the training sampler."""
+
+CONDITION_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+"""A held-out condition's name: it becomes a folder name, so no separators, dots or spaces."""
+
+SPLIT_SEED = 20_171_017
+"""The test split's seed (the paper's conference date); no training setting moves it."""
+
+
+def sampler_mapping(sampler: SamplerConfig) -> dict[str, Any]:
+    """A sampler's fields as a plain mapping (to apply overrides to)."""
+    return {f.name: getattr(sampler, f.name) for f in dataclasses.fields(sampler)}
+
+
+def with_overrides(sampler: SamplerConfig, overrides: Mapping[str, Any]) -> SamplerConfig:
+    """``sampler`` with some fields replaced (validated as any ``SamplerConfig``)."""
+    return SamplerConfig.from_mapping({**sampler_mapping(sampler), **dict(overrides)})
+
+
+def episodes_for_faulty(config: DatasetConfig, n_faulty: int) -> int:
+    """The fewest leading episodes of ``config``'s seed that hold ``n_faulty`` faulty ones
+    (scenarios only are drawn, nothing is simulated)."""
+    count = episode = 0
+    while count < n_faulty:
+        if episode_record(episode_scenario(config, episode), episode)["fault_class"] != NO_FAULT:
+            count += 1
+        episode += 1
+        if episode > 100 * n_faulty + 1000:
+            raise ValueError(
+                f"the sampler draws almost no faulty episodes; {n_faulty} need more than "
+                f"{episode} (raise 1 - no_fault_probability)"
+            )
+    return episode
+
+
+@dataclass(frozen=True)
+class TestSplit:
+    """A frozen, versioned set of held-out conditions (see the module docstring)."""
+
+    __test__ = False  # not a pytest class
+
+    name: str = "rover-fdir-test"
+    version: int = 1
+    faulty_per_condition: int = 350
+    conditions: Mapping[str, Mapping[str, Any]] = field(
+        default_factory=lambda: dict(DEFAULT_CONDITIONS)
+    )
+    seed: int = SPLIT_SEED
+
+    def __post_init__(self) -> None:
+        if not self.conditions:
+            raise ValueError("TestSplit.conditions must name at least one held-out condition")
+        for name in self.conditions:
+            if not isinstance(name, str) or not CONDITION_NAME.fullmatch(name):
+                raise ValueError(
+                    f"TestSplit.conditions: {name!r} is not a condition name; allowed: 1-64 "
+                    "letters, digits, '_' or '-', starting with a letter or digit (it names a "
+                    "folder under --out)"
+                )
+        if int(self.faulty_per_condition) < 1:
+            raise ValueError(
+                f"TestSplit.faulty_per_condition must be >= 1, got {self.faulty_per_condition!r}"
+            )
+
+    def dataset_config(self, condition: str, train_sampler: SamplerConfig) -> DatasetConfig:
+        """The dataset of one condition: its sampler, the split seed (one stream per
+        condition), and enough episodes for ``faulty_per_condition`` faulty ones."""
+        sampler = with_overrides(train_sampler, self.conditions[condition])
+        index = list(self.conditions).index(condition)
+        base = DatasetConfig(sampler=sampler, n_episodes=1, seed=self.seed + index, stride=10)
+        n_episodes = episodes_for_faulty(base, self.faulty_per_condition)
+        return dataclasses.replace(base, n_episodes=n_episodes, shard_size=64)
+
+    def fingerprint(self, train_sampler: SamplerConfig) -> str:
+        """Hash of every episode the split holds (name, version, samplers, seeds, sizes)."""
+        text = json.dumps(
+            {
+                "name": self.name,
+                "version": self.version,
+                "conditions": {
+                    c: self.dataset_config(c, train_sampler).to_mapping() for c in self.conditions
+                },
+            },
+            sort_keys=True,
+            default=str,
+        )
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
