@@ -323,11 +323,7 @@ def _class_lines(results: dict, residual_names: tuple[str, ...]) -> list[str]:
     for label, (_, n) in per_method[names[0]].items():
         cells = " | ".join(_fmt(per_method[m][label][0]) for m in names)
         lines.append(f"| {label} | {n} | {cells} | {notes.get(label, '')} |")
-    lines += [
-        "",
-        "Conditions below 0.75 for their best method, and the classes that hold them back:",
-        "",
-    ]
+    held_back = []
     for condition, by_method in results["conditions"].items():
         known = {m: v for m, v in by_method.items() if v["isolation_accuracy"] is not None}
         if not known:
@@ -343,9 +339,17 @@ def _class_lines(results: dict, residual_names: tuple[str, ...]) -> list[str]:
             f"{label} {a:.2f} of {n}" + (f" ({notes[label]})" if label in notes else "")
             for a, label, n in worst
         )
-        lines.append(
+        held_back.append(
             f"- **{condition}** ({best} {known[best]['isolation_accuracy']:.2f}): {listed}"
         )
+    lines += [
+        "",
+        "Conditions below 0.75 for their best method, and the classes that hold them back:"
+        if held_back
+        else "Every condition reaches 0.75 for its best method.",
+        "",
+        *held_back,
+    ]
     return ["", *lines]
 
 
