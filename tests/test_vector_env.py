@@ -11,6 +11,7 @@ import torch
 from gymnasium.utils.env_checker import data_equivalence
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from stable_baselines3 import PPO
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecNormalize
 
 import rover_fdir_env  # noqa: F401  (registers RoverFDIR-v0)
@@ -271,6 +272,7 @@ def test_ppo_learns_through_the_batched_env() -> None:
         seed=0,
         device="cpu",
     )
+    model.set_logger(Logger(folder=None, output_formats=[]))  # no SB3-<date> temp folder
     reward_before, accuracy_before = evaluate(model, venv)
     model.learn(8192)
     reward_after, accuracy_after = evaluate(model, venv)
