@@ -210,6 +210,18 @@ def derive_structural_model(
     )
 
 
+def _matching(equations: Sequence[Equation], unknowns: Sequence[str]) -> np.ndarray:
+    """A maximum matching of the equations-by-unknowns bipartite graph: ``matched[r]`` is the
+    unknown (index into ``unknowns``) equation ``r`` is matched to, ``-1`` where none."""
+    index = {v: k for k, v in enumerate(unknowns)}
+    rows = [r for r, eq in enumerate(equations) for _ in eq.unknowns]
+    cols = [index[v] for eq in equations for v in eq.unknowns]
+    graph = scipy.sparse.csr_matrix(
+        (np.ones(len(rows)), (rows, cols)), shape=(len(equations), len(unknowns))
+    )
+    return maximum_bipartite_matching(graph, perm_type="column")
+
+
 def overdetermined_part(equations: Sequence[Equation]) -> tuple[Equation, ...]:
     """The structurally overdetermined part M+ of an equation set (Dulmage-Mendelsohn).
 
@@ -220,13 +232,8 @@ def overdetermined_part(equations: Sequence[Equation]) -> tuple[Equation, ...]:
     unknowns = sorted(set().union(*(eq.unknowns for eq in equations)) if equations else set())
     if not unknowns:
         return tuple(equations)
+    matched = _matching(equations, unknowns)
     index = {v: k for k, v in enumerate(unknowns)}
-    rows = [r for r, eq in enumerate(equations) for _ in eq.unknowns]
-    cols = [index[v] for eq in equations for v in eq.unknowns]
-    graph = scipy.sparse.csr_matrix(
-        (np.ones(len(rows)), (rows, cols)), shape=(len(equations), len(unknowns))
-    )
-    matched = maximum_bipartite_matching(graph, perm_type="column")
     owner = {int(c): r for r, c in enumerate(matched) if c >= 0}
     frontier = [r for r, c in enumerate(matched) if c < 0]
     reached = set(frontier)
@@ -269,13 +276,7 @@ def _needed(equations: Sequence[Equation], targets: frozenset[str]) -> set[Equat
     """
     equations = list(equations)
     unknowns = sorted(set().union(*(eq.unknowns for eq in equations)))
-    index = {v: k for k, v in enumerate(unknowns)}
-    rows = [r for r, eq in enumerate(equations) for _ in eq.unknowns]
-    cols = [index[v] for eq in equations for v in eq.unknowns]
-    graph = scipy.sparse.csr_matrix(
-        (np.ones(len(rows)), (rows, cols)), shape=(len(equations), len(unknowns))
-    )
-    matched = maximum_bipartite_matching(graph, perm_type="column")
+    matched = _matching(equations, unknowns)
     if len(unknowns) != len(equations) or np.any(matched < 0):
         raise ValueError("an InvSim module's equations must be just-determined")
     computed_by = {unknowns[c]: equations[r] for r, c in enumerate(matched)}
