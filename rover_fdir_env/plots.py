@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from .plumbing import atomic_path
 from .simulation import Run
-from .storage import atomic_path
 
 
 def save_figure(figure: Figure, path: str | Path, dpi: int = 120) -> Path:

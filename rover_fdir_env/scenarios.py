@@ -14,7 +14,6 @@ from typing import Any
 
 import numpy as np
 
-from .checks import check_seed
 from .disturbances import Disturbance
 from .fault_classes import FAULT_CLASSES, MERGED_MODES
 from .faults import CHANNELS, LOCATIONS, PROFILES, PROFILES_BY_LOCATION, Fault, magnitude_limit
@@ -22,6 +21,7 @@ from .guidance import DEFAULT_PATH, ControllerConfig
 from .model import INPUT_NAMES
 from .noise import SensorNoise
 from .parameters import PARAMETER_NAMES, RoverParameters
+from .plumbing import check_seed
 from .timing import steps_in
 
 

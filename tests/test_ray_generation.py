@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from rover_fdir_env.errors import ClusterError
+from rover_fdir_env.plumbing import ClusterError
 from rover_fdir_env.scenarios import SamplerConfig
 from training.datasets import DatasetConfig, generate_dataset
 from training.distributed import RayBackend

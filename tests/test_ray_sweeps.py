@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from rover_fdir_env.storage import json_ready
+from rover_fdir_env.plumbing import json_ready
 from training import cli
 from training.datasets import load_dataset
 from training.sweep import run_sweep

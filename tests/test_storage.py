@@ -1,4 +1,4 @@
-"""Atomic writes (rover_fdir_env.storage): whole files under their names, or nothing."""
+"""Atomic writes (rover_fdir_env.plumbing): whole files under their names, or nothing."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from rover_fdir_env.storage import atomic_path, save_npz, write_text
+from rover_fdir_env.plumbing import atomic_path, save_npz, write_text
 
 from support import ROOT, ROVER_FDIR
 

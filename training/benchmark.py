@@ -42,8 +42,8 @@ from classifiers.features import FeatureConfig
 from classifiers.protocol import Isolator, IsolatorOutput
 from rover_fdir_env.envs.episodes import RewardConfig
 from rover_fdir_env.fault_classes import NO_FAULT
+from rover_fdir_env.plumbing import json_ready, read_toml, write_json
 from rover_fdir_env.scenarios import FAULT_SCALES, SamplerConfig
-from rover_fdir_env.storage import json_ready, read_toml, write_json
 from training.datasets import (
     DatasetConfig,
     EpisodeArrays,

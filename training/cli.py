@@ -25,8 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rover_fdir_env.errors import ClusterError, MissingExtraError
-from rover_fdir_env.storage import reason
+from rover_fdir_env.plumbing import ClusterError, MissingExtraError, reason
 
 
 class _Parser(argparse.ArgumentParser):
@@ -49,7 +48,7 @@ def _folder(path: Path, command: str) -> Path:
 
 def _seed(text: str) -> int:
     """A ``--seed`` value: an integer in [0, 2**63 - 1] (what numpy and torch both take)."""
-    from rover_fdir_env.checks import SEED_LIMIT
+    from rover_fdir_env.plumbing import SEED_LIMIT
 
     try:
         value = int(text)
@@ -83,8 +82,8 @@ def _configure_output(args: argparse.Namespace) -> None:
 def _simulate(args: argparse.Namespace) -> None:
     from rover_fdir_env.faults import parse_fault
     from rover_fdir_env.noise import SensorNoise
+    from rover_fdir_env.plumbing import save_npz
     from rover_fdir_env.simulation import simulate
-    from rover_fdir_env.storage import save_npz
 
     if str(args.out) in ("", ".") or args.out.is_dir():
         raise UsageError(
@@ -137,7 +136,7 @@ def _sampler(path: Path | None):
 
     if path is None:
         return SamplerConfig()
-    from rover_fdir_env.storage import read_toml
+    from rover_fdir_env.plumbing import read_toml
 
     return SamplerConfig.from_mapping(read_toml(path))
 

@@ -59,14 +59,20 @@ from tqdm import tqdm
 
 import rover_fdir_env
 from classifiers.signatures import structural_signature
-from rover_fdir_env.checks import check_count, check_seed
 from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, NO_FAULT, fault_class
 from rover_fdir_env.faults import Fault
 from rover_fdir_env.observations import block_means
+from rover_fdir_env.plumbing import (
+    check_count,
+    check_seed,
+    json_ready,
+    read_json,
+    write_bytes,
+    write_text,
+)
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig, residual_unit, variable_unit
 from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
 from rover_fdir_env.simulation import Run, simulate_batch
-from rover_fdir_env.storage import json_ready, read_json, write_bytes, write_text
 from rover_fdir_env.timing import KERNEL_STEP, steps_in
 
 log = logging.getLogger(__name__)

@@ -24,9 +24,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from types import ModuleType
 
-from rover_fdir_env.checks import check_count
-from rover_fdir_env.errors import ClusterError, require_extra
-from rover_fdir_env.storage import reason
+from rover_fdir_env.plumbing import ClusterError, check_count, reason, require_extra
 from training.datasets import DatasetConfig, make_shard, warm_up
 
 INSTALL_PURPOSE = "the Ray backend"

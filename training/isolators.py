@@ -6,28 +6,26 @@
 * ``rl``: an SB3 policy cloned from the training episodes, then fine-tuned by PPO on
   ``RoverFDIR-v0`` (:class:`ReinforcementIsolator`); it declares once, as in the env.
 
-:func:`build_isolator` makes one by name from a :class:`~training.benchmark.BenchmarkConfig`;
-anything else ``benchmark --method`` names is loaded as ``module:Class``
+:func:`build_isolator` makes one by name from the settings of each method
+(:class:`MethodSettings`, which ``training.benchmark.BenchmarkConfig`` satisfies); anything
+else ``benchmark --method`` names is loaded as ``module:Class``
 (:func:`classifiers.protocol.load_isolator`).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
-from classifiers.analytic import AnalyticBaseline
-from classifiers.features import FeatureIsolator
+from classifiers.analytic import AnalyticBaseline, AnalyticConfig
+from classifiers.features import FeatureConfig, FeatureIsolator
 from classifiers.protocol import Episodes, Isolator, IsolatorOutput, load_isolator
 from rover_fdir_env.envs.episodes import RewardConfig
 from rover_fdir_env.scenarios import SamplerConfig
 from training.reinforcement import RLConfig, TrainedPolicy, train_policy
 from training.supervised import SupervisedConfig, TrainedClassifier, train_classifier
-
-if TYPE_CHECKING:
-    from training.benchmark import BenchmarkConfig
 
 BUILT_IN = ("analytic", "features", "supervised", "rl")
 """The methods ``rover-fdir benchmark`` runs unless told otherwise."""
@@ -106,8 +104,21 @@ class ReinforcementIsolator:
         return IsolatorOutput(score, classes)
 
 
+class MethodSettings(Protocol):
+    """What :func:`build_isolator` reads: each built-in method's config (a structural type, so
+    this module need not import the benchmark that uses it)."""
+
+    analytic: AnalyticConfig
+    features: FeatureConfig
+    supervised: SupervisedConfig
+    train_sampler: SamplerConfig
+    rl: RLConfig
+    rl_reward: RewardConfig
+    rl_demonstrations: int
+
+
 def build_isolator(
-    method: str, config: BenchmarkConfig, out: Path | None, progress: bool
+    method: str, config: MethodSettings, out: Path | None, progress: bool
 ) -> Isolator:
     """A built-in isolator by name, or a user's ``module:Class``."""
     if method == "analytic":

@@ -36,12 +36,11 @@ from stable_baselines3.common.vec_env import VecNormalize
 from tqdm import tqdm
 
 from classifiers.policies import ALGORITHMS, ObservationNormaliser, PolicyIsolator
-from rover_fdir_env.checks import replace_checked
 from rover_fdir_env.envs.episodes import RewardConfig
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.observations import sanitise
+from rover_fdir_env.plumbing import atomic_path, json_ready, reason, replace_checked, write_text
 from rover_fdir_env.scenarios import SamplerConfig
-from rover_fdir_env.storage import atomic_path, json_ready, reason, write_text
 from rover_fdir_env.timing import steps_in
 from training.datasets import EpisodeArrays
 

@@ -13,8 +13,8 @@ from sklearn.metrics import ConfusionMatrixDisplay
 from classifiers.signatures import isolability_classes, structural_signature
 from rover_fdir_env.fault_classes import NO_FAULT
 from rover_fdir_env.plots import new_figure, save_figure
+from rover_fdir_env.plumbing import write_text
 from rover_fdir_env.scenarios import FAULT_SCALES
-from rover_fdir_env.storage import write_text
 from training.metrics import wilson_interval
 
 HEADLINE = (

@@ -23,7 +23,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from classifiers.networks import MODEL_KINDS, build_model
-from rover_fdir_env.storage import atomic_path, reason
+from rover_fdir_env.plumbing import atomic_path, reason
 from training.datasets import EpisodeArrays, ResidualWindows
 
 

@@ -60,12 +60,16 @@ from typing import Any
 
 import numpy as np
 
-from rover_fdir_env.checks import replace_checked
 from rover_fdir_env.envs.episodes import RewardConfig
-from rover_fdir_env.errors import ClusterError, require_extra
 from rover_fdir_env.plots import new_figure, save_figure
+from rover_fdir_env.plumbing import (
+    ClusterError,
+    read_json,
+    replace_checked,
+    require_extra,
+    write_json,
+)
 from rover_fdir_env.scenarios import SamplerConfig
-from rover_fdir_env.storage import read_json, write_json
 from training.benchmark import (
     dataset_split,
 )

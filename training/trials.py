@@ -17,10 +17,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rover_fdir_env.checks import check_count, replace_checked
 from rover_fdir_env.envs.episodes import REWARD_FIELDS, RewardConfig
+from rover_fdir_env.plumbing import check_count, json_ready, read_toml, replace_checked, write_json
 from rover_fdir_env.scenarios import SamplerConfig
-from rover_fdir_env.storage import json_ready, read_toml, write_json
 from training.datasets import EpisodeArrays
 from training.isolators import ReinforcementIsolator, SupervisedIsolator
 from training.metrics import evaluate
