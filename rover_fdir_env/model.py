@@ -61,13 +61,17 @@ from .parameters import (
     WHEEL_RADIUS,
 )
 
-STATE_NAMES: tuple[str, ...] = (
+POSE_NAMES: tuple[str, ...] = (
     "position_x",
     "position_y",
     "position_z",
     "roll",
     "pitch",
     "yaw",
+)
+"""The pose: the first six states, and the motion-capture outputs that read them."""
+STATE_NAMES: tuple[str, ...] = (
+    *POSE_NAMES,
     "surge_velocity",
     "sway_velocity",
     "heave_velocity",
@@ -85,12 +89,7 @@ STATE_NAMES: tuple[str, ...] = (
 )
 N_STATES = len(STATE_NAMES)
 OUTPUT_NAMES: tuple[str, ...] = (
-    "position_x",
-    "position_y",
-    "position_z",
-    "roll",
-    "pitch",
-    "yaw",
+    *POSE_NAMES,
     "accel_x",
     "accel_y",
     "accel_z",

@@ -329,6 +329,16 @@ RAY_ADDRESS_HELP = (
 )
 
 
+def _add_out(parser: argparse.ArgumentParser, what: str, default: str | None = None) -> None:
+    """The command's ``--out``: required, or with a default folder that the help names."""
+    if default is None:
+        parser.add_argument("--out", type=Path, required=True, help=what)
+    else:
+        parser.add_argument(
+            "--out", type=Path, default=Path(default), help=f"{what} (default {default})"
+        )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
     parser = _Parser(prog="rover-fdir", description=__doc__.splitlines()[0])
@@ -369,26 +379,16 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="sensor noise as a multiple of SensorNoise.realistic() (default 0: exact sensors)",
     )
-    simulate.add_argument("--out", type=Path, required=True, help="output .npz file")
+    _add_out(simulate, "output .npz file")
 
     paper = commands.add_parser("paper", help=COMMANDS["paper"][0], parents=[output])
-    paper.add_argument(
-        "--out",
-        type=Path,
-        default=Path("out/paper"),
-        help="folder for the PNGs (default out/paper)",
-    )
+    _add_out(paper, "folder for the PNGs", default="out/paper")
 
     signatures = commands.add_parser("signatures", help=COMMANDS["signatures"][0], parents=[output])
-    signatures.add_argument(
-        "--out",
-        type=Path,
-        default=Path("out/signatures"),
-        help="PNG folder (default out/signatures)",
-    )
+    _add_out(signatures, "PNG folder", default="out/signatures")
 
     generate = commands.add_parser("generate", help=COMMANDS["generate"][0], parents=[output])
-    generate.add_argument("--out", type=Path, required=True, help="dataset folder")
+    _add_out(generate, "dataset folder")
     generate.add_argument("--episodes", type=int, default=256, help="episodes (default 256)")
     generate.add_argument(
         "--seed",
@@ -442,9 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="train on causal windows of this many samples, labelled at their last step "
         "(default: whole episodes)",
     )
-    supervised.add_argument(
-        "--out", type=Path, required=True, help="folder for checkpoint and logs"
-    )
+    _add_out(supervised, "folder for checkpoint and logs")
 
     rl = commands.add_parser("train-rl", help=COMMANDS["train-rl"][0], parents=[output])
     rl.add_argument(
@@ -460,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument(
         "--demonstrations", type=Path, help="dataset folder to clone the policy from before PPO"
     )
-    rl.add_argument("--out", type=Path, required=True, help="folder for checkpoints and logs")
+    _add_out(rl, "folder for checkpoints and logs")
 
     benchmark = commands.add_parser("benchmark", help=COMMANDS["benchmark"][0], parents=[output])
     benchmark.add_argument("--quick", action="store_true", help="the small default (< 10 min)")
@@ -487,13 +485,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         help="the operating point every threshold is matched to on validation driving (default 1)",
     )
-    benchmark.add_argument("--out", type=Path, required=True, help="folder for the results")
+    _add_out(benchmark, "folder for the results")
 
     sweep = commands.add_parser("sweep", help=COMMANDS["sweep"][0], parents=[output])
     sweep.add_argument("--config", type=Path, required=True, help="sweep file (TOML)")
-    sweep.add_argument(
-        "--out", type=Path, default=Path("out/sweep"), help="folder for results (default out/sweep)"
-    )
+    _add_out(sweep, "folder for results", default="out/sweep")
     sweep.add_argument(
         "--address",
         help=RAY_ADDRESS_HELP,

@@ -31,17 +31,10 @@ def _short(name: str) -> str:
     return variable if estimate == "measured" else f"{variable} ({estimate})"
 
 
-def render_frame(
-    scenario: Scenario,
-    history: dict[str, list],
-    step_names: tuple[str, ...],
-    label: str,
-    time: float,
-) -> np.ndarray:
-    """The frame ``(H, W, 3)`` uint8 of one episode at ``time`` [s] (:func:`frame_figure`)."""
+def figure_pixels(figure) -> np.ndarray:
+    """A figure drawn off-screen as ``(H, W, 3)`` uint8 pixels (no global backend is set)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-    figure = frame_figure(scenario, history, step_names, label, time)
     canvas = FigureCanvasAgg(figure)
     canvas.draw()
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()

@@ -110,38 +110,70 @@ def check_render_mode(render_mode: str | None) -> None:
         raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}")
 
 
-def build_episode_batch(
-    n_envs: int,
-    sampler: SamplerConfig | Mapping[str, Any] | None,
-    decision_period: float,
-    window: int,
-    reward: RewardConfig | Mapping[str, Any] | None,
-    suite_config: SuiteConfig | None,
-    render_mode: str | None,
-    fields: Mapping[str, Any],
-) -> tuple[EpisodeBatch, SamplerConfig, RewardConfig]:
-    """The batch behind an env (single or vector) from the env's keyword arguments."""
-    check_render_mode(render_mode)
-    sampler_config, reward_config = resolve_configs(sampler, reward, fields)
-    batch = EpisodeBatch(
-        n_envs,
-        sampler_config,
-        decision_period,
-        window,
-        reward_config,
-        suite_config,
-        record_history=render_mode is not None,
-    )
-    return batch, sampler_config, reward_config
+class EpisodeBatchView:
+    """What the single env and the vector env share: each is a view of one :class:`EpisodeBatch`
+    built from the env's keyword arguments (see the module docstring)."""
+
+    _batch: EpisodeBatch
+
+    def _build_batch(
+        self,
+        n_envs: int,
+        sampler: SamplerConfig | Mapping[str, Any] | None,
+        decision_period: float,
+        window: int,
+        reward: RewardConfig | Mapping[str, Any] | None,
+        suite_config: SuiteConfig | None,
+        render_mode: str | None,
+        fields: Mapping[str, Any],
+    ) -> None:
+        check_render_mode(render_mode)
+        self.sampler_config, self.reward_config = resolve_configs(sampler, reward, fields)
+        self._batch = EpisodeBatch(
+            n_envs,
+            self.sampler_config,
+            decision_period,
+            window,
+            self.reward_config,
+            suite_config,
+            record_history=render_mode is not None,
+        )
+        self.residual_names: tuple[str, ...] = self._batch.observation_names
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": 1.0 / self.decision_period}
+
+    @property
+    def decision_period(self) -> float:
+        """Seconds the rover advances per step (a multiple of the 0.01 s kernel step)."""
+        return self._batch.decision_period
+
+    @property
+    def window(self) -> int:
+        """Decision steps stacked in an observation."""
+        return self._batch.window
+
+    def _observation_space(self) -> spaces.Box:
+        """The single-episode observation space."""
+        size = len(self._batch.observation_names)
+        return spaces.Box(-OBSERVATION_BOUND, OBSERVATION_BOUND, shape=(size,), dtype=np.float32)
+
+    def _frame(self, env: int) -> np.ndarray:
+        """Episode ``env``'s current frame, ``(H, W, 3)`` uint8."""
+        from .rendering import figure_pixels, frame_figure
+
+        batch = self._batch
+        return figure_pixels(
+            frame_figure(
+                batch.scenarios[env],
+                batch.histories[env],
+                batch.step_names,
+                str(batch.labels[env]),
+                float(batch.times(env)),
+            )
+        )
 
 
-def observation_space(batch: EpisodeBatch) -> spaces.Box:
-    """The single-episode observation space of a batch."""
-    size = len(batch.observation_names)
-    return spaces.Box(-OBSERVATION_BOUND, OBSERVATION_BOUND, shape=(size,), dtype=np.float32)
-
-
-class RoverFDIREnv(gym.Env[np.ndarray, np.int64]):
+class RoverFDIREnv(EpisodeBatchView, gym.Env[np.ndarray, np.int64]):
     """Fault detection and isolation on a rover's residuals (see the module docstring)."""
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10}
@@ -156,25 +188,12 @@ class RoverFDIREnv(gym.Env[np.ndarray, np.int64]):
         render_mode: str | None = None,
         **fields: Any,
     ) -> None:
-        self._batch, self.sampler_config, self.reward_config = build_episode_batch(
+        self._build_batch(
             1, sampler, decision_period, window, reward, suite_config, render_mode, fields
         )
-        self.residual_names: tuple[str, ...] = self._batch.observation_names
-        self.render_mode = render_mode
-        self.metadata = {**self.metadata, "render_fps": 1.0 / self.decision_period}
-        self.observation_space = observation_space(self._batch)
+        self.observation_space = self._observation_space()
         self.action_space = spaces.Discrete(1 + len(FAULT_CLASSES))
         self._is_reset = False  # step() before reset() is refused, as Gymnasium's envs do
-
-    @property
-    def decision_period(self) -> float:
-        """Seconds the rover advances per step (a multiple of the 0.01 s kernel step)."""
-        return self._batch.decision_period
-
-    @property
-    def window(self) -> int:
-        """Decision steps stacked in an observation."""
-        return self._batch.window
 
     @property
     def scenario(self) -> Scenario:
@@ -218,13 +237,4 @@ class RoverFDIREnv(gym.Env[np.ndarray, np.int64]):
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
             return None
-        from .rendering import render_frame
-
-        batch = self._batch
-        return render_frame(
-            self.scenario,
-            batch.histories[0],
-            batch.step_names,
-            str(batch.labels[0]),
-            float(batch.times(0)),
-        )
+        return self._frame(0)

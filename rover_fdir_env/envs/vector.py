@@ -32,10 +32,10 @@ from ..fault_classes import FAULT_CLASSES
 from ..residuals import SuiteConfig
 from ..scenarios import SamplerConfig, Scenario
 from .episodes import WATCHING, RewardConfig
-from .rover_fdir import RENDER_MODES, build_episode_batch, observation_space
+from .rover_fdir import RENDER_MODES, EpisodeBatchView
 
 
-class RoverFDIRVectorEnv(VectorEnv):
+class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
     """``num_envs`` RoverFDIR-v0 episodes stepped as one batch (see the module docstring)."""
 
     metadata = {
@@ -55,28 +55,15 @@ class RoverFDIRVectorEnv(VectorEnv):
         render_mode: str | None = None,
         **fields: Any,
     ) -> None:
-        self._batch, self.sampler_config, self.reward_config = build_episode_batch(
+        self._build_batch(
             num_envs, sampler, decision_period, window, reward, suite_config, render_mode, fields
         )
         self.num_envs = self._batch.n_envs
-        self.residual_names: tuple[str, ...] = self._batch.observation_names
-        self.render_mode = render_mode
-        self.metadata = {**self.metadata, "render_fps": 1.0 / self.decision_period}
-        self.single_observation_space = observation_space(self._batch)
+        self.single_observation_space = self._observation_space()
         self.single_action_space = spaces.Discrete(1 + len(FAULT_CLASSES))
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
-
-    @property
-    def decision_period(self) -> float:
-        """Seconds the rover advances per step (a multiple of the 0.01 s kernel step)."""
-        return self._batch.decision_period
-
-    @property
-    def window(self) -> int:
-        """Decision steps stacked in an observation."""
-        return self._batch.window
 
     @property
     def scenarios(self) -> list[Scenario]:
@@ -166,19 +153,7 @@ class RoverFDIRVectorEnv(VectorEnv):
         """One ``(H, W, 3)`` uint8 frame per sub-env with ``render_mode="rgb_array"``."""
         if self.render_mode is None:
             return None
-        from .rendering import render_frame
-
-        batch = self._batch
-        return tuple(
-            render_frame(
-                batch.scenarios[env],
-                batch.histories[env],
-                batch.step_names,
-                str(batch.labels[env]),
-                float(batch.times(env)),
-            )
-            for env in range(self.num_envs)
-        )
+        return tuple(self._frame(env) for env in range(self.num_envs))
 
 
 def _seed_list(seed: int | Sequence[int | None] | None, n: int) -> list[int | None]:
