@@ -30,8 +30,8 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 import rover_fdir_env  # noqa: F401  (registers RoverFDIR-v0)
 from rover_fdir_env import ResidualSuite, ScenarioSampler
 from rover_fdir_env.envs import RoverFDIRVectorEnv
-from rover_fdir_env.envs.episodes import DT
 from rover_fdir_env.rover import RoverBatch
+from rover_fdir_env.timing import KERNEL_STEP
 
 DECISION_PERIOD = 0.1  # s: 10 kernel steps per env step
 BATCH_SIZES = (64, 1024)
@@ -52,14 +52,14 @@ def bare_kernel(n_envs: int) -> Callable[[], None]:
     env = RoverFDIRVectorEnv(1, decision_period=DECISION_PERIOD)  # the env's own suite config
     sampler = ScenarioSampler(env.sampler_config)
     scenarios = [sampler.sample(seed) for seed in range(n_envs)]
-    rovers = RoverBatch(scenarios, dt=DT)
+    rovers = RoverBatch(scenarios, dt=KERNEL_STEP)
     suite = ResidualSuite(env._batch.rover.suite.config, n_envs=n_envs)
     suite.reset(
         rovers.states,
         rovers.measured_outputs,
         parameters=np.stack([s.parameters.to_vector() for s in scenarios]),
     )
-    steps = round(DECISION_PERIOD / DT)
+    steps = round(DECISION_PERIOD / KERNEL_STEP)
 
     def step() -> None:
         measured = rovers.advance(steps)
@@ -117,7 +117,8 @@ def main() -> None:
     min_seconds, min_calls = (0.3, 3) if args.quick else (2.0, 10)
     print(
         f"RoverFDIR-v0 throughput, decision period {DECISION_PERIOD} s "
-        f"({round(DECISION_PERIOD / DT)} kernel steps), numba threads {numba.get_num_threads()}, "
+        f"({round(DECISION_PERIOD / KERNEL_STEP)} kernel steps), "
+        f"numba threads {numba.get_num_threads()}, "
         f"declare rate {args.declare_rate}"
     )
     print(f"{'':<26}{'envs':>6}{'env steps/s':>14}{'sim s/s':>14}{'vs kernel':>11}{'overhead':>11}")

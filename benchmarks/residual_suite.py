@@ -41,7 +41,6 @@ from rover_fdir_env.timing import KERNEL_STEP
 
 ROBUST = SuiteConfig.for_measurements(True)
 
-DT = KERNEL_STEP
 EPISODE = 30.0
 IVP = {"method": "RK45", "rtol": 1e-10, "atol": 1e-12}
 RATE_STATE = np.array([0, 1, 2, 3, 4, 5, -1, -1, -1, 9, 10, 11, 16, 17, 18, 19])
@@ -86,7 +85,7 @@ class ScipyBaseline:
         def rhs(t, x):
             return state_derivative(x[None, :], v, self.p)[0]
 
-        return solve_ivp(rhs, (0.0, DT), state, **IVP).y[:, -1]
+        return solve_ivp(rhs, (0.0, KERNEL_STEP), state, **IVP).y[:, -1]
 
     def quantities(self, state: np.ndarray, voltages: np.ndarray, module) -> np.ndarray:
         """The module's driving quantities (its definition, from the library's outputs/RHS)."""
@@ -131,12 +130,12 @@ class ScipyBaseline:
             len(self.waypoints),
             self.gains,
             self.p,
-            DT,
+            KERNEL_STEP,
             self.controller,
             command,
         )
         applied = command.copy()
-        if k * DT >= self.onset:
+        if k * KERNEL_STEP >= self.onset:
             applied[0] += self.magnitude
         self.truth = self.integrate(self.truth, applied)
         self.measured = sensor_outputs(self.truth[None], self.p)[0]
@@ -191,7 +190,7 @@ def suite_step_time(
 
     ``config``: the paper's suite by default; the robust one's timing includes its first second
     of motor identification."""
-    scenarios = batch_scenarios(n_envs, n_steps * DT + 1.0)
+    scenarios = batch_scenarios(n_envs, n_steps * KERNEL_STEP + 1.0)
     rovers = RoverBatch(scenarios)
     x0, y0 = rovers.states.copy(), rovers.measured_outputs.copy()
     measured = rovers.advance(n_steps)
@@ -273,13 +272,15 @@ def main() -> None:
     # Baseline: a short stretch, with the input fault halfway, checked against the library.
     onset = round(baseline_seconds / 2, 2)
     baseline = ScipyBaseline(fault_onset=onset)
-    n_base = int(round(baseline_seconds / DT))
+    n_base = int(round(baseline_seconds / KERNEL_STEP))
     start = time.perf_counter()
     residuals = np.array([baseline.step(k) for k in range(n_base)])
     base_wall = time.perf_counter() - start
     base_step = base_wall / n_base
     base_suite_step = baseline.suite_seconds / n_base
-    reference = simulate([Fault("input", "voltage_left", 1.0, onset=onset)], duration=n_base * DT)
+    reference = simulate(
+        [Fault("input", "voltage_left", 1.0, onset=onset)], duration=n_base * KERNEL_STEP
+    )
     agreement = max(
         np.abs(
             residuals[:, 0, 0] - reference.residual("input.voltage_left:invsim_imu-measured")
@@ -288,7 +289,7 @@ def main() -> None:
             residuals[:, 1, 0] - reference.residual("input.voltage_left:invsim_encoder-measured")
         ).max(),
     )
-    base_rate = DT / base_step
+    base_rate = KERNEL_STEP / base_step
 
     rows = [
         (f"one 30 s episode, {threads} threads [sim s / wall s]", single_rate, base_rate),

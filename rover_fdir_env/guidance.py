@@ -1,6 +1,6 @@
 """Waypoint guidance and the heading/speed controller that closes the rover's loop.
 
-The paper's controller gains are not public, so this is a documented choice (``model.md``):
+The paper's controller gains are not public, so this is a choice of this project, written down here:
 line-of-sight guidance to the next waypoint (accepted within 0.175 m), a critically damped
 second-order prefilter on the heading reference (natural frequency 2.9 rad/s), a heading PID
 (45, 3, 0.75) whose derivative uses the prefiltered reference rate minus the measured yaw rate (so

@@ -4,7 +4,7 @@ Parameter mismatch (a true rover a few per cent off its datasheet) is the residu
 nuisance: a 5 % error in a motor constant moves an encoder's forward residual and every InvSim
 voltage by an amount that follows the operating point, as large as the faults to be found.
 
-The motor subsystem is linear and the body does not load it (``model.md``), so from voltage to
+The motor subsystem is linear and the body does not load it (``model.py``), so from voltage to
 motor speed ``W`` it is exactly one ODE with three lumped coefficients::
 
     V = a2 W'' + a1 W' + a0 W,   a2 = L Jm / Kt,   a1 = (L B + R Jm) / Kt,   a0 = R B / Kt + Ke

@@ -9,7 +9,8 @@ has relative degree 1 from the voltages) or of order 1 (its time derivative plus
 of the output itself, ``dy/dt + k y``, for channels of relative degree 2 such as ``gyro_z`` and the
 encoders).  Matching a degree-2 output directly makes the solution ring (a sampling zero near -1
 becomes a pole of the inverse); the ``k y`` term, k about 2 1/s, stops the integral drifting
-(``model.md``).  Order-1 channels must be states of the model (pose, gyros, encoders).
+(the stabilisation the project's model specification gives).  Order-1 channels must be states
+of the model (pose, gyros, encoders).
 
 An order-0 accelerometer channel has no measured lower-order signal of its own, so a bias in it
 would be integrated by the model's velocity without bound (0.02 m/s^2 for 15 s is 0.3 m/s, and
@@ -137,7 +138,7 @@ class InvSimModule:
 
 IMU_MODULE = InvSimModule("invsim_imu", ("accel_x", "gyro_z"), (0, 1), (2.0, 2.0))
 """Driven by the IMU: forward specific force (with motion-capture velocity feedback) and the rate
-of the yaw rate (model.md defaults)."""
+of the yaw rate (the model specification's default gains)."""
 ENCODER_MODULE = InvSimModule("invsim_encoder", ("encoder_1", "encoder_4"), (1, 1), (2.0, 2.0))
 """Driven by the rates of the rear-left and rear-right encoders."""
 

@@ -20,8 +20,9 @@ motor subsystem is linear and independent of the rigid body, the body is driven 
 torques.
 
 Each ``*_row`` function works on one rover and writes into preallocated arrays, so the compiled
-batch kernels (``rollout.py``) can call them without allocating; the public batched functions
-(:func:`state_derivative`, :func:`sensor_outputs`) loop them over a leading batch axis.
+batch kernels (``integrators.py``, ``rover.py``, ``residuals.py``) can call them without
+allocating; the public batched functions (:func:`state_derivative`, :func:`sensor_outputs`)
+loop them over a leading batch axis.
 """
 
 from __future__ import annotations

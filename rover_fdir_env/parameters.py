@@ -1,7 +1,7 @@
 """Physical parameters of the Lynxmotion 4WD3 rover model (paper eqs 9-22).
 
-The values are the University of Glasgow group's published set (see ``../shared/spec/model.md``);
-the compiled kernels read them as one float64 vector, in the field order of
+The values are the University of Glasgow group's published set (the table below gives each
+source); the compiled kernels read them as one float64 vector, in the field order of
 :class:`RoverParameters`, through the index constants at the bottom of this module.
 """
 

@@ -90,7 +90,6 @@ MAX_EPISODES = 10_000_000
 """Most episodes a dataset may hold (30 s episodes at 0.1 s: about 1 TB)."""
 MAX_SHARD_BYTES = 4e9
 """Memory one shard may take to simulate: its episodes are one kernel batch."""
-DT = KERNEL_STEP  # s
 
 
 @dataclass(frozen=True)
@@ -114,7 +113,7 @@ class DatasetConfig:
         check_count("DatasetConfig.stride", self.stride)
         check_count("DatasetConfig.shard_size", self.shard_size)
         check_seed("DatasetConfig.seed", self.seed)
-        steps = steps_in(self.sampler.duration, DT)
+        steps = steps_in(self.sampler.duration, KERNEL_STEP)
         if self.stride > steps:
             raise ValueError(
                 f"DatasetConfig.stride {self.stride} leaves no sample in an episode of {steps} "
@@ -206,12 +205,14 @@ def _json_default(value: object) -> object:
 
 def sample_rows(config: DatasetConfig) -> np.ndarray:
     """Which rows of a run a dataset stores: every ``stride``-th, ending each stride."""
-    return np.arange(config.stride - 1, int(round(config.sampler.duration / DT)), config.stride)
+    return np.arange(
+        config.stride - 1, int(round(config.sampler.duration / KERNEL_STEP)), config.stride
+    )
 
 
 def sample_times(config: DatasetConfig) -> np.ndarray:
     """Times [s] of the stored samples (exact float64; the shards' float32 column rounds them)."""
-    return (sample_rows(config) + 1) * DT
+    return (sample_rows(config) + 1) * KERNEL_STEP
 
 
 def sample_residuals(config: DatasetConfig, run: Run) -> np.ndarray:
@@ -225,7 +226,7 @@ def simulate_episodes(
 ) -> tuple[list[Run], np.ndarray]:
     """Simulate the given episodes in one batch; return the runs and the stored sample rows."""
     scenarios = [episode_scenario(config, k) for k in episodes]
-    return simulate_batch(scenarios, suite_config(config), dt=DT), sample_rows(config)
+    return simulate_batch(scenarios, suite_config(config), dt=KERNEL_STEP), sample_rows(config)
 
 
 def warm_up(config: DatasetConfig) -> None:
@@ -432,8 +433,8 @@ def _manifest(config: DatasetConfig) -> dict:
         "project_version": rover_fdir_env.__version__,
         "fingerprint": fingerprint(config),
         "config": config.to_mapping(),
-        "dt": DT,
-        "sample_period": DT * config.stride,
+        "dt": KERNEL_STEP,
+        "sample_period": KERNEL_STEP * config.stride,
         "residual_names": list(names),
         "class_names": list(CLASSES_WITH_NO_FAULT),
         "parameters": dataclasses.asdict(rover_fdir_env.RoverParameters()),

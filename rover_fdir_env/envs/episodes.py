@@ -23,12 +23,10 @@ from ..observations import block_means, sanitise
 from ..residuals import SuiteConfig
 from ..scenarios import SAMPLER_FIELDS, SamplerConfig, Scenario, ScenarioSampler
 from ..simulation import DiagnosedRover
-from ..timing import KERNEL_STEP
+from ..timing import KERNEL_STEP, steps_in
 
 MAX_ENVS = 100_000
 """Most envs one batch may hold."""
-DT = KERNEL_STEP
-"""Kernel step [s]: the rover's control period and the residual suite's sample time."""
 OUTCOMES = ("watching", "correct", "wrong_class", "false_alarm", "missed", "no_alarm")
 """``info["outcome"]``: still running, or how the episode ended."""
 WATCHING, CORRECT, WRONG_CLASS, FALSE_ALARM, MISSED, NO_ALARM = range(len(OUTCOMES))
@@ -104,14 +102,14 @@ def _as_config(cls: type, value: Any, name: str) -> Any:
 
 
 def steps_per_decision(decision_period: float) -> int:
-    """Kernel steps in one decision period; refuses periods that are not a multiple of ``DT``."""
-    ok = isinstance(decision_period, int | float) and not isinstance(decision_period, bool)
-    steps = round(decision_period / DT) if ok and math.isfinite(decision_period) else 0
-    if steps < 1 or abs(steps * DT - decision_period) > 1e-9 * max(1.0, decision_period):
-        raise ValueError(
-            f"decision_period must be a positive multiple of dt = {DT} s, got {decision_period!r}"
-        )
-    return steps
+    """Kernel steps in one decision period (:func:`~rover_fdir_env.timing.steps_in`), with an
+    error that names the field."""
+    if not isinstance(decision_period, int | float) or isinstance(decision_period, bool):
+        raise ValueError(f"decision_period must be a number of seconds, got {decision_period!r}")
+    try:
+        return steps_in(decision_period)
+    except ValueError as error:
+        raise ValueError(f"decision_period: {error}") from None
 
 
 def episode_seed(rng: np.random.Generator) -> int:
@@ -163,9 +161,9 @@ class EpisodeBatch:
         self.horizon_steps(sampler_config.duration)  # refuses a duration off the decision grid
         if suite_config is None:
             suite_config = SuiteConfig.for_measurements(sampler_config.noise_level > 0.0)
-        if abs(suite_config.dt - DT) > 1e-12:
+        if abs(suite_config.dt - KERNEL_STEP) > 1e-12:
             raise ValueError(
-                f"suite_config.dt must be the kernel step {DT} s, not {suite_config.dt}"
+                f"suite_config.dt must be the kernel step {KERNEL_STEP} s, not {suite_config.dt}"
             )
         placeholder = [Scenario(duration=sampler_config.duration)] * self.n_envs
         self.rover = DiagnosedRover(placeholder, suite_config)
@@ -209,7 +207,7 @@ class EpisodeBatch:
 
     def times(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:
         """Time [s] of each episode's latest observation (the rover's own step clock)."""
-        return (self.decisions[envs] * self.steps_per_decision) * DT
+        return (self.decisions[envs] * self.steps_per_decision) * KERNEL_STEP
 
     def sample(self, rng: np.random.Generator) -> Scenario:
         """The next episode's scenario for an env whose ``np_random`` is ``rng``."""
