@@ -16,7 +16,7 @@ import pytest
 
 import training.reinforcement
 from classifiers.features import FeatureConfig
-from rover_fdir_env.envs.episodes import RewardConfig
+from rover_fdir_env.envs.tasks import DiagnoseReward
 from rover_fdir_env.fault_classes import NO_FAULT
 from rover_fdir_env.scenarios import SamplerConfig
 from training.benchmark import (
@@ -44,15 +44,22 @@ HEADLINE = (
     "mean_detection_delay_s",
     "mean_isolation_delay_s",
 )
-METHODS = ("analytic", "features", "supervised", "rl", "examples.centroid_isolator:Centroid")
-NAMES = ("analytic", "features", "supervised", "rl", "centroid")
+METHODS = (
+    "analytic",
+    "features",
+    "supervised",
+    "rl",
+    "rl_from_reward",
+    "examples.centroid_isolator:Centroid",
+)
+NAMES = ("analytic", "features", "supervised", "rl", "rl_from_reward", "centroid")
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-REWARD = RewardConfig(false_alarm_penalty=1.7)
-ENV_REWARDS: list[RewardConfig] = []  # the reward of every env the RL training made
+REWARD = DiagnoseReward(false_alarm_cost=1.7)
+ENV_REWARDS: list[DiagnoseReward] = []  # the reward of every env the RL training made
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +74,7 @@ def benchmark(tmp_path_factory):
         features=FeatureConfig(detector_max_iter=10, isolator_max_iter=10),
         supervised=SupervisedConfig(model="gru", epochs=2),
         rl=RLConfig(total_timesteps=2000, num_envs=8),
+        rl_from_reward=RLConfig(total_timesteps=2000, num_envs=8),
         rl_reward=REWARD,
         rl_demonstrations=16,
         train_sampler=SHORT_TRAIN,
@@ -85,7 +93,7 @@ def benchmark(tmp_path_factory):
 
 
 def test_the_rl_policy_trains_on_the_configured_reward(benchmark):
-    assert ENV_REWARDS == [REWARD]
+    assert ENV_REWARDS == [REWARD, REWARD]  # rl, then rl_from_reward
     assert benchmark[2]["config"]["rl_reward"] == dataclasses.asdict(REWARD)
 
 

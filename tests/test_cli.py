@@ -19,7 +19,7 @@ import pytest
 
 import rover_fdir_env
 from rover_fdir_env import Fault, SensorNoise, simulate
-from rover_fdir_env.envs.episodes import RewardConfig
+from rover_fdir_env.envs.tasks import DiagnoseReward
 from rover_fdir_env.scenarios import SamplerConfig
 from training import cli
 from training.benchmark import BenchmarkConfig
@@ -373,7 +373,7 @@ def test_train_rl_repeats_a_sweeps_winner(capsys, tmp_path, tiny_datasets, monke
     config = dataclasses.asdict(
         RLConfig(n_steps=16, batch_size=32, n_epochs=1, learning_rate=1e-5, decision_period=0.1)
     )
-    reward = dataclasses.asdict(RewardConfig(false_alarm_penalty=2.5, delay_penalty=0.05))
+    reward = dataclasses.asdict(DiagnoseReward(false_alarm_cost=2.5, undetected_cost=0.05))
     sampler = {"duration": 4.0, "onset": [1.0, 3.0], "noise_level": 0.5}
     path = sweep / "best.json"
     path.write_text(
@@ -390,7 +390,7 @@ def test_train_rl_repeats_a_sweeps_winner(capsys, tmp_path, tiny_datasets, monke
             tmp_path / "run"]  # fmt: skip
     code, out, err = run_main(capsys, argv)
     assert code == 0, err
-    assert seen["env_reward"] == RewardConfig(**reward)  # the env PPO trained on
+    assert seen["env_reward"] == DiagnoseReward(**reward)  # the env PPO trained on
     assert seen["demonstrations"].residuals.shape[0] == 4  # the sweep's training episodes
     description = json.loads((tmp_path / "run" / "policy" / "policy.json").read_text())
     assert description["reward"] == reward
@@ -459,7 +459,7 @@ def test_benchmark_trains_with_sweeps_best_configs(capsys, tmp_path, benchmark_c
     seen = benchmark_config
     supervised = dataclasses.asdict(SupervisedConfig(model="gru", epochs=7, learning_rate=1e-3))
     rl = dataclasses.asdict(RLConfig(learning_rate=2e-5, clip_range=0.05))
-    reward = dataclasses.asdict(RewardConfig(false_alarm_penalty=3.0))
+    reward = dataclasses.asdict(DiagnoseReward(false_alarm_cost=3.0))
     argv = ["benchmark", "--quick", "--out", str(tmp_path / "bench"),
             "--supervised-config", str(best_json(tmp_path / "s.json", "supervised", supervised)),
             "--rl-config", str(best_json(tmp_path / "r.json", "rl", rl, reward))]  # fmt: skip
@@ -468,7 +468,7 @@ def test_benchmark_trains_with_sweeps_best_configs(capsys, tmp_path, benchmark_c
     config = seen["config"]
     assert config.supervised == SupervisedConfig(**supervised)
     assert config.rl == RLConfig(**{**rl, "net_arch": tuple(rl["net_arch"])})
-    assert config.rl_reward == RewardConfig(**reward)
+    assert config.rl_reward == DiagnoseReward(**reward)
     assert config.train_episodes == BenchmarkConfig.quick().train_episodes  # the rest is --quick's
     wrong = ["benchmark", "--out", str(tmp_path / "b"), "--rl-config", str(tmp_path / "s.json")]
     assert_one_line_refusal(*run_main(capsys, wrong))

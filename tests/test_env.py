@@ -13,7 +13,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import rover_fdir_env  # noqa: F401  (registers RoverFDIR-v0)
 from rover_fdir_env import Fault, Scenario, SensorNoise
-from rover_fdir_env.envs import OBSERVATION_BOUND, RewardConfig, RoverFDIREnv
+from rover_fdir_env.envs import OBSERVATION_BOUND, DeclareReward, DiagnoseReward, RoverFDIREnv
 from rover_fdir_env.fault_classes import FAULT_CLASSES
 from rover_fdir_env.observations import sanitise
 from rover_fdir_env.scenarios import SamplerConfig
@@ -44,7 +44,14 @@ def rollout(env: gym.Env, seed: int, n_steps: int, action_seed: int = 0) -> list
 
 
 @pytest.mark.parametrize(
-    "kwargs", [{}, {"window": 3, "noise_level": 0.0}, {"decision_period": 0.5, **SHORT}]
+    "kwargs",
+    [
+        {},
+        {"window": 3, "noise_level": 0.0},
+        {"decision_period": 0.5, **SHORT},
+        {"task": "declare"},
+        {"task": "declare", "window": 2, "wrong_class_ends": False, **SHORT},
+    ],
 )
 def test_gymnasium_env_checker_passes_without_warnings(kwargs: dict, recwarn) -> None:
     check_env(gym.make("RoverFDIR-v0", **kwargs).unwrapped)
@@ -63,12 +70,15 @@ def test_spaces_names_and_make_kwargs(recwarn) -> None:
         decision_period=0.2,
         window=2,
         mismatch_level=0.0,
-        false_alarm_penalty=3.0,
+        false_alarm_cost=3.0,
     )
     base = env.unwrapped
-    assert base.decision_period == 0.2 and base.window == 2
+    assert base.decision_period == 0.2 and base.window == 2 and base.task == "diagnose"
     assert base.sampler_config == SamplerConfig(noise_level=0.0, mismatch_level=0.0)
-    assert base.reward_config == RewardConfig(false_alarm_penalty=3.0)
+    assert base.reward_config == DiagnoseReward(false_alarm_cost=3.0)
+    declaring = gym.make("RoverFDIR-v0", task="declare", false_alarm_penalty=3.0).unwrapped
+    assert declaring.reward_config == DeclareReward(false_alarm_penalty=3.0)
+    assert declaring.residual_names == (*NOISY_NAMES, "task.time_to_go_s")
     assert env.action_space == gym.spaces.Discrete(1 + len(FAULT_CLASSES))
     n_exact = len(EXACT_NAMES)
     assert env.observation_space.shape == (len(base.residual_names),) == (2 * n_exact,)
@@ -99,8 +109,13 @@ def test_spaces_names_and_make_kwargs(recwarn) -> None:
         ({"no_fault_probability": 1.2}, "no_fault_probability"),
         ({"disturbance_probability": -0.5}, "disturbance_probability"),
         ({"window": 0}, "window"),
-        ({"wrong_class_penalty": -1.0}, "RewardConfig.wrong_class_penalty"),
-        ({"reward": {"bonus": 1.0}}, "RewardConfig keys"),
+        ({"task": "declare", "wrong_class_penalty": -1.0}, "DeclareReward.wrong_class_penalty"),
+        ({"task": "declare", "wrong_class_ends": 1}, "DeclareReward.wrong_class_ends"),
+        ({"false_alarm_cost": math.inf}, "DiagnoseReward.false_alarm_cost"),
+        ({"wrong_class_penalty": 1.0}, "for task='diagnose'"),
+        ({"reward": {"bonus": 1.0}}, "DiagnoseReward keys"),
+        ({"reward": DeclareReward()}, "reward"),
+        ({"task": "classify"}, "task must be one of diagnose, declare"),
         ({"sampler": {"noise": 1.0}}, "SamplerConfig keys"),
         ({"noise": 1.0}, "unknown RoverFDIR options"),
     ],
@@ -137,7 +152,7 @@ def test_info_carries_the_label() -> None:
         "fault_onset": 2.0,
         "fault_profile": "ramp",
         "time": 0.0,
-        "outcome": "watching",
+        "outcome": "start",
         "non_finite": 0,
         "clipped": 0,
     }
@@ -149,70 +164,107 @@ def test_info_carries_the_label() -> None:
     assert info["fault_class"] == "process.torque_left"  # merged mode
 
 
-def run_to(env: RoverFDIREnv, time: float) -> None:
-    for _ in range(round(time / env.decision_period)):
-        _, reward, terminated, truncated, _ = env.step(0)
-        assert reward == 0.0 and not terminated and not truncated
+def run_to(env: RoverFDIREnv, time: float, action: int = 0, start: float = 0.0) -> float:
+    """Step with ``action`` from the observation at ``start`` to the one at ``time`` [s];
+    returns the rewards' sum."""
+    total = 0.0
+    for _ in range(round((time - start) / env.unwrapped.decision_period)):
+        _, reward, terminated, truncated, _ = env.step(action)
+        assert not terminated and not truncated
+        total += reward
+    return total
 
 
-def test_rewards_and_episode_end() -> None:
-    weights = RewardConfig()
-    env = RoverFDIREnv(decision_period=0.5, duration=6.0, onset=(1.0, 5.0), noise_level=0.0)
-    faulty = Scenario(faults=(Fault("output", "accel_x", 0.5, onset=2.0),), duration=6.0)
+FAULTY = Scenario(faults=(Fault("output", "accel_x", 0.5, onset=2.0),), duration=6.0)
 
-    env.reset(options={"scenario": faulty})
-    run_to(env, 3.0)
-    _, reward, terminated, truncated, info = env.step(declare("output.accel_x"))
+
+def test_declare_rewards_and_episode_end() -> None:
+    weights = DeclareReward()
+    env = RoverFDIREnv(task="declare", decision_period=0.5, duration=6.0, onset=(1.0, 5.0))
+
+    env.reset(options={"scenario": FAULTY})
+    paid = run_to(env, 3.0)  # one second of delay, paid as it accrues
+    assert paid == pytest.approx(-weights.delay_penalty * 1.0)
+    obs, reward, terminated, truncated, info = env.step(declare("output.accel_x"))
     assert terminated and not truncated and info["outcome"] == "correct"
-    assert reward == pytest.approx(weights.correct_bonus - weights.delay_penalty * 1.0)
-    assert info["time"] == pytest.approx(3.0)
+    assert reward == weights.correct_bonus and info["time"] == pytest.approx(3.0)
+    assert obs[-1] == pytest.approx(3.0)  # time to go
+    with pytest.raises(gym.error.ResetNeeded):
+        env.step(0)
 
-    env.reset(options={"scenario": faulty})
-    run_to(env, 2.0)  # the observation at t = 2 s already holds the fault
+    env.reset(options={"scenario": FAULTY})
+    assert run_to(env, 2.0) == 0.0  # the observation at t = 2 s already holds the fault
     *_, reward, terminated, _, info = env.step(declare("output.accel_x"))
-    assert info["outcome"] == "correct" and reward == pytest.approx(weights.correct_bonus)
+    assert info["outcome"] == "correct" and reward == weights.correct_bonus
 
-    env.reset(options={"scenario": faulty})
+    env.reset(options={"scenario": FAULTY})
     run_to(env, 1.5)
     _, reward, terminated, _, info = env.step(declare("output.accel_x"))
     assert terminated and info["outcome"] == "false_alarm"
     assert reward == -weights.false_alarm_penalty
 
-    env.reset(options={"scenario": faulty})
+    env.reset(options={"scenario": FAULTY})
     run_to(env, 4.0)
-    _, reward, _, _, info = env.step(declare("input.voltage_right"))
-    assert info["outcome"] == "wrong_class" and reward == -weights.wrong_class_penalty
+    _, reward, terminated, _, info = env.step(declare("input.voltage_right"))
+    assert terminated and info["outcome"] == "wrong_class"
+    assert reward == -weights.wrong_class_penalty
 
-    env.reset(options={"scenario": faulty})
-    run_to(env, 5.5)
+    env.reset(options={"scenario": FAULTY})
+    paid = run_to(env, 5.5)
     _, reward, terminated, truncated, info = env.step(0)
-    assert truncated and not terminated and info["outcome"] == "missed"
-    assert reward == -weights.missed_fault_penalty and info["time"] == pytest.approx(6.0)
+    # the horizon ends the task: terminated, so a learner does not bootstrap past the penalty
+    assert terminated and not truncated and info["outcome"] == "missed"
+    assert paid + reward == pytest.approx(-weights.missed_fault_penalty - weights.delay_penalty * 4)
+    assert info["time"] == pytest.approx(6.0)
 
     clean = Scenario(duration=6.0)
     env.reset(options={"scenario": clean})
-    run_to(env, 5.5)
-    _, reward, _, truncated, info = env.step(0)
-    assert truncated and info["outcome"] == "no_alarm" and reward == 0.0
+    assert run_to(env, 5.5) == 0.0
+    _, reward, terminated, truncated, info = env.step(0)
+    assert terminated and not truncated and info["outcome"] == "no_alarm" and reward == 0.0
     env.reset(options={"scenario": clean})
     _, reward, _, _, info = env.step(declare("output.yaw"))
     assert info["outcome"] == "false_alarm" and reward == -weights.false_alarm_penalty
 
 
-def test_reward_weights_are_kwargs() -> None:
+def test_declare_can_let_a_wrong_class_go_on() -> None:
     env = gym.make(
         "RoverFDIR-v0",
+        task="declare",
         decision_period=0.5,
         duration=6.0,
         onset=(1.0, 5.0),
-        reward=RewardConfig(correct_bonus=2.0, delay_penalty=0.5),
+        reward=DeclareReward(correct_bonus=2.0, delay_penalty=0.5, wrong_class_ends=False),
     )
-    faulty = Scenario(faults=(Fault("input", "voltage_left", 1.0, onset=2.0),), duration=6.0)
-    env.reset(options={"scenario": faulty})
-    for _ in range(6):
+    env.reset(options={"scenario": FAULTY})
+    run_to(env, 2.5)
+    _, reward, terminated, _, info = env.step(declare("input.voltage_left"))
+    assert not terminated and info["outcome"] == "wrong_class"
+    assert reward == pytest.approx(-0.5 - 0.5 * 0.5)  # the penalty, and the delay goes on
+    assert info["time"] == pytest.approx(3.0)
+    *_, reward, terminated, _, info = env.step(declare("output.accel_x"))
+    assert terminated and info["outcome"] == "correct" and reward == 2.0
+
+
+def test_diagnose_pays_every_step_for_its_outcome() -> None:
+    weights = DiagnoseReward()
+    env = RoverFDIREnv(decision_period=0.5, duration=6.0, onset=(1.0, 5.0))
+    env.reset(options={"scenario": FAULTY})
+    assert run_to(env, 1.5) == 0.0  # "no fault" before the onset: quiet
+    _, reward, _, _, info = env.step(declare("output.yaw"))
+    assert info["outcome"] == "false_alarm" and reward == -weights.false_alarm_cost
+    _, reward, _, _, info = env.step(0)  # t = 2 s: the observation holds the fault
+    assert info["outcome"] == "undetected" and reward == -weights.undetected_cost
+    _, reward, _, _, info = env.step(declare("output.yaw"))
+    assert info["outcome"] == "wrong_class" and reward == -weights.wrong_class_cost
+    assert run_to(env, 5.5, declare("output.accel_x"), start=3.0) == pytest.approx(
+        5 * weights.right_class_reward
+    )
+    _, reward, terminated, truncated, info = env.step(declare("output.accel_x"))
+    assert truncated and not terminated and info["outcome"] == "correct"
+    assert reward == weights.right_class_reward and info["time"] == pytest.approx(6.0)
+    with pytest.raises(gym.error.ResetNeeded):
         env.step(0)
-    *_, reward, _, _, _ = env.step(declare("input.voltage_left"))
-    assert reward == pytest.approx(2.0 - 0.5 * 1.0)  # declared at t = 3 s, onset 2 s
 
 
 def test_forced_scenarios_are_checked() -> None:

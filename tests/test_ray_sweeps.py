@@ -163,7 +163,7 @@ def test_rl_sweep_draws_reward_weights_and_trains_a_policy_per_trial(ray_instanc
             },  # fmt: skip
             "search": {
                 "learning_rate": {"loguniform": [1e-5, 1e-4]},
-                "reward": {"false_alarm_penalty": {"uniform": [0.5, 2.0]}},
+                "reward": {"false_alarm_cost": {"uniform": [0.5, 2.0]}},
             },
         }
     )
@@ -171,9 +171,9 @@ def test_rl_sweep_draws_reward_weights_and_trains_a_policy_per_trial(ray_instanc
     trials = json.loads((tmp_path / "trials.json").read_text())
     assert len(trials) == 2 and all(t["error"] is None for t in trials)
     for trial in trials:
-        assert 0.5 <= trial["params"]["reward.false_alarm_penalty"] <= 2.0
+        assert 0.5 <= trial["params"]["reward.false_alarm_cost"] <= 2.0
         assert (tmp_path / "tune" / "sweep" / trial["trial"] / "policy" / "policy.pt").exists()
     winner = next(t for t in trials if t["trial"] == best["trial"])
-    assert best["reward"]["false_alarm_penalty"] == winner["params"]["reward.false_alarm_penalty"]
-    assert best["reward"]["correct_bonus"] == 1.0  # the weights not drawn keep their defaults
+    assert best["reward"]["false_alarm_cost"] == winner["params"]["reward.false_alarm_cost"]
+    assert best["reward"]["right_class_reward"] == 0.1  # weights not drawn keep their defaults
     assert best["config"]["learning_rate"] == winner["params"]["learning_rate"]

@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from stable_baselines3 import PPO
 
 from classifiers.policies import ObservationNormaliser, PolicyIsolator
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
@@ -56,7 +57,14 @@ def ppo(tmp_path_factory):
 def test_train_policy_saves_a_tensor_only_checkpoint(ppo):
     policy, out = ppo
     assert policy.checkpoint == out / "policy"
-    assert sorted(p.name for p in policy.checkpoint.iterdir()) == ["policy.json", "policy.pt"]
+    assert sorted(p.name for p in policy.checkpoint.iterdir()) == [
+        "policy.json",
+        "policy.pt",
+        "policy.zip",  # SB3's own format, for SB3 users; never loaded here
+    ]
+    assert PPO.load(policy.checkpoint / "policy.zip", device="cpu").observation_space.shape == (
+        N_NOISY,
+    )
     assert list((out / "tensorboard").rglob("events.out.tfevents.*"))
     tensors = torch.load(policy.checkpoint / "policy.pt", weights_only=True)
     assert set(tensors) == {"policy", "obs_mean", "obs_var"}
@@ -68,9 +76,11 @@ def test_train_policy_saves_a_tensor_only_checkpoint(ppo):
     assert description["residual_names"] == list(policy.residual_names)
     assert len(policy.residual_names) == N_NOISY
     assert description["observation_clip"] == 10.0
-    # 4 envs x 64 steps on 40-step episodes: several episodes ended, each with a bounded return
+    # 4 envs x 64 steps on 40-step episodes: several episodes ended (VecMonitor records them),
+    # each paid between -0.2 and +0.1 per step (DiagnoseReward's defaults)
     assert len(policy.episode_rewards) >= 4
-    assert all(-1.0 <= r <= 1.0 for r in policy.episode_rewards)
+    assert all(-0.2 * 40 <= r <= 0.1 * 40 for r in policy.episode_rewards)
+    assert len(set(policy.episode_rewards)) > 1
 
 
 def test_loaded_policy_acts_like_the_trained_one(ppo, observations):
@@ -127,16 +137,19 @@ def test_load_policy_refuses_what_is_not_a_checkpoint(ppo, tmp_path):
         load_policy(folder)
 
 
-def untrained_probabilities(wait_logit: float, observations: np.ndarray) -> np.ndarray:
-    venv = RoverFDIRSB3VecEnv(num_envs=1, sampler=SAMPLER)
-    model = _build(dataclasses.replace(RLConfig(), wait_logit=wait_logit), venv)
+def untrained_probabilities(wait_logit: float | None, observations: np.ndarray) -> np.ndarray:
+    """Action probabilities of an untrained ``declare`` policy (its observation is the
+    residuals and the time to go, here the full 4 s)."""
+    venv = RoverFDIRSB3VecEnv(num_envs=1, sampler=SAMPLER, task="declare")
+    model = _build(RLConfig(task="declare", wait_logit=wait_logit), venv)
+    observations = np.concatenate([observations, np.full((*observations.shape[:2], 1), 4.0)], -1)
     flat, _, _ = sanitise(observations.reshape(-1, observations.shape[-1]).astype(np.float64))
     normaliser = ObservationNormaliser(flat.mean(axis=0), flat.var(axis=0))  # as VecNormalize
     return PolicyIsolator(model, normaliser).action_probabilities(observations)
 
 
 def test_wait_prior_makes_the_untrained_policy_keep_watching(observations):
-    watching = untrained_probabilities(RLConfig().wait_logit, observations)[..., 0]
+    watching = untrained_probabilities(None, observations)[..., 0]  # declare's default: 8
     assert watching.min() > 0.95
     # the prior is what does it: without it the 21 actions are about equally likely
     without = untrained_probabilities(0.0, observations)[..., 0]

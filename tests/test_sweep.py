@@ -9,7 +9,7 @@ import copy
 
 import pytest
 
-from rover_fdir_env.envs.episodes import RewardConfig
+from rover_fdir_env.envs.tasks import DiagnoseReward
 from training import cli
 from training.presets import FINE_TUNING, TRAIN_SAMPLER
 from training.trials import SweepConfig, read_sweep_file
@@ -45,21 +45,19 @@ def test_a_sweep_file_reads_into_its_config(tmp_path):
         "[data]\ntrain_episodes = 32\n[data.sampler]\nnoise_level = 2.0\n"
         "[fixed]\ntotal_timesteps = 1000\n"
         "[search]\nlearning_rate = { loguniform = [1e-5, 1e-3] }\n"
-        "[search.reward]\nfalse_alarm_penalty = { uniform = [0.5, 2.0] }\n"
-        "delay_penalty = 0.05\n"
+        "[search.reward]\nfalse_alarm_cost = { uniform = [0.5, 2.0] }\n"
+        "undetected_cost = 0.05\n"
     )
     config = read_sweep_file(path)
     assert config.method == "rl" and config.samples == 3 and config.mode == "min"
     assert config.train_episodes == 32 and config.validation_episodes == 64
     assert config.sampler.noise_level == 2.0
     assert config.sampler.onset == TRAIN_SAMPLER.onset  # the rest is the benchmark's sampler
-    assert config.drawn == ["learning_rate", "reward.false_alarm_penalty"]
-    method, reward = config.trial_configs(
-        {"learning_rate": 1e-4, "reward.false_alarm_penalty": 1.5}
-    )
+    assert config.drawn == ["learning_rate", "reward.false_alarm_cost"]
+    method, reward = config.trial_configs({"learning_rate": 1e-4, "reward.false_alarm_cost": 1.5})
     assert method.learning_rate == 1e-4 and method.total_timesteps == 1000
     assert method.clip_range == FINE_TUNING.clip_range  # RL starts from the fine-tuning config
-    assert reward == RewardConfig(false_alarm_penalty=1.5, delay_penalty=0.05)
+    assert reward == DiagnoseReward(false_alarm_cost=1.5, undetected_cost=0.05)
 
 
 def test_grid_entries_multiply_the_trials():
@@ -96,7 +94,7 @@ def test_the_config_round_trips_through_its_mapping():
             {"choice": ["fast"]},
             r"sweep: learning_rate = 'fast' is not of the type SupervisedConfig.learning_rate",
         ),
-        (("search", "reward"), {"correct_bonus": 2.0}, r"\['reward.correct_bonus'\] are not"),
+        (("search", "reward"), {"correct_bonus": 2.0}, r"\[.reward.correct_bonus.\] are not"),
         (("search",), {}, r"sweep search must draw at least one field"),
         (("method",), ["rl"], r"sweep method must be one of supervised, rl; got \['rl'\]"),
         (("metric",), {"a": 1}, r"sweep metric must be one of isolation_accuracy"),
@@ -104,7 +102,7 @@ def test_the_config_round_trips_through_its_mapping():
         (("search",), 3, r"sweep \[search\] must be a table, got 3"),
         (("fixed",), 3, r"sweep \[fixed\] must be a table, got 3"),
         (("data",), 3, r"sweep \[data\] must be a table, got 3"),
-        (("search", "reward"), 3, r"sweep reward \(a table of RewardConfig weights\) must be"),
+        (("search", "reward"), 3, r"sweep reward \(a table of the task.s reward weights\) must be"),
         (("seed",), True, r"sweep seed must be an integer >= 0, got True"),
         (("false_alarms_per_hour",), "x", r"false_alarms_per_hour must be a number > 0"),
         (("search", "learning_rate"), {"uniform": [True, 2]}, r"uniform needs \[low, high\]"),
@@ -116,10 +114,10 @@ def test_bad_sweep_files_are_refused_naming_the_field(path, value, message):
 
 
 def test_bad_reward_bounds_are_refused_before_any_trial():
-    reward = {"delay_penalty": {"uniform": [-1.0, 0.1]}}
+    reward = {"undetected_cost": {"uniform": [-1.0, 0.1]}}
     mapping = {**BASE, "method": "rl", "fixed": {}, "search": {"reward": reward}}
     with pytest.raises(
-        ValueError, match=r"RewardConfig.delay_penalty must be a finite number >= 0"
+        ValueError, match=r"DiagnoseReward.undetected_cost must be a finite number >= 0"
     ):
         SweepConfig.from_mapping(mapping)
 

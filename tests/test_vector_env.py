@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import pickle
+import subprocess
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -39,7 +41,7 @@ def make_vec(n: int, **kwargs) -> gym.vector.VectorEnv:
 def test_make_vec_builds_the_native_env(recwarn) -> None:
     envs = make_vec(4, decision_period=0.2, noise_level=0.5)
     assert isinstance(envs, RoverFDIRVectorEnv)
-    assert envs.metadata["autoreset_mode"] is AutoresetMode.SAME_STEP
+    assert envs.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP  # Gymnasium's default
     assert envs.decision_period == 0.2 and envs.num_envs == 4
     assert envs.sampler_config.noise_level == 0.5
     assert (
@@ -54,13 +56,17 @@ def test_make_vec_builds_the_native_env(recwarn) -> None:
         make_vec(2, profiles=("sawtooth",))
 
 
-def test_equals_n_single_envs_under_the_same_seeds() -> None:
-    """Bit for bit against SyncVectorEnv of single envs (same-step autoreset), with noise."""
+@pytest.mark.parametrize("task", ["diagnose", "declare"])
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_equals_n_single_envs_under_the_same_seeds(task: str, mode: AutoresetMode) -> None:
+    """Bit for bit against SyncVectorEnv of single envs (either autoreset), with noise."""
     n = 5
-    native = make_vec(n, **SHORT)
+    kwargs = {**SHORT, "task": task}
+    native = make_vec(n, autoreset_mode=mode, **kwargs)
+    assert native.metadata["autoreset_mode"] is mode
     singles = SyncVectorEnv(
-        [lambda: gym.make("RoverFDIR-v0", **SHORT).unwrapped for _ in range(n)],
-        autoreset_mode=AutoresetMode.SAME_STEP,
+        [lambda: gym.make("RoverFDIR-v0", **kwargs).unwrapped for _ in range(n)],
+        autoreset_mode=mode,
     )
     assert data_equivalence(native.reset(seed=42), singles.reset(seed=42), exact=True)
     rng = np.random.default_rng(1)
@@ -70,7 +76,7 @@ def test_equals_n_single_envs_under_the_same_seeds() -> None:
         a, b = native.step(actions), singles.step(actions)
         assert data_equivalence(a, b, exact=True)
         ended += int(np.sum(a[2] | a[3]))
-    assert ended > 2 * n  # both declarations and horizons autoreset along the way
+    assert ended > 2 * n  # episodes end (declarations, horizons) and autoreset along the way
     mask = np.array([True, False, True, False, False])
     assert data_equivalence(
         native.reset(seed=7, options={"reset_mask": mask}),
@@ -82,9 +88,10 @@ def test_equals_n_single_envs_under_the_same_seeds() -> None:
         assert data_equivalence(native.step(actions), singles.step(actions), exact=True)
 
 
-def test_same_seed_same_rollout_and_different_seeds_differ() -> None:
+@pytest.mark.parametrize("task", ["diagnose", "declare"])
+def test_same_seed_same_rollout_and_different_seeds_differ(task: str) -> None:
     def run(seed: int) -> list:
-        envs = make_vec(4, **SHORT)
+        envs = make_vec(4, task=task, **SHORT)
         rng = np.random.default_rng(0)
         record = [envs.reset(seed=seed)]
         record += [envs.step(mostly_watching(rng, 4)) for _ in range(60)]
@@ -201,26 +208,36 @@ def test_vector_env_pickles_and_renders() -> None:
 
 
 def test_sb3_adapter_follows_the_vecenv_convention() -> None:
-    venv = RoverFDIRSB3VecEnv(num_envs=3, **SHORT)
+    venv = RoverFDIRSB3VecEnv(num_envs=3, task="declare", **SHORT)
     venv.seed(5)
     obs = venv.reset()
-    assert obs.shape == (3, N_NOISY) and venv.reset_infos[0]["outcome"] == "watching"
+    n_obs = N_NOISY + 1  # and the time to go
+    assert obs.shape == (3, n_obs) and venv.reset_infos[0]["outcome"] == "watching"
     assert venv.get_attr("decision_period") == [0.1] * 3
-    native = RoverFDIRVectorEnv(3, **SHORT)
+    assert venv.env.autoreset_mode is AutoresetMode.SAME_STEP  # SB3's convention
+    with pytest.raises(ValueError, match="SAME_STEP"):
+        RoverFDIRSB3VecEnv(RoverFDIRVectorEnv(2, **SHORT))
+    native = RoverFDIRVectorEnv(3, task="declare", **SHORT)
     native_obs, _ = native.reset(seed=5)
     np.testing.assert_array_equal(obs, native_obs)
-    saw_truncation = saw_declaration = False
+    saw_horizon = saw_declaration = False
     for step in range(40):
         actions = np.array([0, 0, 3 if step == 4 else 0])
         obs, rewards, dones, infos = venv.step(actions)
-        assert rewards.dtype == np.float32 and obs.shape == (3, N_NOISY)
+        assert rewards.dtype == np.float32 and obs.shape == (3, n_obs)
         for env in np.flatnonzero(dones):
-            assert infos[env]["terminal_observation"].shape == (N_NOISY,)
+            assert infos[env]["terminal_observation"].shape == (n_obs,)
             assert infos[env]["outcome"] != "watching"
             assert venv.reset_infos[env]["time"] == 0.0
-            saw_truncation |= infos[env]["TimeLimit.truncated"]
-            saw_declaration |= env == 2 and not infos[env]["TimeLimit.truncated"]
-    assert saw_truncation and saw_declaration
+            assert not infos[env]["TimeLimit.truncated"]  # declare ends by termination only
+            saw_horizon |= infos[env]["outcome"] in ("missed", "no_alarm")
+            saw_declaration |= env == 2 and step == 4
+    assert saw_horizon and saw_declaration
+    diagnosing = RoverFDIRSB3VecEnv(num_envs=2, **SHORT)
+    diagnosing.reset()
+    for _ in range(30):
+        *_, dones, infos = diagnosing.step(np.array([0, 3]))
+    assert dones.all() and all(info["TimeLimit.truncated"] for info in infos)
 
 
 EASY = {
@@ -236,6 +253,7 @@ EASY = {
     "mismatch_level": 0.0,
     "disturbance_probability": 0.0,
     "no_fault_probability": 0.25,
+    "task": "declare",
 }
 
 
@@ -257,8 +275,9 @@ def evaluate(model: PPO, normalise: VecNormalize, n: int = 128) -> tuple[float, 
     return float(totals.mean()), float(correct.mean())
 
 
-def test_ppo_learns_through_the_batched_env() -> None:
-    """A few thousand PPO steps on large step faults of three classes beat the initial policy."""
+def test_ppo_learns_to_declare_through_the_batched_env() -> None:
+    """A few thousand PPO steps on large step faults of three classes beat the initial policy
+    (``declare``, with a wait prior of 3, as ``training.reinforcement`` sets one)."""
     torch.manual_seed(0)
     venv = VecNormalize(RoverFDIRSB3VecEnv(num_envs=16, **EASY), norm_reward=False)
     venv.seed(0)
@@ -272,9 +291,77 @@ def test_ppo_learns_through_the_batched_env() -> None:
         seed=0,
         device="cpu",
     )
+    with torch.no_grad():
+        model.policy.action_net.bias[0] += 3.0
     model.set_logger(Logger(folder=None, output_formats=[]))  # no SB3-<date> temp folder
     reward_before, accuracy_before = evaluate(model, venv)
     model.learn(8192)
     reward_after, accuracy_after = evaluate(model, venv)
     assert reward_after > reward_before + 0.5, (reward_before, reward_after)
     assert accuracy_after > accuracy_before + 0.1, (accuracy_before, accuracy_after)
+
+
+def diagnosis_accuracy(model: PPO, normalise: VecNormalize, n: int = 64) -> float:
+    """Share of the steps after an onset at which the greedy policy names the fault."""
+    venv = RoverFDIRSB3VecEnv(num_envs=n, **{**EASY, "task": "diagnose"})
+    venv.seed(10_000)
+    obs = venv.reset()
+    right = faulty = 0
+    for _ in range(10):  # one 5 s episode each
+        actions, _ = model.predict(normalise.normalize_obs(obs), deterministic=True)
+        obs, _, _, infos = venv.step(actions)
+        outcomes = [info["outcome"] for info in infos]
+        right += outcomes.count("correct")
+        faulty += sum(o in ("correct", "wrong_class", "undetected") for o in outcomes)
+    return right / faulty
+
+
+def test_ppo_learns_to_diagnose_from_reward_alone() -> None:
+    """``diagnose`` with SB3's PPO and gamma 0 (the task's): no prior, no cloning."""
+    torch.manual_seed(0)
+    venv = VecNormalize(
+        RoverFDIRSB3VecEnv(num_envs=16, **{**EASY, "task": "diagnose"}), norm_reward=False
+    )
+    venv.seed(0)
+    model = PPO("MlpPolicy", venv, n_steps=32, gamma=0.0, seed=0, device="cpu")
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    before = diagnosis_accuracy(model, venv)
+    model.learn(16_384)
+    after = diagnosis_accuracy(model, venv)
+    assert after > before + 0.3 and after > 0.5, (before, after)
+
+
+def test_gymnasium_vector_wrappers_take_the_native_env() -> None:
+    """NEXT_STEP autoreset, Gymnasium's default, is what its vector wrappers expect."""
+    from gymnasium.wrappers.vector import NormalizeObservation, RecordEpisodeStatistics
+
+    envs = RecordEpisodeStatistics(NormalizeObservation(make_vec(3, **SHORT)))
+    envs.reset(seed=0)
+    for _ in range(30):  # to the 3 s horizon
+        observations, _, _, truncated, infos = envs.step(np.zeros(3, dtype=np.int64))
+    assert truncated.all() and np.isfinite(observations).all()
+    assert np.array_equal(infos["episode"]["l"], [30, 30, 30])
+    observations, rewards, _, truncated, _ = envs.step(np.ones(3, dtype=np.int64))
+    assert not truncated.any() and (rewards == 0).all()  # the autoreset step
+
+
+def test_async_vector_env_forks_safely() -> None:
+    """``make_vec(..., vectorization_mode="async")`` forks workers after building one env to
+    read its spaces; building runs no kernel, so the children's thread pools start clean.  Run
+    in a fresh interpreter: this test process has run the kernels already."""
+    script = (
+        "import gymnasium as gym, numpy as np, rover_fdir_env\n"
+        "if __name__ == '__main__':\n"
+        "    envs = gym.make_vec('RoverFDIR-v0', num_envs=2, vectorization_mode='async',\n"
+        "                        duration=2.0, onset=(1.0, 1.5))\n"
+        "    envs.reset(seed=0)\n"
+        "    for _ in range(12):\n"
+        "        obs, *_ = envs.step(np.zeros(2, dtype=np.int64))\n"
+        "    envs.close()\n"
+        "    print(obs.shape)\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=300
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.strip() == f"(2, {N_NOISY})"

@@ -40,7 +40,7 @@ from tqdm import tqdm
 from classifiers.analytic import AnalyticConfig
 from classifiers.features import FeatureConfig
 from classifiers.protocol import Isolator, IsolatorOutput
-from rover_fdir_env.envs.episodes import RewardConfig
+from rover_fdir_env.envs.tasks import DiagnoseReward
 from rover_fdir_env.fault_classes import NO_FAULT
 from rover_fdir_env.plumbing import json_ready, read_toml, write_json
 from rover_fdir_env.scenarios import FAULT_SCALES, SamplerConfig
@@ -64,6 +64,7 @@ from training.operating_point import (
 from training.presets import (
     DEFAULT_CONDITIONS,
     FINE_TUNING,
+    FROM_REWARD,
     TRAIN_SAMPLER,
     TestSplit,
     sampler_mapping,
@@ -93,8 +94,9 @@ class BenchmarkConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
     supervised: SupervisedConfig = field(default_factory=lambda: SUPERVISED)
     rl: RLConfig = dataclasses.replace(FINE_TUNING, total_timesteps=400_000)
-    rl_reward: RewardConfig = field(default_factory=RewardConfig)  # the env's, while PPO trains
+    rl_reward: DiagnoseReward = field(default_factory=DiagnoseReward)  # the env's, while PPO trains
     rl_demonstrations: int = 4096  # training episodes the policy is cloned from
+    rl_from_reward: RLConfig = FROM_REWARD  # PPO from the reward alone, no cloning
     train_sampler: SamplerConfig = TRAIN_SAMPLER
     conditions: Mapping[str, Mapping[str, Any]] = field(
         default_factory=lambda: dict(DEFAULT_CONDITIONS)
@@ -127,10 +129,12 @@ class BenchmarkConfig:
                     f"{', '.join(BUILT_IN)}, or module:Class for your own"
                 )
         self.split  # noqa: B018  (checks the condition names now)
-        if "rl" in self.methods:
-            self.rl.check_episodes(self.train_sampler)  # now, not after datasets and training
-            for name in self.conditions:
-                self.rl.check_episodes(self.condition_sampler(name))
+        for method, rl in (("rl", self.rl), ("rl_from_reward", self.rl_from_reward)):
+            if method in self.methods:
+                rl.reward(self.rl_reward)  # refuses a reward of the other task
+                rl.check_episodes(self.train_sampler)  # now, not after datasets and training
+                for name in self.conditions:
+                    rl.check_episodes(self.condition_sampler(name))
 
     @classmethod
     def quick(cls, **changes: Any) -> BenchmarkConfig:
@@ -141,6 +145,7 @@ class BenchmarkConfig:
             supervised=dataclasses.replace(SUPERVISED, epochs=8),
             rl=dataclasses.replace(FINE_TUNING, total_timesteps=50_000),
             rl_demonstrations=1024,
+            rl_from_reward=dataclasses.replace(FROM_REWARD, total_timesteps=500_000),
         )
         return cls(**{**base, **changes})
 

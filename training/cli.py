@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rover_fdir_env.envs.tasks import TASKS
 from rover_fdir_env.plumbing import ClusterError, MissingExtraError, reason
 
 
@@ -214,6 +215,8 @@ def _train_rl(args: argparse.Namespace) -> None:
         total_timesteps=args.timesteps,
         num_envs=args.num_envs,
         seed=args.seed,
+        task=args.task,
+        device=args.device,
     )
     if args.sampler is not None or best is None or best.sampler is None:
         sampler = _sampler(args.sampler)
@@ -454,9 +457,18 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--timesteps", type=int, help=FROM_CONFIG % "RL")
     rl.add_argument("--num-envs", type=int, help=FROM_CONFIG % "RL")
     rl.add_argument("--seed", type=_seed, help=FROM_CONFIG % "RL")
+    rl.add_argument(
+        "--task",
+        choices=TASKS,
+        help="diagnose (say at every step what is wrong) or declare (once); " + FROM_CONFIG % "RL",
+    )
+    rl.add_argument("--device", help="torch device of the policy: cpu, cuda, cuda:N, auto")
     rl.add_argument("--sampler", type=Path, help="TOML file of SamplerConfig fields")
     rl.add_argument(
-        "--demonstrations", type=Path, help="dataset folder to clone the policy from before PPO"
+        "--demonstrations",
+        type=Path,
+        help="dataset folder to clone the policy from before PPO (default: learn from the "
+        "reward alone)",
     )
     _add_out(rl, "folder for checkpoints and logs")
 

@@ -4,7 +4,11 @@
 * ``features``: gradient boosting on causal window features (``classifiers.features``).
 * ``supervised``: a torch classifier trained here (:class:`SupervisedIsolator`).
 * ``rl``: an SB3 policy cloned from the training episodes, then fine-tuned by PPO on
-  ``RoverFDIR-v0`` (:class:`ReinforcementIsolator`); it declares once, as in the env.
+  ``RoverFDIR-v0`` (:class:`ReinforcementIsolator`).
+* ``rl_from_reward``: an SB3 policy that learns from the env's reward alone, no cloning.
+
+Both RL methods solve the env's default task, ``diagnose``: their per-step diagnosis is scored
+like a classifier's (``1 - P(no fault)`` and the most probable class).
 
 :func:`build_isolator` makes one by name from the settings of each method
 (:class:`MethodSettings`, which ``training.benchmark.BenchmarkConfig`` satisfies); anything
@@ -22,12 +26,12 @@ import numpy as np
 from classifiers.analytic import AnalyticBaseline, AnalyticConfig
 from classifiers.features import FeatureConfig, FeatureIsolator
 from classifiers.protocol import Episodes, Isolator, IsolatorOutput, load_isolator
-from rover_fdir_env.envs.episodes import RewardConfig
+from rover_fdir_env.envs.tasks import DeclareReward, DiagnoseReward
 from rover_fdir_env.scenarios import SamplerConfig
 from training.reinforcement import RLConfig, TrainedPolicy, train_policy
 from training.supervised import SupervisedConfig, TrainedClassifier, train_classifier
 
-BUILT_IN = ("analytic", "features", "supervised", "rl")
+BUILT_IN = ("analytic", "features", "supervised", "rl", "rl_from_reward")
 """The methods ``rover-fdir benchmark`` runs unless told otherwise."""
 OUTPUT_BATCH = 256
 """Episodes per forward pass when a torch model reads a test set (bounds memory)."""
@@ -64,30 +68,33 @@ class SupervisedIsolator:
 
 
 class ReinforcementIsolator:
-    """An SB3 policy replayed offline: score P(declare), class its most probable declaration.
+    """An SB3 policy replayed offline: score ``1 - P(action 0)``, class its most probable other
+    action.
 
-    ``fit`` clones the policy from (at most ``config.demonstrations``) training episodes, then
-    PPO fine-tunes it on the env with ``sampler`` and ``reward``.
+    ``fit`` clones the policy from (at most ``demonstrations``) training episodes, then PPO
+    trains it on the env with ``sampler`` and ``reward``; with ``demonstrations = 0`` it learns
+    from the reward alone.  A ``declare`` policy declares once (its first declaration stands).
     """
-
-    name = "rl"
-    declares_once = True  # an env declaration ends the episode
 
     def __init__(
         self,
         sampler: SamplerConfig,
         config: RLConfig,
-        reward: RewardConfig,
+        reward: DiagnoseReward | DeclareReward,
         out: Path | None,
         progress: bool,
         demonstrations: int,
+        name: str = "rl",
     ) -> None:
+        self.name, self.declares_once = name, config.task == "declare"
         self.sampler, self.config, self.reward = sampler, config, reward
         self.out, self.progress, self.demonstrations = out, progress, demonstrations
         self.policy: TrainedPolicy | None = None
 
     def fit(self, train: Episodes, validation: Episodes) -> None:
-        shown = train.subset(np.arange(min(self.demonstrations, len(train.residuals))))
+        shown = None
+        if self.demonstrations > 0:
+            shown = train.subset(np.arange(min(self.demonstrations, len(train.residuals))))
         self.policy = train_policy(
             self.sampler,
             self.config,
@@ -113,8 +120,9 @@ class MethodSettings(Protocol):
     supervised: SupervisedConfig
     train_sampler: SamplerConfig
     rl: RLConfig
-    rl_reward: RewardConfig
+    rl_reward: DiagnoseReward | DeclareReward
     rl_demonstrations: int
+    rl_from_reward: RLConfig
 
 
 def build_isolator(
@@ -135,6 +143,16 @@ def build_isolator(
             out,
             progress,
             config.rl_demonstrations,
+        )
+    if method == "rl_from_reward":
+        return ReinforcementIsolator(
+            config.train_sampler,
+            config.rl_from_reward,
+            config.rl_reward,
+            out,
+            progress,
+            demonstrations=0,
+            name=method,
         )
     if ":" in method:
         return load_isolator(method)

@@ -32,6 +32,7 @@ import numpy as np
 from scipy.stats import binomtest, chi2
 from sklearn.metrics import confusion_matrix
 
+from rover_fdir_env.diagnosis import CORRECT, FALSE_ALARM, step_outcomes
 from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, FAULT_CLASSES, NO_FAULT
 
 UNKNOWN = "unknown"
@@ -143,7 +144,8 @@ class EpisodeScore:
 
 
 def score_episode(record: EpisodeRecord) -> EpisodeScore:
-    """Score one episode by the rules of the module docstring."""
+    """Score one episode by the rules of the module docstring, built on the per-step outcomes of
+    :func:`rover_fdir_env.diagnosis.step_outcomes` (the env's tasks reward the same outcomes)."""
     time = record.time
     alarm = record.decisions != NO_FAULT
     quiet = record.fault_free_mask()
@@ -151,6 +153,8 @@ def score_episode(record: EpisodeRecord) -> EpisodeScore:
     dt = float(np.median(np.diff(time))) if len(time) > 1 else 0.0
     sets = record.diagnosed()
     truth = record.true_set()
+    outcomes = step_outcomes(alarm, sets, truth[None, :] & ~quiet[:, None])
+    false_alarms = outcomes == FALSE_ALARM
     hamming = int(np.sum(sets[-1] != truth)) if len(time) else int(truth.sum())
     detected = isolated = None
     detection_delay = isolation_delay = None
@@ -162,15 +166,15 @@ def score_episode(record: EpisodeRecord) -> EpisodeScore:
         quiet_at_onset = first_after == 0 or not alarm[first_after - 1]
         if detected and quiet_at_onset:
             detection_delay = float(time[hits[0]] - record.onset)
-        right = np.all(sets == truth, axis=1) & after
+        right = outcomes == CORRECT
         isolated = bool(right[-1]) if len(time) else False
         if isolated:
             wrong = np.flatnonzero(~right)
             start = wrong[-1] + 1 if wrong.size else 0
             isolation_delay = max(0.0, float(time[start] - record.onset))
     return EpisodeScore(
-        false_alarm=bool(np.any(alarm & quiet)),
-        false_alarm_events=int(np.sum(rising & quiet)),
+        false_alarm=bool(np.any(false_alarms)),
+        false_alarm_events=int(np.sum(rising & false_alarms)),
         fault_free_s=float(np.sum(quiet)) * dt,
         detected=detected,
         detection_delay_s=detection_delay,

@@ -42,6 +42,24 @@ FINE_TUNING = RLConfig(
 )
 """PPO after cloning the training episodes: small steps (``training.reinforcement``)."""
 
+FROM_REWARD = RLConfig(
+    total_timesteps=2_000_000, num_envs=256, n_steps=16, batch_size=1024, n_epochs=4
+)
+"""PPO from the env's reward alone on the ``diagnose`` task (gamma 0, the task's): 256 envs
+keep the env's share of PPO's time small (``benchmarks/rl_training.py``)."""
+
+EASY_SAMPLER = SamplerConfig(
+    profiles=("step",),
+    output_magnitude=(1.0, 2.0),
+    input_magnitude=(1.0, 2.0),
+    process_magnitude=(1.0, 2.0),
+    noise_level=0.0,
+    mismatch_level=0.0,
+    disturbance_probability=0.0,
+)
+"""Exact sensors, the nominal rover, no loads, step faults of 1-2x their scale: the sampler on
+which an RL set-up must first show that it learns at all."""
+
 DEFAULT_CONDITIONS: dict[str, dict[str, Any]] = {
     "in_distribution": {},
     "smaller_faults": {

@@ -1,21 +1,28 @@
 """Train stable-baselines3 policies on RoverFDIR-v0 through the natively batched env.
 
-The agent learns when to declare and what: PPO (default) or DQN (the action space is discrete).
-An untrained policy that picks among 21 actions uniformly declares at the first step of nearly
-every episode, so it would never see a fault.  The policy therefore starts with a prior of
-watching: the logit of action 0 is raised by ``wait_logit`` (8: P(wait) about 0.99 per step,
-so a first declaration lands anywhere in a 30 s episode), and learning moves it from there.
+The default task is ``diagnose`` (:mod:`rover_fdir_env.envs.tasks`): the action at every step is
+the current diagnosis and each step pays for its own outcome, so PPO (default) or DQN learns
+isolation **from the env's reward alone**, and with ``gamma = 0`` (the task's exact discount,
+``RECOMMENDED_GAMMA``) it is a contextual bandit with no value to bootstrap.  The greedy policy
+is then an isolator: the benchmark scores ``1 - P(no fault)`` and the most probable class at
+each step, as for a supervised classifier.
+
+``task="declare"`` is the one-shot speed/accuracy game.  An untrained policy that picks among 21
+actions uniformly declares at the first step of nearly every episode, so it would never see a
+fault; its policy starts with a prior of watching: the logit of action 0 is raised by
+``wait_logit`` (8 by default for ``declare``: P(wait) about 0.99 per step, so a first declaration
+lands anywhere in a 30 s episode), and learning moves it from there.
+
 Given *demonstrations* (a training dataset, whose rows are exactly the env's observations at the
-decision period), the policy is first cloned from them: the action at each step is the step's
-label (keep watching before the onset and on fault-free runs, the fault's class after it), fitted
-by maximum likelihood; then PPO fine-tunes it on the env.  In a check on the quick benchmark's
-data, cloning alone isolated 5 of 10 larger faults where PPO from scratch isolated none, and
-PPO with its default step sizes then unlearned it (0 of 10): fine-tuning wants small steps
-(learning rate 3e-5, clip range 0.1, no entropy bonus), as the benchmark uses.
+decision period) a ``diagnose`` policy is first cloned from their labels (the per-step diagnosis:
+no fault before the onset and on fault-free runs, the fault's class after it) by maximum
+likelihood; PPO then fine-tunes it on the env with small steps (``training.presets.FINE_TUNING``).
 Observations are normalised by SB3's ``VecNormalize`` (residuals span many orders of magnitude);
-its statistics travel with the checkpoint.  Checkpoints hold only the policy's tensors and plain
-values (``policy.pt``, loaded with ``weights_only=True``) beside a JSON config, so loading one
-never unpickles code; SB3's own ``.zip`` format would.
+its statistics travel with the checkpoint.  ``VecMonitor`` records each episode's return and
+length (``rollout/ep_rew_mean`` in TensorBoard).  Checkpoints hold only the policy's tensors and
+plain values (``policy.pt``, loaded with ``weights_only=True``) beside a JSON config, so loading
+one never unpickles code; ``policy.zip`` beside them is SB3's own format for SB3 users
+(``PPO.load``), which this package never loads.
 """
 
 from __future__ import annotations
@@ -24,20 +31,28 @@ import json
 import math
 import os
 import pickle
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numba
 import numpy as np
 import torch
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.logger import Logger
-from stable_baselines3.common.vec_env import VecNormalize
+from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 from tqdm import tqdm
 
 from classifiers.policies import ALGORITHMS, ObservationNormaliser, PolicyIsolator
-from rover_fdir_env.envs.episodes import RewardConfig
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
+from rover_fdir_env.envs.tasks import (
+    RECOMMENDED_GAMMA,
+    REWARDS,
+    TASKS,
+    DeclareReward,
+    DiagnoseReward,
+    check_task,
+)
 from rover_fdir_env.observations import sanitise
 from rover_fdir_env.plumbing import atomic_path, json_ready, reason, replace_checked, write_text
 from rover_fdir_env.scenarios import SamplerConfig
@@ -52,6 +67,7 @@ class RLConfig:
     """Hyper-parameters of RL training (SB3 names where they exist)."""
 
     algorithm: str = "ppo"
+    task: str = TASKS[0]  # "diagnose" or "declare" (rover_fdir_env.envs.tasks)
     total_timesteps: int = 100_000
     num_envs: int = 32
     decision_period: float = 0.1  # s
@@ -59,17 +75,19 @@ class RLConfig:
     n_steps: int = 128  # PPO rollout length per env
     batch_size: int = 256
     n_epochs: int = 5
-    gamma: float = 0.99
+    gamma: float | None = None  # None: the task's RECOMMENDED_GAMMA (diagnose 0, declare 0.99)
     ent_coef: float = 0.01
     clip_range: float = 0.2  # PPO
     demonstration_epochs: int = 8  # behaviour-cloning passes over the demonstrations
     demonstration_learning_rate: float = 1e-3
     net_arch: tuple[int, ...] = (128, 128)
-    wait_logit: float = 8.0  # initial log-odds bonus of "keep watching" (PPO)
+    wait_logit: float | None = None  # initial log-odds bonus of action 0 (PPO); None: task's
     checkpoint_every: int = 50_000  # timesteps
     seed: int = 0
+    device: str = "cpu"  # torch device of the policy ("cpu", "cuda", "auto")
 
     def __post_init__(self) -> None:
+        check_task(self.task)
         if self.algorithm not in ALGORITHMS:
             raise ValueError(
                 f"RLConfig.algorithm must be one of {', '.join(ALGORITHMS)}; got {self.algorithm!r}"
@@ -88,12 +106,20 @@ class RLConfig:
                 raise ValueError(f"RLConfig.{name} must be an integer >= 1, got {value!r}")
         for name in ("learning_rate", "ent_coef", "wait_logit", "demonstration_learning_rate"):
             value = getattr(self, name)
+            if name == "wait_logit" and value is None:
+                continue
             if not math.isfinite(value) or value < 0:
                 raise ValueError(f"RLConfig.{name} must be finite and >= 0, got {value!r}")
         if not 0.0 < self.clip_range <= 1.0:
             raise ValueError(f"RLConfig.clip_range must be in (0, 1], got {self.clip_range!r}")
-        if not 0.0 <= self.gamma <= 1.0:
-            raise ValueError(f"RLConfig.gamma must be in [0, 1], got {self.gamma!r}")
+        if self.gamma is not None and not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"RLConfig.gamma must be in [0, 1] or None, got {self.gamma!r}")
+        if not isinstance(self.device, str) or not (
+            self.device in ("cpu", "cuda", "auto") or self.device.startswith("cuda:")
+        ):
+            raise ValueError(
+                f"RLConfig.device must be cpu, cuda, cuda:N or auto, got {self.device!r}"
+            )
         if not math.isfinite(self.decision_period) or self.decision_period <= 0:
             raise ValueError(
                 f"RLConfig.decision_period must be > 0 s, got {self.decision_period!r}"
@@ -107,6 +133,28 @@ class RLConfig:
                 f"RLConfig.net_arch must be a list of layer widths (integers >= 1), got {layers!r}"
             )
         object.__setattr__(self, "net_arch", tuple(int(n) for n in layers))
+
+    @property
+    def discount(self) -> float:
+        """``gamma``, or the task's recommended discount."""
+        return RECOMMENDED_GAMMA[self.task] if self.gamma is None else float(self.gamma)
+
+    @property
+    def wait_prior(self) -> float:
+        """``wait_logit``, or the task's default (8 for declare, 0 for diagnose)."""
+        if self.wait_logit is not None:
+            return float(self.wait_logit)
+        return 8.0 if self.task == "declare" else 0.0
+
+    def reward(self, values: DiagnoseReward | DeclareReward | None = None):
+        """``values``, or the task's default reward; a reward of the other task is refused."""
+        reward = REWARDS[self.task]() if values is None else values
+        if not isinstance(reward, REWARDS[self.task]):
+            raise ValueError(
+                f"RLConfig.task {self.task!r} takes a {REWARDS[self.task].__name__}, "
+                f"got {type(reward).__name__}"
+            )
+        return reward
 
     def check_episodes(self, sampler: SamplerConfig) -> None:
         """Refuse, before any work, episodes the env cannot cut into decision periods."""
@@ -131,23 +179,20 @@ class TrainedPolicy:
 
 
 class _Progress(BaseCallback):
-    """tqdm bar over timesteps, episode returns, and periodic atomic checkpoints."""
+    """tqdm bar over timesteps, the episode returns ``VecMonitor`` reports, and periodic atomic
+    checkpoints."""
 
     def __init__(self, total: int, every: int, save, show: bool) -> None:
         super().__init__()
         self.bar = tqdm(total=total, unit="step", desc="train rl", disable=not show)
         self.every, self.save, self.next_save = every, save, every
         self.episode_rewards: list[float] = []
-        self._returns: np.ndarray | None = None
 
     def _on_step(self) -> bool:
-        rewards, dones = self.locals["rewards"], self.locals["dones"]
-        if self._returns is None:
-            self._returns = np.zeros(len(rewards))
-        self._returns += rewards
-        self.episode_rewards.extend(self._returns[dones].tolist())
-        self._returns[dones] = 0.0
-        self.bar.update(len(rewards))
+        self.episode_rewards.extend(
+            info["episode"]["r"] for info in self.locals["infos"] if "episode" in info
+        )
+        self.bar.update(len(self.locals["infos"]))
         if self.num_timesteps >= self.next_save:
             self.save()
             self.next_save += self.every
@@ -161,10 +206,10 @@ def _build(config: RLConfig, venv):
     algorithm = ALGORITHMS[config.algorithm]
     common = dict(
         learning_rate=config.learning_rate,
-        gamma=config.gamma,
+        gamma=config.discount,
         seed=config.seed,
         policy_kwargs={"net_arch": list(config.net_arch)},
-        device="cpu",
+        device=config.device,
         verbose=0,
     )
     if config.algorithm == "ppo":
@@ -179,7 +224,7 @@ def _build(config: RLConfig, venv):
             **common,
         )
         with torch.no_grad():
-            model.policy.action_net.bias[0] += config.wait_logit
+            model.policy.action_net.bias[0] += config.wait_prior
         return model
     return algorithm(
         "MlpPolicy",
@@ -197,10 +242,10 @@ def save_policy(
     config: RLConfig,
     sampler: SamplerConfig,
     residual_names: tuple[str, ...],
-    reward: RewardConfig | None = None,
+    reward: DiagnoseReward | DeclareReward | None = None,
 ) -> None:
-    """Write ``policy.pt`` (tensors) and ``policy.json`` (config, and the reward weights it was
-    trained with, for the record) atomically."""
+    """Write ``policy.pt`` (tensors), ``policy.json`` (config, and the reward weights it was
+    trained with, for the record) and SB3's ``policy.zip`` (for SB3 users), each atomically."""
     path.mkdir(parents=True, exist_ok=True)
     tensors = {
         "policy": model.policy.state_dict(),
@@ -212,11 +257,14 @@ def save_policy(
     description = {
         "config": asdict(config),
         "sampler": json_ready(asdict(sampler)),
-        "reward": asdict(reward or RewardConfig()),
+        "reward": asdict(config.reward(reward)),
         "residual_names": list(residual_names),
         "observation_clip": normaliser.clip,
     }
     write_text(path / "policy.json", json.dumps(description, indent=1) + "\n")
+    with atomic_path(path / "policy.zip") as temporary:
+        model.save(temporary.with_suffix(".zip"))  # SB3 appends .zip to a name without one
+        temporary.with_suffix(".zip").replace(temporary)
 
 
 def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
@@ -228,7 +276,7 @@ def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
         config = replace_checked(RLConfig(), description["config"], f"{path}/policy.json config")
         sampler = SamplerConfig.from_mapping(description["sampler"])
         venv = RoverFDIRSB3VecEnv(
-            num_envs=1, sampler=sampler, decision_period=config.decision_period
+            num_envs=1, task=config.task, sampler=sampler, decision_period=config.decision_period
         )
         model = _build(config, venv)
         model.policy.load_state_dict(tensors["policy"])
@@ -265,9 +313,10 @@ def _clone(
     progress: bool,
 ) -> None:
     """Behaviour cloning: fit the policy's action distribution to the demonstrations' labels."""
-    if config.algorithm != "ppo":
+    if config.algorithm != "ppo" or config.task != "diagnose":
         raise ValueError(
-            "demonstrations warm-start PPO policies only: use algorithm 'ppo' (--algorithm ppo)"
+            "demonstrations warm-start PPO policies of task 'diagnose' only (their labels are "
+            "per-step diagnoses): use --algorithm ppo --task diagnose"
         )
     if tuple(demonstrations.residual_names) != names:
         raise ValueError("the demonstrations' residual names differ from the env's observation")
@@ -306,26 +355,32 @@ def train_policy(
     out_dir: str | os.PathLike[str] | None = None,
     progress: bool = True,
     demonstrations: EpisodeArrays | None = None,
-    reward: RewardConfig | None = None,
+    reward: DiagnoseReward | DeclareReward | None = None,
+    callbacks: Sequence[BaseCallback] = (),
 ) -> TrainedPolicy:
     """Train a policy on episodes from ``sampler``; checkpoints and logs go to ``out_dir``.
 
     With ``demonstrations`` (a dataset sampled at the decision period) the policy is cloned from
     their labels before PPO fine-tunes it (module docstring).  ``reward`` weighs the env's
-    outcomes (default ``RewardConfig()``).
+    outcomes (default: the task's reward with its defaults).  ``callbacks`` (SB3's) run beside
+    the progress bar and checkpoints; their ``training_env`` is the ``VecNormalize`` wrapper.
     """
     out = Path(out_dir) if out_dir is not None else None
     if out is not None and out.exists() and not out.is_dir():
         raise ValueError(f"{out} is a file; the policy and its logs need a folder")
     config.check_episodes(sampler)
+    reward = config.reward(reward)
     base = RoverFDIRSB3VecEnv(
         num_envs=config.num_envs,
+        task=config.task,
         sampler=sampler,
         reward=reward,
         decision_period=config.decision_period,
     )
     base.seed(config.seed)
-    venv = VecNormalize(base, norm_obs=True, norm_reward=False, clip_obs=OBSERVATION_CLIP)
+    venv = VecNormalize(
+        VecMonitor(base), norm_obs=True, norm_reward=False, clip_obs=OBSERVATION_CLIP
+    )
     model = _build(config, venv)
     if out is not None:
         model.tensorboard_log = str(out / "tensorboard")
@@ -346,7 +401,11 @@ def train_policy(
     threads = numba.get_num_threads()
     numba.set_num_threads(1)
     try:
-        model.learn(config.total_timesteps, callback=callback, tb_log_name=config.algorithm)
+        model.learn(
+            config.total_timesteps,
+            callback=CallbackList([callback, *callbacks]),
+            tb_log_name=config.algorithm,
+        )
     finally:
         numba.set_num_threads(threads)
         callback.bar.close()  # ends the bar's line, so an error prints on a line of its own

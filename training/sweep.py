@@ -31,8 +31,8 @@ The sweep file (TOML)::
     learning_rate = { loguniform = [1e-4, 1e-2] }
     model = { choice = ["cnn", "gru"] }
     batch_size = { grid = [8, 16] }
-    [search.reward]                  # rl only: RewardConfig weights, fixed or drawn
-    false_alarm_penalty = { uniform = [0.5, 2.0] }
+    [search.reward]                  # rl only: the task's reward weights, fixed or drawn
+    false_alarm_cost = { uniform = [0.1, 0.6] }
 
 A distribution is one of ``uniform``, ``loguniform``, ``randint`` (``[low, high)``) with two
 bounds, or ``choice``, ``grid`` with a list; a plain value is held fixed.  Every field name and
@@ -60,7 +60,7 @@ from typing import Any
 
 import numpy as np
 
-from rover_fdir_env.envs.episodes import RewardConfig
+from rover_fdir_env.envs.tasks import REWARDS, DeclareReward, DiagnoseReward
 from rover_fdir_env.plots import new_figure, save_figure
 from rover_fdir_env.plumbing import (
     ClusterError,
@@ -165,7 +165,7 @@ class BestConfig:
     weights (RL), the sampler its episodes came from, and the sweep's training episodes."""
 
     config: Any
-    reward: RewardConfig | None
+    reward: DiagnoseReward | DeclareReward | None
     sampler: SamplerConfig | None
     train_dataset: Path | None
 
@@ -183,7 +183,7 @@ def read_best(path: str | os.PathLike[str], method: str) -> BestConfig:
     config = replace_checked(METHODS[method](), best["config"], f"{path} config")
     reward = best.get("reward")
     if reward is not None and not isinstance(reward, dict):
-        raise ValueError(f"{path} reward must be a table of RewardConfig weights")
+        raise ValueError(f"{path} reward must be a table of reward weights")
     sweep = best.get("sweep")
     data = sweep.get("data") if isinstance(sweep, dict) else None
     sampler = data.get("sampler") if isinstance(data, dict) else None
@@ -192,7 +192,9 @@ def read_best(path: str | os.PathLike[str], method: str) -> BestConfig:
     train = path.parent / "datasets" / "train"
     return BestConfig(
         config,
-        None if reward is None else replace_checked(RewardConfig(), reward, f"{path} reward"),
+        None
+        if reward is None
+        else replace_checked(REWARDS[config.task](), reward, f"{path} reward"),
         None if sampler is None else SamplerConfig.from_mapping(sampler),
         train if (train / "manifest.json").exists() else None,
     )

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rover_fdir_env.envs.episodes import REWARD_FIELDS, RewardConfig
+from rover_fdir_env.envs.tasks import REWARD_FIELDS, REWARDS, DeclareReward, DiagnoseReward
 from rover_fdir_env.plumbing import check_count, json_ready, read_toml, replace_checked, write_json
 from rover_fdir_env.scenarios import SamplerConfig
 from training.datasets import EpisodeArrays
@@ -123,15 +123,18 @@ class SweepConfig:
             len(spec["grid"]) for spec in self.space.values() if "grid" in _as_table(spec)
         )
 
-    def trial_configs(self, params: Mapping[str, Any]) -> tuple[Any, RewardConfig | None]:
+    def trial_configs(
+        self, params: Mapping[str, Any]
+    ) -> tuple[Any, DiagnoseReward | DeclareReward | None]:
         """The method's config and (RL) reward weights of one trial's drawn ``params``."""
         plain = {k: v for k, v in self.space.items() if not isinstance(v, Mapping)}
         values = {**_flat(self.fixed), **plain, **params}
         config_cls = METHODS[self.method]
         base = SupervisedConfig() if self.method == "supervised" else FINE_TUNING
         allowed = [f.name for f in dataclasses.fields(config_cls) if f.name not in NON_SWEEPABLE]
-        if self.method == "rl":
-            allowed += [REWARD_PREFIX + name for name in REWARD_FIELDS]
+        task = values.get("task", base.task) if self.method == "rl" else None
+        if task in REWARD_FIELDS:
+            allowed += [REWARD_PREFIX + name for name in REWARD_FIELDS[task]]
         unknown = sorted(set(values) - set(allowed))
         if unknown:
             raise ValueError(
@@ -147,7 +150,7 @@ class SweepConfig:
         config = replace_checked(base, {**config_values, "seed": self.seed}, "sweep")
         reward = None
         if self.method == "rl":
-            reward = replace_checked(RewardConfig(), reward_values, "sweep reward")
+            reward = replace_checked(REWARDS[config.task](), reward_values, "sweep reward")
         return config, reward
 
     @classmethod
@@ -202,7 +205,7 @@ def _table(name: str, value: Any) -> Mapping[str, Any]:
 def _flat(table: Mapping[str, Any]) -> dict[str, Any]:
     """``[search]`` with its ``[search.reward]`` subtable as ``reward.NAME`` keys."""
     flat = {k: v for k, v in table.items() if k != "reward"}
-    reward = _table("reward (a table of RewardConfig weights)", table.get("reward", {}))
+    reward = _table("reward (a table of the task's reward weights)", table.get("reward", {}))
     flat.update({REWARD_PREFIX + k: v for k, v in reward.items()})
     return flat
 

@@ -9,8 +9,8 @@ it pulls in torch).
 from gymnasium.envs.registration import register, registry
 
 from ..observations import OBSERVATION_BOUND
-from .episodes import OUTCOMES, RewardConfig
 from .rover_fdir import RoverFDIREnv
+from .tasks import TASKS, DeclareReward, DiagnoseReward
 from .vector import RoverFDIRVectorEnv
 
 ENV_ID = "RoverFDIR-v0"
@@ -25,8 +25,9 @@ if ENV_ID not in registry:
 __all__ = [
     "ENV_ID",
     "OBSERVATION_BOUND",
-    "OUTCOMES",
-    "RewardConfig",
+    "TASKS",
+    "DeclareReward",
+    "DiagnoseReward",
     "RoverFDIREnv",
     "RoverFDIRVectorEnv",
 ]

@@ -3,9 +3,9 @@
 One :class:`~rover_fdir_env.simulation.DiagnosedRover` (the rovers and their residual suite)
 holds every episode; a decision step advances all of them ``decision_period / dt`` kernel steps
 in one call, keeps the mean residual vector of each over that period
-(:func:`~rover_fdir_env.observations.block_means`, sanitised), and scores declarations with
-:class:`RewardConfig`.  Episodes restart row by row (:meth:`EpisodeBatch.start`), so a vector
-env autoresets without rebuilding the batch.
+(:func:`~rover_fdir_env.observations.block_means`, sanitised), and scores the actions by the
+task's rule and reward (:mod:`rover_fdir_env.envs.tasks`).  Episodes restart row by row
+(:meth:`EpisodeBatch.start`), so a vector env autoresets without rebuilding the batch.
 """
 
 from __future__ import annotations
@@ -18,70 +18,63 @@ from typing import Any
 
 import numpy as np
 
+from ..diagnosis import CORRECT, FALSE_ALARM, WRONG_CLASS, step_outcomes
 from ..fault_classes import FAULT_CLASSES, NO_FAULT, fault_class
 from ..observations import block_means, sanitise
-from ..residuals import SuiteConfig
+from ..residuals import ResidualSuite, SuiteConfig
 from ..scenarios import SAMPLER_FIELDS, SamplerConfig, Scenario, ScenarioSampler
 from ..simulation import DiagnosedRover
 from ..timing import KERNEL_STEP, steps_in
+from .tasks import (
+    DECLARE_OUTCOMES,
+    DECLARED_CORRECT,
+    DECLARED_FALSE,
+    DECLARED_WRONG,
+    DIAGNOSE_OUTCOMES,
+    MISSED,
+    NO_ALARM,
+    REWARD_FIELDS,
+    REWARDS,
+    TASKS,
+    WATCHING,
+    DeclareReward,
+    DiagnoseReward,
+    check_task,
+)
 
 MAX_ENVS = 100_000
 """Most envs one batch may hold."""
-OUTCOMES = ("watching", "correct", "wrong_class", "false_alarm", "missed", "no_alarm")
-"""``info["outcome"]``: still running, or how the episode ended."""
-WATCHING, CORRECT, WRONG_CLASS, FALSE_ALARM, MISSED, NO_ALARM = range(len(OUTCOMES))
 NO_PROFILE = "none"
 """``info["fault_profile"]`` of a fault-free episode."""
-
-
-@dataclass(frozen=True)
-class RewardConfig:
-    """Reward weights (all >= 0); see the reward table of :mod:`rover_fdir_env.envs.rover_fdir`."""
-
-    correct_bonus: float = 1.0
-    delay_penalty: float = 0.02  # per second from onset to declaration
-    false_alarm_penalty: float = 1.0
-    wrong_class_penalty: float = 0.5
-    missed_fault_penalty: float = 1.0
-
-    def __post_init__(self) -> None:
-        for field in dataclasses.fields(self):
-            value = getattr(self, field.name)
-            if (
-                not isinstance(value, int | float)
-                or isinstance(value, bool)
-                or not math.isfinite(value)
-                or value < 0.0
-            ):
-                raise ValueError(
-                    f"RewardConfig.{field.name} must be a finite number >= 0, got {value!r}"
-                )
-
-
-REWARD_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(RewardConfig))
+TIME_TO_GO = "task.time_to_go_s"
+"""Name of the last observation entry under ``task="declare"``: seconds left to the horizon."""
 
 
 def resolve_configs(
+    task: str,
     sampler: SamplerConfig | Mapping[str, Any] | None,
-    reward: RewardConfig | Mapping[str, Any] | None,
+    reward: DiagnoseReward | DeclareReward | Mapping[str, Any] | None,
     overrides: Mapping[str, Any],
-) -> tuple[SamplerConfig, RewardConfig]:
-    """The sampler and reward configs from the env's kwargs: a config (or a mapping of its fields)
-    plus single fields by name (``noise_level=0.5``, ``false_alarm_penalty=2``)."""
-    unknown = sorted(set(overrides) - set(SAMPLER_FIELDS) - set(REWARD_FIELDS))
+) -> tuple[SamplerConfig, DiagnoseReward | DeclareReward]:
+    """The sampler and the task's reward from the env's kwargs: a config (or a mapping of its
+    fields) plus single fields by name (``noise_level=0.5``, ``false_alarm_cost=0.3``)."""
+    task = check_task(task)
+    reward_type, reward_fields = REWARDS[task], REWARD_FIELDS[task]
+    unknown = sorted(set(overrides) - set(SAMPLER_FIELDS) - set(reward_fields))
     if unknown:
         raise ValueError(
-            f"unknown RoverFDIR options {unknown}; allowed: sampler, reward, decision_period, "
-            f"window, suite_config, render_mode, and the fields of SamplerConfig "
-            f"({', '.join(SAMPLER_FIELDS)}) and RewardConfig ({', '.join(REWARD_FIELDS)})"
+            f"unknown RoverFDIR options {unknown} for task={task!r}; allowed: task, sampler, "
+            "reward, decision_period, window, suite_config, render_mode, autoreset_mode (vector "
+            f"env), and the fields of SamplerConfig ({', '.join(SAMPLER_FIELDS)}) and "
+            f"{reward_type.__name__} ({', '.join(reward_fields)})"
         )
     sampler_config = _as_config(SamplerConfig, sampler, "sampler")
-    reward_config = _as_config(RewardConfig, reward, "reward")
+    reward_config = _as_config(reward_type, reward, f"reward (task={task!r})")
     sampler_config = dataclasses.replace(
         sampler_config, **{k: v for k, v in overrides.items() if k in SAMPLER_FIELDS}
     )
     reward_config = dataclasses.replace(
-        reward_config, **{k: v for k, v in overrides.items() if k in REWARD_FIELDS}
+        reward_config, **{k: v for k, v in overrides.items() if k in reward_fields}
     )
     return sampler_config, reward_config
 
@@ -94,10 +87,11 @@ def _as_config(cls: type, value: Any, name: str) -> Any:
     if isinstance(value, Mapping):
         if cls is SamplerConfig:
             return SamplerConfig.from_mapping(value)
-        unknown = sorted(set(value) - set(REWARD_FIELDS))
+        allowed = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(value) - set(allowed))
         if unknown:
-            raise ValueError(f"unknown RewardConfig keys {unknown}; allowed: {REWARD_FIELDS}")
-        return RewardConfig(**value)
+            raise ValueError(f"unknown {cls.__name__} keys {unknown}; allowed: {allowed}")
+        return cls(**value)
     raise ValueError(f"{name} must be a {cls.__name__}, a mapping of its fields or None")
 
 
@@ -123,9 +117,9 @@ class StepResult:
 
     observations: np.ndarray  # float32 (N, window * R)
     rewards: np.ndarray  # float64
-    terminated: np.ndarray  # bool: a class was declared
-    truncated: np.ndarray  # bool: the horizon was reached
-    outcomes: np.ndarray  # int, index into OUTCOMES
+    terminated: np.ndarray  # bool: the task ended (declare: a declaration or the horizon)
+    truncated: np.ndarray  # bool: the horizon was reached (diagnose)
+    outcomes: np.ndarray  # int, index into the batch's outcome_names
     non_finite: np.ndarray  # int64, non-finite residual entries in the new observation
     clipped: np.ndarray  # int64, finite entries clipped to the bound
 
@@ -139,9 +133,10 @@ class EpisodeBatch:
         sampler_config: SamplerConfig,
         decision_period: float,
         window: int,
-        reward: RewardConfig,
+        reward: DiagnoseReward | DeclareReward,
         suite_config: SuiteConfig | None = None,
         record_history: bool = False,
+        task: str = TASKS[0],
     ) -> None:
         if isinstance(n_envs, bool) or not isinstance(n_envs, int | np.integer) or n_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {n_envs!r}")
@@ -156,7 +151,13 @@ class EpisodeBatch:
         self.steps_per_decision = steps_per_decision(decision_period)
         self.decision_period = float(decision_period)
         self.window = int(window)
+        self.task = check_task(task)
+        if not isinstance(reward, REWARDS[self.task]):
+            raise ValueError(
+                f"task={self.task!r} needs a {REWARDS[self.task].__name__}, got {reward!r}"
+            )
         self.reward = reward
+        self.outcome_names = DIAGNOSE_OUTCOMES if self.task == "diagnose" else DECLARE_OUTCOMES
         self.sampler = ScenarioSampler(sampler_config)
         self.horizon_steps(sampler_config.duration)  # refuses a duration off the decision grid
         if suite_config is None:
@@ -165,9 +166,10 @@ class EpisodeBatch:
             raise ValueError(
                 f"suite_config.dt must be the kernel step {KERNEL_STEP} s, not {suite_config.dt}"
             )
-        placeholder = [Scenario(duration=sampler_config.duration)] * self.n_envs
-        self.rover = DiagnosedRover(placeholder, suite_config)
-        self.step_names = self.rover.suite.names
+        self._placeholder = [Scenario(duration=sampler_config.duration)] * self.n_envs
+        self._suite_config = suite_config
+        self._rover: DiagnosedRover | None = None  # built on the first start (see `rover`)
+        self.step_names = ResidualSuite(suite_config, n_envs=1).names
         n, r = self.n_envs, len(self.step_names)
         self.observation_names = (
             self.step_names
@@ -177,7 +179,7 @@ class EpisodeBatch:
                 for lag in range(self.window - 1, -1, -1)
                 for name in self.step_names
             )
-        )
+        ) + ((TIME_TO_GO,) if self.task == "declare" else ())
         self.windows = np.zeros((n, self.window, r), dtype=np.float32)
         self.decisions = np.zeros(n, dtype=np.int64)
         self.horizons = np.ones(n, dtype=np.int64)
@@ -191,9 +193,19 @@ class EpisodeBatch:
         self.histories: list[dict[str, list]] = [_empty_history() for _ in range(n)]
 
     @property
+    def rover(self) -> DiagnosedRover:
+        """The rovers and their suite, built when first needed: building runs the compiled
+        kernels, which start numba's thread pool, and a process that forks after that (as
+        Gymnasium's ``AsyncVectorEnv`` does after building one env to read its spaces) would
+        abort in the child (GNU OpenMP is not fork-safe)."""
+        if self._rover is None:
+            self._rover = DiagnosedRover(self._placeholder, self._suite_config)
+        return self._rover
+
+    @property
     def scenarios(self) -> list[Scenario]:
         """The scenario each episode runs."""
-        return self.rover.rovers.scenarios
+        return self._placeholder if self._rover is None else self._rover.rovers.scenarios
 
     def horizon_steps(self, duration: float) -> int:
         """Decision steps in ``duration`` [s], which must be a multiple of the decision period."""
@@ -242,70 +254,96 @@ class EpisodeBatch:
             self.histories[env] = _empty_history()
 
     def observations(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:
-        """Current observations ``(len(envs), window * R)`` (new arrays)."""
-        return self.windows[envs].reshape(-1, self.window * len(self.step_names)).copy()
+        """Current observations ``(len(envs), len(observation_names))`` (new arrays)."""
+        flat = self.windows[envs].reshape(-1, self.window * len(self.step_names))
+        if self.task == "diagnose":
+            return flat.copy()
+        time_to_go = (self.horizons[envs] - self.decisions[envs]) * self.decision_period
+        return np.concatenate([flat, time_to_go.astype(np.float32).reshape(-1, 1)], axis=1)
+
+    def acting(self, times: np.ndarray) -> np.ndarray:
+        """``(N, C)`` bool: the classes of each episode's faults whose onset is at or before
+        ``times`` ``(N,)`` [s]."""
+        started = self.fault_onsets <= times[:, None]
+        classes = np.arange(len(FAULT_CLASSES))
+        return ((self.fault_class_ids[:, :, None] == classes) & started[:, :, None]).any(axis=1)
 
     def step(self, actions: np.ndarray) -> StepResult:
-        """Act on every episode: 0 watches a decision period, ``i`` declares FAULT_CLASSES[i-1]."""
+        """Act on every episode by the task's rule (:mod:`rover_fdir_env.envs.tasks`)."""
         actions = np.asarray(actions, dtype=np.int64).reshape(self.n_envs)
-        declare = actions > 0
-        watch = ~declare
-        n = self.n_envs
-        non_finite = np.zeros(n, dtype=np.int64)
-        clipped = np.zeros(n, dtype=np.int64)
-        if watch.any():
-            measured, result = self.rover.advance(self.steps_per_decision)
-            values, bad, big = sanitise(
-                block_means(result.residuals, self.steps_per_decision)[:, 0]
-            )
-            non_finite[watch] = bad[watch]
-            clipped[watch] = big[watch]
-            self.decisions[watch] += 1
-            if self.window > 1:
-                self.windows[watch, :-1] = self.windows[watch, 1:]
-            self.windows[watch, -1] = values[watch]
-            if self.record_history:
-                self._record(np.flatnonzero(watch), measured.true_states[:, -1, :2], values)
         times = self.times()
-        started = self.fault_onsets <= times[:, None]
-        any_started = started.any(axis=1)
-        truncated = watch & (self.decisions >= self.horizons)
-        right_class = (started & (self.fault_class_ids == (actions - 1)[:, None])).any(axis=1)
-        outcomes = np.full(n, WATCHING, dtype=np.int64)
-        outcomes[declare & ~any_started] = FALSE_ALARM
-        outcomes[declare & any_started & ~right_class] = WRONG_CLASS
-        outcomes[declare & right_class] = CORRECT
-        outcomes[truncated & any_started] = MISSED
-        outcomes[truncated & ~any_started] = NO_ALARM
-        reward = self.reward
-        delay = np.where(outcomes == CORRECT, times - self.onsets, 0.0)
-        rewards = np.select(
-            [
-                outcomes == CORRECT,
-                outcomes == WRONG_CLASS,
-                outcomes == FALSE_ALARM,
-                outcomes == MISSED,
-            ],
-            [
-                reward.correct_bonus - reward.delay_penalty * delay,
-                -reward.wrong_class_penalty,
-                -reward.false_alarm_penalty,
-                -reward.missed_fault_penalty,
-            ],
-            0.0,
-        )
+        diagnosed = actions[:, None] - 1 == np.arange(len(FAULT_CLASSES))
+        outcomes = step_outcomes(actions > 0, diagnosed, self.acting(times))
+        if self.task == "diagnose":
+            return self._diagnose(outcomes)
+        return self._declare(actions > 0, outcomes, times)
+
+    def _advance(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Advance every rover one decision period and push a new observation onto ``rows``;
+        returns the non-finite and clipped counts of each row's new entries."""
+        non_finite = np.zeros(self.n_envs, dtype=np.int64)
+        clipped = np.zeros(self.n_envs, dtype=np.int64)
+        measured, result = self.rover.advance(self.steps_per_decision)
+        values, bad, big = sanitise(block_means(result.residuals, self.steps_per_decision)[:, 0])
+        non_finite[rows] = bad[rows]
+        clipped[rows] = big[rows]
+        self.decisions[rows] += 1
+        if self.window > 1:
+            self.windows[rows, :-1] = self.windows[rows, 1:]
+        self.windows[rows, -1] = values[rows]
+        if self.record_history:
+            self._record(np.flatnonzero(rows), measured.true_states[:, -1, :2], values)
+        return non_finite, clipped
+
+    def _diagnose(self, outcomes: np.ndarray) -> StepResult:
+        rewards = self.reward(outcomes)
+        non_finite, clipped = self._advance(np.ones(self.n_envs, dtype=bool))
         return StepResult(
             observations=self.observations(),
             rewards=rewards,
-            terminated=declare,
-            truncated=truncated,
-            outcomes=outcomes,
+            terminated=np.zeros(self.n_envs, dtype=bool),
+            truncated=self.decisions >= self.horizons,
+            outcomes=outcomes + 1,  # DIAGNOSE_OUTCOMES[0] is "start"
+            non_finite=non_finite,
+            clipped=clipped,
+        )
+
+    def _declare(self, declare: np.ndarray, outcomes: np.ndarray, times: np.ndarray) -> StepResult:
+        reward = self.reward
+        ends = declare & (reward.wrong_class_ends | (outcomes != WRONG_CLASS))
+        watch = ~ends
+        non_finite = clipped = np.zeros(self.n_envs, dtype=np.int64)
+        if watch.any():
+            non_finite, clipped = self._advance(watch)
+        # delay accrued over the watched period [t, t + period] after the first onset
+        accrued = np.clip(self.times() - np.maximum(times, self.onsets), 0.0, None)
+        horizon = watch & (self.decisions >= self.horizons)
+        faulty_at_horizon = self.acting(self.times()).any(axis=1)
+        codes = np.full(self.n_envs, WATCHING, dtype=np.int64)
+        codes[declare & (outcomes == CORRECT)] = DECLARED_CORRECT
+        codes[declare & (outcomes == WRONG_CLASS)] = DECLARED_WRONG
+        codes[declare & (outcomes == FALSE_ALARM)] = DECLARED_FALSE
+        codes[horizon & faulty_at_horizon] = MISSED
+        codes[horizon & ~faulty_at_horizon] = NO_ALARM
+        rewards = np.select(
+            [codes == DECLARED_CORRECT, codes == DECLARED_WRONG, codes == DECLARED_FALSE],
+            [reward.correct_bonus, -reward.wrong_class_penalty, -reward.false_alarm_penalty],
+            0.0,
+        )
+        rewards = rewards - np.where(watch, reward.delay_penalty * accrued, 0.0)
+        rewards = rewards - np.where(codes == MISSED, reward.missed_fault_penalty, 0.0)
+        return StepResult(
+            observations=self.observations(),
+            rewards=rewards,
+            terminated=ends | horizon,
+            truncated=np.zeros(self.n_envs, dtype=bool),
+            outcomes=codes,
             non_finite=non_finite,
             clipped=clipped,
         )
 
     def info(
-        self, env: int, outcome: int = WATCHING, non_finite: int = 0, clipped: int = 0
+        self, env: int, outcome: int = 0, non_finite: int = 0, clipped: int = 0
     ) -> dict[str, Any]:
         """One episode's ``info`` (see the env docstring)."""
         return {
@@ -313,7 +351,7 @@ class EpisodeBatch:
             "fault_onset": float(self.onsets[env]),
             "fault_profile": str(self.profiles[env]),
             "time": float(self.times(env)),
-            "outcome": OUTCOMES[outcome],
+            "outcome": self.outcome_names[outcome],
             "non_finite": int(non_finite),
             "clipped": int(clipped),
         }
@@ -334,7 +372,7 @@ class EpisodeBatch:
             "fault_onset": self.onsets[envs].copy(),
             "fault_profile": self.profiles[envs].copy(),
             "time": self.times(envs),
-            "outcome": np.array(OUTCOMES, dtype=object)[outcomes],
+            "outcome": np.array(self.outcome_names, dtype=object)[outcomes],
             "non_finite": zeros.copy() if non_finite is None else non_finite.copy(),
             "clipped": zeros.copy() if clipped is None else clipped.copy(),
         }

@@ -10,44 +10,43 @@ Fig. 12) compares what it measures with what the nominal model expects.  Each ep
 fault-free, otherwise one fault (sensor, supply voltage or wheel torque; step, ramp,
 intermittent, stuck or gain) that starts after a fault-free stretch, under sensor noise,
 parameter mismatch and external disturbances that are not faults.  The agent watches the
-residuals and may, once, declare which fault class it sees.
+residuals and solves one of two tasks (``task=``, :mod:`rover_fdir_env.envs.tasks`):
+``"diagnose"`` (the default) says at every step what is wrong; ``"declare"`` declares once.
 
 ## Action Space
 
-``Discrete(1 + len(FAULT_CLASSES))`` (21): ``0`` keeps watching; ``i >= 1`` declares
-``FAULT_CLASSES[i - 1]`` (``rover_fdir_env.fault_classes``: the 16 sensors ``output.<channel>``,
-``input.voltage_left``, ``input.voltage_right``, ``process.torque_left``,
-``process.torque_right``) and ends the episode.
+``Discrete(1 + len(FAULT_CLASSES))`` (21): ``i >= 1`` names ``FAULT_CLASSES[i - 1]``
+(``rover_fdir_env.fault_classes``: the 16 sensors ``output.<channel>``, ``input.voltage_left``,
+``input.voltage_right``, ``process.torque_left``, ``process.torque_right``).  ``0`` says "no
+fault" (diagnose) or keeps watching (declare); under ``declare`` a class ends the episode.
 
 ## Observation Space
 
 ``Box(-1000, 1000, (window * R,), float32)`` with the ``R`` residuals of the suite
 :meth:`SuiteConfig.for_measurements` picks (88 robust residuals with sensor noise, the default;
 the paper's 94 with exact sensors):
-the residual vector at the end of the latest decision period, or with ``window > 1`` the last
-``window`` of them, oldest first (zeros before the first step).  ``env.unwrapped.residual_names``
-names every entry (``output.accel_x:measured-forward``; with a window,
-``output.accel_x:measured-forward@-2`` is two decision steps old).  Units are the residual's own
-(m, rad, m/s^2, rad/s, V, N m, A).  An entry that is not finite, or beyond the bound, is clipped to
-``+-OBSERVATION_BOUND`` = 1000 (NaN reads +1000) and counted in ``info``.
+the mean residual vector over the latest decision period, or with ``window > 1`` the last
+``window`` of them, oldest first (zeros before the first step).  Under ``task="declare"`` one
+entry follows, ``task.time_to_go_s``: seconds left to the horizon.
+``env.unwrapped.residual_names`` names every entry (``output.accel_x:measured-forward``; with a
+window, ``output.accel_x:measured-forward@-2`` is two decision steps old).  Units are the
+residual's own (m, rad, m/s^2, rad/s, V, N m, A).  An entry that is not finite, or beyond the
+bound, is clipped to ``+-OBSERVATION_BOUND`` = 1000 (NaN reads +1000) and counted in ``info``.
 
 ## Rewards
 
-With weights from :class:`RewardConfig` (defaults in brackets), at the step that ends the episode
-(every other step gives 0):
+An action answers the latest observation and is scored at its time ``t`` by the rule of
+:mod:`rover_fdir_env.diagnosis` (the benchmark's rule): ``correct`` names exactly the acting
+fault, ``false_alarm`` names a fault while none acts, ``wrong_class`` another fault than the
+acting one, ``undetected`` says no fault while one acts.  A fault acts from its onset, so it is
+nameable from the first observation that contains it.
 
-=============================================  ===============================================
-declares the true class at ``t >= onset``       ``correct_bonus - delay_penalty * (t - onset)``
-                                                [1 - 0.02 / s of delay]
-declares another class at ``t >= onset``        ``-wrong_class_penalty`` [-0.5]
-declares before onset, or on a fault-free run   ``-false_alarm_penalty`` [-1]
-reaches the horizon with a fault present        ``-missed_fault_penalty`` [-1]
-reaches the horizon on a fault-free run         0
-=============================================  ===============================================
-
-``t`` is the time of the latest observation, so a fault is declarable from the first observation
-that contains it.  With several faults (forced scenarios only) any started fault's class counts
-as true and the delay runs from the first onset.
+* ``diagnose``: every step pays :class:`~rover_fdir_env.envs.tasks.DiagnoseReward` [+0.1 correct,
+  -0.2 false alarm, -0.05 wrong class, -0.05 undetected, 0 quiet].  The action does not change the
+  rover, so ``gamma = 0`` is exact.
+* ``declare``: :class:`~rover_fdir_env.envs.tasks.DeclareReward` [+1 correct, -0.5 wrong class,
+  -1 false alarm, -1 a fault missed at the horizon, -0.02 per second a fault acts undeclared,
+  paid as it accrues].
 
 ## Starting State
 
@@ -57,26 +56,32 @@ forced with ``reset(options={"scenario": scenario})``.
 
 ## Episode End
 
-*Terminated*: the agent declares a class.  *Truncated*: the scenario's duration (30 s by default)
-is reached, after ``duration / decision_period`` steps.
+``diagnose``: *truncated* at the scenario's duration (30 s by default), after ``duration /
+decision_period`` steps.  ``declare``: *terminated* by a declaration (a wrong class goes on when
+``wrong_class_ends=False``) or at the horizon, where a missed fault is paid (the horizon is part
+of the task, and the observation holds the time to go).  ``step()`` after the end raises
+``gymnasium.error.ResetNeeded``.
 
 ## Info
 
 ``fault_class`` (true class, or ``"no_fault"``), ``fault_onset`` [s] (``inf`` when fault-free:
 ``nan`` would make the info of two identical steps compare unequal), ``fault_profile`` (``"none"``
-when fault-free), ``time`` [s] of the observation, ``outcome`` (``watching``, ``correct``,
-``wrong_class``, ``false_alarm``, ``missed``, ``no_alarm``), ``non_finite`` and ``clipped``
-(entries of this observation that were sanitised).
+when fault-free), ``time`` [s] of the observation, ``outcome`` (diagnose: the step's outcome,
+``start`` after a reset; declare: ``watching``, ``correct``, ``wrong_class``, ``false_alarm``,
+``missed``, ``no_alarm``), ``non_finite`` and ``clipped`` (entries of this observation that
+were sanitised).
 
 ## Arguments
 
 ```python
-gymnasium.make("RoverFDIR-v0", sampler=SamplerConfig(...), decision_period=0.1, window=1,
-               reward=RewardConfig(...), suite_config=None, render_mode=None, **fields)
+gymnasium.make("RoverFDIR-v0", task="diagnose", sampler=SamplerConfig(...),
+               decision_period=0.1, window=1, reward=DiagnoseReward(...), suite_config=None,
+               render_mode=None, **fields)
 ```
 
-``sampler`` is a ``SamplerConfig`` or a mapping of its fields, ``reward`` likewise; any field of
-either may also be given by name (``noise_level=0.0``, ``false_alarm_penalty=2.0``).
+``sampler`` is a ``SamplerConfig`` or a mapping of its fields, ``reward`` the task's reward
+(``DiagnoseReward`` or ``DeclareReward``) or a mapping of its fields; any field of either may
+also be given by name (``noise_level=0.0``, ``false_alarm_cost=0.3``).
 ``decision_period`` [s] must be a multiple of the 0.01 s kernel step.  ``suite_config`` defaults
 to the suite with exact derivatives when ``noise_level == 0``, the derivative filter otherwise.
 ``render_mode="rgb_array"`` draws the path and the residuals so far.
@@ -95,11 +100,8 @@ from ..fault_classes import FAULT_CLASSES
 from ..observations import OBSERVATION_BOUND
 from ..residuals import SuiteConfig
 from ..scenarios import SamplerConfig, Scenario
-from .episodes import (
-    EpisodeBatch,
-    RewardConfig,
-    resolve_configs,
-)
+from .episodes import EpisodeBatch, resolve_configs
+from .tasks import TASKS, DeclareReward, DiagnoseReward
 
 RENDER_MODES = ("rgb_array",)
 
@@ -119,16 +121,17 @@ class EpisodeBatchView:
     def _build_batch(
         self,
         n_envs: int,
+        task: str,
         sampler: SamplerConfig | Mapping[str, Any] | None,
         decision_period: float,
         window: int,
-        reward: RewardConfig | Mapping[str, Any] | None,
+        reward: DiagnoseReward | DeclareReward | Mapping[str, Any] | None,
         suite_config: SuiteConfig | None,
         render_mode: str | None,
         fields: Mapping[str, Any],
     ) -> None:
         check_render_mode(render_mode)
-        self.sampler_config, self.reward_config = resolve_configs(sampler, reward, fields)
+        self.sampler_config, self.reward_config = resolve_configs(task, sampler, reward, fields)
         self._batch = EpisodeBatch(
             n_envs,
             self.sampler_config,
@@ -137,10 +140,16 @@ class EpisodeBatchView:
             self.reward_config,
             suite_config,
             record_history=render_mode is not None,
+            task=task,
         )
         self.residual_names: tuple[str, ...] = self._batch.observation_names
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.decision_period}
+
+    @property
+    def task(self) -> str:
+        """``"diagnose"`` or ``"declare"`` (:mod:`rover_fdir_env.envs.tasks`)."""
+        return self._batch.task
 
     @property
     def decision_period(self) -> float:
@@ -180,20 +189,21 @@ class RoverFDIREnv(EpisodeBatchView, gym.Env[np.ndarray, np.int64]):
 
     def __init__(
         self,
+        task: str = TASKS[0],
         sampler: SamplerConfig | Mapping[str, Any] | None = None,
         decision_period: float = 0.1,
         window: int = 1,
-        reward: RewardConfig | Mapping[str, Any] | None = None,
+        reward: DiagnoseReward | DeclareReward | Mapping[str, Any] | None = None,
         suite_config: SuiteConfig | None = None,
         render_mode: str | None = None,
         **fields: Any,
     ) -> None:
         self._build_batch(
-            1, sampler, decision_period, window, reward, suite_config, render_mode, fields
+            1, task, sampler, decision_period, window, reward, suite_config, render_mode, fields
         )
         self.observation_space = self._observation_space()
         self.action_space = spaces.Discrete(1 + len(FAULT_CLASSES))
-        self._is_reset = False  # step() before reset() is refused, as Gymnasium's envs do
+        self._is_reset = False  # step() before reset() or after the end is refused
 
     @property
     def scenario(self) -> Scenario:
@@ -217,13 +227,14 @@ class RoverFDIREnv(EpisodeBatchView, gym.Env[np.ndarray, np.int64]):
 
     def step(self, action: int | np.integer) -> tuple[np.ndarray, float, bool, bool, dict]:
         if not self._is_reset:
-            raise gym.error.ResetNeeded("call reset() before step()")
+            raise gym.error.ResetNeeded("call reset() before step(), and again after the end")
         if not self.action_space.contains(action):
             raise ValueError(
                 f"action must be an integer in [0, {self.action_space.n}), got {action!r}"
             )
         result = self._batch.step(np.array([action]))
         info = self._batch.info(0, result.outcomes[0], result.non_finite[0], result.clipped[0])
+        self._is_reset = not (result.terminated[0] or result.truncated[0])
         return (
             result.observations[0],
             float(result.rewards[0]),

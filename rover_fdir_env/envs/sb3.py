@@ -21,6 +21,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env.base_vec_env import (
     VecEnv,
     VecEnvIndices,
@@ -37,7 +38,16 @@ class RoverFDIRSB3VecEnv(VecEnv):
     def __init__(self, env: RoverFDIRVectorEnv | None = None, **kwargs: Any) -> None:
         if env is not None and kwargs:
             raise ValueError("pass either a RoverFDIRVectorEnv or its kwargs, not both")
-        self.env = env if env is not None else RoverFDIRVectorEnv(**kwargs)
+        self.env = (
+            env
+            if env is not None
+            else RoverFDIRVectorEnv(**{"autoreset_mode": AutoresetMode.SAME_STEP, **kwargs})
+        )
+        if self.env.autoreset_mode is not AutoresetMode.SAME_STEP:
+            raise ValueError(
+                "SB3's VecEnv resets in the same step: build the vector env with "
+                "autoreset_mode=AutoresetMode.SAME_STEP"
+            )
         self._actions = np.zeros(self.env.num_envs, dtype=np.int64)
         super().__init__(
             self.env.num_envs, self.env.single_observation_space, self.env.single_action_space

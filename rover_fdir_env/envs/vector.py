@@ -6,12 +6,18 @@ with its own ``np_random`` (``reset(seed=s)`` seeds sub-env ``i`` with ``s + i``
 ``SyncVectorEnv`` does), so N single envs under the same seeds give the same episodes, bit for
 bit; one compiled kernel call advances all N rovers.
 
-Autoreset: ``AutoresetMode.SAME_STEP``.  A sub-env whose episode ends is reset within the same
-``step()``: the returned observation and the top-level ``info`` entries are the new episode's,
-and ``info["final_obs"]`` / ``info["final_info"]`` (masked by ``info["_final_obs"]``) hold the
-ended episode's last observation and info, exactly as ``SyncVectorEnv(...,
-autoreset_mode=SAME_STEP)`` lays them out.  No step is spent on a reset, and stable-baselines3's
-``VecEnv`` convention maps onto it directly (:mod:`rover_fdir_env.envs.sb3`).
+Autoreset (``autoreset_mode=``, Gymnasium's two modes, laid out exactly as ``SyncVectorEnv``
+lays them out):
+
+* ``AutoresetMode.NEXT_STEP`` (the default, Gymnasium's): the step that ends an episode returns
+  its last observation and info; the next ``step()`` ignores that sub-env's action and returns
+  the new episode's first observation, reward 0 and no end.  Gymnasium's vector wrappers
+  (``NormalizeObservation``, ``RecordEpisodeStatistics``, ...) expect it.
+* ``AutoresetMode.SAME_STEP``: the ended sub-env is reset within the same ``step()``: the
+  observation and top-level info are the new episode's, and ``info["final_obs"]`` /
+  ``info["final_info"]`` (masked by ``info["_final_obs"]``) hold the ended one's.  No step is
+  spent on a reset; stable-baselines3's ``VecEnv`` convention maps onto it directly
+  (:mod:`rover_fdir_env.envs.sb3`).
 
 Reset options: ``scenario`` (one Scenario for every sub-env), ``scenarios`` (one per sub-env,
 ``None`` entries sampled), ``reset_mask`` (bool ``(N,)``: reset only those sub-envs).
@@ -31,8 +37,8 @@ from gymnasium.vector.utils import batch_space
 from ..fault_classes import FAULT_CLASSES
 from ..residuals import SuiteConfig
 from ..scenarios import SamplerConfig, Scenario
-from .episodes import WATCHING, RewardConfig
 from .rover_fdir import RENDER_MODES, EpisodeBatchView
+from .tasks import TASKS, DeclareReward, DiagnoseReward
 
 
 class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
@@ -41,23 +47,42 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
     metadata = {
         "render_modes": list(RENDER_MODES),
         "render_fps": 10,
-        "autoreset_mode": AutoresetMode.SAME_STEP,
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
     }
 
     def __init__(
         self,
         num_envs: int = 1,
+        task: str = TASKS[0],
         sampler: SamplerConfig | Mapping[str, Any] | None = None,
         decision_period: float = 0.1,
         window: int = 1,
-        reward: RewardConfig | Mapping[str, Any] | None = None,
+        reward: DiagnoseReward | DeclareReward | Mapping[str, Any] | None = None,
         suite_config: SuiteConfig | None = None,
         render_mode: str | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         **fields: Any,
     ) -> None:
+        modes = (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP)
+        if autoreset_mode not in modes and autoreset_mode not in [m.value for m in modes]:
+            raise ValueError(
+                f"autoreset_mode must be one of {', '.join(m.value for m in modes)}, "
+                f"got {autoreset_mode!r}"
+            )
+        self.autoreset_mode = AutoresetMode(autoreset_mode)
         self._build_batch(
-            num_envs, sampler, decision_period, window, reward, suite_config, render_mode, fields
+            num_envs,
+            task,
+            sampler,
+            decision_period,
+            window,
+            reward,
+            suite_config,
+            render_mode,
+            fields,
         )
+        self.metadata["autoreset_mode"] = self.autoreset_mode
+        self._pending_reset = np.zeros(self._batch.n_envs, dtype=bool)  # NEXT_STEP
         self.num_envs = self._batch.n_envs
         self.single_observation_space = self._observation_space()
         self.single_action_space = spaces.Discrete(1 + len(FAULT_CLASSES))
@@ -97,6 +122,7 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
             for env in envs
         ]
         self._batch.start(envs, scenarios)
+        self._pending_reset[envs] = False
         return self._batch.observations(), _masked(self._batch.infos(np.arange(n)), mask)
 
     def step(
@@ -115,6 +141,11 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
                 f"actions must be {self.num_envs} integers in [0, {self.single_action_space.n}), "
                 f"got {actions!r}"
             )
+        if self.autoreset_mode is AutoresetMode.SAME_STEP:
+            return self._step_same_step(actions)
+        return self._step_next_step(actions)
+
+    def _step_same_step(self, actions: np.ndarray):
         result = self._batch.step(actions)
         everyone = np.arange(self.num_envs)
         done = result.terminated | result.truncated
@@ -134,7 +165,7 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
                 "final_info": _masked(final_info, done),
                 "_final_info": done.copy(),
             }
-        outcomes = np.where(done, WATCHING, result.outcomes)
+        outcomes = np.where(done, 0, result.outcomes)
         infos.update(
             _masked(
                 self._batch.infos(
@@ -148,6 +179,39 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
         )
         observations = self._batch.observations() if done.any() else result.observations
         return observations, result.rewards, result.terminated, result.truncated, infos
+
+    def _step_next_step(self, actions: np.ndarray):
+        """Rows that ended on the previous step restart now; their action is ignored.  Their new
+        episode was drawn when the old one ended (the draw order of ``SyncVectorEnv``'s resets),
+        so the batch step moves them off its start and they are started again, bit-exact."""
+        pending = self._pending_reset
+        result = self._batch.step(np.where(pending, 0, actions))
+        if pending.any():
+            rows = np.flatnonzero(pending)
+            self._batch.start(rows, [self._batch.scenarios[row] for row in rows])
+        observations = result.observations.copy()
+        observations[pending] = self._batch.observations(pending)
+        rewards = np.where(pending, 0.0, result.rewards)
+        terminated = result.terminated & ~pending
+        truncated = result.truncated & ~pending
+        infos = self._batch.infos(
+            np.arange(self.num_envs),
+            np.where(pending, 0, result.outcomes),
+            np.where(pending, 0, result.non_finite),
+            np.where(pending, 0, result.clipped),
+        )
+        done = terminated | truncated
+        if done.any():
+            ended = np.flatnonzero(done)
+            self._batch.start(ended, [self._batch.sample(self._rngs[env]) for env in ended])
+        self._pending_reset = done
+        return (
+            observations,
+            rewards,
+            terminated,
+            truncated,
+            _masked(infos, np.ones(self.num_envs, dtype=bool)),
+        )
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         """One ``(H, W, 3)`` uint8 frame per sub-env with ``render_mode="rgb_array"``."""

@@ -1,0 +1,45 @@
+"""What one diagnosis is at one step: the scoring rule the env's tasks and the metrics share.
+
+A diagnoser at a step either raises an alarm or not, and names a set of fault classes (one class
+for the env's actions and most isolators; none for an alarm of unknown cause).  Against the
+faults acting at that step (the classes of every fault whose onset has passed):
+
+=================  ===============================================
+``quiet``          no alarm, no fault acts
+``false_alarm``    an alarm while no fault acts
+``undetected``     no alarm while a fault acts
+``wrong_class``    an alarm while a fault acts, naming another set
+``correct``        an alarm naming exactly the set of acting faults
+=================  ===============================================
+
+``RoverFDIR-v0`` rewards these outcomes (``rover_fdir_env.envs.tasks``) and ``training.metrics``
+builds its episode scores (false alarms, detection, isolation) from them, so the env and the
+benchmark cannot disagree on what a right answer is.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+STEP_OUTCOMES = ("quiet", "false_alarm", "undetected", "wrong_class", "correct")
+"""Names of :func:`step_outcomes`' codes, in code order."""
+QUIET, FALSE_ALARM, UNDETECTED, WRONG_CLASS, CORRECT = range(len(STEP_OUTCOMES))
+
+
+def step_outcomes(alarm: np.ndarray, diagnosed: np.ndarray, acting: np.ndarray) -> np.ndarray:
+    """Outcome codes ``(...)`` of diagnoses against the truth (module docstring).
+
+    ``alarm`` ``(...)`` bool: the diagnoser says a fault acts.  ``diagnosed`` ``(..., C)`` bool:
+    the classes it names.  ``acting`` ``(..., C)`` bool: the classes of the faults acting.
+    """
+    alarm = np.asarray(alarm, dtype=bool)
+    diagnosed = np.asarray(diagnosed, dtype=bool)
+    acting = np.asarray(acting, dtype=bool)
+    faulty = acting.any(axis=-1)
+    exact = np.all(diagnosed == acting, axis=-1)
+    outcomes = np.full(alarm.shape, QUIET, dtype=np.int64)
+    outcomes[alarm & ~faulty] = FALSE_ALARM
+    outcomes[~alarm & faulty] = UNDETECTED
+    outcomes[alarm & faulty] = WRONG_CLASS
+    outcomes[alarm & faulty & exact] = CORRECT
+    return outcomes
