@@ -381,8 +381,9 @@ def test_a_training_error_does_not_land_on_the_progress_bars_line(capsys, monkey
         tensorboard_log = None
 
         def learn(self, total, callback, tb_log_name):
-            callback.bar.update(5)
-            callback.bar.refresh()
+            progress = callback.callbacks[0]  # the bar, before any callback the caller adds
+            progress.bar.update(5)
+            progress.bar.refresh()
             raise ValueError("boom")
 
     monkeypatch.setattr(reinforcement, "_build", lambda config, venv: Failing())
