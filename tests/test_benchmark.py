@@ -314,6 +314,8 @@ def test_bad_benchmark_configs_are_refused():
         BenchmarkConfig(conditions={"typo": {"noise": 2.0}})
     with pytest.raises(ValueError, match="unknown method 'cnn'; allowed: analytic, features"):
         BenchmarkConfig(methods=("cnn",))
+    with pytest.raises(ValueError, match="rl_from_reward.task must be 'diagnose'"):
+        BenchmarkConfig(rl_from_reward=RLConfig(task="declare"))
 
 
 @pytest.mark.parametrize(

@@ -131,6 +131,11 @@ class BenchmarkConfig:
         self.split  # noqa: B018  (checks the condition names now)
         for method, rl in (("rl", self.rl), ("rl_from_reward", self.rl_from_reward)):
             if method in self.methods:
+                if rl.task != "diagnose":
+                    raise ValueError(
+                        f"BenchmarkConfig.{method}.task must be 'diagnose': the benchmark "
+                        f"replays per-step diagnoses on stored episodes, got {rl.task!r}"
+                    )
                 rl.reward(self.rl_reward)  # refuses a reward of the other task
                 rl.check_episodes(self.train_sampler)  # now, not after datasets and training
                 for name in self.conditions:

@@ -312,13 +312,16 @@ class EpisodeBatch:
         reward = self.reward
         ends = declare & (reward.wrong_class_ends | (outcomes != WRONG_CLASS))
         watch = ~ends
-        non_finite = clipped = np.zeros(self.n_envs, dtype=np.int64)
         if watch.any():
             non_finite, clipped = self._advance(watch)
+        else:
+            non_finite = np.zeros(self.n_envs, dtype=np.int64)
+            clipped = np.zeros(self.n_envs, dtype=np.int64)
+        now = self.times()
         # delay accrued over the watched period [t, t + period] after the first onset
-        accrued = np.clip(self.times() - np.maximum(times, self.onsets), 0.0, None)
+        accrued = np.clip(now - np.maximum(times, self.onsets), 0.0, None)
         horizon = watch & (self.decisions >= self.horizons)
-        faulty_at_horizon = self.acting(self.times()).any(axis=1)
+        faulty_at_horizon = self.acting(now).any(axis=1)
         codes = np.full(self.n_envs, WATCHING, dtype=np.int64)
         codes[declare & (outcomes == CORRECT)] = DECLARED_CORRECT
         codes[declare & (outcomes == WRONG_CLASS)] = DECLARED_WRONG
