@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import matplotlib.figure
+import matplotlib.ticker
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
@@ -146,6 +147,7 @@ def main() -> None:
     axis.fill_between(xs, lows, highs, alpha=0.3)
     axis.plot(xs, ys, "o-")
     axis.set_xscale("log")
+    axis.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # no crowded minor labels
     axis.set_xlabel("PPO steps")
     axis.set_ylabel("isolation accuracy (greedy)")
     axis.set_title(f"PPO from reward, diagnose task, {args.sampler} sampler")

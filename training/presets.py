@@ -43,10 +43,18 @@ FINE_TUNING = RLConfig(
 """PPO after cloning the training episodes: small steps (``training.reinforcement``)."""
 
 FROM_REWARD = RLConfig(
-    total_timesteps=2_000_000, num_envs=256, n_steps=16, batch_size=1024, n_epochs=4
+    total_timesteps=2_000_000,
+    num_envs=256,
+    n_steps=16,
+    batch_size=1024,
+    n_epochs=10,
+    learning_rate=1e-3,
 )
 """PPO from the env's reward alone on the ``diagnose`` task (gamma 0, the task's): 256 envs
-keep the env's share of PPO's time small (``benchmarks/rl_training.py``)."""
+keep the env's share of PPO's time small (``benchmarks/rl_training.py``).  On the easy sampler
+after 2M steps (256 held-out episodes, greedy): 0.48 isolation accuracy with SB3's 4 epochs at
+3e-4, 0.57 with 10 epochs at 1e-3 (these), 0.60 with a 256x256 net and no entropy bonus at 1.6x
+the time; bigger rollouts (64 steps, batches of 4096) 0.44, larger entropy bonuses no better."""
 
 EASY_SAMPLER = SamplerConfig(
     profiles=("step",),
