@@ -261,10 +261,11 @@ def _benchmark(args: argparse.Namespace) -> None:
         changes["false_alarms_per_hour"] = args.false_alarms_per_hour
     config = BenchmarkConfig.quick(**changes) if args.quick else BenchmarkConfig(**changes)
     results = run_benchmark(args.out, config, workers=args.workers, progress=args.progress)
+    width = max(map(len, results["methods"]))
     for method, metrics in results["methods"].items():
         low, high = metrics["isolation_accuracy_ci95"] or (math.nan, math.nan)
         log.info(
-            f"{method:<11} isolation accuracy {metrics['isolation_accuracy']:.3f} "
+            f"{method:<{width}}  isolation accuracy {metrics['isolation_accuracy']:.3f} "
             f"[{low:.3f}, {high:.3f}]  false alarms {metrics['false_alarms_per_hour']:.2f}/h  "
             f"missed {metrics['missed_detection_rate']:.3f}"
         )
