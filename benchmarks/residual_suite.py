@@ -23,20 +23,34 @@ another (solve_ivp has no batch axis).  All library timings are warm (compiled f
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import time
 
-import numba
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from rover_fdir_env import Fault, Scenario, simulate, simulate_batch
+from rover_fdir_env import (
+    Fault,
+    Scenario,
+    get_num_threads,
+    num_threads,
+    simulate,
+    simulate_batch,
+)
 from rover_fdir_env.guidance import N_CONTROLLER_STATES, controller_step_row, reset_controller_row
 from rover_fdir_env.invsim import ENCODER_MODULE, IMU_MODULE, NewtonSettings
-from rover_fdir_env.model import N_STATES, OUTPUT_NAMES, sensor_outputs, state_derivative
+from rover_fdir_env.model import (
+    MAX_SIN_SLIP,
+    N_STATES,
+    OUTPUT_NAMES,
+    sensor_outputs,
+    state_derivative,
+)
 from rover_fdir_env.parameters import RoverParameters
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
 from rover_fdir_env.rover import RoverBatch
+from rover_fdir_env.simulation import DiagnosedRover
 from rover_fdir_env.timing import KERNEL_STEP
 
 ROBUST = SuiteConfig.for_measurements(True)
@@ -55,11 +69,16 @@ PAPER_FAULTS = (
 # ---------------------------------------------------------------------------------- baseline
 
 
-class ScipyBaseline:
-    """One env: truth, forward model and Genisa InvSim, every integration by solve_ivp."""
+class Baseline:
+    """One env: truth, forward model and Genisa InvSim, stepped the way a user without this
+    library would: Python per step, one rover at a time.  Subclasses say how a 10 ms step is
+    integrated and where the right-hand side comes from."""
+
+    name = "baseline"
 
     def __init__(self, fault_onset: float, fault_magnitude: float = 1.0) -> None:
-        self.p = RoverParameters().to_vector()
+        self.parameters = RoverParameters()
+        self.p = self.parameters.to_vector()
         self.settings = NewtonSettings()
         self.modules = (IMU_MODULE, ENCODER_MODULE)
         self.onset, self.magnitude = fault_onset, fault_magnitude  # input.voltage_left step
@@ -72,25 +91,24 @@ class ScipyBaseline:
         self.module_voltages = [np.zeros(2) for _ in self.modules]
         self.controller = np.zeros(N_CONTROLLER_STATES)
         reset_controller_row(0.0, self.controller)
-        self.measured = sensor_outputs(self.truth[None], self.p)[0]
-        self.ivp_calls = 0
+        self.measured = self.outputs(self.truth)
+        self.integrations = 0
         self.truth_seconds = 0.0
         self.suite_seconds = 0.0
 
+    def derivative(self, state: np.ndarray, voltages: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def outputs(self, state: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
     def integrate(self, state: np.ndarray, voltages: np.ndarray) -> np.ndarray:
-        """One 10 ms step under held voltages, by solve_ivp on the library's right-hand side."""
-        self.ivp_calls += 1
-        v = np.asarray(voltages, float)[None, :]
-
-        def rhs(t, x):
-            return state_derivative(x[None, :], v, self.p)[0]
-
-        return solve_ivp(rhs, (0.0, KERNEL_STEP), state, **IVP).y[:, -1]
+        raise NotImplementedError
 
     def quantities(self, state: np.ndarray, voltages: np.ndarray, module) -> np.ndarray:
-        """The module's driving quantities (its definition, from the library's outputs/RHS)."""
-        outputs = sensor_outputs(state[None], self.p)[0]
-        derivative = state_derivative(state[None], np.asarray(voltages, float)[None], self.p)[0]
+        """The module's driving quantities (its definition, from the outputs and the RHS)."""
+        outputs = self.outputs(state)
+        derivative = self.derivative(state, voltages)
         out = np.empty(2)
         for j, (channel, order, gain) in enumerate(
             zip(module.channels, module.orders, module.feedback_gains, strict=True)
@@ -100,7 +118,7 @@ class ScipyBaseline:
         return out
 
     def genisa(self, state, guess, target, module):
-        """Damped Newton-Raphson with a forward-difference Jacobian; integrations by solve_ivp."""
+        """Damped Newton-Raphson with a forward-difference Jacobian at every iteration."""
         s = self.settings
         voltage = np.array(guess, float)
         for _ in range(s.max_iterations):
@@ -138,8 +156,8 @@ class ScipyBaseline:
         if k * KERNEL_STEP >= self.onset:
             applied[0] += self.magnitude
         self.truth = self.integrate(self.truth, applied)
-        self.measured = sensor_outputs(self.truth[None], self.p)[0]
-        derivative = state_derivative(self.truth[None], applied[None], self.p)[0]
+        self.measured = self.outputs(self.truth)
+        derivative = self.derivative(self.truth, applied)
         rates = np.where(RATE_STATE >= 0, derivative[np.maximum(RATE_STATE, 0)], np.nan)
         t1 = time.perf_counter()
         # The residual suite's work: forward model and the InvSim modules.
@@ -161,6 +179,109 @@ class ScipyBaseline:
         self.truth_seconds += t1 - t0
         self.suite_seconds += t2 - t1
         return np.array(estimates)
+
+
+class ScipyBaseline(Baseline):
+    """The accuracy reference: the library's right-hand side (``model.state_derivative``, no
+    second copy of the equations) integrated over every 10 ms by ``solve_ivp`` at tight
+    tolerance."""
+
+    name = "solve_ivp"
+
+    def derivative(self, state, voltages):
+        return state_derivative(state[None], np.asarray(voltages, float)[None], self.p)[0]
+
+    def outputs(self, state):
+        return sensor_outputs(state[None], self.p)[0]
+
+    def integrate(self, state, voltages):
+        self.integrations += 1
+        v = np.asarray(voltages, float)[None, :]
+
+        def rhs(t, x):
+            return state_derivative(x[None, :], v, self.p)[0]
+
+        return solve_ivp(rhs, (0.0, KERNEL_STEP), state, **IVP).y[:, -1]
+
+
+class NumpyBaseline(Baseline):
+    """What a careful user writes without this library: the model's equations (paper eqs 9-22,
+    as ``rover_fdir_env.model`` states them) in plain numpy, one fixed RK4 step per 10 ms."""
+
+    name = "numpy RK4"
+
+    def body_force(self, state: np.ndarray) -> tuple[float, float, float, np.ndarray]:
+        """Surge and sway force [N], yaw moment [N m] and the four wheel torques [N m]."""
+        p = self.parameters
+        u, v, w = state[6:9]
+        current = state[12:16]
+        torque = p.torque_constant * current * (p.efficiency_slope * current + p.efficiency_offset)
+        speed = math.sqrt(u * u + v * v + w * w)
+        sin_slip = float(np.clip(v / speed, -MAX_SIN_SLIP, MAX_SIN_SLIP)) if speed > 1e-6 else 0.0
+        cos_slip = math.sqrt(1.0 - sin_slip * sin_slip)
+        weight = p.mass * p.gravity
+        drag = 0.5 * p.air_density * p.drag_coefficient * speed
+        propulsion = torque.sum() / p.wheel_radius
+        force_x = propulsion * cos_slip - drag * p.area_x * u - weight * p.friction_surge * u
+        force_y = propulsion * sin_slip - drag * p.area_y * v - weight * p.friction_sway * v
+        yaw_torque = torque[0] + torque[1] - torque[2] - torque[3]
+        moment_z = (
+            p.wheel_moment_arm * yaw_torque / p.wheel_radius
+            - weight * p.wheel_moment_arm * p.friction_yaw * state[11]
+        )
+        return force_x, force_y, moment_z, torque
+
+    def derivative(self, state, voltages):
+        p = self.parameters
+        roll, pitch, yaw = state[3:6]
+        u, v, w = state[6:9]
+        roll_rate, pitch_rate, yaw_rate = state[9:12]
+        force_x, force_y, moment_z, _ = self.body_force(state)
+        cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        body_to_world = np.array(
+            [
+                [cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy],
+                [cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy],
+                [-sp, sr * cp, cr * cp],
+            ]
+        )
+        derivative = np.zeros(N_STATES)
+        derivative[0:3] = body_to_world @ state[6:9]
+        derivative[5] = (sr * pitch_rate + cr * yaw_rate) / cp  # roll, pitch held by the ground
+        derivative[6] = force_x / p.mass - (pitch_rate * w - yaw_rate * v)
+        derivative[7] = force_y / p.mass - (yaw_rate * u - roll_rate * w)
+        derivative[11] = (
+            moment_z - (p.inertia_yy - p.inertia_xx) * roll_rate * pitch_rate
+        ) / p.inertia_zz
+        side = np.repeat(np.asarray(voltages, float), 2)  # left, left, right, right
+        current, speed = state[12:16], state[16:20]
+        derivative[12:16] = (
+            side - p.resistance * current - p.back_emf_constant * speed
+        ) / p.inductance
+        damping = p.viscous_friction + p.base_friction
+        derivative[16:20] = (p.torque_constant * current - damping * speed) / p.motor_inertia
+        return derivative
+
+    def outputs(self, state):
+        p = self.parameters
+        force_x, force_y, _, _ = self.body_force(state)
+        roll, pitch = state[3], state[4]
+        accel = (
+            force_x / p.mass + p.gravity * math.sin(pitch),
+            force_y / p.mass - p.gravity * math.sin(roll) * math.cos(pitch),
+            -p.gravity * math.cos(roll) * math.cos(pitch),
+        )
+        return np.concatenate([state[0:6], accel, state[9:12], state[16:20]])
+
+    def integrate(self, state, voltages):
+        self.integrations += 1
+        h = KERNEL_STEP
+        k1 = self.derivative(state, voltages)
+        k2 = self.derivative(state + 0.5 * h * k1, voltages)
+        k3 = self.derivative(state + 0.5 * h * k2, voltages)
+        k4 = self.derivative(state + h * k3, voltages)
+        return state + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
 # ------------------------------------------------------------------------------------- timing
@@ -204,6 +325,43 @@ def suite_step_time(
     return best_of(repeats, run) / (n_envs * n_steps)
 
 
+def env_step_time(n_envs: int, n_steps: int, repeats: int) -> float:
+    """Seconds per 10 ms env-step of the whole closed loop: controller, faulted true rover,
+    sensors, forward model and both InvSim modules (``DiagnosedRover.advance``)."""
+    scenarios = batch_scenarios(n_envs, n_steps * KERNEL_STEP + 1.0)
+    best = np.inf
+    for _ in range(repeats + 1):  # the first is the warm-up
+        rover = DiagnosedRover(scenarios, SuiteConfig())
+        start = time.perf_counter()
+        rover.advance(n_steps)
+        best = min(best, time.perf_counter() - start)
+    return best / (n_envs * n_steps)
+
+
+def batch_bytes(n_envs: int, decision_steps: int = 10) -> tuple[float, float]:
+    """Bytes per env: the batch state that persists between calls (every array of the rovers
+    and their robust suite), and the buffers one call of ``decision_steps`` steps returns."""
+    rover = DiagnosedRover(batch_scenarios(n_envs, 1.0), ROBUST)
+    persistent = sum(
+        a.nbytes
+        for part in (rover.rovers, rover.suite)
+        for a in vars(part).values()
+        if isinstance(a, np.ndarray)
+    )
+    measured, result = rover.advance(decision_steps)
+    returned = sum(a.nbytes for a in vars(measured).values()) + sum(
+        a.nbytes for a in vars(result).values() if isinstance(a, np.ndarray)
+    )
+    return persistent / n_envs, returned / n_envs
+
+
+def run_baseline(baseline: Baseline, n_steps: int) -> tuple[np.ndarray, float]:
+    """The baseline's input residuals over ``n_steps`` and its wall time per step."""
+    start = time.perf_counter()
+    residuals = np.array([baseline.step(k) for k in range(n_steps)])
+    return residuals, (time.perf_counter() - start) / n_steps
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
@@ -218,7 +376,7 @@ def main() -> None:
         "--baseline-seconds",
         type=float,
         default=None,
-        help="simulated seconds of the solve_ivp baseline (default 2, quick 0.5)",
+        help="simulated seconds of the baselines (default 2, quick 0.5)",
     )
     args = parser.parse_args()
     batch = 64 if args.quick and args.batch == 1024 else args.batch
@@ -226,6 +384,7 @@ def main() -> None:
         parser.error("--batch must be >= 1")
     baseline_seconds = args.baseline_seconds or (0.5 if args.quick else 2.0)
     repeats = 1 if args.quick else 3
+    threads = get_num_threads()
 
     print("rover-fdir residual-suite benchmark")
     # Warm up every kernel the timings use.
@@ -236,114 +395,121 @@ def main() -> None:
     suite_step_time(2, 10, 1, ROBUST)
     print(f"  compile / warm-up: {time.perf_counter() - t:.1f} s (not counted)")
     print(
-        f"  numba threads: {numba.get_num_threads()} (NUMBA_NUM_THREADS="
-        f"{os.environ.get('NUMBA_NUM_THREADS', 'unset')}, layer {numba.threading_layer()}), "
-        f"CPUs visible: {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}"
+        f"  kernel threads: {threads} (NUMBA_NUM_THREADS="
+        f"{os.environ.get('NUMBA_NUM_THREADS', 'unset')}), CPUs visible: {os.cpu_count()}, "
+        f"load average {os.getloadavg()[0]:.2f}"
     )
 
     # Library: one episode.
     paper = [Fault("input", "voltage_left", 1.0, onset=15.0)]
     single = best_of(repeats, lambda: simulate(paper, duration=EPISODE))
-    single_rate = EPISODE / single
-    threads = numba.get_num_threads()
-    numba.set_num_threads(1)  # one env cannot use more: time it without the parallel overhead
-    single_serial = best_of(repeats, lambda: simulate(paper, duration=EPISODE))
-    numba.set_num_threads(threads)
+    with num_threads(1):
+        single_serial = best_of(repeats, lambda: simulate(paper, duration=EPISODE))
 
-    # Library: a batch.
+    # Library: a batch of whole episodes (simulate_batch: kernels and the Run records).
     start = time.perf_counter()
     runs = simulate_batch(batch_scenarios(batch, EPISODE))
     batch_wall = time.perf_counter() - start
     assert all(np.isfinite(r.residuals).all() for r in runs)
     del runs
-    batch_rate = batch * EPISODE / batch_wall
 
-    # Library: suite step per env.
+    # Library: the closed loop and its suite per env-step, and the suite alone.
     steps = 200 if args.quick else 500
-    numba.set_num_threads(1)
-    suite_one = suite_step_time(1, steps, repeats)
-    numba.set_num_threads(threads)
+    env_many = env_step_time(batch, steps, repeats)
     suite_many = suite_step_time(batch, steps, repeats)
-    numba.set_num_threads(1)
-    robust_one = suite_step_time(1, steps, repeats, ROBUST)
-    numba.set_num_threads(threads)
     robust_many = suite_step_time(batch, steps, repeats, ROBUST)
+    with num_threads(1):
+        env_one = env_step_time(batch, steps, repeats)
+        suite_one = suite_step_time(1, steps, repeats)
+        robust_one = suite_step_time(1, steps, repeats, ROBUST)
+    persistent_bytes, returned_bytes = batch_bytes(min(batch, 256))
 
-    # Baseline: a short stretch, with the input fault halfway, checked against the library.
+    # Baselines: a short stretch, with the input fault halfway, checked against the library.
     onset = round(baseline_seconds / 2, 2)
-    baseline = ScipyBaseline(fault_onset=onset)
     n_base = int(round(baseline_seconds / KERNEL_STEP))
-    start = time.perf_counter()
-    residuals = np.array([baseline.step(k) for k in range(n_base)])
-    base_wall = time.perf_counter() - start
-    base_step = base_wall / n_base
-    base_suite_step = baseline.suite_seconds / n_base
     reference = simulate(
         [Fault("input", "voltage_left", 1.0, onset=onset)], duration=n_base * KERNEL_STEP
     )
-    agreement = max(
-        np.abs(
-            residuals[:, 0, 0] - reference.residual("input.voltage_left:invsim_imu-measured")
-        ).max(),
-        np.abs(
-            residuals[:, 1, 0] - reference.residual("input.voltage_left:invsim_encoder-measured")
-        ).max(),
-    )
-    base_rate = KERNEL_STEP / base_step
+    names = ("input.voltage_left:invsim_imu-measured", "input.voltage_left:invsim_encoder-measured")
+    baselines = {}
+    for baseline in (NumpyBaseline(fault_onset=onset), ScipyBaseline(fault_onset=onset)):
+        residuals, step_wall = run_baseline(baseline, n_base)
+        agreement = max(
+            np.abs(residuals[:, m, 0] - reference.residual(name)).max()
+            for m, name in enumerate(names)
+        )
+        baselines[baseline.name] = (baseline, step_wall, baseline.suite_seconds / n_base, agreement)
+
+    def per_step(library: float, kind: str) -> tuple[float, ...]:
+        """(library, numpy, ratio, solve_ivp, ratio) for a per-step time [us]."""
+        row = [library * 1e6]
+        for _, step_wall, suite_wall, _ in baselines.values():
+            base = step_wall if kind == "env" else suite_wall
+            row += [base * 1e6, base / library]
+        return tuple(row)
+
+    def episode(wall: float) -> tuple[float, ...]:
+        """(library, numpy, ratio, solve_ivp, ratio) for a 30 s episode [ms]; baselines are
+        extrapolated from their per-step time."""
+        row = [wall * 1e3]
+        for _, step_wall, _, _ in baselines.values():
+            base = step_wall * EPISODE / KERNEL_STEP
+            row += [base * 1e3, base / wall]
+        return tuple(row)
 
     rows = [
-        (f"one 30 s episode, {threads} threads [sim s / wall s]", single_rate, base_rate),
-        ("one 30 s episode, 1 thread [sim s / wall s]", EPISODE / single_serial, base_rate),
-        (f"batch of {batch} x 30 s, {threads} thr [env sim s / wall s]", batch_rate, base_rate),
-        ("suite step per env, 1 env, 1 thread [us]", suite_one * 1e6, base_suite_step * 1e6),
+        (f"one 30 s episode, simulate(), {threads} thr [ms]", *episode(single)),
+        ("one 30 s episode, simulate(), 1 thread [ms]", *episode(single_serial)),
         (
-            f"suite step per env, {batch} envs, {threads} threads [us]",
-            suite_many * 1e6,
-            base_suite_step * 1e6,
+            f"batch {batch} x 30 s, per env-step, {threads} thr [us]",
+            *per_step(batch_wall / (batch * EPISODE / KERNEL_STEP), "env"),
         ),
-        ("robust suite step per env, 1 env, 1 thread [us]", robust_one * 1e6, suite_one * 1e6),
-        (
-            f"robust suite step per env, {batch} envs, {threads} thr [us]",
-            robust_many * 1e6,
-            suite_many * 1e6,
-        ),
+        (f"env-step, {batch} envs, {threads} threads [us]", *per_step(env_many, "env")),
+        (f"env-step, {batch} envs, 1 thread [us]", *per_step(env_one, "env")),
+        ("suite step, 1 env, 1 thread [us]", *per_step(suite_one, "suite")),
+        (f"suite step, {batch} envs, {threads} threads [us]", *per_step(suite_many, "suite")),
+        ("robust suite step, 1 env, 1 thread [us]", *per_step(robust_one, "suite")),
+        (f"robust suite step, {batch} envs, {threads} thr [us]", *per_step(robust_many, "suite")),
     ]
     print()
-    print(f"  {'measure':<48} {'library':>12} {'baseline':>14} {'ratio':>10}")
-    print(f"  {'-' * 48} {'-' * 12} {'-' * 14} {'-' * 10}")
-    for label, library, base in rows:
-        ratio = library / base if "wall s" in label else base / library
-        print(f"  {label:<48} {library:>12.4g} {base:>14.4g} {ratio:>9.3g}x")
+    print(
+        f"  {'measure':<46} {'library':>9} {'numpy RK4':>11} {'ratio':>8} "
+        f"{'solve_ivp':>11} {'ratio':>9}"
+    )
+    print(f"  {'-' * 46} {'-' * 9} {'-' * 11} {'-' * 8} {'-' * 11} {'-' * 9}")
+    for label, library, numpy_base, numpy_ratio, ivp_base, ivp_ratio in rows:
+        print(
+            f"  {label:<46} {library:>9.4g} {numpy_base:>11.4g} {numpy_ratio:>7.3g}x "
+            f"{ivp_base:>11.4g} {ivp_ratio:>8.3g}x"
+        )
     print()
     print(
-        f"  library: one episode {single * 1e3:.1f} ms wall "
-        f"({single_serial * 1e3:.1f} ms on 1 thread, "
-        f"best of {repeats}); batch {batch_wall:.2f} s "
-        f"wall; suite steps timed over {steps} recorded steps (best of {repeats})"
+        "  env-step: controller, faulted true rover, sensors, forward model and both InvSim "
+        "modules (DiagnosedRover.advance over"
     )
     print(
-        f"  baseline: solve_ivp RK45 rtol 1e-10 atol 1e-12 on model.state_derivative; "
-        f"{n_base} steps "
-        f"({baseline_seconds:g} simulated s, input fault at {onset:g} s) took {base_wall:.1f} s, "
-        f"{baseline.ivp_calls / n_base:.1f} solve_ivp calls per step"
+        f"            {steps} steps, best of {repeats}); suite step: forward model and both "
+        "InvSim modules on recorded measurements"
     )
     print(
-        f"            truth {baseline.truth_seconds / n_base * 1e3:.2f} ms + suite "
-        f"{base_suite_step * 1e3:.2f} ms per step; EXTRAPOLATED linearly to 30 s and, "
-        "env after env, "
-        "to the batch"
+        f"  memory: {persistent_bytes:,.0f} bytes per env of batch state, {returned_bytes:,.0f} "
+        f"per env returned by a 0.1 s call; 100,000 envs: "
+        f"{(persistent_bytes + returned_bytes) * 1e5 / 2**30:.2f} GiB"
     )
-    print("  ratio = library speed / baseline speed (higher is better for the library)")
+    for name, (baseline, step_wall, suite_wall, agreement) in baselines.items():
+        print(
+            f"  baseline {name}: {n_base} steps ({baseline_seconds:g} simulated s, input fault at "
+            f"{onset:g} s), {step_wall * 1e3:.2f} ms per step ({suite_wall * 1e3:.2f} suite), "
+            f"{baseline.integrations / n_base:.1f} integrations per step; input residuals agree "
+            f"with the library to {agreement:.1e} V"
+        )
     print(
-        "  robust suite rows: the baseline is the paper's suite in this run (ratio < 1: slower); "
-        "its suite runs the noisy episodes (SuiteConfig.for_measurements)"
-    )
-    print(
-        f"  check: baseline vs library input residuals agree to {agreement:.1e} V over the stretch"
+        "  ratio = baseline time / library time (higher is better for the library); baseline "
+        "episodes are extrapolated from their per-step time"
     )
     print(
         f"  load average at the end: {os.getloadavg()[0]:.2f} (timings are wall clock: other work "
-        "on the machine slows them, the parallel kernels most)"
+        "on the machine slows them, the threaded kernels most)"
     )
 
 

@@ -9,6 +9,7 @@ from .disturbances import Disturbance
 from .faults import Fault
 from .guidance import ControllerConfig
 from .invsim import ENCODER_MODULE, IMU_MODULE, InvSimModule, NewtonSettings
+from .jit import get_num_threads, num_threads, set_num_threads
 from .noise import SensorNoise
 from .parameters import RoverParameters
 from .residuals import ResidualSuite, SuiteConfig
@@ -34,6 +35,9 @@ __all__ = [
     "SensorNoise",
     "SuiteConfig",
     "envs",
+    "get_num_threads",
+    "num_threads",
+    "set_num_threads",
     "simulate",
     "simulate_batch",
 ]

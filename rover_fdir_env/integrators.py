@@ -9,10 +9,17 @@ region; the test suite measures the order (4) against ``scipy.integrate.solve_iv
 from __future__ import annotations
 
 import numpy as np
-from numba import prange
 
-from .jit import kernel
-from .model import N_STATES, batch_inputs, state_derivative_row
+from .jit import allocating_kernel, kernel
+from .model import (
+    CURRENT,
+    N_MOTORS,
+    N_STATES,
+    SPEED,
+    batch_inputs,
+    motor_derivative_row,
+    state_derivative_row,
+)
 
 # Rows of the per-rover scratch array that rk4_step_row needs: four slopes and one stage state.
 RK4_SCRATCH_ROWS = 5
@@ -49,10 +56,33 @@ def rk4_step_row(
         state_out[i] = state[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
-@kernel(parallel=True)
+@kernel
+def motor_rk4_step_row(state, side_voltage, parameters, dt, scratch, state_out) -> None:
+    """:func:`rk4_step_row` of the motor states alone (currents and speeds); the others in
+    ``state_out`` are left as they are.
+
+    The motors do not depend on the body (:mod:`~rover_fdir_env.model`), so these entries come
+    out bit for bit as the whole-state step gives them, for a fifth of its work.
+    """
+    k1, k2, k3, k4, stage = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4]
+    motor_derivative_row(state, side_voltage, parameters, k1)
+    for i in range(CURRENT, SPEED + N_MOTORS):
+        stage[i] = state[i] + 0.5 * dt * k1[i]
+    motor_derivative_row(stage, side_voltage, parameters, k2)
+    for i in range(CURRENT, SPEED + N_MOTORS):
+        stage[i] = state[i] + 0.5 * dt * k2[i]
+    motor_derivative_row(stage, side_voltage, parameters, k3)
+    for i in range(CURRENT, SPEED + N_MOTORS):
+        stage[i] = state[i] + dt * k3[i]
+    motor_derivative_row(stage, side_voltage, parameters, k4)
+    for i in range(CURRENT, SPEED + N_MOTORS):
+        state_out[i] = state[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+
+@allocating_kernel
 def _rk4_step_batch(states, side_voltages, torque_gain, torque_offset, disturbance, params, dt):
     next_states = np.empty_like(states)
-    for env in prange(states.shape[0]):
+    for env in range(states.shape[0]):
         scratch = np.empty((RK4_SCRATCH_ROWS, N_STATES))
         rk4_step_row(
             states[env],

@@ -36,10 +36,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import prange
 
-from .integrators import RK4_SCRATCH_ROWS, rk4_step, rk4_step_row
-from .jit import inline_kernel, kernel
+from .integrators import RK4_SCRATCH_ROWS, motor_rk4_step_row, rk4_step, rk4_step_row
+from .jit import allocating_kernel, inline_kernel, kernel
 from .model import (
     ACCEL_X,
     N_MOTORS,
@@ -234,24 +233,42 @@ def measured_quantities_row(module, measured_output, measured_rate, quantities_o
             quantities_out[j] = measured_rate[channel] + gain * measured_output[channel]
 
 
+@inline_kernel
+def reads_motors_only(module) -> bool:
+    """Whether both of the module's channels read motor states (encoders), which the motors'
+    own subsystem determines without the body."""
+    return OUTPUT_STATE[int(module[CHANNEL_0])] >= SPEED and (
+        OUTPUT_STATE[int(module[CHANNEL_1])] >= SPEED
+    )
+
+
 @kernel
 def _mismatch(
     state, side_voltage, module, parameters, dt, target, work, next_state_out, mismatch_out
 ) -> None:
-    """One RK4 step from ``state`` under ``side_voltage``; mismatch of the driving quantities."""
+    """One RK4 step from ``state`` under ``side_voltage``; mismatch of the driving quantities.
+
+    For a module that reads the motors only, only the motor states are stepped (the others in
+    ``next_state_out`` are left as they are; :func:`genisa_step_row` completes the state once).
+    """
     zeros4 = work[ZEROS, :N_MOTORS]
     zeros6 = work[ZEROS, N_MOTORS : N_MOTORS + 6]
-    rk4_step_row(
-        state,
-        side_voltage,
-        zeros4,
-        zeros4,
-        zeros6,
-        parameters,
-        dt,
-        work[:RK4_SCRATCH_ROWS],
-        next_state_out,
-    )
+    if reads_motors_only(module):
+        motor_rk4_step_row(
+            state, side_voltage, parameters, dt, work[:RK4_SCRATCH_ROWS], next_state_out
+        )
+    else:
+        rk4_step_row(
+            state,
+            side_voltage,
+            zeros4,
+            zeros4,
+            zeros6,
+            parameters,
+            dt,
+            work[:RK4_SCRATCH_ROWS],
+            next_state_out,
+        )
     driving_quantities_row(
         next_state_out,
         side_voltage,
@@ -390,16 +407,28 @@ def genisa_step_row(
             jacobian[1, 0] += surprise_1 * moved_0 / moved_squared
             jacobian[1, 1] += surprise_1 * moved_1 / moved_squared
         error = new_error
+    if reads_motors_only(module):  # the whole state at the voltages found (the last mismatch's)
+        rk4_step_row(
+            state,
+            voltage_out,
+            work[ZEROS, :N_MOTORS],
+            work[ZEROS, :N_MOTORS],
+            work[ZEROS, N_MOTORS : N_MOTORS + 6],
+            parameters,
+            dt,
+            work[:RK4_SCRATCH_ROWS],
+            next_state_out,
+        )
     return iterations, converged, error
 
 
-@kernel(parallel=True)
+@allocating_kernel
 def _genisa_step_batch(states, guesses, targets, module, parameters, settings, dt):
     n = states.shape[0]
     next_states = np.empty_like(states)
     voltages = np.empty((n, 2))
     diagnostics = np.empty((n, N_DIAGNOSTICS))
-    for env in prange(n):
+    for env in range(n):
         work = np.empty((N_GENISA_WORK_ROWS, N_STATES))
         jacobian = np.full((2, 2), np.nan)
         iterations, converged, mismatch = genisa_step_row(
@@ -421,11 +450,11 @@ def _genisa_step_batch(states, guesses, targets, module, parameters, settings, d
     return voltages, next_states, diagnostics
 
 
-@kernel(parallel=True)
+@allocating_kernel
 def _driving_quantities_batch(states, voltages, module, parameters):
     n = states.shape[0]
     quantities = np.empty((n, 2))
-    for env in prange(n):
+    for env in range(n):
         work = np.empty((2, N_STATES))
         zeros4 = np.zeros(N_MOTORS)
         zeros6 = np.zeros(6)

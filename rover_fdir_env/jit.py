@@ -9,6 +9,16 @@ much as the small model functions themselves, so the right-hand side and its hel
 numba's cache tracks only the file that defines each function, so a change in a callee in another
 file would reuse stale machine code.  The cache folder is therefore keyed by a hash of every
 source file of this package that compiles kernels (``NUMBA_CACHE_DIR`` still wins when set).
+
+Threads.  A batch kernel takes a range of envs, ``(first_env, stop_env, *arrays)``, and
+:func:`for_each_env` splits the batch into one contiguous block per thread and runs the blocks
+on a pool of Python threads; the kernels release the GIL (``nogil``).  numba's own parallel
+loops (``prange``) would do the same split, but they cost more than they give here: their
+passes compiled the residual suite a second time (about 20 s more on a cold start), and their
+OpenMP runtime is not fork-safe, so a process that had stepped a batch could not fork workers
+(Gymnasium's ``AsyncVectorEnv``).  Python threads survive a fork: the child starts a pool of
+its own.  The thread count defaults to ``NUMBA_NUM_THREADS`` (all cores when unset); see
+:func:`set_num_threads`.
 """
 
 from __future__ import annotations
@@ -17,7 +27,9 @@ import contextlib
 import functools
 import hashlib
 import os
-from collections.abc import Iterator
+import threading
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numba
@@ -37,20 +49,73 @@ if "NUMBA_CACHE_DIR" not in os.environ:
     _cache_home = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
     numba.config.CACHE_DIR = str(_cache_home / "rover-fdir" / f"numba-{_source_hash()}")
 
-kernel = functools.partial(numba.njit, cache=True, error_model="numpy")
+allocating_kernel = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True)
 inline_kernel = functools.partial(numba.njit, cache=True, error_model="numpy", inline="always")
+kernel = functools.partial(numba.njit, cache=True, error_model="numpy", nogil=True, _nrt=False)
+
+_threads = max(1, int(numba.config.NUMBA_NUM_THREADS))
+_pool: ThreadPoolExecutor | None = None
+_pool_size = 0
+_pool_lock = threading.Lock()
+
+
+def get_num_threads() -> int:
+    """Threads the batch kernels use (:func:`set_num_threads`)."""
+    return _threads
+
+
+def set_num_threads(n: int) -> None:
+    """Use ``n`` threads for the batch kernels from now on (1: run in the calling thread)."""
+    global _threads
+    if int(n) != n or n < 1:
+        raise ValueError(f"the number of threads must be a positive integer, got {n!r}")
+    _threads = int(n)
 
 
 @contextlib.contextmanager
-def threads_for(n_envs: int) -> Iterator[None]:
-    """Run the batch kernels on at most one thread per env.
-
-    A kernel call for one env gains nothing from a second thread and pays its start-up and
-    synchronisation (a 30 s episode took twice as long on two threads as on one).
-    """
-    previous = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(previous, n_envs)))
+def num_threads(n: int) -> Iterator[None]:
+    """Use at most ``n`` threads inside the ``with`` block (never more than the setting)."""
+    previous = _threads
+    set_num_threads(max(1, min(previous, n)))
     try:
         yield
     finally:
-        numba.set_num_threads(previous)
+        set_num_threads(previous)
+
+
+def _forget_pool() -> None:
+    global _pool, _pool_size
+    _pool, _pool_size = None, 0  # the parent's threads do not exist in a forked child
+
+
+os.register_at_fork(after_in_child=_forget_pool)
+
+
+def _thread_pool() -> ThreadPoolExecutor:
+    global _pool, _pool_size
+    with _pool_lock:
+        if _pool_size < _threads:
+            _pool = ThreadPoolExecutor(_threads, thread_name_prefix="rover-fdir-kernel")
+            _pool_size = _threads
+        return _pool
+
+
+def for_each_env(batch_kernel: Callable[..., None], n_envs: int, *arrays) -> None:
+    """``batch_kernel(first_env, stop_env, *arrays)`` over envs ``0..n_envs``, in parallel.
+
+    One contiguous block of envs per thread, at most one thread per env: a kernel call for one
+    env gains nothing from a second thread and would pay its hand-over.  Results do not depend
+    on the thread count (each env is computed by one thread, in order).
+    """
+    blocks = max(1, min(_threads, n_envs))
+    if blocks == 1:
+        batch_kernel(0, n_envs, *arrays)
+        return
+    bounds = [n_envs * b // blocks for b in range(blocks + 1)]
+    pool = _thread_pool()
+    futures = [
+        pool.submit(batch_kernel, bounds[b], bounds[b + 1], *arrays) for b in range(1, blocks)
+    ]
+    batch_kernel(bounds[0], bounds[1], *arrays)  # the first block in this thread
+    for future in futures:
+        future.result()

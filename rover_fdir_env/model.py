@@ -30,9 +30,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import prange
 
-from .jit import inline_kernel, kernel
+from .jit import allocating_kernel, inline_kernel
 from .parameters import (
     AIR_DENSITY,
     AREA_X,
@@ -345,10 +344,10 @@ def batch_inputs(states, side_voltages, parameters, torque_gain, torque_offset, 
     )
 
 
-@kernel(parallel=True)
+@allocating_kernel
 def _state_derivative_batch(states, side_voltages, torque_gain, torque_offset, disturbance, params):
     derivatives = np.empty_like(states)
-    for env in prange(states.shape[0]):
+    for env in range(states.shape[0]):
         state_derivative_row(
             states[env],
             side_voltages[env],
@@ -361,10 +360,10 @@ def _state_derivative_batch(states, side_voltages, torque_gain, torque_offset, d
     return derivatives
 
 
-@kernel(parallel=True)
+@allocating_kernel
 def _sensor_outputs_batch(states, torque_gain, torque_offset, disturbance, params):
     outputs = np.empty((states.shape[0], N_OUTPUTS))
-    for env in prange(states.shape[0]):
+    for env in range(states.shape[0]):
         sensor_outputs_row(
             states[env],
             torque_gain[env],

@@ -42,7 +42,6 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from numba import prange
 
 from . import identification, redundancy
 from .filters import filter_step_row, state_variable_filter
@@ -59,7 +58,7 @@ from .invsim import (
     genisa_step_row,
     measured_quantities_row,
 )
-from .jit import kernel, threads_for
+from .jit import allocating_kernel, for_each_env, kernel
 from .model import (
     INPUT_NAMES,
     N_MOTORS,
@@ -304,11 +303,15 @@ def _fill_model_variables(state, side_voltage, parameters, zeros4, zeros6, value
     process_torques_row(
         state, zeros4, zeros4, parameters, values[FIRST_PROCESS_VARIABLE:FIRST_STATE_VARIABLE]
     )
-    values[FIRST_STATE_VARIABLE:] = state
+    for index in range(N_STATES):
+        values[FIRST_STATE_VARIABLE + index] = state[index]
 
 
-@kernel(parallel=True)
-def advance_suite(
+@kernel
+def advance_suite_env(
+    env,
+    workspace,
+    values,
     inputs,
     outputs,
     rates,
@@ -339,12 +342,14 @@ def advance_suite(
     diagnostics_out,
     estimates_out,
 ):
-    """Run the suite over ``K = inputs.shape[1]`` steps for every env, updating states in place.
+    """Run env ``env``'s suite over ``K = inputs.shape[1]`` steps, updating its states in place.
 
-    ``estimates_out`` is ``(N, K, records, 42)`` to record every estimator's variables and the
-    filtered measurements (:attr:`SuiteConfig.record_names`), or
-    ``(N, 0, ...)`` not to.  ``identification_steps`` is the number of steps from the episode's
-    start that identify the motors (0: none); ``parameters`` rows get the identified values.
+    ``workspace`` ``(SUITE_WORK_ROWS, 20)`` and ``values`` ``(records, 42)`` are scratch
+    (:func:`advance_suite` gives one of each to every env of a block).  ``estimates_out`` is
+    ``(N, K, records, 42)`` to record every estimator's variables and the filtered measurements
+    (:attr:`SuiteConfig.record_names`), or ``(N, 0, ...)`` not to.  ``identification_steps``
+    is the number of steps from the episode's start that identify the motors (0: none);
+    ``parameters`` rows get the identified values.
     """
     n_steps = inputs.shape[1]
     n_modules = modules.shape[0]
@@ -353,168 +358,178 @@ def advance_suite(
     derivative_filtered = redundant + 1
     redundancy_filtered = redundant + 2
     record = estimates_out.shape[1] > 0
-    for env in prange(inputs.shape[0]):
-        # Thread-local copies: views into the shared batch arrays would make both cores bump the
-        # same reference count at every step.
-        env_parameters = parameters[env].copy()
-        module_table = modules.copy()
-        env_settings = settings.copy()
-        residual_table = table.copy()
-        forward_state = forward_states[env].copy()
-        states = module_states[env].copy()
-        voltages = module_voltages[env].copy()
-        voltage_steps = module_voltage_steps[env].copy()
-        jacobians = module_jacobians[env].copy()
-        filter_state = filter_states[env].copy()
-        redundancy_state = redundancy_states[env].copy()
-        coefficients = identified[env].copy()
-        covariance = identification_covariances[env].copy()
-        identification_filter = identification_filters[env].copy()
-        steps = steps_taken[env]
-        identification_work = np.empty(identification.N_COEFFICIENTS)
-        scratch = np.empty((RK4_SCRATCH_ROWS, N_STATES))
-        work = np.empty((N_GENISA_WORK_ROWS, N_STATES))
-        next_state = np.empty(N_STATES)
-        values = np.full((n_estimators + 2, N_VARIABLES), np.nan)
-        zeros4 = np.zeros(N_MOTORS)
-        zeros6 = np.zeros(6)
-        side_voltage = np.empty(2)
-        measured = np.empty(N_OUTPUTS)
-        measured_rate = np.empty(N_OUTPUTS)
-        target = np.empty(2)
-        guess = np.empty(2)
-        previous = np.empty(2)
-        filtered_value = np.empty(N_OUTPUTS)
-        filtered_rate = np.empty(N_OUTPUTS)
-        for step in range(n_steps):
-            side_voltage[0] = inputs[env, step, 0]
-            side_voltage[1] = inputs[env, step, 1]
-            for channel in range(N_OUTPUTS):
-                measured[channel] = outputs[env, step, channel]
-                measured_rate[channel] = rates[env, step, channel]
-            values[MEASURED, :N_OUTPUTS] = measured
-            values[MEASURED, FIRST_INPUT_VARIABLE] = side_voltage[0]
-            values[MEASURED, FIRST_INPUT_VARIABLE + 1] = side_voltage[1]
-            # Forward model driven by the measured inputs.
-            rk4_step_row(
-                forward_state,
-                side_voltage,
-                zeros4,
-                zeros4,
-                zeros6,
-                env_parameters,
-                dt,
-                scratch,
-                next_state,
-            )
-            forward_state[:] = next_state
-            _fill_model_variables(
-                forward_state, side_voltage, env_parameters, zeros4, zeros6, values[FORWARD]
-            )
-            # Model-free redundancy, and the identification it feeds.
-            redundant_estimates_row(
+    env_parameters = parameters[env]
+    forward_state = forward_states[env]
+    states = module_states[env]
+    voltages = module_voltages[env]
+    voltage_steps = module_voltage_steps[env]
+    jacobians = module_jacobians[env]
+    filter_state = filter_states[env]
+    redundancy_state = redundancy_states[env]
+    coefficients = identified[env]
+    covariance = identification_covariances[env]
+    identification_filter = identification_filters[env]
+    steps = steps_taken[env]
+    scratch = workspace[:RK4_SCRATCH_ROWS]
+    work = workspace[RK4_SCRATCH_ROWS:GENISA_WORK_END]
+    next_state = workspace[NEXT_STATE]
+    zeros4 = workspace[ZERO_ROW, :N_MOTORS]
+    zeros6 = workspace[ZERO_ROW, N_MOTORS : N_MOTORS + 6]
+    zeros4[:] = 0.0
+    zeros6[:] = 0.0
+    measured = workspace[MEASURED_ROW, :N_OUTPUTS]
+    measured_rate = workspace[MEASURED_RATE_ROW, :N_OUTPUTS]
+    filtered_value = workspace[FILTERED_VALUE_ROW, :N_OUTPUTS]
+    filtered_rate = workspace[FILTERED_RATE_ROW, :N_OUTPUTS]
+    side_voltage = workspace[SMALL_VECTORS_ROW, 0:2]
+    target = workspace[SMALL_VECTORS_ROW, 2:4]
+    guess = workspace[SMALL_VECTORS_ROW, 4:6]
+    previous = workspace[SMALL_VECTORS_ROW, 6:8]
+    identification_work = workspace[SMALL_VECTORS_ROW, 8 : 8 + identification.N_COEFFICIENTS]
+    values[:, :] = np.nan
+    for step in range(n_steps):
+        side_voltage[0] = inputs[env, step, 0]
+        side_voltage[1] = inputs[env, step, 1]
+        for channel in range(N_OUTPUTS):
+            measured[channel] = outputs[env, step, channel]
+            measured_rate[channel] = rates[env, step, channel]
+            values[MEASURED, channel] = measured[channel]
+        values[MEASURED, FIRST_INPUT_VARIABLE] = side_voltage[0]
+        values[MEASURED, FIRST_INPUT_VARIABLE + 1] = side_voltage[1]
+        # Forward model driven by the measured inputs.
+        rk4_step_row(
+            forward_state,
+            side_voltage,
+            zeros4,
+            zeros4,
+            zeros6,
+            env_parameters,
+            dt,
+            scratch,
+            next_state,
+        )
+        for index in range(N_STATES):
+            forward_state[index] = next_state[index]
+        _fill_model_variables(
+            forward_state, side_voltage, env_parameters, zeros4, zeros6, values[FORWARD]
+        )
+        # Model-free redundancy, and the identification it feeds.
+        redundant_estimates_row(
+            redundancy_state,
+            redundancy_transition,
+            redundancy_input_gain,
+            redundancy_gains,
+            measured,
+            steps * dt,
+            dt,
+            values[redundant],
+            values[redundancy_filtered],
+        )
+        if steps < identification_steps:
+            identification_step_row(
+                identification_filter,
                 redundancy_state,
+                side_voltage,
                 redundancy_transition,
                 redundancy_input_gain,
-                redundancy_gains,
-                measured,
-                steps * dt,
-                dt,
-                values[redundant],
-                values[redundancy_filtered],
+                coefficients,
+                covariance,
+                identification_work,
             )
-            if steps < identification_steps:
-                identification_step_row(
-                    identification_filter,
-                    redundancy_state,
-                    side_voltage,
-                    redundancy_transition,
-                    redundancy_input_gain,
-                    coefficients,
-                    covariance,
-                    identification_work,
-                )
-                if steps + 1 == identification_steps:
-                    apply_coefficients_row(coefficients, env_parameters)
-            steps += 1
-            # Measured driving quantities: exact rates, or the causal derivative filter.
-            if use_filter:
-                for channel in range(N_FILTERED):
-                    if channel < N_OUTPUTS:
-                        sample = measured[channel]
-                    else:
-                        sample = side_voltage[channel - N_OUTPUTS]
-                    filter_step_row(
-                        filter_state[channel],
-                        derivative_transition,
-                        derivative_input_gain,
-                        sample,
-                    )
-                    values[derivative_filtered, channel] = filter_state[channel, 0]
-                for channel in range(N_OUTPUTS):
-                    filtered_value[channel] = filter_state[channel, 0]
-                    filtered_rate[channel] = filter_state[channel, 1]
-            # Each InvSim module: Genisa from its own accepted state.
-            for module in range(n_modules):
-                row = module_table[module]
-                if use_filter:
-                    measured_quantities_row(row, filtered_value, filtered_rate, target)
+            if steps + 1 == identification_steps:
+                apply_coefficients_row(coefficients, env_parameters)
+        steps += 1
+        # Measured driving quantities: exact rates, or the causal derivative filter.
+        if use_filter:
+            for channel in range(N_FILTERED):
+                if channel < N_OUTPUTS:
+                    sample = measured[channel]
                 else:
-                    measured_quantities_row(row, measured, measured_rate, target)
-                # Initial guess: the last solution carried on by its last change.
-                voltage = voltages[module]
-                voltage_step = voltage_steps[module]
-                guess[0] = voltage[0] + voltage_step[0]
-                guess[1] = voltage[1] + voltage_step[1]
-                previous[0] = voltage[0]
-                previous[1] = voltage[1]
-                iterations, converged, mismatch = genisa_step_row(
-                    states[module],
-                    guess,
-                    target,
-                    row,
-                    env_parameters,
-                    env_settings,
-                    dt,
-                    work,
-                    jacobians[module],
-                    next_state,
-                    voltage,
+                    sample = side_voltage[channel - N_OUTPUTS]
+                filter_step_row(
+                    filter_state[channel],
+                    derivative_transition,
+                    derivative_input_gain,
+                    sample,
                 )
-                voltage_step[0] = voltage[0] - previous[0]
-                voltage_step[1] = voltage[1] - previous[1]
-                states[module] = next_state
-                diagnostics_out[env, step, module, 0] = iterations
-                diagnostics_out[env, step, module, 1] = 1.0 if converged else 0.0
-                diagnostics_out[env, step, module, 2] = mismatch
-                _fill_model_variables(
-                    next_state, voltage, env_parameters, zeros4, zeros6, values[2 + module]
-                )
-            for row in range(residual_table.shape[0]):
-                estimate, reference, variable = (
-                    residual_table[row, 0],
-                    residual_table[row, 1],
-                    residual_table[row, 2],
-                )
-                residuals_out[env, step, row] = (
-                    values[estimate, variable] - values[reference, variable]
-                )
-            if record:
-                for estimator in range(n_estimators + 2):
-                    for variable in range(N_VARIABLES):
-                        estimates_out[env, step, estimator, variable] = values[estimator, variable]
-        parameters[env] = env_parameters
-        forward_states[env] = forward_state
-        module_states[env] = states
-        module_voltages[env] = voltages
-        module_voltage_steps[env] = voltage_steps
-        module_jacobians[env] = jacobians
-        filter_states[env] = filter_state
-        redundancy_states[env] = redundancy_state
-        identified[env] = coefficients
-        identification_covariances[env] = covariance
-        identification_filters[env] = identification_filter
-        steps_taken[env] = steps
+                values[derivative_filtered, channel] = filter_state[channel, 0]
+            for channel in range(N_OUTPUTS):
+                filtered_value[channel] = filter_state[channel, 0]
+                filtered_rate[channel] = filter_state[channel, 1]
+        # Each InvSim module: Genisa from its own accepted state.
+        for module in range(n_modules):
+            row = modules[module]
+            if use_filter:
+                measured_quantities_row(row, filtered_value, filtered_rate, target)
+            else:
+                measured_quantities_row(row, measured, measured_rate, target)
+            # Initial guess: the last solution carried on by its last change.
+            voltage = voltages[module]
+            voltage_step = voltage_steps[module]
+            guess[0] = voltage[0] + voltage_step[0]
+            guess[1] = voltage[1] + voltage_step[1]
+            previous[0] = voltage[0]
+            previous[1] = voltage[1]
+            iterations, converged, mismatch = genisa_step_row(
+                states[module],
+                guess,
+                target,
+                row,
+                env_parameters,
+                settings,
+                dt,
+                work,
+                jacobians[module],
+                next_state,
+                voltage,
+            )
+            voltage_step[0] = voltage[0] - previous[0]
+            voltage_step[1] = voltage[1] - previous[1]
+            for index in range(N_STATES):
+                states[module, index] = next_state[index]
+            diagnostics_out[env, step, module, 0] = iterations
+            diagnostics_out[env, step, module, 1] = 1.0 if converged else 0.0
+            diagnostics_out[env, step, module, 2] = mismatch
+            _fill_model_variables(
+                next_state, voltage, env_parameters, zeros4, zeros6, values[2 + module]
+            )
+        for row in range(table.shape[0]):
+            estimate, reference, variable = (
+                table[row, 0],
+                table[row, 1],
+                table[row, 2],
+            )
+            residuals_out[env, step, row] = values[estimate, variable] - values[reference, variable]
+        if record:
+            for estimator in range(n_estimators + 2):
+                for variable in range(N_VARIABLES):
+                    estimates_out[env, step, estimator, variable] = values[estimator, variable]
+    steps_taken[env] = steps
+
+
+# Rows of the suite's per-block workspace, each N_STATES wide.
+GENISA_WORK_END = RK4_SCRATCH_ROWS + N_GENISA_WORK_ROWS
+NEXT_STATE = GENISA_WORK_END
+ZERO_ROW = NEXT_STATE + 1
+MEASURED_ROW = ZERO_ROW + 1
+MEASURED_RATE_ROW = MEASURED_ROW + 1
+FILTERED_VALUE_ROW = MEASURED_RATE_ROW + 1
+FILTERED_RATE_ROW = FILTERED_VALUE_ROW + 1
+SMALL_VECTORS_ROW = FILTERED_RATE_ROW + 1  # voltage, target, guess, previous, RLS gain
+SUITE_WORK_ROWS = SMALL_VECTORS_ROW + 1
+
+
+@allocating_kernel
+def advance_suite(first_env, stop_env, n_records, *arrays):
+    """:func:`advance_suite_env` for envs ``first_env..stop_env``, sharing one workspace.
+
+    The per-env kernel runs without numba's reference counting (see :mod:`~rover_fdir_env.jit`),
+    so it cannot allocate: this shell allocates its scratch, once per block of envs.
+    """
+    workspace = np.empty((SUITE_WORK_ROWS, N_STATES))
+    values = np.empty((n_records, N_VARIABLES))
+    for env in range(first_env, stop_env):
+        advance_suite_env(env, workspace, values, *arrays)
 
 
 @dataclass
@@ -673,35 +688,37 @@ class ResidualSuite:
         residuals = np.empty((n, k, self.n_residuals))
         diagnostics = np.empty((n, k, len(self.module_names), N_DIAGNOSTICS))
         estimates = np.empty((n, k if record_estimates else 0, n_estimators, N_VARIABLES))
-        with threads_for(self.n_envs):
-            advance_suite(
-                inputs,
-                outputs,
-                rates,
-                self.forward_states,
-                self.module_states,
-                self.module_voltages,
-                self.module_voltage_steps,
-                self.module_jacobians,
-                self.filter_states,
-                self.redundancy_states,
-                self.identified_coefficients,
-                self.identification_covariances,
-                self.identification_filters,
-                self.steps_taken,
-                self.parameters,
-                self._modules,
-                self._settings,
-                *self._derivative_filter,
-                *self._redundancy_constants,
-                use_filter,
-                self._identification_steps,
-                self.config.dt,
-                self.table,
-                residuals,
-                diagnostics,
-                estimates,
-            )
+        for_each_env(
+            advance_suite,
+            self.n_envs,
+            n_estimators,
+            inputs,
+            outputs,
+            rates,
+            self.forward_states,
+            self.module_states,
+            self.module_voltages,
+            self.module_voltage_steps,
+            self.module_jacobians,
+            self.filter_states,
+            self.redundancy_states,
+            self.identified_coefficients,
+            self.identification_covariances,
+            self.identification_filters,
+            self.steps_taken,
+            self.parameters,
+            self._modules,
+            self._settings,
+            *self._derivative_filter,
+            *self._redundancy_constants,
+            use_filter,
+            self._identification_steps,
+            self.config.dt,
+            self.table,
+            residuals,
+            diagnostics,
+            estimates,
+        )
         if k:
             self.last_diagnostics[:] = diagnostics[:, -1]
         return SuiteOutput(residuals, diagnostics, estimates if record_estimates else None)

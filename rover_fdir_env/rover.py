@@ -17,7 +17,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numba import prange
 
 from .disturbances import N_DISTURBANCE_FIELDS, disturbance_row
 from .faults import (
@@ -35,7 +34,7 @@ from .guidance import (
     reset_controller_row,
 )
 from .integrators import RK4_SCRATCH_ROWS, rk4_step_row
-from .jit import kernel, threads_for
+from .jit import allocating_kernel, for_each_env, kernel
 from .model import (
     ATTITUDE,
     N_MOTORS,
@@ -84,8 +83,10 @@ def measure_row(
     apply_faults_row(faults, held, time, output_out, 0)
 
 
-@kernel(parallel=True)
+@allocating_kernel
 def reset_rovers(
+    first_env,
+    stop_env,
     start_poses,
     faults,
     held,
@@ -100,7 +101,7 @@ def reset_rovers(
     measured_outputs_out,
 ):
     """Put every rover at rest at its start pose and take its first measurement (t = 0)."""
-    for env in prange(states_out.shape[0]):
+    for env in range(first_env, stop_env):
         work4a = np.empty(N_MOTORS)
         work4b = np.empty(N_MOTORS)
         load = np.empty(6)
@@ -129,8 +130,10 @@ def reset_rovers(
         )
 
 
-@kernel(parallel=True)
-def advance_rovers(
+@kernel
+def advance_rover_env(
+    env,
+    workspace,
     step_index,
     states,
     measured_outputs,
@@ -152,102 +155,115 @@ def advance_rovers(
     rates_out,
     true_states_out,
 ):
-    """Advance every rover by ``inputs_out.shape[1]`` steps, writing what each step emits.
+    """Advance rover ``env`` by ``inputs_out.shape[1]`` steps, writing what each step emits.
 
-    ``noise_draws`` is ``(N, K, 16)`` standard normals, or ``(N, K, 0)`` for exact sensors.
-    ``step_index``, ``states``, ``measured_outputs``, ``controller_states`` and ``held`` are
-    updated in place so the next call carries on.
+    ``workspace`` is ``(ROVER_WORK_ROWS, 20)`` scratch.  ``noise_draws`` is ``(N, K, 16)``
+    standard normals, or ``(N, K, 0)`` for exact sensors.  ``step_index``, ``states``,
+    ``measured_outputs``, ``controller_states`` and ``held`` are updated in place so the next
+    call carries on.
     """
     n_steps = inputs_out.shape[1]
     noisy = noise_draws.shape[2] > 0
-    for env in prange(states.shape[0]):
-        # Thread-local copies: views into the shared batch arrays would make both cores bump the
-        # same reference count at every step.
-        state = states[env].copy()
-        measured = measured_outputs[env].copy()
-        control = controller_states[env].copy()
-        env_faults = faults[env].copy()
-        env_held = held[env].copy()
-        env_parameters = parameters[env].copy()
-        gains = controller_gains[env].copy()
-        path = waypoints[env].copy()
-        disturbance = disturbances[env].copy()
-        std = noise_std[env].copy()
-        bias = noise_bias[env].copy()
-        env_quantum = quantum[env].copy()
-        draw = np.zeros(N_OUTPUTS if noisy else 0)
-        scratch = np.empty((RK4_SCRATCH_ROWS, N_STATES))
-        next_state = np.empty(N_STATES)
-        derivative = np.empty(N_STATES)
-        command = np.empty(2)
-        applied = np.empty(2)
-        rates = np.empty(N_OUTPUTS)
-        torque_gain = np.empty(N_MOTORS)
-        torque_offset = np.empty(N_MOTORS)
-        load = np.empty(6)
-        for step in range(n_steps):
-            time = step_index[env] * dt
-            controller_step_row(
-                measured, path, n_waypoints[env], gains, env_parameters, dt, control, command
-            )
-            applied[0] = command[0]
-            applied[1] = command[1]
-            apply_faults_row(env_faults, env_held, time, applied, FIRST_INPUT_SLOT)
-            torque_fault_row(env_faults, time, torque_gain, torque_offset)
-            disturbance_row(disturbance, state[YAW], time, load)
-            rk4_step_row(
-                state,
-                applied,
-                torque_gain,
-                torque_offset,
-                load,
-                env_parameters,
-                dt,
-                scratch,
-                next_state,
-            )
-            state[:] = next_state
-            step_index[env] += 1
-            time = step_index[env] * dt
-            for channel in range(draw.shape[0]):
-                draw[channel] = noise_draws[env, step, channel]
-            measure_row(
-                state,
-                time,
-                env_faults,
-                env_held,
-                env_parameters,
-                disturbance,
-                std,
-                bias,
-                env_quantum,
-                draw,
-                torque_gain,
-                torque_offset,
-                load,
-                measured,
-            )
-            # Exact output rates of the true system (faults and disturbance at t_{k+1}).
-            torque_fault_row(env_faults, time, torque_gain, torque_offset)
-            disturbance_row(disturbance, state[YAW], time, load)
-            state_derivative_row(
-                state, applied, torque_gain, torque_offset, load, env_parameters, derivative
-            )
-            for channel in range(N_OUTPUTS):
-                source = OUTPUT_STATE[channel]
-                rates[channel] = derivative[source] if source >= 0 else np.nan
-            apply_fault_rates_row(env_faults, time, rates, 0)
-            inputs_out[env, step, 0] = command[0]
-            inputs_out[env, step, 1] = command[1]
-            for channel in range(N_OUTPUTS):
-                outputs_out[env, step, channel] = measured[channel]
-                rates_out[env, step, channel] = rates[channel]
-            for index in range(N_STATES):
-                true_states_out[env, step, index] = state[index]
-        states[env] = state
-        measured_outputs[env] = measured
-        controller_states[env] = control
-        held[env] = env_held
+    state = states[env]
+    measured = measured_outputs[env]
+    control = controller_states[env]
+    env_faults = faults[env]
+    env_held = held[env]
+    env_parameters = parameters[env]
+    gains = controller_gains[env]
+    path = waypoints[env]
+    disturbance = disturbances[env]
+    std = noise_std[env]
+    bias = noise_bias[env]
+    env_quantum = quantum[env]
+    scratch = workspace[:RK4_SCRATCH_ROWS]
+    next_state = workspace[NEXT_STATE]
+    derivative = workspace[DERIVATIVE]
+    rates = workspace[RATES, :N_OUTPUTS]
+    draw = workspace[DRAW, : N_OUTPUTS if noisy else 0]
+    command = workspace[SMALL_VECTORS, 0:2]
+    applied = workspace[SMALL_VECTORS, 2:4]
+    torque_gain = workspace[SMALL_VECTORS, 4:8]
+    torque_offset = workspace[SMALL_VECTORS, 8:12]
+    load = workspace[SMALL_VECTORS, 12:18]
+    for step in range(n_steps):
+        time = step_index[env] * dt
+        controller_step_row(
+            measured, path, n_waypoints[env], gains, env_parameters, dt, control, command
+        )
+        applied[0] = command[0]
+        applied[1] = command[1]
+        apply_faults_row(env_faults, env_held, time, applied, FIRST_INPUT_SLOT)
+        torque_fault_row(env_faults, time, torque_gain, torque_offset)
+        disturbance_row(disturbance, state[YAW], time, load)
+        rk4_step_row(
+            state,
+            applied,
+            torque_gain,
+            torque_offset,
+            load,
+            env_parameters,
+            dt,
+            scratch,
+            next_state,
+        )
+        for index in range(N_STATES):
+            state[index] = next_state[index]
+        step_index[env] += 1
+        time = step_index[env] * dt
+        for channel in range(draw.shape[0]):
+            draw[channel] = noise_draws[env, step, channel]
+        measure_row(
+            state,
+            time,
+            env_faults,
+            env_held,
+            env_parameters,
+            disturbance,
+            std,
+            bias,
+            env_quantum,
+            draw,
+            torque_gain,
+            torque_offset,
+            load,
+            measured,
+        )
+        # Exact output rates of the true system (faults and disturbance at t_{k+1}).
+        torque_fault_row(env_faults, time, torque_gain, torque_offset)
+        disturbance_row(disturbance, state[YAW], time, load)
+        state_derivative_row(
+            state, applied, torque_gain, torque_offset, load, env_parameters, derivative
+        )
+        for channel in range(N_OUTPUTS):
+            source = OUTPUT_STATE[channel]
+            rates[channel] = derivative[source] if source >= 0 else np.nan
+        apply_fault_rates_row(env_faults, time, rates, 0)
+        inputs_out[env, step, 0] = command[0]
+        inputs_out[env, step, 1] = command[1]
+        for channel in range(N_OUTPUTS):
+            outputs_out[env, step, channel] = measured[channel]
+            rates_out[env, step, channel] = rates[channel]
+        for index in range(N_STATES):
+            true_states_out[env, step, index] = state[index]
+
+
+# Rows of a rover's workspace, each N_STATES wide.
+NEXT_STATE = RK4_SCRATCH_ROWS
+DERIVATIVE = NEXT_STATE + 1
+RATES = DERIVATIVE + 1
+DRAW = RATES + 1
+SMALL_VECTORS = DRAW + 1  # command, applied voltages, torque faults, load
+ROVER_WORK_ROWS = SMALL_VECTORS + 1
+
+
+@allocating_kernel
+def advance_rovers(first_env, stop_env, *arrays):
+    """:func:`advance_rover_env` for rovers ``first_env..stop_env``, sharing one workspace
+    (the per-rover kernel cannot allocate, see :mod:`~rover_fdir_env.jit`)."""
+    workspace = np.empty((ROVER_WORK_ROWS, N_STATES))
+    for env in range(first_env, stop_env):
+        advance_rover_env(env, workspace, *arrays)
 
 
 @dataclass
@@ -339,21 +355,22 @@ class RoverBatch:
         states = self.states[envs]
         controller_states = self.controller_states[envs]
         measured_outputs = self.measured_outputs[envs]
-        with threads_for(len(envs)):
-            reset_rovers(
-                self.start_poses[envs],
-                self.faults[envs],
-                held,
-                self.parameters[envs],
-                self.disturbances[envs],
-                self.noise_std[envs],
-                self.noise_bias[envs],
-                self.quantum[envs],
-                self._draw_noise(1, envs)[:, 0],
-                states,
-                controller_states,
-                measured_outputs,
-            )
+        for_each_env(
+            reset_rovers,
+            len(envs),
+            self.start_poses[envs],
+            self.faults[envs],
+            held,
+            self.parameters[envs],
+            self.disturbances[envs],
+            self.noise_std[envs],
+            self.noise_bias[envs],
+            self.quantum[envs],
+            self._draw_noise(1, envs)[:, 0],
+            states,
+            controller_states,
+            measured_outputs,
+        )
         self.held[envs] = held
         self.states[envs] = states
         self.controller_states[envs] = controller_states
@@ -400,27 +417,28 @@ class RoverBatch:
             rates=np.empty((n, n_steps, N_OUTPUTS)),
             true_states=np.empty((n, n_steps, N_STATES)),
         )
-        with threads_for(self.n_envs):
-            advance_rovers(
-                self.step_index,
-                self.states,
-                self.measured_outputs,
-                self.controller_states,
-                self.faults,
-                self.held,
-                self.parameters,
-                self.controller_gains,
-                self.waypoints,
-                self.n_waypoints,
-                self.disturbances,
-                self.noise_std,
-                self.noise_bias,
-                self.quantum,
-                self._draw_noise(n_steps),
-                self.dt,
-                out.inputs,
-                out.outputs,
-                out.rates,
-                out.true_states,
-            )
+        for_each_env(
+            advance_rovers,
+            self.n_envs,
+            self.step_index,
+            self.states,
+            self.measured_outputs,
+            self.controller_states,
+            self.faults,
+            self.held,
+            self.parameters,
+            self.controller_gains,
+            self.waypoints,
+            self.n_waypoints,
+            self.disturbances,
+            self.noise_std,
+            self.noise_bias,
+            self.quantum,
+            self._draw_noise(n_steps),
+            self.dt,
+            out.inputs,
+            out.outputs,
+            out.rates,
+            out.true_states,
+        )
         return out

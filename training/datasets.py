@@ -50,7 +50,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
-import numba
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -61,6 +60,7 @@ import rover_fdir_env
 from classifiers.signatures import structural_signature
 from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, NO_FAULT, fault_class
 from rover_fdir_env.faults import Fault
+from rover_fdir_env.jit import get_num_threads, num_threads
 from rover_fdir_env.observations import block_means
 from rover_fdir_env.plumbing import (
     check_count,
@@ -279,12 +279,8 @@ def make_shard(config_mapping: dict, shard: int, threads: int | None = None) -> 
     Whoever calls it stores the bytes (:func:`store_shard`), so workers need no shared disk.
     """
     config = DatasetConfig.from_mapping(config_mapping)
-    previous = numba.get_num_threads()
-    numba.set_num_threads(min(threads or previous, previous))
-    try:
+    with num_threads(threads or get_num_threads()):
         table = _shard_table(config, shard)
-    finally:
-        numba.set_num_threads(previous)
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink, compression="zstd")
     return sink.getvalue().to_pybytes()

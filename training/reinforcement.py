@@ -35,7 +35,6 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numba
 import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
@@ -53,6 +52,7 @@ from rover_fdir_env.envs.tasks import (
     DiagnoseReward,
     check_task,
 )
+from rover_fdir_env.jit import num_threads
 from rover_fdir_env.observations import sanitise
 from rover_fdir_env.plumbing import atomic_path, json_ready, reason, replace_checked, write_text
 from rover_fdir_env.scenarios import SamplerConfig
@@ -398,16 +398,14 @@ def train_policy(
     callback = _Progress(config.total_timesteps, config.checkpoint_every, save, progress)
     # One env step is ~0.1 ms of kernel work for the whole batch: spread over threads it costs
     # more in synchronisation than it saves, and torch's policy update wants the other core.
-    threads = numba.get_num_threads()
-    numba.set_num_threads(1)
     try:
-        model.learn(
-            config.total_timesteps,
-            callback=CallbackList([callback, *callbacks]),
-            tb_log_name=config.algorithm,
-        )
+        with num_threads(1):
+            model.learn(
+                config.total_timesteps,
+                callback=CallbackList([callback, *callbacks]),
+                tb_log_name=config.algorithm,
+            )
     finally:
-        numba.set_num_threads(threads)
         callback.bar.close()  # ends the bar's line, so an error prints on a line of its own
     save()
     normaliser = ObservationNormaliser.from_running(venv.obs_rms, OBSERVATION_CLIP)

@@ -13,11 +13,11 @@ import math
 from pathlib import Path
 from typing import Any
 
-import numba
 import torch
 from ray import tune
 from tqdm import tqdm
 
+from rover_fdir_env import set_num_threads
 from training.datasets import EpisodeArrays
 from training.distributed import environment
 from training.trials import REPORTED, SweepConfig, finished_trials, record_trial, run_trial
@@ -59,7 +59,7 @@ def sweep_trial(
         return
     config = SweepConfig.from_mapping(sweep)
     torch.set_num_threads(config.cpus_per_trial)
-    numba.set_num_threads(min(config.cpus_per_trial, numba.config.NUMBA_NUM_THREADS))
+    set_num_threads(config.cpus_per_trial)
     # Arrays from Ray's object store are read-only views; the trial gets its own copies.
     train, validation = (
         dataclasses.replace(a, residuals=a.residuals.copy(), labels=a.labels.copy())
