@@ -46,14 +46,18 @@ def state_variable_filter(order: int, bandwidth: float, dt: float) -> tuple[np.n
 
 
 @inline_kernel
-def filter_step_row(state, transition, input_gain, value) -> None:
-    """One sample of one SVF in place: ``state <- transition @ state + input_gain * value``."""
-    order = state.shape[0]
-    if order == 2:  # the derivative filter: unrolled, it runs on every channel every step
-        first = transition[0, 0] * state[0] + transition[0, 1] * state[1] + input_gain[0] * value
-        state[1] = transition[1, 0] * state[0] + transition[1, 1] * state[1] + input_gain[1] * value
-        state[0] = first
-        return
+def second_order_step_row(state, transition, input_gain, value) -> None:
+    """One sample of an order-2 SVF (the derivative filter) in place:
+    ``state <- transition @ state + input_gain * value``."""
+    first = transition[0, 0] * state[0] + transition[0, 1] * state[1] + input_gain[0] * value
+    state[1] = transition[1, 0] * state[0] + transition[1, 1] * state[1] + input_gain[1] * value
+    state[0] = first
+
+
+@inline_kernel
+def third_order_step_row(state, transition, input_gain, value) -> None:
+    """One sample of an order-3 SVF (the redundancy filter) in place, as
+    :func:`second_order_step_row`."""
     first = transition[0, 0] * state[0] + transition[0, 1] * state[1] + transition[0, 2] * state[2]
     second = transition[1, 0] * state[0] + transition[1, 1] * state[1] + transition[1, 2] * state[2]
     third = transition[2, 0] * state[0] + transition[2, 1] * state[1] + transition[2, 2] * state[2]

@@ -39,7 +39,7 @@ Each written value stays within a factor of two of nominal.
 from __future__ import annotations
 
 from . import redundancy
-from .filters import filter_step_row
+from .filters import third_order_step_row
 from .jit import inline_kernel
 from .parameters import (
     BACK_EMF_CONSTANT,
@@ -143,8 +143,8 @@ def identification_step_row(
     ``redundancy_state`` supplies the filtered encoders (:mod:`~rover_fdir_env.redundancy`);
     ``work`` holds 3 floats.
     """
-    filter_step_row(filters[VOLTAGE_LEFT], transition, input_gain, side_voltage[0])
-    filter_step_row(filters[VOLTAGE_RIGHT], transition, input_gain, side_voltage[1])
+    third_order_step_row(filters[VOLTAGE_LEFT], transition, input_gain, side_voltage[0])
+    third_order_step_row(filters[VOLTAGE_RIGHT], transition, input_gain, side_voltage[1])
     for motor in range(4):
         identification_update_row(
             coefficients,

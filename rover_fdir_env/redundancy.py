@@ -36,7 +36,7 @@ import math
 
 import numpy as np
 
-from .filters import filter_step_row, state_variable_filter
+from .filters import state_variable_filter, third_order_step_row
 from .jit import inline_kernel
 from .model import ACCEL_X, ENCODER, GYRO_Z, N_MOTORS, YAW
 
@@ -99,6 +99,7 @@ TRACK_X = YAW_OBSERVER + 1  # position [m], velocity [m/s], acceleration [m/s^2]
 TRACK_Y = TRACK_X + 1
 JUMPS = TRACK_Y + 1  # accumulated jumps x, y [m], running innovation variance [m^2]
 N_ROWS = JUMPS + 1
+N_FILTER_ROWS = YAW_OBSERVER  # the rows before the observers are the filter bank
 # Layout of the observer gains vector.
 YAW_BANDWIDTH, TRACKER_GAINS, FORGETTING = 0, 1, 4
 
@@ -174,6 +175,24 @@ def _track_row(track, jumps, axis, variance, position, gains, dt) -> float:
 
 
 @inline_kernel
+def _filter_sample(row, measured, world_accel_x, world_accel_y) -> float:
+    """What row ``row`` of the filter bank filters."""
+    if row == POSITION_X:
+        return measured[0]
+    if row == POSITION_Y:
+        return measured[1]
+    if row == YAW_ANGLE:
+        return measured[YAW]
+    if row == YAW_RATE:
+        return measured[GYRO_Z]
+    if row == WORLD_ACCEL_X:
+        return world_accel_x
+    if row == WORLD_ACCEL_Y:
+        return world_accel_y
+    return measured[ENCODER + row - ENCODERS]
+
+
+@inline_kernel
 def redundant_estimates_row(
     states, transition, input_gain, gains, measured, time, dt, estimate, filtered
 ) -> None:
@@ -188,16 +207,11 @@ def redundant_estimates_row(
     sin_yaw = math.sin(measured[YAW])
     accel_x = measured[ACCEL_X]
     accel_y = measured[ACCEL_X + 1]
-    filter_step_row(states[POSITION_X], transition, input_gain, measured[0])
-    filter_step_row(states[POSITION_Y], transition, input_gain, measured[1])
-    filter_step_row(states[YAW_ANGLE], transition, input_gain, measured[YAW])
-    filter_step_row(states[YAW_RATE], transition, input_gain, measured[GYRO_Z])
     world_accel_x = cos_yaw * accel_x - sin_yaw * accel_y
     world_accel_y = sin_yaw * accel_x + cos_yaw * accel_y
-    filter_step_row(states[WORLD_ACCEL_X], transition, input_gain, world_accel_x)
-    filter_step_row(states[WORLD_ACCEL_Y], transition, input_gain, world_accel_y)
-    for motor in range(N_MOTORS):
-        filter_step_row(states[ENCODERS + motor], transition, input_gain, measured[ENCODER + motor])
+    for row in range(N_FILTER_ROWS):  # one loop: the filter is inlined once, not ten times
+        sample = _filter_sample(row, measured, world_accel_x, world_accel_y)
+        third_order_step_row(states[row], transition, input_gain, sample)
     # Accelerations: world frame (filtered) back into the body frame at the filtered heading.
     cos_yaw = math.cos(states[YAW_ANGLE, 0])
     sin_yaw = math.sin(states[YAW_ANGLE, 0])

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from . import identification, redundancy
-from .filters import filter_step_row, state_variable_filter
+from .filters import second_order_step_row, state_variable_filter
 from .identification import apply_coefficients_row, identification_step_row
 from .integrators import RK4_SCRATCH_ROWS, rk4_step_row
 from .invsim import (
@@ -446,7 +446,7 @@ def advance_suite_env(
                     sample = measured[channel]
                 else:
                     sample = side_voltage[channel - N_OUTPUTS]
-                filter_step_row(
+                second_order_step_row(
                     filter_state[channel],
                     derivative_transition,
                     derivative_input_gain,
