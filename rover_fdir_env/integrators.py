@@ -31,27 +31,22 @@ def rk4_step_row(
 ) -> None:
     """Advance one rover by ``dt`` seconds; ``scratch`` is a ``(5, 20)`` work array.
 
-    ``state_out`` may not alias ``state``.
+    ``state_out`` may not alias ``state``.  The stages loop over one call of the (inlined)
+    right-hand side, so it is compiled once rather than four times.
     """
-    k1, k2, k3, k4, stage = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4]
-    state_derivative_row(
-        state, side_voltage, torque_gain, torque_offset, disturbance, parameters, k1
-    )
+    stage = scratch[4]
     for i in range(N_STATES):
-        stage[i] = state[i] + 0.5 * dt * k1[i]
-    state_derivative_row(
-        stage, side_voltage, torque_gain, torque_offset, disturbance, parameters, k2
-    )
-    for i in range(N_STATES):
-        stage[i] = state[i] + 0.5 * dt * k2[i]
-    state_derivative_row(
-        stage, side_voltage, torque_gain, torque_offset, disturbance, parameters, k3
-    )
-    for i in range(N_STATES):
-        stage[i] = state[i] + dt * k3[i]
-    state_derivative_row(
-        stage, side_voltage, torque_gain, torque_offset, disturbance, parameters, k4
-    )
+        stage[i] = state[i]
+    for k in range(4):
+        slope = scratch[k]
+        state_derivative_row(
+            stage, side_voltage, torque_gain, torque_offset, disturbance, parameters, slope
+        )
+        if k < 3:  # the next stage's point: t + dt/2, t + dt/2, t + dt
+            fraction = 0.5 if k < 2 else 1.0
+            for i in range(N_STATES):
+                stage[i] = state[i] + fraction * dt * slope[i]
+    k1, k2, k3, k4 = scratch[0], scratch[1], scratch[2], scratch[3]
     for i in range(N_STATES):
         state_out[i] = state[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
