@@ -325,17 +325,20 @@ def suite_step_time(
     return best_of(repeats, run) / (n_envs * n_steps)
 
 
-def env_step_time(n_envs: int, n_steps: int, repeats: int) -> float:
+def env_step_time(n_envs: int, n_steps: int, repeats: int, steps_per_call: int = 10) -> float:
     """Seconds per 10 ms env-step of the whole closed loop: controller, faulted true rover,
-    sensors, forward model and both InvSim modules (``DiagnosedRover.advance``)."""
-    scenarios = batch_scenarios(n_envs, n_steps * KERNEL_STEP + 1.0)
-    best = np.inf
-    for _ in range(repeats + 1):  # the first is the warm-up
-        rover = DiagnosedRover(scenarios, SuiteConfig())
-        start = time.perf_counter()
-        rover.advance(n_steps)
-        best = min(best, time.perf_counter() - start)
-    return best / (n_envs * n_steps)
+    sensors, forward model and both InvSim modules (``DiagnosedRover.advance``), called a
+    0.1 s decision period at a time as the vector env does."""
+    calls = max(1, n_steps // steps_per_call)
+    scenarios = batch_scenarios(n_envs, (repeats + 1) * calls * steps_per_call * KERNEL_STEP)
+    rover = DiagnosedRover(scenarios, SuiteConfig())
+    rover.advance(steps_per_call)  # its buffers
+
+    def run():
+        for _ in range(calls):
+            rover.advance(steps_per_call)
+
+    return best_of(repeats, run) / (n_envs * calls * steps_per_call)
 
 
 def batch_bytes(n_envs: int, decision_steps: int = 10) -> tuple[float, float]:

@@ -50,9 +50,8 @@ from .model import (
     SURGE,
     YAW,
     batch_rows,
+    derivative_and_outputs_row,
     motor_derivative_row,
-    sensor_outputs_row,
-    state_derivative_row,
 )
 from .timing import KERNEL_STEP
 
@@ -182,9 +181,9 @@ def driving_quantities_row(
 ):
     """The module's two driving quantities of the nominal model at ``state``.
 
-    Only what the channels need is evaluated: the sensor model for accelerometer channels (every
-    other sensor reads a state directly), and for rates the motor subsystem alone when every rate
-    is an encoder's (the motors do not depend on the body), else the whole right-hand side.
+    Only what the channels need is evaluated: the motor subsystem alone when every channel is an
+    encoder's (the motors do not depend on the body), else the right-hand side and the sensor
+    model together, which share the body force.
     """
     outputs = work[0, :N_OUTPUTS]
     derivative = work[1]
@@ -194,10 +193,10 @@ def driving_quantities_row(
         channel = int(module[CHANNEL_0 + j])
         reads_accelerometer |= OUTPUT_STATE[channel] < 0
         needs_body_rates |= module[ORDER_0 + j] == 1 and OUTPUT_STATE[channel] < SPEED
-    if reads_accelerometer:
-        sensor_outputs_row(state, zeros4, zeros4, zeros6, parameters, outputs)
-    if needs_body_rates:
-        state_derivative_row(state, side_voltage, zeros4, zeros4, zeros6, parameters, derivative)
+    if reads_accelerometer or needs_body_rates:  # one body force serves both
+        derivative_and_outputs_row(
+            state, side_voltage, zeros4, zeros4, zeros6, parameters, derivative, outputs
+        )
     elif module[ORDER_0] + module[ORDER_1] > 0:
         motor_derivative_row(state, side_voltage, parameters, derivative)
     for j in range(2):

@@ -254,13 +254,10 @@ def motor_derivative_row(state, side_voltage, parameters, derivative_out) -> Non
 
 
 @inline_kernel
-def state_derivative_row(
-    state, side_voltage, torque_gain, torque_offset, disturbance, parameters, derivative_out
-) -> None:
-    """d(state)/dt of one rover (eqs 9-18) for the (left, right) voltages [V]."""
-    force_x, force_y, force_z, moment_x, moment_y, moment_z = body_force_moment(
-        state, torque_gain, torque_offset, disturbance, parameters
-    )
+def rigid_body_derivative_row(state, forces, parameters, derivative_out) -> None:
+    """The first 12 state rates (eqs 9-12) under the body force and moment ``forces``
+    (:func:`body_force_moment`)."""
+    force_x, force_y, force_z, moment_x, moment_y, moment_z = forces
     roll, pitch, yaw = state[ATTITUDE], state[ATTITUDE + 1], state[ATTITUDE + 2]
     u, v, w = state[VELOCITY], state[VELOCITY + 1], state[VELOCITY + 2]
     p, q, r = state[RATE], state[RATE + 1], state[RATE + 2]
@@ -291,19 +288,15 @@ def state_derivative_row(
     derivative_out[9] = 0.0
     derivative_out[10] = 0.0
 
-    motor_derivative_row(state, side_voltage, parameters, derivative_out)
-
 
 @inline_kernel
-def sensor_outputs_row(state, torque_gain, torque_offset, disturbance, parameters, output_out):
-    """The 16 fault-free, noise-free sensor readings of one rover (eqs 19-22).
+def outputs_from_force_row(state, forces, parameters, output_out) -> None:
+    """The 16 sensor readings (eqs 19-22) under the body force ``forces``.
 
     The accelerometer gives specific force ``F/m - g R_BW z_W`` (not dv/dt); at rest on the plane
     it reads (0, 0, -g) with z down.  Gyros give body rates, encoders the motor speeds.
     """
-    force_x, force_y, force_z, _, _, _ = body_force_moment(
-        state, torque_gain, torque_offset, disturbance, parameters
-    )
+    force_x, force_y, force_z = forces[0], forces[1], forces[2]
     roll, pitch = state[ATTITUDE], state[ATTITUDE + 1]
     gravity = parameters[GRAVITY]
     mass = parameters[MASS]
@@ -318,6 +311,42 @@ def sensor_outputs_row(state, torque_gain, torque_offset, disturbance, parameter
         output_out[GYRO + axis] = state[RATE + axis]
     for motor in range(N_MOTORS):
         output_out[ENCODER + motor] = state[SPEED + motor]
+
+
+@inline_kernel
+def state_derivative_row(
+    state, side_voltage, torque_gain, torque_offset, disturbance, parameters, derivative_out
+) -> None:
+    """d(state)/dt of one rover (eqs 9-18) for the (left, right) voltages [V]."""
+    forces = body_force_moment(state, torque_gain, torque_offset, disturbance, parameters)
+    rigid_body_derivative_row(state, forces, parameters, derivative_out)
+    motor_derivative_row(state, side_voltage, parameters, derivative_out)
+
+
+@inline_kernel
+def sensor_outputs_row(state, torque_gain, torque_offset, disturbance, parameters, output_out):
+    """The 16 fault-free, noise-free sensor readings of one rover (eqs 19-22)."""
+    forces = body_force_moment(state, torque_gain, torque_offset, disturbance, parameters)
+    outputs_from_force_row(state, forces, parameters, output_out)
+
+
+@inline_kernel
+def derivative_and_outputs_row(
+    state,
+    side_voltage,
+    torque_gain,
+    torque_offset,
+    disturbance,
+    parameters,
+    derivative_out,
+    output_out,
+) -> None:
+    """:func:`state_derivative_row` and :func:`sensor_outputs_row` of one state, sharing the
+    body force (the costliest part of each)."""
+    forces = body_force_moment(state, torque_gain, torque_offset, disturbance, parameters)
+    rigid_body_derivative_row(state, forces, parameters, derivative_out)
+    motor_derivative_row(state, side_voltage, parameters, derivative_out)
+    outputs_from_force_row(state, forces, parameters, output_out)
 
 
 def batch_rows(values, n: int, width: int) -> np.ndarray:

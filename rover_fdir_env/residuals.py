@@ -663,8 +663,28 @@ class ResidualSuite:
         outputs: np.ndarray,
         rates: np.ndarray | None = None,
         record_estimates: bool = False,
+        out: SuiteOutput | None = None,
     ) -> SuiteOutput:
-        """Consume ``K`` steps: inputs ``(N, K, 2)``, outputs and rates ``(N, K, 16)``."""
+        """Consume ``K`` steps: inputs ``(N, K, 2)``, outputs and rates ``(N, K, 16)``.
+
+        ``out``: arrays of :meth:`output_buffers` to write into instead of fresh ones (a caller
+        that steps over and over saves their allocation and page faults every call).
+        """
+        out, arguments = self.kernel_arguments(inputs, outputs, rates, record_estimates, out)
+        for_each_env(advance_suite, self.n_envs, len(self.record_names), *arguments)
+        self.finish(out)
+        return out
+
+    def kernel_arguments(
+        self,
+        inputs: np.ndarray,
+        outputs: np.ndarray,
+        rates: np.ndarray | None,
+        record_estimates: bool,
+        out: SuiteOutput | None,
+    ) -> tuple[SuiteOutput, tuple]:
+        """The output arrays, and the arrays :func:`advance_suite_env` takes after its scratch
+        (:meth:`advance` checks and assembles them here)."""
         if not self._is_reset:
             raise RuntimeError("call ResidualSuite.reset() before stepping it")
         inputs = np.ascontiguousarray(inputs, dtype=np.float64)
@@ -684,14 +704,15 @@ class ResidualSuite:
                 )
             rates = np.zeros_like(outputs)
         rates = np.ascontiguousarray(rates, dtype=np.float64)
+        if out is None:
+            out = self.output_buffers(k, record_estimates)
+        elif out.residuals.shape[:2] != (n, k) or (out.estimates is not None) != record_estimates:
+            raise ValueError(f"out must hold {k} steps of {n} envs, estimates {record_estimates}")
         n_estimators = len(self.record_names)
-        residuals = np.empty((n, k, self.n_residuals))
-        diagnostics = np.empty((n, k, len(self.module_names), N_DIAGNOSTICS))
-        estimates = np.empty((n, k if record_estimates else 0, n_estimators, N_VARIABLES))
-        for_each_env(
-            advance_suite,
-            self.n_envs,
-            n_estimators,
+        estimates = out.estimates
+        if estimates is None:
+            estimates = np.empty((n, 0, n_estimators, N_VARIABLES))
+        return out, (
             inputs,
             outputs,
             rates,
@@ -715,13 +736,26 @@ class ResidualSuite:
             self._identification_steps,
             self.config.dt,
             self.table,
-            residuals,
-            diagnostics,
+            out.residuals,
+            out.diagnostics,
             estimates,
         )
-        if k:
-            self.last_diagnostics[:] = diagnostics[:, -1]
-        return SuiteOutput(residuals, diagnostics, estimates if record_estimates else None)
+
+    def finish(self, out: SuiteOutput) -> None:
+        """What :meth:`advance` does after the kernel ran."""
+        if out.residuals.shape[1]:
+            self.last_diagnostics[:] = out.diagnostics[:, -1]
+
+    def output_buffers(self, n_steps: int, record_estimates: bool = False) -> SuiteOutput:
+        """Fresh arrays for what :meth:`advance` returns for ``n_steps`` steps."""
+        n = self.n_envs
+        return SuiteOutput(
+            residuals=np.empty((n, n_steps, self.n_residuals)),
+            diagnostics=np.empty((n, n_steps, len(self.module_names), N_DIAGNOSTICS)),
+            estimates=np.empty((n, n_steps, len(self.record_names), N_VARIABLES))
+            if record_estimates
+            else None,
+        )
 
     def step(
         self,

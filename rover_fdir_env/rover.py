@@ -43,8 +43,8 @@ from .model import (
     OUTPUT_STATE,
     POSITION,
     YAW,
+    derivative_and_outputs_row,
     sensor_outputs_row,
-    state_derivative_row,
 )
 from .parameters import N_PARAMETERS
 from .scenarios import Scenario
@@ -72,6 +72,15 @@ def measure_row(
     torque_fault_row(faults, time, work4a, work4b)
     disturbance_row(disturbance_spec, state[YAW], time, load)
     sensor_outputs_row(state, work4a, work4b, load, parameters, output_out)
+    corrupt_outputs_row(time, faults, held, noise_std, noise_bias, quantum, noise_draw, output_out)
+
+
+@kernel
+def corrupt_outputs_row(
+    time, faults, held, noise_std, noise_bias, quantum, noise_draw, output_out
+) -> None:
+    """True readings ``output_out`` as the sensors give them: bias + noise, quantisation, then
+    output faults."""
     if noise_draw.shape[0] > 0:
         for channel in range(N_OUTPUTS):
             value = (
@@ -213,28 +222,14 @@ def advance_rover_env(
         time = step_index[env] * dt
         for channel in range(draw.shape[0]):
             draw[channel] = noise_draws[env, step, channel]
-        measure_row(
-            state,
-            time,
-            env_faults,
-            env_held,
-            env_parameters,
-            disturbance,
-            std,
-            bias,
-            env_quantum,
-            draw,
-            torque_gain,
-            torque_offset,
-            load,
-            measured,
-        )
-        # Exact output rates of the true system (faults and disturbance at t_{k+1}).
+        # The readings and the exact output rates of the true system at t_{k+1} (one body force
+        # serves both; measure_row is the same without the rates).
         torque_fault_row(env_faults, time, torque_gain, torque_offset)
         disturbance_row(disturbance, state[YAW], time, load)
-        state_derivative_row(
-            state, applied, torque_gain, torque_offset, load, env_parameters, derivative
+        derivative_and_outputs_row(
+            state, applied, torque_gain, torque_offset, load, env_parameters, derivative, measured
         )
+        corrupt_outputs_row(time, env_faults, env_held, std, bias, env_quantum, draw, measured)
         for channel in range(N_OUTPUTS):
             source = OUTPUT_STATE[channel]
             rates[channel] = derivative[source] if source >= 0 else np.nan
@@ -401,6 +396,16 @@ class RoverBatch:
             self.quantum[env] = scenario.noise.quantum_vector()
         self.noisy = not all(s.noise.is_silent for s in self.scenarios)
 
+    def measurement_buffers(self, n_steps: int) -> Measurements:
+        """Fresh arrays for what ``n_steps`` steps of this batch emit."""
+        n = self.n_envs
+        return Measurements(
+            inputs=np.empty((n, n_steps, 2)),
+            outputs=np.empty((n, n_steps, N_OUTPUTS)),
+            rates=np.empty((n, n_steps, N_OUTPUTS)),
+            true_states=np.empty((n, n_steps, N_STATES)),
+        )
+
     def _draw_noise(self, n_steps: int, envs: np.ndarray | None = None) -> np.ndarray:
         """Standard normals ``(len(envs), n_steps, 16)`` from each env's stream (default: all)."""
         envs = np.arange(self.n_envs) if envs is None else envs
@@ -408,18 +413,22 @@ class RoverBatch:
             return np.zeros((len(envs), n_steps, 0))
         return np.stack([self._noise_rngs[e].standard_normal((n_steps, N_OUTPUTS)) for e in envs])
 
-    def advance(self, n_steps: int) -> Measurements:
-        """Run every rover ``n_steps`` control periods further."""
-        n = self.n_envs
-        out = Measurements(
-            inputs=np.empty((n, n_steps, 2)),
-            outputs=np.empty((n, n_steps, N_OUTPUTS)),
-            rates=np.empty((n, n_steps, N_OUTPUTS)),
-            true_states=np.empty((n, n_steps, N_STATES)),
-        )
-        for_each_env(
-            advance_rovers,
-            self.n_envs,
+    def advance(self, n_steps: int, out: Measurements | None = None) -> Measurements:
+        """Run every rover ``n_steps`` control periods further.
+
+        ``out``: arrays of :meth:`measurement_buffers` to write into (a caller that steps
+        over and over saves allocating, and the page faults of, fresh ones every call).
+        """
+        out = out or self.measurement_buffers(n_steps)
+        for_each_env(advance_rovers, self.n_envs, *self.kernel_arguments(n_steps, out))
+        return out
+
+    def kernel_arguments(self, n_steps: int, out: Measurements) -> tuple:
+        """The arrays :func:`advance_rover_env` takes after its workspace, for ``n_steps``
+        steps written into ``out``."""
+        if out.inputs.shape != (self.n_envs, n_steps, 2):
+            raise ValueError(f"out must hold {n_steps} steps of {self.n_envs} rovers")
+        return (
             self.step_index,
             self.states,
             self.measured_outputs,
@@ -441,4 +450,3 @@ class RoverBatch:
             out.rates,
             out.true_states,
         )
-        return out

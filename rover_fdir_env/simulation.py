@@ -11,10 +11,19 @@ from .disturbances import Disturbance
 from .faults import Fault
 from .guidance import DEFAULT_PATH
 from .invsim import DIAGNOSTIC_NAMES
+from .jit import allocating_kernel, for_each_env
 from .model import N_OUTPUTS, N_STATES
 from .noise import SensorNoise
-from .residuals import VARIABLE_NAMES, ResidualSuite, SuiteConfig, SuiteOutput
-from .rover import Measurements, RoverBatch
+from .residuals import (
+    N_VARIABLES,
+    SUITE_WORK_ROWS,
+    VARIABLE_NAMES,
+    ResidualSuite,
+    SuiteConfig,
+    SuiteOutput,
+    advance_suite_env,
+)
+from .rover import ROVER_WORK_ROWS, Measurements, RoverBatch, advance_rover_env
 from .scenarios import Scenario
 from .timing import KERNEL_STEP, steps_in
 
@@ -84,6 +93,29 @@ class Run:
         return self.scenario.faults[fault_index].value(self.time)
 
 
+N_ROVER_ARGUMENTS = 20
+"""How many of :func:`advance_diagnosed`'s arrays are the rovers'."""
+
+
+@allocating_kernel
+def advance_diagnosed(first_env, stop_env, n_records, *arrays):
+    """Each env's rover and then its suite, envs ``first_env..stop_env`` one after another.
+
+    One env's measurements go from the rover to its suite while they are still in the core's
+    cache; stepping every rover first and every suite after would write and read back the whole
+    batch's (about 4 MB for 1024 envs a decision period).  ``arrays`` are
+    ``RoverBatch.kernel_arguments`` then ``ResidualSuite.kernel_arguments``.
+    """
+    rover_workspace = np.empty((ROVER_WORK_ROWS, N_STATES))
+    suite_workspace = np.empty((SUITE_WORK_ROWS, N_STATES))
+    values = np.empty((n_records, N_VARIABLES))
+    rover_arrays = arrays[:N_ROVER_ARGUMENTS]
+    suite_arrays = arrays[N_ROVER_ARGUMENTS:]
+    for env in range(first_env, stop_env):
+        advance_rover_env(env, rover_workspace, *rover_arrays)
+        advance_suite_env(env, suite_workspace, values, *suite_arrays)
+
+
 class DiagnosedRover:
     """Rovers in closed loop and the residual suite that watches them, reset and stepped as one.
 
@@ -101,6 +133,8 @@ class DiagnosedRover:
             self.rovers.measured_outputs,
             parameters=np.stack([s.parameters.to_vector() for s in scenarios]),
         )
+        self._buffers: tuple[Measurements, SuiteOutput] | None = None
+        self._buffers_key: tuple[int, bool] | None = None
 
     def reset_envs(self, envs: np.ndarray, scenarios: Sequence[Scenario]) -> None:
         """New episodes on rows ``envs`` (one scenario each); the other rows carry on."""
@@ -115,11 +149,35 @@ class DiagnosedRover:
     def advance(
         self, n_steps: int, record_estimates: bool = False
     ) -> tuple[Measurements, SuiteOutput]:
-        """``n_steps`` kernel steps of every rover, and the suite's residuals for them."""
-        measured = self.rovers.advance(n_steps)
-        result = self.suite.advance(
-            measured.inputs, measured.outputs, measured.rates, record_estimates
+        """``n_steps`` kernel steps of every rover, and the suite's residuals for them.
+
+        The arrays returned are this object's buffers, written again by the next call of the
+        same length: a vector env steps a thousand rovers every decision, and fresh arrays cost
+        their page faults every time (about a third of the step at 10 kernel steps a call).
+        Copy what must outlive the next call.
+        """
+        key = (n_steps, record_estimates)
+        if self._buffers_key != key:
+            self._buffers = (
+                self.rovers.measurement_buffers(n_steps),
+                self.suite.output_buffers(n_steps, record_estimates),
+            )
+            self._buffers_key = key
+        measured, result = self._buffers
+        rover_arguments = self.rovers.kernel_arguments(n_steps, measured)
+        result, suite_arguments = self.suite.kernel_arguments(
+            measured.inputs, measured.outputs, measured.rates, record_estimates, result
         )
+        if len(rover_arguments) != N_ROVER_ARGUMENTS:
+            raise AssertionError("advance_diagnosed splits its arrays at N_ROVER_ARGUMENTS")
+        for_each_env(
+            advance_diagnosed,
+            len(self.rovers.scenarios),
+            len(self.suite.record_names),
+            *rover_arguments,
+            *suite_arguments,
+        )
+        self.suite.finish(result)
         return measured, result
 
 
