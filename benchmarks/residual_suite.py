@@ -1,21 +1,28 @@
-"""Benchmark: the compiled closed loop + residual suite against a scipy solve_ivp baseline.
+"""Benchmark: the compiled closed loop and residual suite against two per-env baselines.
 
-Prints, each beside a baseline on the same model in the same process, with the ratio:
+Prints, each beside the baselines run on the same model in the same process, with the ratio:
 
-* simulated seconds per wall second for one 30 s episode (``simulate``);
-* simulated env-seconds per wall second for a batch of episodes (``simulate_batch``, 1024 by
-  default);
-* the time of one 10 ms residual-suite step per env, in microseconds (``ResidualSuite.advance``
-  on recorded measurements: forward model + both Genisa InvSim modules + the residual table).
+* one 30 s episode (``simulate``), in ms, on all threads and on one;
+* the time per 10 ms env-step, in microseconds, of ``simulate_batch`` (1024 episodes by default,
+  with the ``Run`` records it builds) and of the closed loop alone (``DiagnosedRover.advance``,
+  called a 0.1 s decision period at a time as the vector env does: controller, faulted true
+  rover, sensors, forward model and both Genisa InvSim modules), on all threads and on one;
+* one residual-suite step per env on recorded measurements (the paper's suite and the robust
+  one);
+* the bytes per env of the batch state and of what a 0.1 s call returns, and what 100,000 envs
+  take.
 
-Baseline: the same right-hand side (``model.state_derivative`` for one env, no second copy of
-the equations) stepped by ``scipy.integrate.solve_ivp`` (RK45, rtol 1e-10, atol 1e-12, the test
-suite's reference settings) over every 10 ms step: once for the true rover, once for the forward
-model, and, for each InvSim module, inside a damped Newton-Raphson on the held voltages with a
-forward-difference Jacobian (each evaluation one solve_ivp integration).  The controller is the
-library's compiled one.  The baseline runs only a short stretch (``--baseline-seconds``) and is
-extrapolated linearly: to 30 s for the episode, and to the batch by running its envs one after
-another (solve_ivp has no batch axis).  All library timings are warm (compiled first).
+Baselines, each one env at a time in Python, checked against the library's input residuals:
+
+* ``numpy RK4``: what a careful user writes without this library, the model's equations in plain
+  numpy (``NumpyBaseline``), one fixed RK4 step per 10 ms, Newton-Raphson with a forward-
+  difference Jacobian at every iteration;
+* ``solve_ivp``: the accuracy reference, the library's right-hand side stepped by
+  ``scipy.integrate.solve_ivp`` (RK45, rtol 1e-10, atol 1e-12, the test suite's settings).
+
+The controller is the library's compiled one in both.  They run a short stretch
+(``--baseline-seconds``) and are extrapolated linearly, to 30 s for the episode.  Library
+timings are warm (compiled first) and the best of ``repeats``.
 
     NUMBA_NUM_THREADS=2 .venv/bin/python benchmarks/residual_suite.py [--batch N] [--quick]
 """

@@ -1,10 +1,19 @@
 """How every compiled kernel of the package is built.
 
-``kernel`` compiles with numba's on-disk cache and numpy's error model (a float division by zero
-gives inf or NaN instead of raising, so the hot loops carry no exception checks; the kernels guard
-their own singular cases).  ``inline_kernel`` also inlines the function into its callers at
-numba-IR level: calls between separately compiled functions cost tens of nanoseconds each, as
-much as the small model functions themselves, so the right-hand side and its helpers are inlined.
+Three decorators, all with numba's on-disk cache and numpy's error model (a float division by
+zero gives inf or NaN instead of raising, so the hot loops carry no exception checks; the kernels
+guard their own singular cases):
+
+* ``kernel``: the compute kernels.  They run without numba's reference counting
+  (``_nrt=False``) and so cannot allocate: every array view in a hot loop otherwise paid two
+  atomic reference-count updates, and a slice assignment (``a[:] = b``) a temporary copy, about
+  a third of the suite's time under ``perf``.  Without the runtime both are compile errors, so
+  none can creep back.  They release the GIL.
+* ``allocating_kernel``: the thin shells that allocate a block's scratch (or a helper's
+  outputs) and call a ``kernel`` per env.
+* ``inline_kernel``: inlined into its callers at numba-IR level, for the right-hand side and its
+  helpers, which are as small as a call.  Each inlined copy is compiled again, so a kernel calls
+  them from one place where it can (a loop over the RK4 stages, over the filter bank).
 
 numba's cache tracks only the file that defines each function, so a change in a callee in another
 file would reuse stale machine code.  The cache folder is therefore keyed by a hash of every

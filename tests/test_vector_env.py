@@ -346,12 +346,16 @@ def test_gymnasium_vector_wrappers_take_the_native_env() -> None:
 
 
 def test_async_vector_env_forks_safely() -> None:
-    """``make_vec(..., vectorization_mode="async")`` forks workers after building one env to
-    read its spaces; building runs no kernel, so the children's thread pools start clean.  Run
-    in a fresh interpreter: this test process has run the kernels already."""
+    """``make_vec(..., vectorization_mode="async")`` forks its workers, here from a process that
+    has stepped a vector env on two kernel threads first (numba's OpenMP layer, which the kernels
+    no longer use, aborted such children).  A fresh interpreter, so that is known to be so."""
     script = (
         "import gymnasium as gym, numpy as np, rover_fdir_env\n"
         "if __name__ == '__main__':\n"
+        "    rover_fdir_env.set_num_threads(2)\n"
+        "    warm = gym.make_vec('RoverFDIR-v0', 4, vectorization_mode='vector_entry_point')\n"
+        "    warm.reset(seed=1)\n"
+        "    warm.step(np.zeros(4, dtype=np.int64))\n"
         "    envs = gym.make_vec('RoverFDIR-v0', num_envs=2, vectorization_mode='async',\n"
         "                        duration=2.0, onset=(1.0, 1.5))\n"
         "    envs.reset(seed=0)\n"

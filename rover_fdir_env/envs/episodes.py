@@ -194,10 +194,8 @@ class EpisodeBatch:
 
     @property
     def rover(self) -> DiagnosedRover:
-        """The rovers and their suite, built when first needed: building runs the compiled
-        kernels, which start numba's thread pool, and a process that forks after that (as
-        Gymnasium's ``AsyncVectorEnv`` does after building one env to read its spaces) would
-        abort in the child (GNU OpenMP is not fork-safe)."""
+        """The rovers and their suite, built when first needed: an env built only to read its
+        spaces (Gymnasium's ``AsyncVectorEnv`` builds one in the parent) costs no simulation."""
         if self._rover is None:
             self._rover = DiagnosedRover(self._placeholder, self._suite_config)
         return self._rover

@@ -1,0 +1,124 @@
+"""How the batch kernels run: threads, forks, scratch buffers and the motor-only Genisa step.
+
+Every env is computed by one thread from its own arrays, so results must not depend on the
+thread count; the threads are Python's, so a process that has stepped a batch may fork.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rover_fdir_env import (
+    SamplerConfig,
+    ScenarioSampler,
+    get_num_threads,
+    num_threads,
+    set_num_threads,
+    simulate_batch,
+)
+from rover_fdir_env.integrators import RK4_SCRATCH_ROWS, motor_rk4_step_row, rk4_step_row
+from rover_fdir_env.model import CURRENT, N_STATES
+from rover_fdir_env.parameters import RoverParameters
+from rover_fdir_env.residuals import SuiteConfig
+from rover_fdir_env.rover import RoverBatch
+from rover_fdir_env.simulation import DiagnosedRover
+
+
+def sampled(n: int, duration: float = 2.0) -> list:
+    sampler = ScenarioSampler(SamplerConfig(duration=duration, onset=(1.0, duration / 2)))
+    return [sampler.sample(100 + i) for i in range(n)]
+
+
+def test_results_do_not_depend_on_the_thread_count() -> None:
+    """Three noisy, mismatched episodes (uneven blocks on two threads) give bit-identical runs
+    on one thread and on two."""
+    scenarios = sampled(3)
+    with num_threads(1):
+        serial = simulate_batch(scenarios)
+    previous = get_num_threads()
+    set_num_threads(2)
+    try:
+        threaded = simulate_batch(scenarios)
+    finally:
+        set_num_threads(previous)
+    for one, two in zip(serial, threaded, strict=True):
+        assert np.array_equal(one.residuals, two.residuals, equal_nan=True)
+        assert np.array_equal(one.true_states, two.true_states)
+    assert np.abs(serial[0].residuals).max() > 0.0  # the comparison is live
+
+
+@pytest.mark.parametrize("bad", [0, -2, 1.5, "2"])
+def test_set_num_threads_rejects_bad_counts(bad) -> None:
+    with pytest.raises(ValueError, match="number of threads must be a positive integer"):
+        set_num_threads(bad)
+    assert get_num_threads() >= 1
+
+
+def test_a_process_that_stepped_a_batch_can_fork() -> None:
+    """The parent runs the kernels on two threads, then forks a worker that simulates too and
+    returns the same residuals (numba's OpenMP layer aborted such children).  A fresh interpreter,
+    so the parent's threads are known to have started."""
+    script = (
+        "import multiprocessing as mp, numpy as np\n"
+        "from rover_fdir_env import Scenario, set_num_threads, simulate_batch\n"
+        "def run(_):\n"
+        "    scenarios = [Scenario(duration=1.0, seed=s) for s in range(3)]\n"
+        "    return simulate_batch(scenarios)[2].residuals\n"
+        "if __name__ == '__main__':\n"
+        "    set_num_threads(2)\n"
+        "    parent = run(0)\n"
+        "    with mp.get_context('fork').Pool(1) as pool:\n"
+        "        child = pool.map(run, [0])[0]\n"
+        "    print(np.array_equal(parent, child, equal_nan=True))\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=300
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.strip() == "True"
+
+
+def test_motor_step_equals_the_whole_state_step_on_the_motors() -> None:
+    """The motor-only RK4 step Genisa's encoder module iterates with gives the motor states of
+    the whole-state step bit for bit, and leaves the other entries alone."""
+    rng = np.random.default_rng(4)
+    parameters = RoverParameters().to_vector()
+    zeros4, zeros6 = np.zeros(4), np.zeros(6)
+    scratch = np.empty((RK4_SCRATCH_ROWS, N_STATES))
+    for _ in range(20):
+        state = rng.normal(size=N_STATES)
+        state[2:5] = 0.0
+        voltage = rng.uniform(-12.0, 12.0, size=2)
+        whole = np.empty(N_STATES)
+        rk4_step_row(state, voltage, zeros4, zeros4, zeros6, parameters, 0.01, scratch, whole)
+        motors = np.full(N_STATES, 7.0)
+        motor_rk4_step_row(state, voltage, parameters, 0.01, scratch, motors)
+        assert np.array_equal(motors[CURRENT:], whole[CURRENT:])
+        assert (motors[:CURRENT] == 7.0).all()
+        assert not np.array_equal(whole[CURRENT:], state[CURRENT:])
+
+
+def test_diagnosed_rover_reuses_its_step_buffers() -> None:
+    """``DiagnosedRover.advance`` writes the next call of the same length into the arrays it
+    returned (documented), a call of another length into new ones; the standalone parts
+    refuse an ``out`` of the wrong size."""
+    rover = DiagnosedRover(sampled(2), SuiteConfig.for_measurements(True))
+    measured, result = rover.advance(10)
+    first = result.residuals.copy()
+    again, again_result = rover.advance(10)
+    assert again is measured and again_result is result
+    assert not np.array_equal(first, result.residuals)  # overwritten by the later steps
+    other, _ = rover.advance(5)
+    assert other is not measured and other.inputs.shape[1] == 5
+    with pytest.raises(ValueError, match="out must hold 3 steps of 2 rovers"):
+        rover.rovers.advance(3, out=measured)
+    batch = RoverBatch(sampled(2))
+    with pytest.raises(ValueError, match="out must hold 4 steps of 2 envs"):
+        rover.suite.advance(
+            measured.inputs[:, :4], measured.outputs[:, :4], measured.rates[:, :4], out=result
+        )
+    assert batch.advance(3).inputs.shape == (2, 3, 2)
