@@ -14,6 +14,7 @@ the model-free estimator and of the motor identification (``SuiteConfig.redundan
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -25,8 +26,16 @@ from .jit import inline_kernel
 def state_variable_filter(order: int, bandwidth: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """``(A, B)`` of the order-``order`` SVF ``w^n / (s + w)^n`` at bandwidth [rad/s], step dt [s].
 
-    State ``k`` (0-based) is the filtered ``k``-th derivative of the input.
+    State ``k`` (0-based) is the filtered ``k``-th derivative of the input.  Fresh arrays each
+    call; the matrix exponential behind them is computed once per setting (it was a tenth of a
+    30 s ``simulate()``).
     """
+    transition, input_gain = _discretised(int(order), float(bandwidth), float(dt))
+    return transition.copy(), input_gain.copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _discretised(order: int, bandwidth: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
     if order < 1:
         raise ValueError(f"a state-variable filter needs order >= 1, got {order!r}")
     if not (math.isfinite(bandwidth) and bandwidth > 0.0 and math.isfinite(dt) and dt > 0.0):

@@ -37,6 +37,7 @@ discretised exactly for a zero-order-held input; InvSim then matches filtered qu
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass, field, replace
@@ -275,6 +276,12 @@ def residual_table(config: SuiteConfig) -> tuple[tuple[str, ...], np.ndarray]:
     names = tuple(r[0] for r in rows)
     table = np.array([r[1:] for r in rows], dtype=np.int64)
     return names, table
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_residual_table(config: SuiteConfig) -> tuple[tuple[str, ...], np.ndarray]:
+    """:func:`residual_table` once per config: a suite is built for every batch and episode."""
+    return residual_table(config)
 
 
 def parse_residual_name(name: str) -> tuple[str, str, str, str]:
@@ -554,7 +561,8 @@ class ResidualSuite:
         if int(n_envs) != n_envs or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
         self.n_envs = int(n_envs)
-        self.names, self.table = residual_table(self.config)  # rows index record_names
+        self.names, table = _cached_residual_table(self.config)  # rows index record_names
+        self.table = table.copy()
         self.estimator_names = self.config.estimator_names
         self.record_names = self.config.record_names
         self.module_names = tuple(m.name for m in self.config.modules)
