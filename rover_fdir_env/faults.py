@@ -258,7 +258,7 @@ def apply_faults_row(faults, held, time, values, first_slot) -> None:
             values[channel] += _profile_offset(row, time)
 
 
-@kernel
+@inline_kernel
 def apply_fault_rates_row(faults, time, rates, first_slot) -> None:
     """Apply the faults' effect on the time derivatives of the signals in ``rates`` (in place)."""
     for row_index in range(faults.shape[0]):

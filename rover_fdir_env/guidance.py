@@ -156,7 +156,7 @@ def reset_controller_row(initial_yaw: float, controller_state) -> None:
     controller_state[HEADING_REF] = initial_yaw
 
 
-@kernel
+@inline_kernel
 def controller_step_row(
     measured_output, waypoints, n_waypoints, gains, parameters, dt, controller_state, voltage_out
 ) -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .jit import allocating_kernel, kernel
+from .jit import allocating_kernel, inline_kernel, kernel
 from .model import (
     CURRENT,
     N_MOTORS,
@@ -51,7 +51,7 @@ def rk4_step_row(
         state_out[i] = state[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
-@kernel
+@inline_kernel
 def motor_rk4_step_row(state, side_voltage, parameters, dt, scratch, state_out) -> None:
     """:func:`rk4_step_row` of the motor states alone (currents and speeds); the others in
     ``state_out`` are left as they are.

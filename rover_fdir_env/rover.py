@@ -34,7 +34,7 @@ from .guidance import (
     reset_controller_row,
 )
 from .integrators import RK4_SCRATCH_ROWS, rk4_step_row
-from .jit import allocating_kernel, for_each_env, kernel
+from .jit import allocating_kernel, for_each_env, inline_kernel, kernel
 from .model import (
     ATTITUDE,
     N_MOTORS,
@@ -75,7 +75,7 @@ def measure_row(
     corrupt_outputs_row(time, faults, held, noise_std, noise_bias, quantum, noise_draw, output_out)
 
 
-@kernel
+@inline_kernel
 def corrupt_outputs_row(
     time, faults, held, noise_std, noise_bias, quantum, noise_draw, output_out
 ) -> None:
