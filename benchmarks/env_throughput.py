@@ -23,12 +23,11 @@ import time
 from collections.abc import Callable
 
 import gymnasium as gym
-import numba
 import numpy as np
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 import rover_fdir_env  # noqa: F401  (registers RoverFDIR-v0)
-from rover_fdir_env import ResidualSuite, ScenarioSampler
+from rover_fdir_env import ResidualSuite, ScenarioSampler, get_num_threads
 from rover_fdir_env.envs import RoverFDIRVectorEnv
 from rover_fdir_env.rover import RoverBatch
 from rover_fdir_env.timing import KERNEL_STEP
@@ -118,7 +117,7 @@ def main() -> None:
     print(
         f"RoverFDIR-v0 throughput, decision period {DECISION_PERIOD} s "
         f"({round(DECISION_PERIOD / KERNEL_STEP)} kernel steps), "
-        f"numba threads {numba.get_num_threads()}, "
+        f"kernel threads {get_num_threads()}, "
         f"declare rate {args.declare_rate}"
     )
     print(f"{'':<26}{'envs':>6}{'env steps/s':>14}{'sim s/s':>14}{'vs kernel':>11}{'overhead':>11}")

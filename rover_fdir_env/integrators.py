@@ -27,21 +27,37 @@ RK4_SCRATCH_ROWS = 5
 
 @kernel
 def rk4_step_row(
-    state, side_voltage, torque_gain, torque_offset, disturbance, parameters, dt, scratch, state_out
+    state,
+    side_voltage,
+    torque_gain,
+    torque_offset,
+    disturbance,
+    parameters,
+    dt,
+    scratch,
+    state_out,
+    body_slope_known=False,
 ) -> None:
     """Advance one rover by ``dt`` seconds; ``scratch`` is a ``(5, 20)`` work array.
 
     ``state_out`` may not alias ``state``.  The stages loop over one call of the (inlined)
     right-hand side, so it is compiled once rather than four times.
+
+    ``body_slope_known``: ``scratch[0]`` already holds the first slope's body entries from a
+    step of this same ``state`` (under any voltages: the body's rates do not depend on them),
+    so only the motors' are computed.  Genisa steps one state under several voltages.
     """
     stage = scratch[4]
     for i in range(N_STATES):
         stage[i] = state[i]
     for k in range(4):
         slope = scratch[k]
-        state_derivative_row(
-            stage, side_voltage, torque_gain, torque_offset, disturbance, parameters, slope
-        )
+        if k == 0 and body_slope_known:
+            motor_derivative_row(stage, side_voltage, parameters, slope)
+        else:
+            state_derivative_row(
+                stage, side_voltage, torque_gain, torque_offset, disturbance, parameters, slope
+            )
         if k < 3:  # the next stage's point: t + dt/2, t + dt/2, t + dt
             fraction = 0.5 if k < 2 else 1.0
             for i in range(N_STATES):

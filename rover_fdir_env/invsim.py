@@ -243,12 +243,23 @@ def reads_motors_only(module) -> bool:
 
 @kernel
 def _mismatch(
-    state, side_voltage, module, parameters, dt, target, work, next_state_out, mismatch_out
+    state,
+    side_voltage,
+    module,
+    parameters,
+    dt,
+    target,
+    work,
+    next_state_out,
+    mismatch_out,
+    body_slope_known,
 ) -> None:
     """One RK4 step from ``state`` under ``side_voltage``; mismatch of the driving quantities.
 
     For a module that reads the motors only, only the motor states are stepped (the others in
     ``next_state_out`` are left as they are; :func:`genisa_step_row` completes the state once).
+    ``body_slope_known``: an earlier call of this Genisa step left the body's first RK4 slope in
+    ``work`` (see :func:`~rover_fdir_env.integrators.rk4_step_row`).
     """
     zeros4 = work[ZEROS, :N_MOTORS]
     zeros6 = work[ZEROS, N_MOTORS : N_MOTORS + 6]
@@ -267,6 +278,7 @@ def _mismatch(
             dt,
             work[:RK4_SCRATCH_ROWS],
             next_state_out,
+            body_slope_known,
         )
     driving_quantities_row(
         next_state_out,
@@ -286,7 +298,8 @@ def _mismatch(
 def _jacobian(
     state, side_voltage, module, parameters, dt, target, base_mismatch, step, work, jacobian_out
 ) -> None:
-    """Forward-difference Jacobian of the mismatch with respect to the two voltages."""
+    """Forward-difference Jacobian of the mismatch with respect to the two voltages (at a state
+    that :func:`_mismatch` has stepped already in this Genisa step)."""
     probe_voltage = work[NEWTON, 2:4]
     probe_mismatch = work[NEWTON, 4:6]
     for j in range(2):
@@ -303,6 +316,7 @@ def _jacobian(
             work,
             work[PROBE_STATE],
             probe_mismatch,
+            True,
         )
         jacobian_out[0, j] = (probe_mismatch[0] - base_mismatch[0]) / step
         jacobian_out[1, j] = (probe_mismatch[1] - base_mismatch[1]) / step
@@ -341,7 +355,9 @@ def genisa_step_row(
 
     voltage_out[0] = min(max(guess[0], -bound), bound)
     voltage_out[1] = min(max(guess[1], -bound), bound)
-    _mismatch(state, voltage_out, module, parameters, dt, target, work, next_state_out, mismatch)
+    _mismatch(
+        state, voltage_out, module, parameters, dt, target, work, next_state_out, mismatch, False
+    )
     error = max(abs(mismatch[0]), abs(mismatch[1]))
     fresh = False
     if math.isnan(jacobian[0, 0]):
@@ -384,7 +400,7 @@ def genisa_step_row(
         previous_0 = mismatch[0]
         previous_1 = mismatch[1]
         _mismatch(
-            state, voltage_out, module, parameters, dt, target, work, next_state_out, mismatch
+            state, voltage_out, module, parameters, dt, target, work, next_state_out, mismatch, True
         )
         new_error = max(abs(mismatch[0]), abs(mismatch[1]))
         fresh = False
