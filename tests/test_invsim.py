@@ -33,10 +33,13 @@ def turning_state():
 
 def newton_jacobian(state, voltage, module, pvec, step):
     """The Jacobian Newton computes (and refreshes when Broyden updates stop helping): invsim's
-    own forward-difference routine."""
-    # Two identical rows: the same batch-kernel variant as scipy's probes (saves a compile).
-    pair = np.stack([state, state]), np.stack([voltage, voltage])
-    base = one_step_driving_quantities(*pair, module, pvec)[0]
+    own forward-difference routine, after the mismatch at the base voltage as Genisa does (the
+    probes reuse that step's first body slope)."""
+    work = np.zeros((invsim.N_GENISA_WORK_ROWS, model.N_STATES))
+    base = np.empty(2)
+    invsim._mismatch(
+        state, voltage, module.to_vector(), pvec, DT, np.zeros(2), work, np.empty(20), base, False
+    )
     out = np.empty((2, 2))
     invsim._jacobian(
         state.copy(),
@@ -47,7 +50,7 @@ def newton_jacobian(state, voltage, module, pvec, step):
         np.zeros(2),
         base.copy(),
         step,
-        np.zeros((invsim.N_GENISA_WORK_ROWS, model.N_STATES)),
+        work,
         out,
     )
     return out
