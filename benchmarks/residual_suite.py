@@ -403,6 +403,7 @@ def main() -> None:
     simulate_batch(batch_scenarios(2, 1.0))
     suite_step_time(2, 10, 1)
     suite_step_time(2, 10, 1, ROBUST)
+    NumpyBaseline(fault_onset=1.0).step(0)  # the compiled controller the baselines call
     print(f"  compile / warm-up: {time.perf_counter() - t:.1f} s (not counted)")
     print(
         f"  kernel threads: {threads} (NUMBA_NUM_THREADS="
@@ -495,10 +496,10 @@ def main() -> None:
     print()
     print(
         "  env-step: controller, faulted true rover, sensors, forward model and both InvSim "
-        "modules (DiagnosedRover.advance over"
+        f"modules (DiagnosedRover.advance, {steps} steps"
     )
     print(
-        f"            {steps} steps, best of {repeats}); suite step: forward model and both "
+        f"            in 0.1 s calls, best of {repeats}); suite step: forward model and both "
         "InvSim modules on recorded measurements"
     )
     print(
