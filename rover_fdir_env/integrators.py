@@ -36,23 +36,26 @@ def rk4_step_row(
     dt,
     scratch,
     state_out,
-    body_slope_known=False,
+    body_slope_known=0.0,
 ) -> None:
     """Advance one rover by ``dt`` seconds; ``scratch`` is a ``(5, 20)`` work array.
 
     ``state_out`` may not alias ``state``.  The stages loop over one call of the (inlined)
     right-hand side, so it is compiled once rather than four times.
 
-    ``body_slope_known``: ``scratch[0]`` already holds the first slope's body entries from a
-    step of this same ``state`` (under any voltages: the body's rates do not depend on them),
-    so only the motors' are computed.  Genisa steps one state under several voltages.
+    ``body_slope_known`` (1.0 or 0.0): ``scratch[0]`` already holds the first slope's body
+    entries from a step of this same ``state`` (under any voltages: the body's rates do not
+    depend on them), so only the motors' are computed; Genisa steps one state under several
+    voltages.  A float, not a bool: numba compiles a version of a kernel for each bool literal
+    it is called with.  So there are two: the default (the branch folded away) and Genisa's,
+    called with a runtime value.
     """
     stage = scratch[4]
     for i in range(N_STATES):
         stage[i] = state[i]
     for k in range(4):
         slope = scratch[k]
-        if k == 0 and body_slope_known:
+        if k == 0 and body_slope_known != 0.0:
             motor_derivative_row(stage, side_voltage, parameters, slope)
         else:
             state_derivative_row(

@@ -258,8 +258,8 @@ def _mismatch(
 
     For a module that reads the motors only, only the motor states are stepped (the others in
     ``next_state_out`` are left as they are; :func:`genisa_step_row` completes the state once).
-    ``body_slope_known``: an earlier call of this Genisa step left the body's first RK4 slope in
-    ``work`` (see :func:`~rover_fdir_env.integrators.rk4_step_row`).
+    ``body_slope_known`` (1.0 or 0.0): an earlier call of this Genisa step left the body's first
+    RK4 slope in ``work`` (see :func:`~rover_fdir_env.integrators.rk4_step_row`).
     """
     zeros4 = work[ZEROS, :N_MOTORS]
     zeros6 = work[ZEROS, N_MOTORS : N_MOTORS + 6]
@@ -316,7 +316,7 @@ def _jacobian(
             work,
             work[PROBE_STATE],
             probe_mismatch,
-            True,
+            1.0,
         )
         jacobian_out[0, j] = (probe_mismatch[0] - base_mismatch[0]) / step
         jacobian_out[1, j] = (probe_mismatch[1] - base_mismatch[1]) / step
@@ -356,7 +356,7 @@ def genisa_step_row(
     voltage_out[0] = min(max(guess[0], -bound), bound)
     voltage_out[1] = min(max(guess[1], -bound), bound)
     _mismatch(
-        state, voltage_out, module, parameters, dt, target, work, next_state_out, mismatch, False
+        state, voltage_out, module, parameters, dt, target, work, next_state_out, mismatch, 0.0
     )
     error = max(abs(mismatch[0]), abs(mismatch[1]))
     fresh = False
@@ -400,7 +400,7 @@ def genisa_step_row(
         previous_0 = mismatch[0]
         previous_1 = mismatch[1]
         _mismatch(
-            state, voltage_out, module, parameters, dt, target, work, next_state_out, mismatch, True
+            state, voltage_out, module, parameters, dt, target, work, next_state_out, mismatch, 1.0
         )
         new_error = max(abs(mismatch[0]), abs(mismatch[1]))
         fresh = False

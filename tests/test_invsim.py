@@ -38,7 +38,7 @@ def newton_jacobian(state, voltage, module, pvec, step):
     work = np.zeros((invsim.N_GENISA_WORK_ROWS, model.N_STATES))
     base = np.empty(2)
     invsim._mismatch(
-        state, voltage, module.to_vector(), pvec, DT, np.zeros(2), work, np.empty(20), base, False
+        state, voltage, module.to_vector(), pvec, DT, np.zeros(2), work, np.empty(20), base, 0.0
     )
     out = np.empty((2, 2))
     invsim._jacobian(
