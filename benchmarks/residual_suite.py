@@ -49,6 +49,7 @@ from rover_fdir_env.guidance import N_CONTROLLER_STATES, controller_step_row, re
 from rover_fdir_env.invsim import ENCODER_MODULE, IMU_MODULE, NewtonSettings
 from rover_fdir_env.model import (
     MAX_SIN_SLIP,
+    N_OUTPUTS,
     N_STATES,
     OUTPUT_NAMES,
     sensor_outputs,
@@ -350,7 +351,8 @@ def env_step_time(n_envs: int, n_steps: int, repeats: int, steps_per_call: int =
 
 def batch_bytes(n_envs: int, decision_steps: int = 10) -> tuple[float, float]:
     """Bytes per env: the batch state that persists between calls (every array of the rovers
-    and their robust suite), and the buffers one call of ``decision_steps`` steps returns."""
+    and their robust suite, without the noise drawn ahead, which is capped for the whole batch),
+    and the buffers one call of ``decision_steps`` steps returns."""
     rover = DiagnosedRover(batch_scenarios(n_envs, 1.0), ROBUST)
     persistent = sum(
         a.nbytes
@@ -502,10 +504,12 @@ def main() -> None:
         f"            in 0.1 s calls, best of {repeats}); suite step: forward model and both "
         "InvSim modules on recorded measurements"
     )
+    noise_ahead = 10 * N_OUTPUTS * 8  # a noisy env's normals for one 0.1 s call, at the least
     print(
         f"  memory: {persistent_bytes:,.0f} bytes per env of batch state, {returned_bytes:,.0f} "
-        f"per env returned by a 0.1 s call; 100,000 envs: "
-        f"{(persistent_bytes + returned_bytes) * 1e5 / 2**30:.2f} GiB"
+        f"per env returned by a 0.1 s call, noise drawn ahead up to 32 MiB a batch (at least "
+        f"{noise_ahead:,} per env); 100,000 envs: "
+        f"{(persistent_bytes + returned_bytes + noise_ahead) * 1e5 / 2**30:.2f} GiB"
     )
     for name, (baseline, step_wall, suite_wall, agreement) in baselines.items():
         print(

@@ -99,3 +99,60 @@ class SensorNoise:
         for group, channels in _GROUPS.items():
             vector[channels] = getattr(self, group + suffix)
         return vector
+
+
+class NormalStreams:
+    """Standard normals from one ``numpy.random.Generator`` per env, drawn a block at a time.
+
+    :meth:`draw` gives exactly what drawing each call's rows from each env's generator would
+    (numpy's generators give the same sequence whatever the size of each draw), but only the
+    envs whose block has run out cost a Python-level draw: drawing ``(10, 16)`` from each of
+    1024 generators took 5.7 ms, about half the kernel time of a 0.1 s step of those envs.
+    The blocks of all envs together take at most ``max_bytes`` (more only while one call asks
+    for more steps than a block holds).
+    """
+
+    def __init__(self, n_envs: int, width: int, max_bytes: int = 32 * 2**20) -> None:
+        self.width = width
+        block = max(1, max_bytes // (n_envs * width * 8))
+        self._generators: list[np.random.Generator | None] = [None] * n_envs
+        self._blocks = np.empty((n_envs, block, width))
+        self._next = np.zeros(n_envs, dtype=np.int64)  # first unread row of each env's block
+        self._end = np.zeros(n_envs, dtype=np.int64)  # rows drawn into it
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes the blocks take."""
+        return self._blocks.nbytes
+
+    def restart(self, env: int, generator: np.random.Generator) -> None:
+        """Env ``env`` reads ``generator`` from now on (what it had drawn ahead is dropped)."""
+        self._generators[env] = generator
+        self._next[env] = self._end[env] = 0
+
+    def draw(self, n_steps: int, envs: np.ndarray) -> np.ndarray:
+        """The next ``n_steps`` rows of each env in ``envs``: ``(len(envs), n_steps, width)``."""
+        if n_steps > self._blocks.shape[1]:
+            self._grow(n_steps)
+        for env in envs[self._next[envs] + n_steps > self._end[envs]]:
+            self._top_up(env)
+        rows = self._next[envs][:, None] + np.arange(n_steps)
+        self._next[envs] += n_steps
+        return self._blocks[envs[:, None], rows]
+
+    def _top_up(self, env: int) -> None:
+        """Move env ``env``'s unread rows to the front and fill the rest of its block."""
+        unread = self._end[env] - self._next[env]
+        block = self._blocks[env]
+        block[:unread] = block[self._next[env] : self._end[env]].copy()
+        block[unread:] = self._generators[env].standard_normal((len(block) - unread, self.width))
+        self._next[env], self._end[env] = 0, len(block)
+
+    def _grow(self, n_steps: int) -> None:
+        """Blocks of ``n_steps`` rows, keeping every env's unread rows."""
+        grown = np.empty((len(self._generators), n_steps, self.width))
+        for env in range(len(self._generators)):
+            unread = self._end[env] - self._next[env]
+            grown[env, :unread] = self._blocks[env, self._next[env] : self._end[env]]
+            self._next[env], self._end[env] = 0, unread
+        self._blocks = grown

@@ -46,6 +46,7 @@ from .model import (
     derivative_and_outputs_row,
     sensor_outputs_row,
 )
+from .noise import NormalStreams
 from .parameters import N_PARAMETERS
 from .scenarios import Scenario
 from .timing import KERNEL_STEP
@@ -319,7 +320,7 @@ class RoverBatch:
         self.measured_outputs = np.zeros((n, N_OUTPUTS))
         self.step_index = np.zeros(n, dtype=np.int64)
         self.noise_bias = np.zeros((n, N_OUTPUTS))
-        self._noise_rngs: list[np.random.Generator | None] = [None] * n
+        self.noise_streams = NormalStreams(n, N_OUTPUTS)
         self.reset_envs(np.arange(n), self.scenarios)
 
     def reset(self) -> None:
@@ -344,7 +345,7 @@ class RoverBatch:
             self.noise_bias[env] = scenario.noise.bias_std_vector() * bias_rng.standard_normal(
                 N_OUTPUTS
             )
-            self._noise_rngs[env] = np.random.default_rng(noise_seed)
+            self.noise_streams.restart(env, np.random.default_rng(noise_seed))
         self.step_index[envs] = 0
         held = self.held[envs]
         states = self.states[envs]
@@ -411,7 +412,7 @@ class RoverBatch:
         envs = np.arange(self.n_envs) if envs is None else envs
         if not self.noisy:
             return np.zeros((len(envs), n_steps, 0))
-        return np.stack([self._noise_rngs[e].standard_normal((n_steps, N_OUTPUTS)) for e in envs])
+        return self.noise_streams.draw(n_steps, envs)
 
     def advance(self, n_steps: int, out: Measurements | None = None) -> Measurements:
         """Run every rover ``n_steps`` control periods further.

@@ -22,6 +22,7 @@ from rover_fdir_env import (
 )
 from rover_fdir_env.integrators import RK4_SCRATCH_ROWS, motor_rk4_step_row, rk4_step_row
 from rover_fdir_env.model import CURRENT, N_STATES
+from rover_fdir_env.noise import NormalStreams
 from rover_fdir_env.parameters import RoverParameters
 from rover_fdir_env.residuals import SuiteConfig
 from rover_fdir_env.rover import RoverBatch
@@ -122,3 +123,22 @@ def test_diagnosed_rover_reuses_its_step_buffers() -> None:
             measured.inputs[:, :4], measured.outputs[:, :4], measured.rates[:, :4], out=result
         )
     assert batch.advance(3).inputs.shape == (2, 3, 2)
+
+
+def test_noise_streams_give_what_each_generator_gives_directly() -> None:
+    """Blocks drawn ahead (small here, so calls top them up, outgrow them and restart envs)
+    hand out each env's standard normals in the order its own generator gives them."""
+    streams = NormalStreams(3, 16, max_bytes=3 * 4 * 16 * 8)  # 4 rows a block
+    direct = {}
+    for env in range(3):
+        streams.restart(env, np.random.default_rng(env))
+        direct[env] = np.random.default_rng(env)
+    for n_steps, envs in [(1, [0, 1, 2]), (3, [0, 2]), (2, [0, 1, 2]), (7, [1]), (4, [0, 1, 2])]:
+        envs = np.array(envs)
+        got = streams.draw(n_steps, envs)
+        assert got.shape == (len(envs), n_steps, 16)
+        for row, env in enumerate(envs):
+            assert np.array_equal(got[row], direct[env].standard_normal((n_steps, 16)))
+        if n_steps == 7:  # a restarted env reads its new generator from its first number
+            streams.restart(2, np.random.default_rng(99))
+            direct[2] = np.random.default_rng(99)
