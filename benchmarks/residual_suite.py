@@ -360,7 +360,7 @@ def batch_bytes(n_envs: int, decision_steps: int = 10) -> tuple[float, float]:
         for a in vars(part).values()
         if isinstance(a, np.ndarray)
     )
-    measured, result = rover.advance(decision_steps)
+    measured, result = rover.advance(decision_steps, mean_block=decision_steps)  # as the env
     returned = sum(a.nbytes for a in vars(measured).values()) + sum(
         a.nbytes for a in vars(result).values() if isinstance(a, np.ndarray)
     )

@@ -365,6 +365,7 @@ def advance_suite_env(
     derivative_filtered = redundant + 1
     redundancy_filtered = redundant + 2
     record = estimates_out.shape[1] > 0
+    block = n_steps // max(residuals_out.shape[1], 1)  # steps averaged into a residual row
     env_parameters = parameters[env]
     forward_state = forward_states[env]
     states = module_states[env]
@@ -500,13 +501,24 @@ def advance_suite_env(
             _fill_model_variables(
                 next_state, voltage, env_parameters, zeros4, zeros6, values[2 + module]
             )
+        # Each output row is the mean of ``block`` steps (1: every step), summed in step order
+        # and divided once, as numpy's mean over the steps would.
+        out_row = step // block
+        first = step % block == 0
+        last = step % block == block - 1
         for row in range(table.shape[0]):
             estimate, reference, variable = (
                 table[row, 0],
                 table[row, 1],
                 table[row, 2],
             )
-            residuals_out[env, step, row] = values[estimate, variable] - values[reference, variable]
+            value = values[estimate, variable] - values[reference, variable]
+            if first:
+                residuals_out[env, out_row, row] = value
+            else:
+                residuals_out[env, out_row, row] += value
+            if last and block > 1:
+                residuals_out[env, out_row, row] /= block
         if record:
             for estimator in range(n_estimators + 2):
                 for variable in range(N_VARIABLES):
@@ -714,7 +726,12 @@ class ResidualSuite:
         rates = np.ascontiguousarray(rates, dtype=np.float64)
         if out is None:
             out = self.output_buffers(k, record_estimates)
-        elif out.residuals.shape[:2] != (n, k) or (out.estimates is not None) != record_estimates:
+        elif (
+            out.diagnostics.shape[:2] != (n, k)
+            or out.residuals.shape[0] != n
+            or k % max(out.residuals.shape[1], 1) != 0
+            or (out.estimates is not None) != record_estimates
+        ):
             raise ValueError(f"out must hold {k} steps of {n} envs, estimates {record_estimates}")
         n_estimators = len(self.record_names)
         estimates = out.estimates
@@ -751,14 +768,23 @@ class ResidualSuite:
 
     def finish(self, out: SuiteOutput) -> None:
         """What :meth:`advance` does after the kernel ran."""
-        if out.residuals.shape[1]:
+        if out.diagnostics.shape[1]:
             self.last_diagnostics[:] = out.diagnostics[:, -1]
 
-    def output_buffers(self, n_steps: int, record_estimates: bool = False) -> SuiteOutput:
-        """Fresh arrays for what :meth:`advance` returns for ``n_steps`` steps."""
+    def output_buffers(
+        self, n_steps: int, record_estimates: bool = False, mean_block: int = 1
+    ) -> SuiteOutput:
+        """Fresh arrays for what :meth:`advance` returns for ``n_steps`` steps.
+
+        ``mean_block``: the residuals come as means of that many consecutive steps, ``(N,
+        n_steps // mean_block, R)`` (what the env observes; every 10 ms row of a 100,000-env
+        batch took 0.6 GiB).
+        """
+        if mean_block < 1 or n_steps % mean_block:
+            raise ValueError(f"mean_block must divide n_steps ({n_steps}), got {mean_block!r}")
         n = self.n_envs
         return SuiteOutput(
-            residuals=np.empty((n, n_steps, self.n_residuals)),
+            residuals=np.empty((n, n_steps // mean_block, self.n_residuals)),
             diagnostics=np.empty((n, n_steps, len(self.module_names), N_DIAGNOSTICS)),
             estimates=np.empty((n, n_steps, len(self.record_names), N_VARIABLES))
             if record_estimates

@@ -134,7 +134,7 @@ class DiagnosedRover:
             parameters=np.stack([s.parameters.to_vector() for s in scenarios]),
         )
         self._buffers: tuple[Measurements, SuiteOutput] | None = None
-        self._buffers_key: tuple[int, bool] | None = None
+        self._buffers_key: tuple[int, bool, int] | None = None
 
     def reset_envs(self, envs: np.ndarray, scenarios: Sequence[Scenario]) -> None:
         """New episodes on rows ``envs`` (one scenario each); the other rows carry on."""
@@ -147,20 +147,21 @@ class DiagnosedRover:
         )
 
     def advance(
-        self, n_steps: int, record_estimates: bool = False
+        self, n_steps: int, record_estimates: bool = False, mean_block: int = 1
     ) -> tuple[Measurements, SuiteOutput]:
-        """``n_steps`` kernel steps of every rover, and the suite's residuals for them.
+        """``n_steps`` kernel steps of every rover, and the suite's residuals for them (means of
+        ``mean_block`` steps, see ``ResidualSuite.output_buffers``).
 
         The arrays returned are this object's buffers, written again by the next call of the
         same length: a vector env steps a thousand rovers every decision, and fresh arrays cost
         their page faults every time (about a third of the step at 10 kernel steps a call).
         Copy what must outlive the next call.
         """
-        key = (n_steps, record_estimates)
+        key = (n_steps, record_estimates, mean_block)
         if self._buffers_key != key:
             self._buffers = (
                 self.rovers.measurement_buffers(n_steps),
-                self.suite.output_buffers(n_steps, record_estimates),
+                self.suite.output_buffers(n_steps, record_estimates, mean_block),
             )
             self._buffers_key = key
         measured, result = self._buffers

@@ -23,6 +23,7 @@ from rover_fdir_env import (
 from rover_fdir_env.integrators import RK4_SCRATCH_ROWS, motor_rk4_step_row, rk4_step_row
 from rover_fdir_env.model import CURRENT, N_STATES
 from rover_fdir_env.noise import NormalStreams
+from rover_fdir_env.observations import block_means
 from rover_fdir_env.parameters import RoverParameters
 from rover_fdir_env.residuals import SuiteConfig
 from rover_fdir_env.rover import RoverBatch
@@ -142,3 +143,20 @@ def test_noise_streams_give_what_each_generator_gives_directly() -> None:
         if n_steps == 7:  # a restarted env reads its new generator from its first number
             streams.restart(2, np.random.default_rng(99))
             direct[2] = np.random.default_rng(99)
+
+
+def test_kernel_block_means_equal_the_means_of_every_step() -> None:
+    """``mean_block`` (what the env observes) gives bit for bit the means of the 10 ms rows,
+    as ``block_means`` computes them offline; a block that does not divide the steps is
+    refused."""
+    scenarios = sampled(3)
+    config = SuiteConfig.for_measurements(True)
+    every_step, averaged = DiagnosedRover(scenarios, config), DiagnosedRover(scenarios, config)
+    for _ in range(15):
+        _, rows = every_step.advance(10)
+        _, means = averaged.advance(10, mean_block=5)
+        assert means.residuals.shape == (3, 2, rows.residuals.shape[2])
+        assert np.array_equal(block_means(rows.residuals, 5), means.residuals, equal_nan=True)
+    assert np.abs(means.residuals).max() > 0.0
+    with pytest.raises(ValueError, match="mean_block must divide n_steps"):
+        averaged.advance(10, mean_block=3)

@@ -2,8 +2,9 @@
 
 One :class:`~rover_fdir_env.simulation.DiagnosedRover` (the rovers and their residual suite)
 holds every episode; a decision step advances all of them ``decision_period / dt`` kernel steps
-in one call, keeps the mean residual vector of each over that period
-(:func:`~rover_fdir_env.observations.block_means`, sanitised), and scores the actions by the
+in one call, keeps the mean residual vector of each over that period (the kernel averages it,
+as :func:`~rover_fdir_env.observations.block_means` does offline; sanitised), and scores the
+actions by the
 task's rule and reward (:mod:`rover_fdir_env.envs.tasks`).  Episodes restart row by row
 (:meth:`EpisodeBatch.start`), so a vector env autoresets without rebuilding the batch.
 """
@@ -20,7 +21,7 @@ import numpy as np
 
 from ..diagnosis import CORRECT, FALSE_ALARM, WRONG_CLASS, step_outcomes
 from ..fault_classes import FAULT_CLASSES, NO_FAULT, fault_class
-from ..observations import block_means, sanitise
+from ..observations import sanitise
 from ..residuals import ResidualSuite, SuiteConfig
 from ..scenarios import SAMPLER_FIELDS, SamplerConfig, Scenario, ScenarioSampler
 from ..simulation import DiagnosedRover
@@ -281,8 +282,9 @@ class EpisodeBatch:
         returns the non-finite and clipped counts of each row's new entries."""
         non_finite = np.zeros(self.n_envs, dtype=np.int64)
         clipped = np.zeros(self.n_envs, dtype=np.int64)
-        measured, result = self.rover.advance(self.steps_per_decision)
-        values, bad, big = sanitise(block_means(result.residuals, self.steps_per_decision)[:, 0])
+        steps = self.steps_per_decision
+        measured, result = self.rover.advance(steps, mean_block=steps)  # the kernel's means
+        values, bad, big = sanitise(result.residuals[:, 0])
         non_finite[rows] = bad[rows]
         clipped[rows] = big[rows]
         self.decisions[rows] += 1
