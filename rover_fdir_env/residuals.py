@@ -59,7 +59,7 @@ from .invsim import (
     genisa_step_row,
     measured_quantities_row,
 )
-from .jit import allocating_kernel, for_each_env, kernel
+from .jit import allocating_kernel, for_each_env, inline_kernel, kernel
 from .model import (
     INPUT_NAMES,
     N_MOTORS,
@@ -538,6 +538,12 @@ SMALL_VECTORS_ROW = FILTERED_RATE_ROW + 1  # voltage, target, guess, previous, R
 SUITE_WORK_ROWS = SMALL_VECTORS_ROW + 1
 
 
+@inline_kernel
+def suite_scratch(n_records):
+    """The scratch :func:`advance_suite_env` takes after ``env``: ``(workspace, values)``."""
+    return np.empty((SUITE_WORK_ROWS, N_STATES)), np.empty((n_records, N_VARIABLES))
+
+
 @allocating_kernel
 def advance_suite(first_env, stop_env, n_records, *arrays):
     """:func:`advance_suite_env` for envs ``first_env..stop_env``, sharing one workspace.
@@ -545,8 +551,7 @@ def advance_suite(first_env, stop_env, n_records, *arrays):
     The per-env kernel runs without numba's reference counting (see :mod:`~rover_fdir_env.jit`),
     so it cannot allocate: this shell allocates its scratch, once per block of envs.
     """
-    workspace = np.empty((SUITE_WORK_ROWS, N_STATES))
-    values = np.empty((n_records, N_VARIABLES))
+    workspace, values = suite_scratch(n_records)
     for env in range(first_env, stop_env):
         advance_suite_env(env, workspace, values, *arrays)
 

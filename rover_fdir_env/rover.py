@@ -253,11 +253,17 @@ SMALL_VECTORS = DRAW + 1  # command, applied voltages, torque faults, load
 ROVER_WORK_ROWS = SMALL_VECTORS + 1
 
 
+@inline_kernel
+def rover_scratch():
+    """The workspace :func:`advance_rover_env` takes after ``env``."""
+    return np.empty((ROVER_WORK_ROWS, N_STATES))
+
+
 @allocating_kernel
 def advance_rovers(first_env, stop_env, *arrays):
     """:func:`advance_rover_env` for rovers ``first_env..stop_env``, sharing one workspace
     (the per-rover kernel cannot allocate, see :mod:`~rover_fdir_env.jit`)."""
-    workspace = np.empty((ROVER_WORK_ROWS, N_STATES))
+    workspace = rover_scratch()
     for env in range(first_env, stop_env):
         advance_rover_env(env, workspace, *arrays)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
@@ -15,15 +16,14 @@ from .jit import allocating_kernel, for_each_env
 from .model import N_OUTPUTS, N_STATES
 from .noise import SensorNoise
 from .residuals import (
-    N_VARIABLES,
-    SUITE_WORK_ROWS,
     VARIABLE_NAMES,
     ResidualSuite,
     SuiteConfig,
     SuiteOutput,
     advance_suite_env,
+    suite_scratch,
 )
-from .rover import ROVER_WORK_ROWS, Measurements, RoverBatch, advance_rover_env
+from .rover import Measurements, RoverBatch, advance_rover_env, rover_scratch
 from .scenarios import Scenario
 from .timing import KERNEL_STEP, steps_in
 
@@ -93,8 +93,9 @@ class Run:
         return self.scenario.faults[fault_index].value(self.time)
 
 
-N_ROVER_ARGUMENTS = 20
-"""How many of :func:`advance_diagnosed`'s arrays are the rovers'."""
+N_ROVER_ARGUMENTS = len(inspect.signature(advance_rover_env.py_func).parameters) - 2
+"""How many of :func:`advance_diagnosed`'s arrays are the rovers' (all but ``env`` and the
+workspace of :func:`~rover_fdir_env.rover.advance_rover_env`)."""
 
 
 @allocating_kernel
@@ -106,9 +107,8 @@ def advance_diagnosed(first_env, stop_env, n_records, *arrays):
     batch's (about 4 MB for 1024 envs a decision period).  ``arrays`` are
     ``RoverBatch.kernel_arguments`` then ``ResidualSuite.kernel_arguments``.
     """
-    rover_workspace = np.empty((ROVER_WORK_ROWS, N_STATES))
-    suite_workspace = np.empty((SUITE_WORK_ROWS, N_STATES))
-    values = np.empty((n_records, N_VARIABLES))
+    rover_workspace = rover_scratch()
+    suite_workspace, values = suite_scratch(n_records)
     rover_arrays = arrays[:N_ROVER_ARGUMENTS]
     suite_arrays = arrays[N_ROVER_ARGUMENTS:]
     for env in range(first_env, stop_env):
@@ -169,8 +169,6 @@ class DiagnosedRover:
         result, suite_arguments = self.suite.kernel_arguments(
             measured.inputs, measured.outputs, measured.rates, record_estimates, result
         )
-        if len(rover_arguments) != N_ROVER_ARGUMENTS:
-            raise AssertionError("advance_diagnosed splits its arrays at N_ROVER_ARGUMENTS")
         for_each_env(
             advance_diagnosed,
             len(self.rovers.scenarios),
