@@ -1,14 +1,16 @@
-"""RL from the env's reward: env-only steps/s, PPO steps/s with the env's share, learning curve.
+"""RL from the env's reward: env-only steps/s, training steps/s and the env's share, the curve.
 
-    python benchmarks/rl_training.py            # easy sampler, 2M steps (several minutes)
-    python benchmarks/rl_training.py --quick    # 200k steps
+    python benchmarks/rl_training.py                     # easy sampler, 2M steps (minutes)
+    python benchmarks/rl_training.py --quick             # 200k steps
     python benchmarks/rl_training.py --sampler training
+    python benchmarks/rl_training.py --algorithm ppo     # PPO in place of the preset's DQN
 
-PPO (``training.presets.FROM_REWARD``: 256 envs, ``task="diagnose"``, gamma 0, no cloning and
-no prior) learns on ``RoverFDIR-v0``; at checkpoints along the way the greedy policy is scored
+``training.presets.FROM_REWARD`` (256 envs, ``task="diagnose"``, gamma 0, no cloning and no
+prior; DQN unless ``--algorithm ppo``, then with ``FROM_REWARD_PPO``'s settings) learns on
+``RoverFDIR-v0``; at checkpoints along the way the greedy policy is scored
 on held-out episodes (a seed no training episode uses) by the benchmark's metrics
 (``training.metrics.evaluate``; the per-step decision is the policy's argmax, no threshold),
-with the Wilson 95 % interval.  The env's share of PPO's time is the time spent inside the
+with the Wilson 95 % interval.  The env's share of the training time is the time spent inside the
 env's ``step`` over the wall time of ``learn`` (scoring the checkpoints included), in the same
 run as an env-only loop of the same batch.  The curve is also drawn to ``--plot``.
 """
@@ -32,7 +34,7 @@ from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from training.datasets import DatasetConfig, generate_dataset, regenerate_arrays
 from training.metrics import evaluate
 from training.operating_point import episode_records
-from training.presets import EASY_SAMPLER, FROM_REWARD, TRAIN_SAMPLER
+from training.presets import EASY_SAMPLER, FROM_REWARD, FROM_REWARD_PPO, TRAIN_SAMPLER
 from training.reinforcement import train_policy
 
 SAMPLERS = {"easy": EASY_SAMPLER, "training": TRAIN_SAMPLER}
@@ -111,11 +113,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="200k steps instead of 2M")
     parser.add_argument("--sampler", choices=tuple(SAMPLERS), default="easy")
+    parser.add_argument("--algorithm", choices=("dqn", "ppo"), default=FROM_REWARD.algorithm)
     parser.add_argument("--test-episodes", type=int, default=512)
     parser.add_argument("--plot", type=Path, default=Path("out/rl_training.png"))
     args = parser.parse_args()
     sampler = SAMPLERS[args.sampler]
-    total = 200_000 if args.quick else FROM_REWARD.total_timesteps
+    preset = FROM_REWARD_PPO if args.algorithm == "ppo" else FROM_REWARD
+    total = 200_000 if args.quick else preset.total_timesteps
     checkpoints = np.unique(np.geomspace(total / 16, total, 5).round(-4).astype(int))
 
     with tempfile.TemporaryDirectory() as folder:
@@ -125,14 +129,17 @@ def main() -> None:
         generate_dataset(folder, config, progress=False)
         test = regenerate_arrays(folder)
 
-    env_rate = env_only_steps_per_second(sampler, FROM_REWARD.num_envs)
+    env_rate = env_only_steps_per_second(sampler, preset.num_envs)
     print(f"sampler {args.sampler}; {len(test.residuals)} test episodes (seed {TEST_SEED})")
-    print(f"env only, {FROM_REWARD.num_envs} envs: {env_rate:,.0f} steps/s")
-    print(f"{'steps':>10} {'PPO steps/s':>12} {'env share':>10} {'accuracy':>9} {'95 % CI':>15}")
+    print(f"env only, {preset.num_envs} envs: {env_rate:,.0f} steps/s")
+    print(
+        f"{'steps':>10} {args.algorithm.upper() + ' steps/s':>12} {'env share':>10} "
+        f"{'accuracy':>9} {'95 % CI':>15}"
+    )
     curve = Curve(checkpoints, test)
     train_policy(
         sampler,
-        dataclasses.replace(FROM_REWARD, total_timesteps=int(total)),
+        dataclasses.replace(preset, total_timesteps=int(total)),
         progress=False,
         callbacks=[curve],
     )
@@ -148,9 +155,9 @@ def main() -> None:
     axis.plot(xs, ys, "o-")
     axis.set_xscale("log")
     axis.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # no crowded minor labels
-    axis.set_xlabel("PPO steps")
+    axis.set_xlabel(f"{args.algorithm.upper()} steps")
     axis.set_ylabel("isolation accuracy (greedy)")
-    axis.set_title(f"PPO from reward, diagnose task, {args.sampler} sampler")
+    axis.set_title(f"{args.algorithm.upper()} from reward, diagnose task, {args.sampler} sampler")
     axis.grid(alpha=0.3)
     args.plot.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(args.plot, dpi=120)

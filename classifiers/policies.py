@@ -4,9 +4,9 @@ An RL agent acts on ``RoverFDIR-v0`` observations, which are the residual vector
 decision step, exactly the rows of a dataset sampled at the decision period.  So a trained policy
 can be replayed offline on stored episodes: :class:`PolicyIsolator` turns its action
 distribution into a *declaration score* per step (the probability of any declare action; for
-DQN, of the Boltzmann distribution of its Q-values) and the declared class (the most probable
-declare action).  Sweeping a threshold on that score is how the benchmark matches false-alarm
-rates across methods.
+DQN, of the Boltzmann distribution of its Q-values at temperature :data:`Q_TEMPERATURE`) and
+the declared class (the most probable declare action).  Sweeping a threshold on that score is
+how the benchmark matches false-alarm rates across methods.
 """
 
 from __future__ import annotations
@@ -22,6 +22,11 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from rover_fdir_env.observations import sanitise
 
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "dqn": DQN}
+Q_TEMPERATURE = 0.01
+"""Temperature [reward units] of a DQN policy's Boltzmann distribution over its Q-values.  The
+env's rewards differ by 0.05-1 between outcomes, so at 0.01 the declaration score follows the
+best declaration's advantage over "no fault"; at 1 it would be near 20/21 everywhere, the sum
+of all twenty classes' small advantages."""
 
 
 @dataclass
@@ -61,7 +66,7 @@ class PolicyIsolator:
         policy = self.model.policy
         policy.set_training_mode(False)
         if isinstance(self.model, DQN):
-            probabilities = torch.softmax(policy.q_net(observations), dim=-1)
+            probabilities = torch.softmax(policy.q_net(observations) / Q_TEMPERATURE, dim=-1)
         else:
             probabilities = policy.get_distribution(observations).distribution.probs
         return probabilities.cpu().numpy().reshape(episodes, steps, -1)

@@ -21,6 +21,7 @@ from rover_fdir_env.fault_classes import FAULT_CLASSES
 from rover_fdir_env.observations import sanitise
 from rover_fdir_env.scenarios import SamplerConfig
 from training.datasets import DatasetConfig, sample_residuals, simulate_episodes
+from training.presets import FROM_REWARD
 from training.reinforcement import RLConfig, _build, load_policy, train_policy
 
 from support import N_NOISY
@@ -172,6 +173,10 @@ def test_wait_prior_makes_the_untrained_policy_keep_watching(observations):
         ("ent_coef", math.inf),
         ("decision_period", -0.1),
         ("wait_logit", math.nan),
+        ("buffer_size", 0),
+        ("gradient_steps", 0),
+        ("exploration_fraction", 1.5),
+        ("exploration_final_eps", -0.1),
     ],
 )
 def test_bad_rl_config_names_the_field(field, value):
@@ -179,7 +184,7 @@ def test_bad_rl_config_names_the_field(field, value):
         RLConfig(**{field: value})
 
 
-def _demonstrations(n_episodes: int, seed: int):
+def _demonstrations(n_episodes: int, seed: int, sampler: SamplerConfig = SAMPLER, stride: int = 10):
     """A tiny dataset at the decision period (as the benchmark clones from), in memory."""
     from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT
     from training.datasets import (
@@ -190,7 +195,7 @@ def _demonstrations(n_episodes: int, seed: int):
         step_labels,
     )
 
-    config = DatasetConfig(sampler=SAMPLER, n_episodes=n_episodes, seed=seed, stride=10)
+    config = DatasetConfig(sampler=sampler, n_episodes=n_episodes, seed=seed, stride=stride)
     runs, _ = simulate_episodes(config, range(n_episodes))
     time = sample_times(config)
     return EpisodeArrays(
@@ -246,3 +251,37 @@ def test_demonstrations_must_match_the_env():
             progress=False,
             demonstrations=demonstrations,
         )
+
+
+def test_dqn_learns_to_diagnose_from_reward_alone():
+    """The benchmark's ``rl_from_reward`` set-up (``presets.FROM_REWARD``: DQN with replay,
+    gamma 0, no prior, no cloning) at a small scale: large step faults of three classes, exact
+    sensors.  Scored offline, as the benchmark scores it, on episodes it never saw."""
+    easy = SamplerConfig(
+        channels=("output.accel_x", "input.voltage_left", "process.torque_right"),
+        profiles=("step",),
+        output_magnitude=(2.0, 2.0),
+        input_magnitude=(2.0, 2.0),
+        process_magnitude=(2.0, 2.0),
+        onset=(1.0, 2.0),
+        duration=5.0,
+        noise_level=0.0,
+        mismatch_level=0.0,
+        disturbance_probability=0.0,
+        no_fault_probability=0.25,
+    )
+    config = dataclasses.replace(
+        FROM_REWARD,
+        total_timesteps=8_192,
+        num_envs=16,
+        buffer_size=8_192,
+        decision_period=0.5,
+        net_arch=(64, 64),
+    )
+    policy = train_policy(easy, config, progress=False)
+    test = _demonstrations(32, seed=5_000, sampler=easy, stride=50)
+    named = policy.isolator.action_probabilities(test.residuals).argmax(axis=-1)
+    faulty = test.labels > 0
+    assert faulty.sum() > 100
+    assert (named == test.labels)[faulty].mean() > 0.8
+    assert (named == 0)[~faulty].mean() > 0.9  # quiet before the onset and on fault-free runs

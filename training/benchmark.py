@@ -96,7 +96,7 @@ class BenchmarkConfig:
     rl: RLConfig = dataclasses.replace(FINE_TUNING, total_timesteps=400_000)
     rl_reward: DiagnoseReward = field(default_factory=DiagnoseReward)  # the env's, while PPO trains
     rl_demonstrations: int = 4096  # training episodes the policy is cloned from
-    rl_from_reward: RLConfig = FROM_REWARD  # PPO from the reward alone, no cloning
+    rl_from_reward: RLConfig = FROM_REWARD  # DQN from the reward alone, no cloning
     train_sampler: SamplerConfig = TRAIN_SAMPLER
     conditions: Mapping[str, Mapping[str, Any]] = field(
         default_factory=lambda: dict(DEFAULT_CONDITIONS)

@@ -43,6 +43,26 @@ FINE_TUNING = RLConfig(
 """PPO after cloning the training episodes: small steps (``training.reinforcement``)."""
 
 FROM_REWARD = RLConfig(
+    algorithm="dqn",
+    total_timesteps=2_000_000,
+    num_envs=256,
+    batch_size=256,
+    learning_rate=1e-3,
+    buffer_size=500_000,
+    gradient_steps=4,
+    exploration_fraction=0.2,
+    exploration_final_eps=0.05,
+)
+"""RL from the env's reward alone on the ``diagnose`` task (gamma 0, the task's): DQN.  With
+gamma 0 the task is a contextual bandit and DQN regresses each action's expected reward from a
+replay of past steps, every action tried with probability at least epsilon / 21; an on-policy
+learner (PPO) sees a class's reward only while its own policy still names that class, and once
+"no fault" dominates (false alarms cost most) a class it has not yet learnt is named too seldom
+to be learnt.  On the easy sampler (greedy, 367 faulty held-out episodes): DQN
+EASY_DQN_FIGURES; PPO (``FROM_REWARD_PPO``) EASY_PPO_FIGURES.
+256 envs keep the env's share of the training time small (``benchmarks/rl_training.py``)."""
+
+FROM_REWARD_PPO = RLConfig(
     total_timesteps=2_000_000,
     num_envs=256,
     n_steps=16,
@@ -50,11 +70,10 @@ FROM_REWARD = RLConfig(
     n_epochs=10,
     learning_rate=1e-3,
 )
-"""PPO from the env's reward alone on the ``diagnose`` task (gamma 0, the task's): 256 envs
-keep the env's share of PPO's time small (``benchmarks/rl_training.py``).  On the easy sampler
-after 2M steps (256 held-out episodes, greedy): 0.48 isolation accuracy with SB3's 4 epochs at
-3e-4, 0.57 with 10 epochs at 1e-3 (these), 0.60 with a 256x256 net and no entropy bonus at 1.6x
-the time; bigger rollouts (64 steps, batches of 4096) 0.44, larger entropy bonuses no better."""
+"""PPO from the reward alone, the best of the settings tried: SB3's 4 epochs at 3e-4 gave 0.48
+after 2M steps on the easy sampler, 10 epochs at 1e-3 (these) 0.54-0.57, a 256x256 net with no
+entropy bonus 0.60 at 1.6x the time; bigger rollouts (64 steps, batches of 4096) 0.44, an entropy
+bonus of 0.05 (clip 0.3) 0.47, ``undetected_cost`` 0.1 PPO_UNDETECTED_FIGURE."""
 
 EASY_SAMPLER = SamplerConfig(
     profiles=("step",),

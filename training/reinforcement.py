@@ -3,9 +3,13 @@
 The default task is ``diagnose`` (:mod:`rover_fdir_env.envs.tasks`): the action at every step is
 the current diagnosis and each step pays for its own outcome, so PPO (default) or DQN learns
 isolation **from the env's reward alone**, and with ``gamma = 0`` (the task's exact discount,
-``RECOMMENDED_GAMMA``) it is a contextual bandit with no value to bootstrap.  The greedy policy
-is then an isolator: the benchmark scores ``1 - P(no fault)`` and the most probable class at
-each step, as for a supervised classifier.
+``RECOMMENDED_GAMMA``) it is a contextual bandit with no value to bootstrap.  There DQN is the
+learner that works (``training.presets.FROM_REWARD``, the benchmark's ``rl_from_reward``): it
+regresses every action's expected reward from a replay buffer, each action tried at least
+``exploration_final_eps / 21`` of the time, where PPO sees a class's reward only while its own
+policy still names that class (the preset's docstring has both learning curves).  The greedy
+policy is then an isolator: the benchmark scores ``1 - P(no fault)`` and the most probable class
+at each step, as for a supervised classifier.
 
 ``task="declare"`` is the one-shot speed/accuracy game.  An untrained policy that picks among 21
 actions uniformly declares at the first step of nearly every episode, so it would never see a
@@ -78,6 +82,10 @@ class RLConfig:
     gamma: float | None = None  # None: the task's RECOMMENDED_GAMMA (diagnose 0, declare 0.99)
     ent_coef: float = 0.01
     clip_range: float = 0.2  # PPO
+    buffer_size: int = 500_000  # DQN: transitions kept for replay
+    gradient_steps: int = 4  # DQN: gradient steps per step of the vector env
+    exploration_fraction: float = 0.2  # DQN: share of training over which epsilon falls
+    exploration_final_eps: float = 0.05  # DQN: share of random actions from then on
     demonstration_epochs: int = 8  # behaviour-cloning passes over the demonstrations
     demonstration_learning_rate: float = 1e-3
     net_arch: tuple[int, ...] = (128, 128)
@@ -100,6 +108,8 @@ class RLConfig:
             "n_epochs",
             "checkpoint_every",
             "demonstration_epochs",
+            "buffer_size",
+            "gradient_steps",
         ):
             value = getattr(self, name)
             if not isinstance(value, int | np.integer) or value < 1:
@@ -110,6 +120,10 @@ class RLConfig:
                 continue
             if not math.isfinite(value) or value < 0:
                 raise ValueError(f"RLConfig.{name} must be finite and >= 0, got {value!r}")
+        for name in ("exploration_fraction", "exploration_final_eps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value <= 1:
+                raise ValueError(f"RLConfig.{name} must be in [0, 1], got {value!r}")
         if not 0.0 < self.clip_range <= 1.0:
             raise ValueError(f"RLConfig.clip_range must be in (0, 1], got {self.clip_range!r}")
         if self.gamma is not None and not 0.0 <= self.gamma <= 1.0:
@@ -230,6 +244,10 @@ def _build(config: RLConfig, venv):
         "MlpPolicy",
         venv,
         batch_size=config.batch_size,
+        buffer_size=config.buffer_size,
+        gradient_steps=config.gradient_steps,
+        exploration_fraction=config.exploration_fraction,
+        exploration_final_eps=config.exploration_final_eps,
         learning_starts=min(5_000, config.total_timesteps // 10),
         **common,
     )
