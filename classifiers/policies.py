@@ -20,8 +20,26 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 
 from rover_fdir_env.observations import sanitise
+from rover_fdir_env.plumbing import require_extra
 
-ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "dqn": DQN}
+ALGORITHMS = ("ppo", "dqn", "recurrent-ppo")
+"""SB3's PPO and DQN, and sb3-contrib's ``RecurrentPPO`` (an LSTM policy: memory of the whole
+episode; the optional extra ``rover-fdir[recurrent]``)."""
+RECURRENT = "recurrent-ppo"
+
+
+def algorithm_class(name: str) -> type[BaseAlgorithm]:
+    """The SB3 class of an algorithm of :data:`ALGORITHMS`."""
+    if name == RECURRENT:
+        return require_extra("sb3_contrib", "recurrent", "algorithm 'recurrent-ppo'").RecurrentPPO
+    return {"ppo": PPO, "dqn": DQN}[name]
+
+
+def policy_kind(name: str) -> str:
+    """The SB3 policy an algorithm of :data:`ALGORITHMS` takes on a vector observation."""
+    return "MlpLstmPolicy" if name == RECURRENT else "MlpPolicy"
+
+
 Q_TEMPERATURE = 0.01
 """Temperature [reward units] of a DQN policy's Boltzmann distribution over its Q-values.  The
 env's rewards differ by 0.05-1 between outcomes, so at 0.01 the declaration score follows the
@@ -48,16 +66,34 @@ class ObservationNormaliser:
         return np.clip(scaled, -self.clip, self.clip).astype(np.float32)
 
 
-class PolicyIsolator:
-    """Replays an SB3 policy over residual episodes ``(E, T, R)`` (one row per decision step)."""
+def stack_window(residuals: np.ndarray, window: int) -> np.ndarray:
+    """Residual episodes ``(E, T, R)`` as the env observes them with ``window``: at each step
+    the last ``window`` rows, oldest first, zeros before the first step (``(E, T, window R)``)."""
+    if window == 1:
+        return residuals
+    episodes, steps, width = residuals.shape
+    padding = np.zeros((episodes, window - 1, width), dtype=residuals.dtype)
+    padded = np.concatenate([padding, residuals], axis=1)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, window, axis=1)  # (E, T, R, w)
+    return windows.transpose(0, 1, 3, 2).reshape(episodes, steps, window * width)
 
-    def __init__(self, model: BaseAlgorithm, normaliser: ObservationNormaliser | None) -> None:
+
+class PolicyIsolator:
+    """Replays an SB3 policy over residual episodes ``(E, T, R)`` (one row per decision step);
+    a policy that observes a ``window`` of decision steps sees them stacked as the env stacks
+    them (:func:`stack_window`)."""
+
+    def __init__(
+        self, model: BaseAlgorithm, normaliser: ObservationNormaliser | None, window: int = 1
+    ) -> None:
         self.model = model
         self.normaliser = normaliser
+        self.window = window
 
     @torch.no_grad()
     def action_probabilities(self, residuals: np.ndarray) -> np.ndarray:
         """Probabilities ``(E, T, 1 + classes)`` of each action (0 = keep watching)."""
+        residuals = stack_window(residuals, self.window)
         episodes, steps, width = residuals.shape
         flat, _, _ = sanitise(residuals.reshape(-1, width).astype(np.float64))
         if self.normaliser is not None:
@@ -67,9 +103,26 @@ class PolicyIsolator:
         policy.set_training_mode(False)
         if isinstance(self.model, DQN):
             probabilities = torch.softmax(policy.q_net(observations) / Q_TEMPERATURE, dim=-1)
+        elif hasattr(policy, "lstm_actor"):  # sb3-contrib's recurrent policy: step by step
+            return self._recurrent_probabilities(observations.reshape(episodes, steps, -1))
         else:
             probabilities = policy.get_distribution(observations).distribution.probs
         return probabilities.cpu().numpy().reshape(episodes, steps, -1)
+
+    def _recurrent_probabilities(self, observations: torch.Tensor) -> np.ndarray:
+        """Run the LSTM through each episode from a zero state, as the env's episodes start."""
+        policy = self.model.policy
+        episodes, steps, _ = observations.shape
+        lstm = policy.lstm_actor
+        zeros = torch.zeros(lstm.num_layers, episodes, lstm.hidden_size, device=self.model.device)
+        state = (zeros, zeros.clone())
+        starts = torch.ones(episodes, device=self.model.device)
+        probabilities = []
+        for step in range(steps):
+            distribution, state = policy.get_distribution(observations[:, step], state, starts)
+            probabilities.append(distribution.distribution.probs)
+            starts = torch.zeros_like(starts)
+        return torch.stack(probabilities, dim=1).cpu().numpy()
 
     def scores(self, residuals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Declaration score ``(E, T)`` in [0, 1] and declared class index ``(E, T)`` (into

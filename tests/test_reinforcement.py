@@ -9,13 +9,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
 
 import numpy as np
 import pytest
 import torch
 from stable_baselines3 import PPO
 
-from classifiers.policies import ObservationNormaliser, PolicyIsolator
+from classifiers.policies import ObservationNormaliser, PolicyIsolator, stack_window
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.fault_classes import FAULT_CLASSES
 from rover_fdir_env.observations import sanitise
@@ -101,15 +102,42 @@ def test_loaded_policy_acts_like_the_trained_one(ppo, observations):
 
 
 def test_dqn_checkpoint_round_trips(tmp_path, observations):
+    """A DQN policy that observes a window of 3 decision steps, saved and loaded."""
     config = RLConfig(
-        algorithm="dqn", total_timesteps=128, num_envs=4, batch_size=32, net_arch=(16,)
+        algorithm="dqn",
+        total_timesteps=128,
+        num_envs=4,
+        batch_size=32,
+        net_arch=(16,),
+        window=3,
+        buffer_size=1024,
     )
     policy = train_policy(SAMPLER, config, tmp_path, progress=False)
+    assert policy.isolator.model.observation_space.shape == (3 * observations.shape[-1],)
     loaded = load_policy(tmp_path / "policy")
+    assert loaded.config.window == 3
     np.testing.assert_array_equal(
         loaded.isolator.action_probabilities(observations),
         policy.isolator.action_probabilities(observations),
     )
+
+
+def test_stacked_windows_are_what_the_env_observes():
+    """Offline replay stacks a policy's window as the env does (against the env itself)."""
+    from rover_fdir_env.envs import RoverFDIRVectorEnv
+
+    observed = {}
+    for window in (1, 4):
+        env = RoverFDIRVectorEnv(num_envs=2, sampler=SAMPLER, window=window)
+        first, _ = env.reset(seed=3)
+        rows = [first]
+        for _ in range(9):
+            rows.append(env.step(np.zeros(2, dtype=np.int64))[0])
+        observed[window] = np.stack(rows, axis=1)  # (E, T, window R)
+    np.testing.assert_array_equal(stack_window(observed[1], 4), observed[4])
+    width = observed[1].shape[-1]
+    assert (observed[4][:, 0, : 3 * width] == 0).all()  # nothing before the first step
+    np.testing.assert_array_equal(observed[4][:, 5, :width], observed[1][:, 2])  # oldest first
 
 
 def test_load_policy_refuses_what_is_not_a_checkpoint(ppo, tmp_path):
@@ -173,6 +201,7 @@ def test_wait_prior_makes_the_untrained_policy_keep_watching(observations):
         ("ent_coef", math.inf),
         ("decision_period", -0.1),
         ("wait_logit", math.nan),
+        ("window", 0),
         ("buffer_size", 0),
         ("gradient_steps", 0),
         ("exploration_fraction", 1.5),
@@ -285,3 +314,51 @@ def test_dqn_learns_to_diagnose_from_reward_alone():
     assert faulty.sum() > 100
     assert (named == test.labels)[faulty].mean() > 0.8
     assert (named == 0)[~faulty].mean() > 0.9  # quiet before the onset and on fault-free runs
+
+
+def test_cli_offers_every_algorithm():
+    from classifiers.policies import ALGORITHMS
+    from training.cli import build_parser
+
+    subcommands = next(a for a in build_parser()._actions if a.dest == "command")
+    rl = subcommands.choices["train-rl"]
+    algorithm = next(a for a in rl._actions if a.dest == "algorithm")
+    assert tuple(algorithm.choices) == ALGORITHMS
+
+
+def test_recurrent_policy_replays_offline_as_it_acts_in_the_env(tmp_path):
+    """An LSTM policy (sb3-contrib's RecurrentPPO) replayed offline over stored episodes gives
+    the actions it takes stepping the env itself from each episode's start, and round-trips."""
+    config = dataclasses.replace(TINY, algorithm="recurrent-ppo", net_arch=(16,))
+    policy = train_policy(SAMPLER, config, tmp_path, progress=False)
+    env = RoverFDIRSB3VecEnv(num_envs=3, sampler=SAMPLER)
+    env.seed(11)
+    observations = [env.reset()]
+    actions, state = [], None
+    starts = np.ones(3, dtype=bool)
+    for _ in range(12):
+        normalised = policy.isolator.normaliser(observations[-1])
+        action, state = policy.isolator.model.predict(
+            normalised, state=state, episode_start=starts, deterministic=True
+        )
+        actions.append(action)
+        observations.append(env.step(action)[0])
+        starts = np.zeros(3, dtype=bool)
+    stored = np.stack(observations[:-1], axis=1)  # (3 episodes, 12 steps, R)
+    replayed = policy.isolator.action_probabilities(stored).argmax(axis=-1)
+    np.testing.assert_array_equal(replayed, np.stack(actions, axis=1))
+    probabilities = policy.isolator.action_probabilities(stored)
+    assert not np.allclose(
+        probabilities[:, -1], policy.isolator.action_probabilities(stored[:, -1:])[:, 0]
+    ), "the policy's output should depend on the steps before"
+    loaded = load_policy(tmp_path / "policy")
+    np.testing.assert_array_equal(loaded.isolator.action_probabilities(stored), probabilities)
+
+
+def test_recurrent_ppo_without_sb3_contrib_says_how_to_install_it(monkeypatch):
+    from classifiers.policies import algorithm_class
+    from rover_fdir_env.plumbing import MissingExtraError
+
+    monkeypatch.setitem(sys.modules, "sb3_contrib", None)  # import fails as if not installed
+    with pytest.raises(MissingExtraError, match=r"pip install 'rover-fdir\[recurrent\]'"):
+        algorithm_class("recurrent-ppo")

@@ -217,6 +217,7 @@ def _train_rl(args: argparse.Namespace) -> None:
         seed=args.seed,
         task=args.task,
         device=args.device,
+        window=args.window,
     )
     if args.sampler is not None or best is None or best.sampler is None:
         sampler = _sampler(args.sampler)
@@ -454,7 +455,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         help=BEST_CONFIG_HELP + ", reward weights, sampler and (as demonstrations) training set",
     )
-    rl.add_argument("--algorithm", choices=("ppo", "dqn"), help=FROM_CONFIG % "RL")
+    rl.add_argument(
+        "--algorithm",
+        choices=("ppo", "dqn", "recurrent-ppo"),  # classifiers.policies.ALGORITHMS (a test)
+        help=FROM_CONFIG % "RL",
+    )
     rl.add_argument("--timesteps", type=int, help=FROM_CONFIG % "RL")
     rl.add_argument("--num-envs", type=int, help=FROM_CONFIG % "RL")
     rl.add_argument("--seed", type=_seed, help=FROM_CONFIG % "RL")
@@ -464,6 +469,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="diagnose (say at every step what is wrong) or declare (once); " + FROM_CONFIG % "RL",
     )
     rl.add_argument("--device", help="torch device of the policy: cpu, cuda, cuda:N, auto")
+    rl.add_argument(
+        "--window", type=int, help="decision steps the policy observes; " + FROM_CONFIG % "RL"
+    )
     rl.add_argument("--sampler", type=Path, help="TOML file of SamplerConfig fields")
     rl.add_argument(
         "--demonstrations",

@@ -46,7 +46,15 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 from tqdm import tqdm
 
-from classifiers.policies import ALGORITHMS, ObservationNormaliser, PolicyIsolator
+from classifiers.policies import (
+    ALGORITHMS,
+    RECURRENT,
+    ObservationNormaliser,
+    PolicyIsolator,
+    algorithm_class,
+    policy_kind,
+    stack_window,
+)
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.envs.tasks import (
     RECOMMENDED_GAMMA,
@@ -75,6 +83,7 @@ class RLConfig:
     total_timesteps: int = 100_000
     num_envs: int = 32
     decision_period: float = 0.1  # s
+    window: int = 1  # decision steps the policy observes, stacked (the env's ``window``)
     learning_rate: float = 3e-4
     n_steps: int = 128  # PPO rollout length per env
     batch_size: int = 256
@@ -103,6 +112,7 @@ class RLConfig:
         for name in (
             "total_timesteps",
             "num_envs",
+            "window",
             "n_steps",
             "batch_size",
             "n_epochs",
@@ -217,7 +227,7 @@ class _Progress(BaseCallback):
 
 
 def _build(config: RLConfig, venv):
-    algorithm = ALGORITHMS[config.algorithm]
+    algorithm = algorithm_class(config.algorithm)
     common = dict(
         learning_rate=config.learning_rate,
         gamma=config.discount,
@@ -226,9 +236,9 @@ def _build(config: RLConfig, venv):
         device=config.device,
         verbose=0,
     )
-    if config.algorithm == "ppo":
+    if config.algorithm in ("ppo", RECURRENT):
         model = algorithm(
-            "MlpPolicy",
+            policy_kind(config.algorithm),
             venv,
             n_steps=config.n_steps,
             batch_size=min(config.batch_size, config.n_steps * venv.num_envs),
@@ -294,7 +304,11 @@ def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
         config = replace_checked(RLConfig(), description["config"], f"{path}/policy.json config")
         sampler = SamplerConfig.from_mapping(description["sampler"])
         venv = RoverFDIRSB3VecEnv(
-            num_envs=1, task=config.task, sampler=sampler, decision_period=config.decision_period
+            num_envs=1,
+            task=config.task,
+            sampler=sampler,
+            decision_period=config.decision_period,
+            window=config.window,
         )
         model = _build(config, venv)
         model.policy.load_state_dict(tensors["policy"])
@@ -314,7 +328,7 @@ def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
             f"{path} is not a rover-fdir policy checkpoint ({reason(error)})"
         ) from None
     return TrainedPolicy(
-        PolicyIsolator(model, normaliser),
+        PolicyIsolator(model, normaliser, config.window),
         config,
         sampler,
         tuple(description["residual_names"]),
@@ -344,7 +358,8 @@ def _clone(
             f"demonstrations are sampled every {period:g} s; the policy decides every "
             f"{config.decision_period:g} s"
         )
-    flat, _, _ = sanitise(demonstrations.residuals.reshape(-1, len(names)).astype(np.float64))
+    rows = stack_window(demonstrations.residuals, config.window)
+    flat, _, _ = sanitise(rows.reshape(-1, rows.shape[-1]).astype(np.float64))
     venv.obs_rms.mean = flat.mean(axis=0)
     venv.obs_rms.var = flat.var(axis=0)
     venv.obs_rms.count = float(len(flat))
@@ -394,6 +409,7 @@ def train_policy(
         sampler=sampler,
         reward=reward,
         decision_period=config.decision_period,
+        window=config.window,
     )
     base.seed(config.seed)
     venv = VecNormalize(
@@ -404,7 +420,7 @@ def train_policy(
         model.tensorboard_log = str(out / "tensorboard")
     else:  # SB3's default logger would make an empty SB3-<date> folder in the temp directory
         model.set_logger(Logger(folder=None, output_formats=[]))
-    names = tuple(base.env.residual_names)
+    names = tuple(base.env.step_names)
     if demonstrations is not None:
         _clone(model, venv, demonstrations, names, config, progress)
 
@@ -429,7 +445,7 @@ def train_policy(
     normaliser = ObservationNormaliser.from_running(venv.obs_rms, OBSERVATION_CLIP)
     venv.close()
     return TrainedPolicy(
-        PolicyIsolator(model, normaliser),
+        PolicyIsolator(model, normaliser, config.window),
         config,
         sampler,
         names,

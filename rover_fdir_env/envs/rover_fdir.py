@@ -147,6 +147,11 @@ class EpisodeBatchView:
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.decision_period}
 
     @property
+    def step_names(self) -> tuple[str, ...]:
+        """The residuals of one decision step: the observation holds ``window`` of them."""
+        return self._batch.step_names
+
+    @property
     def task(self) -> str:
         """``"diagnose"`` or ``"declare"`` (:mod:`rover_fdir_env.envs.tasks`)."""
         return self._batch.task
