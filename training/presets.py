@@ -58,9 +58,15 @@ gamma 0 the task is a contextual bandit and DQN regresses each action's expected
 replay of past steps, every action tried with probability at least epsilon / 21; an on-policy
 learner (PPO) sees a class's reward only while its own policy still names that class, and once
 "no fault" dominates (false alarms cost most) a class it has not yet learnt is named too seldom
-to be learnt.  On the easy sampler (greedy, 367 faulty held-out episodes): DQN
-EASY_DQN_FIGURES; PPO (``FROM_REWARD_PPO``) EASY_PPO_FIGURES.
-256 envs keep the env's share of the training time small (``benchmarks/rl_training.py``)."""
+to be learnt.  On the easy sampler (``benchmarks/rl_training.py``: greedy, 367 faulty held-out
+episodes): DQN 0.733 [0.685, 0.776] after 120k steps, 0.888 after 500k, 0.932 after 1M and
+1.000 [0.990, 1.000] after 2M; PPO (``FROM_REWARD_PPO``) 0.537 [0.486, 0.587] after 2M.  On the
+training sampler (noise, mismatch, loads) DQN's greedy policy reaches 0.64 after 500k steps and
+0.69-0.70 after 1-2M, about what a classifier trained by labels on the same single observation
+reaches (0.73 from 2,048 episodes): a memoryless policy is held there, not by the reward.  In
+the default benchmark run, at 1 false alarm per hour: 0.666 [0.615, 0.713] in distribution.  A
+256x256 net learnt no better (0.63 after 500k), nor a window of 5 decision steps (0.64 after
+1M).  256 envs keep the env's share of the training time under 30 %."""
 
 FROM_REWARD_PPO = RLConfig(
     total_timesteps=2_000_000,
@@ -73,7 +79,7 @@ FROM_REWARD_PPO = RLConfig(
 """PPO from the reward alone, the best of the settings tried: SB3's 4 epochs at 3e-4 gave 0.48
 after 2M steps on the easy sampler, 10 epochs at 1e-3 (these) 0.54-0.57, a 256x256 net with no
 entropy bonus 0.60 at 1.6x the time; bigger rollouts (64 steps, batches of 4096) 0.44, an entropy
-bonus of 0.05 (clip 0.3) 0.47, ``undetected_cost`` 0.1 PPO_UNDETECTED_FIGURE."""
+bonus of 0.05 (clip 0.3) 0.47 after 1M, an ``undetected_cost`` of 0.1 0.47 after 250k."""
 
 EASY_SAMPLER = SamplerConfig(
     profiles=("step",),
