@@ -490,3 +490,18 @@ def test_benchmark_takes_methods_and_the_operating_point(capsys, tmp_path, bench
         code, out, err = run_main(capsys, ["benchmark", "--out", str(tmp_path / "b"), *bad])
         assert_one_line_refusal(code, out, err)
         assert message in err
+
+
+@pytest.mark.parametrize(("flags", "algorithm"), [((), "dqn"), (("--task", "declare"), "ppo")])
+def test_train_rl_picks_the_learner_that_works_for_the_task(capsys, tmp_path, flags, algorithm):
+    """From the reward alone, ``diagnose`` (a contextual bandit) trains DQN and ``declare``
+    PPO, unless ``--algorithm`` says otherwise."""
+    argv = ["train-rl", "--timesteps", "64", "--num-envs", "2", *flags, "--out", tmp_path]
+    code, _, err = run_main(capsys, argv)
+    assert code == 0, err
+    description = json.loads((tmp_path / "policy" / "policy.json").read_text())
+    assert description["config"]["algorithm"] == algorithm
+    code, _, err = run_main(capsys, [*argv[:-2], "--algorithm", "ppo", "--out", tmp_path / "b"])
+    assert code == 0, err
+    description = json.loads((tmp_path / "b" / "policy" / "policy.json").read_text())
+    assert description["config"]["algorithm"] == "ppo"

@@ -209,9 +209,15 @@ def _train_rl(args: argparse.Namespace) -> None:
     # A sweep's winner was trained on its sweep's sampler and cloned from its training episodes;
     # both are the defaults with --config, so the command repeats the winning trial.
     best = None if args.config is None else read_best(args.config, "rl")
+    algorithm = args.algorithm
+    if algorithm is None and best is None:
+        # The learner that works for the task (training.presets.FROM_REWARD): DQN for a
+        # diagnosis learnt from the reward alone, PPO for declare and for cloning.
+        alone = (args.task or RLConfig.task) == "diagnose" and args.demonstrations is None
+        algorithm = "dqn" if alone else "ppo"
     config = _with_flags(
         RLConfig() if best is None else best.config,
-        algorithm=args.algorithm,
+        algorithm=algorithm,
         total_timesteps=args.timesteps,
         num_envs=args.num_envs,
         seed=args.seed,
@@ -458,7 +464,8 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument(
         "--algorithm",
         choices=("ppo", "dqn", "recurrent-ppo"),  # classifiers.policies.ALGORITHMS (a test)
-        help=FROM_CONFIG % "RL",
+        help="default: --config's, else dqn for --task diagnose from the reward alone (the "
+        "learner that works there), ppo for declare or with --demonstrations",
     )
     rl.add_argument("--timesteps", type=int, help=FROM_CONFIG % "RL")
     rl.add_argument("--num-envs", type=int, help=FROM_CONFIG % "RL")

@@ -1,15 +1,16 @@
 """Train stable-baselines3 policies on RoverFDIR-v0 through the natively batched env.
 
 The default task is ``diagnose`` (:mod:`rover_fdir_env.envs.tasks`): the action at every step is
-the current diagnosis and each step pays for its own outcome, so PPO (default) or DQN learns
-isolation **from the env's reward alone**, and with ``gamma = 0`` (the task's exact discount,
+the current diagnosis and each step pays for its own outcome, so a policy learns isolation
+**from the env's reward alone**, and with ``gamma = 0`` (the task's exact discount,
 ``RECOMMENDED_GAMMA``) it is a contextual bandit with no value to bootstrap.  There DQN is the
-learner that works (``training.presets.FROM_REWARD``, the benchmark's ``rl_from_reward``): it
-regresses every action's expected reward from a replay buffer, each action tried at least
-``exploration_final_eps / 21`` of the time, where PPO sees a class's reward only while its own
-policy still names that class (the preset's docstring has both learning curves).  The greedy
-policy is then an isolator: the benchmark scores ``1 - P(no fault)`` and the most probable class
-at each step, as for a supervised classifier.
+learner that works (``training.presets.FROM_REWARD``, the benchmark's ``rl_from_reward``, and
+what ``train-rl`` trains on this task unless told otherwise): it regresses every action's
+expected reward from a replay buffer, each action tried at least ``exploration_final_eps / 21``
+of the time, where PPO sees a class's reward only while its own policy still names that class
+(the preset's docstring has both learning curves).  The greedy policy is then an isolator: the
+benchmark scores ``1 - P(no fault)`` and the most probable class at each step, as for a
+supervised classifier.
 
 ``task="declare"`` is the one-shot speed/accuracy game.  An untrained policy that picks among 21
 actions uniformly declares at the first step of nearly every episode, so it would never see a
