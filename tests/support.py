@@ -25,6 +25,22 @@ EXACT_NAMES = ResidualSuite().names
 """Residual names of the paper's suite (exact sensors)."""
 N_NOISY = len(NOISY_NAMES)
 
+EASY_FAULTS = {
+    "channels": ("output.accel_x", "input.voltage_left", "process.torque_right"),
+    "profiles": ("step",),
+    "output_magnitude": (2.0, 2.0),
+    "input_magnitude": (2.0, 2.0),
+    "process_magnitude": (2.0, 2.0),
+    "onset": (1.0, 2.0),
+    "duration": 5.0,
+    "noise_level": 0.0,
+    "mismatch_level": 0.0,
+    "disturbance_probability": 0.0,
+    "no_fault_probability": 0.25,
+}
+"""``SamplerConfig`` fields of the RL tests' easy problem: large step faults of three classes in
+5 s episodes, exact sensors, the nominal rover."""
+
 
 def files(folder: Path) -> dict[str, bytes]:
     """Every file under a folder (hidden ones included), by relative path, with its bytes."""

@@ -25,7 +25,7 @@ from training.datasets import DatasetConfig, sample_residuals, simulate_episodes
 from training.presets import FROM_REWARD
 from training.reinforcement import RLConfig, _build, load_policy, train_policy
 
-from support import N_NOISY
+from support import EASY_FAULTS, N_NOISY
 
 SAMPLER = SamplerConfig(duration=4.0, onset=(1.0, 3.0))
 TINY = RLConfig(
@@ -286,19 +286,7 @@ def test_dqn_learns_to_diagnose_from_reward_alone():
     """The benchmark's ``rl_from_reward`` set-up (``presets.FROM_REWARD``: DQN with replay,
     gamma 0, no prior, no cloning) at a small scale: large step faults of three classes, exact
     sensors.  Scored offline, as the benchmark scores it, on episodes it never saw."""
-    easy = SamplerConfig(
-        channels=("output.accel_x", "input.voltage_left", "process.torque_right"),
-        profiles=("step",),
-        output_magnitude=(2.0, 2.0),
-        input_magnitude=(2.0, 2.0),
-        process_magnitude=(2.0, 2.0),
-        onset=(1.0, 2.0),
-        duration=5.0,
-        noise_level=0.0,
-        mismatch_level=0.0,
-        disturbance_probability=0.0,
-        no_fault_probability=0.25,
-    )
+    easy = SamplerConfig(**EASY_FAULTS)
     config = dataclasses.replace(
         FROM_REWARD,
         total_timesteps=8_192,
@@ -345,9 +333,8 @@ def test_recurrent_policy_replays_offline_as_it_acts_in_the_env(tmp_path):
         observations.append(env.step(action)[0])
         starts = np.zeros(3, dtype=bool)
     stored = np.stack(observations[:-1], axis=1)  # (3 episodes, 12 steps, R)
-    replayed = policy.isolator.action_probabilities(stored).argmax(axis=-1)
-    np.testing.assert_array_equal(replayed, np.stack(actions, axis=1))
     probabilities = policy.isolator.action_probabilities(stored)
+    np.testing.assert_array_equal(probabilities.argmax(axis=-1), np.stack(actions, axis=1))
     assert not np.allclose(
         probabilities[:, -1], policy.isolator.action_probabilities(stored[:, -1:])[:, 0]
     ), "the policy's output should depend on the steps before"

@@ -23,7 +23,7 @@ from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.rover import RoverBatch
 from rover_fdir_env.scenarios import ScenarioSampler
 
-from support import N_NOISY
+from support import EASY_FAULTS, N_NOISY
 
 SHORT = {"duration": 3.0, "onset": (1.0, 2.5), "decision_period": 0.1}
 
@@ -240,21 +240,7 @@ def test_sb3_adapter_follows_the_vecenv_convention() -> None:
     assert dones.all() and all(info["TimeLimit.truncated"] for info in infos)
 
 
-EASY = {
-    "channels": ("output.accel_x", "input.voltage_left", "process.torque_right"),
-    "profiles": ("step",),
-    "output_magnitude": (2.0, 2.0),
-    "input_magnitude": (2.0, 2.0),
-    "process_magnitude": (2.0, 2.0),
-    "onset": (1.0, 2.0),
-    "duration": 5.0,
-    "decision_period": 0.5,
-    "noise_level": 0.0,
-    "mismatch_level": 0.0,
-    "disturbance_probability": 0.0,
-    "no_fault_probability": 0.25,
-    "task": "declare",
-}
+EASY = {**EASY_FAULTS, "decision_period": 0.5, "task": "declare"}
 
 
 def evaluate(model: PPO, normalise: VecNormalize, n: int = 128) -> tuple[float, float]:
