@@ -31,11 +31,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 from classifiers.policies import ObservationNormaliser, PolicyIsolator
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
+from rover_fdir_env.observations import OBSERVATIONS
 from training.datasets import DatasetConfig, generate_dataset, regenerate_arrays
 from training.metrics import evaluate
 from training.operating_point import episode_records
 from training.presets import EASY_SAMPLER, FROM_REWARD, FROM_REWARD_PPO, TRAIN_SAMPLER
-from training.reinforcement import train_policy
+from training.reinforcement import RLConfig, train_policy
 
 SAMPLERS = {"easy": EASY_SAMPLER, "training": TRAIN_SAMPLER}
 TEST_SEED = 7_777_777  # no training episode is drawn from it
@@ -44,9 +45,9 @@ TEST_SEED = 7_777_777  # no training episode is drawn from it
 class Curve(BaseCallback):
     """Scores the greedy policy on the test episodes at each checkpoint, and times the env."""
 
-    def __init__(self, checkpoints: np.ndarray, test) -> None:
+    def __init__(self, checkpoints: np.ndarray, test, config: RLConfig) -> None:
         super().__init__()
-        self.checkpoints, self.test = list(checkpoints), test
+        self.checkpoints, self.test, self.config = list(checkpoints), test, config
         self.points: list[tuple[int, dict]] = []
         self.env_seconds = 0.0
         self.started = time.perf_counter()
@@ -72,7 +73,7 @@ class Curve(BaseCallback):
             normaliser = ObservationNormaliser.from_running(
                 self.training_env.obs_rms, self.training_env.clip_obs
             )
-            score = isolation(PolicyIsolator(self.model, normaliser), self.test)
+            score = isolation(self.config.isolator(self.model, normaliser), self.test)
             self.points.append((self.num_timesteps, score))
             low, high = score["ci95"]
             print(
@@ -114,12 +115,18 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="200k steps instead of 2M")
     parser.add_argument("--sampler", choices=tuple(SAMPLERS), default="easy")
     parser.add_argument("--algorithm", choices=("dqn", "ppo"), default=FROM_REWARD.algorithm)
+    parser.add_argument(
+        "--observation", choices=OBSERVATIONS, help="default: the preset's (FROM_REWARD: features)"
+    )
     parser.add_argument("--test-episodes", type=int, default=512)
     parser.add_argument("--plot", type=Path, default=Path("out/rl_training.png"))
     args = parser.parse_args()
     sampler = SAMPLERS[args.sampler]
     preset = FROM_REWARD_PPO if args.algorithm == "ppo" else FROM_REWARD
     total = 200_000 if args.quick else preset.total_timesteps
+    preset = dataclasses.replace(
+        preset, total_timesteps=int(total), observation=args.observation or preset.observation
+    )
     checkpoints = np.unique(np.geomspace(total / 16, total, 5).round(-4).astype(int))
 
     with tempfile.TemporaryDirectory() as folder:
@@ -136,13 +143,9 @@ def main() -> None:
         f"{'steps':>10} {args.algorithm.upper() + ' steps/s':>12} {'env share':>10} "
         f"{'accuracy':>9} {'95 % CI':>15}"
     )
-    curve = Curve(checkpoints, test)
-    train_policy(
-        sampler,
-        dataclasses.replace(preset, total_timesteps=int(total)),
-        progress=False,
-        callbacks=[curve],
-    )
+    print(f"observation: {preset.observation}")
+    curve = Curve(checkpoints, test, preset)
+    train_policy(sampler, preset, progress=False, callbacks=[curve])
     curve = curve.points
 
     figure = matplotlib.figure.Figure(figsize=(6, 4))

@@ -1,12 +1,13 @@
 """stable-baselines3 policies as isolators: the same held-out episodes the other methods see.
 
 An RL agent acts on ``RoverFDIR-v0`` observations, which are the residual vectors at each
-decision step, exactly the rows of a dataset sampled at the decision period.  So a trained policy
-can be replayed offline on stored episodes: :class:`PolicyIsolator` turns its action
-distribution into a *declaration score* per step (the probability of any declare action; for
-DQN, of the Boltzmann distribution of its Q-values at temperature :data:`Q_TEMPERATURE`) and
-the declared class (the most probable declare action).  Sweeping a threshold on that score is
-how the benchmark matches false-alarm rates across methods.
+decision step, exactly the rows of a dataset sampled at the decision period (stacked over a
+window, or turned into their causal features, as the env does: :func:`policy_observations`).
+So a trained policy can be replayed offline on stored episodes: :class:`PolicyIsolator` turns
+its action distribution into a *declaration score* per step (the probability of any declare
+action; for DQN, of the Boltzmann distribution of its Q-values at temperature
+:data:`Q_TEMPERATURE`) and the declared class (the most probable declare action).  Sweeping a
+threshold on that score is how the benchmark matches false-alarm rates across methods.
 """
 
 from __future__ import annotations
@@ -19,8 +20,9 @@ from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 
-from rover_fdir_env.observations import sanitise
+from rover_fdir_env.observations import OBSERVATIONS, sanitise
 from rover_fdir_env.plumbing import require_extra
+from rover_fdir_env.residual_features import episode_features
 
 ALGORITHMS = ("ppo", "dqn", "recurrent-ppo")
 """SB3's PPO and DQN, and sb3-contrib's ``RecurrentPPO`` (an LSTM policy: memory of the whole
@@ -78,24 +80,50 @@ def stack_window(residuals: np.ndarray, window: int) -> np.ndarray:
     return windows.transpose(0, 1, 3, 2).reshape(episodes, steps, window * width)
 
 
+def policy_observations(
+    residuals: np.ndarray,
+    window: int = 1,
+    observation: str = OBSERVATIONS[0],
+    decision_period: float = 0.1,
+) -> np.ndarray:
+    """Residual episodes ``(E, T, R)`` (one row per decision step) as the env observes them
+    with ``window`` and ``observation``: sanitised, then stacked (:func:`stack_window`) or
+    turned into their causal features
+    (:func:`~rover_fdir_env.residual_features.episode_features`, sanitised again); float32."""
+    episodes, steps, width = residuals.shape
+    values, _, _ = sanitise(residuals.reshape(-1, width).astype(np.float64))
+    values = values.reshape(episodes, steps, width)
+    if observation == "features":
+        features = episode_features(values, decision_period)
+        return sanitise(features.reshape(episodes * steps, -1))[0].reshape(episodes, steps, -1)
+    return stack_window(values, window)
+
+
 class PolicyIsolator:
-    """Replays an SB3 policy over residual episodes ``(E, T, R)`` (one row per decision step);
-    a policy that observes a ``window`` of decision steps sees them stacked as the env stacks
-    them (:func:`stack_window`)."""
+    """Replays an SB3 policy over residual episodes ``(E, T, R)`` (one row per decision step),
+    each observed as the env observes it with the policy's ``window``, ``observation`` and
+    ``decision_period`` [s] (:func:`policy_observations`)."""
 
     def __init__(
-        self, model: BaseAlgorithm, normaliser: ObservationNormaliser | None, window: int = 1
+        self,
+        model: BaseAlgorithm,
+        normaliser: ObservationNormaliser | None,
+        window: int = 1,
+        observation: str = OBSERVATIONS[0],
+        decision_period: float = 0.1,
     ) -> None:
         self.model = model
         self.normaliser = normaliser
         self.window = window
+        self.observation = observation
+        self.decision_period = decision_period
 
     @torch.no_grad()
     def action_probabilities(self, residuals: np.ndarray) -> np.ndarray:
         """Probabilities ``(E, T, 1 + classes)`` of each action (0 = keep watching)."""
-        residuals = stack_window(residuals, self.window)
-        episodes, steps, width = residuals.shape
-        flat, _, _ = sanitise(residuals.reshape(-1, width).astype(np.float64))
+        rows = policy_observations(residuals, self.window, self.observation, self.decision_period)
+        episodes, steps, width = rows.shape
+        flat = rows.reshape(-1, width)
         if self.normaliser is not None:
             flat = self.normaliser(flat)
         observations = torch.as_tensor(flat, device=self.model.device)

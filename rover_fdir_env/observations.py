@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
+OBSERVATIONS = ("residuals", "features")
+"""What the env observes (``observation=``): the latest decision step's residuals, or their causal
+window features (:mod:`rover_fdir_env.residual_features`), a memory for memoryless policies."""
 OBSERVATION_BOUND = 1000.0
 """Residual entries are clipped to ``+-OBSERVATION_BOUND`` (in the residual's own unit); NaN reads
 ``+OBSERVATION_BOUND``.  Both are counted in ``info`` (``non_finite``, ``clipped``)."""
@@ -45,3 +48,12 @@ def sanitise(residuals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
         OBSERVATION_BOUND,
     )
     return values.astype(np.float32), non_finite, clipped
+
+
+def check_observation(observation: object) -> str:
+    """The observation kind, or a ValueError naming the allowed ones."""
+    if observation not in OBSERVATIONS:
+        raise ValueError(
+            f"observation must be one of {', '.join(OBSERVATIONS)}, got {observation!r}"
+        )
+    return str(observation)

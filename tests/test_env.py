@@ -51,6 +51,8 @@ def rollout(env: gym.Env, seed: int, n_steps: int, action_seed: int = 0) -> list
         {"decision_period": 0.5, **SHORT},
         {"task": "declare"},
         {"task": "declare", "window": 2, "wrong_class_ends": False, **SHORT},
+        {"observation": "features"},
+        {"task": "declare", "observation": "features", **SHORT},
     ],
 )
 def test_gymnasium_env_checker_passes_without_warnings(kwargs: dict, recwarn) -> None:
@@ -58,8 +60,9 @@ def test_gymnasium_env_checker_passes_without_warnings(kwargs: dict, recwarn) ->
     assert [str(w.message) for w in recwarn] == []
 
 
-def test_sb3_env_checker_passes_without_warnings(recwarn) -> None:
-    sb3_check_env(RoverFDIREnv(), warn=True)
+@pytest.mark.parametrize("observation", ["residuals", "features"])
+def test_sb3_env_checker_passes_without_warnings(observation: str, recwarn) -> None:
+    sb3_check_env(RoverFDIREnv(observation=observation), warn=True)
     assert [str(w.message) for w in recwarn] == []
 
 
@@ -109,6 +112,7 @@ def test_spaces_names_and_make_kwargs(recwarn) -> None:
         ({"no_fault_probability": 1.2}, "no_fault_probability"),
         ({"disturbance_probability": -0.5}, "disturbance_probability"),
         ({"window": 0}, "window"),
+        ({"observation": "images"}, "observation must be one of residuals, features"),
         ({"task": "declare", "wrong_class_penalty": -1.0}, "DeclareReward.wrong_class_penalty"),
         ({"task": "declare", "wrong_class_ends": 1}, "DeclareReward.wrong_class_ends"),
         ({"false_alarm_cost": math.inf}, "DiagnoseReward.false_alarm_cost"),

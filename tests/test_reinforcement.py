@@ -20,6 +20,7 @@ from classifiers.policies import ObservationNormaliser, PolicyIsolator, stack_wi
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.fault_classes import FAULT_CLASSES
 from rover_fdir_env.observations import sanitise
+from rover_fdir_env.residual_features import FEATURES
 from rover_fdir_env.scenarios import SamplerConfig
 from training.datasets import DatasetConfig, sample_residuals, simulate_episodes
 from training.presets import FROM_REWARD
@@ -101,21 +102,25 @@ def test_loaded_policy_acts_like_the_trained_one(ppo, observations):
     assert classes.min() >= 0 and classes.max() < len(FAULT_CLASSES)
 
 
-def test_dqn_checkpoint_round_trips(tmp_path, observations):
-    """A DQN policy that observes a window of 3 decision steps, saved and loaded."""
+@pytest.mark.parametrize(
+    ("extra", "width"), [({"window": 3}, 3), ({"observation": "features"}, len(FEATURES))]
+)
+def test_dqn_checkpoint_round_trips(tmp_path, observations, extra, width):
+    """A DQN policy that observes a window of 3 decision steps, or the residuals' features,
+    saved and loaded."""
     config = RLConfig(
         algorithm="dqn",
         total_timesteps=128,
         num_envs=4,
         batch_size=32,
         net_arch=(16,),
-        window=3,
         buffer_size=1024,
+        **extra,
     )
     policy = train_policy(SAMPLER, config, tmp_path, progress=False)
-    assert policy.isolator.model.observation_space.shape == (3 * observations.shape[-1],)
+    assert policy.isolator.model.observation_space.shape == (width * observations.shape[-1],)
     loaded = load_policy(tmp_path / "policy")
-    assert loaded.config.window == 3
+    assert loaded.config == policy.config
     np.testing.assert_array_equal(
         loaded.isolator.action_probabilities(observations),
         policy.isolator.action_probabilities(observations),
@@ -206,6 +211,7 @@ def test_wait_prior_makes_the_untrained_policy_keep_watching(observations):
         ("gradient_steps", 0),
         ("exploration_fraction", 1.5),
         ("exploration_final_eps", -0.1),
+        ("observation", "pixels"),
     ],
 )
 def test_bad_rl_config_names_the_field(field, value):
@@ -304,14 +310,17 @@ def test_dqn_learns_to_diagnose_from_reward_alone():
     assert (named == 0)[~faulty].mean() > 0.9  # quiet before the onset and on fault-free runs
 
 
-def test_cli_offers_every_algorithm():
+def test_cli_offers_every_algorithm_and_observation():
     from classifiers.policies import ALGORITHMS
+    from rover_fdir_env.observations import OBSERVATIONS
     from training.cli import build_parser
 
     subcommands = next(a for a in build_parser()._actions if a.dest == "command")
     rl = subcommands.choices["train-rl"]
     algorithm = next(a for a in rl._actions if a.dest == "algorithm")
     assert tuple(algorithm.choices) == ALGORITHMS
+    observation = next(a for a in rl._actions if a.dest == "observation")
+    assert tuple(observation.choices) == OBSERVATIONS
 
 
 def test_recurrent_policy_replays_offline_as_it_acts_in_the_env(tmp_path):

@@ -56,12 +56,22 @@ def test_make_vec_builds_the_native_env(recwarn) -> None:
         make_vec(2, profiles=("sawtooth",))
 
 
-@pytest.mark.parametrize("task", ["diagnose", "declare"])
-@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
-def test_equals_n_single_envs_under_the_same_seeds(task: str, mode: AutoresetMode) -> None:
-    """Bit for bit against SyncVectorEnv of single envs (either autoreset), with noise."""
+@pytest.mark.parametrize(
+    ("task", "mode", "observation"),
+    [
+        (task, mode, "residuals")
+        for task in ("diagnose", "declare")
+        for mode in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP)
+    ]
+    + [("declare", AutoresetMode.NEXT_STEP, "features")],
+)
+def test_equals_n_single_envs_under_the_same_seeds(
+    task: str, mode: AutoresetMode, observation: str
+) -> None:
+    """Bit for bit against SyncVectorEnv of single envs (either autoreset), with noise; the
+    features' running state restarts row by row (declarations end episodes at any step)."""
     n = 5
-    kwargs = {**SHORT, "task": task}
+    kwargs = {**SHORT, "task": task, "observation": observation}
     native = make_vec(n, autoreset_mode=mode, **kwargs)
     assert native.metadata["autoreset_mode"] is mode
     singles = SyncVectorEnv(

@@ -224,6 +224,7 @@ def _train_rl(args: argparse.Namespace) -> None:
         task=args.task,
         device=args.device,
         window=args.window,
+        observation=args.observation,
     )
     if args.sampler is not None or best is None or best.sampler is None:
         sampler = _sampler(args.sampler)
@@ -478,6 +479,12 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--device", help="torch device of the policy: cpu, cuda, cuda:N, auto")
     rl.add_argument(
         "--window", type=int, help="decision steps the policy observes; " + FROM_CONFIG % "RL"
+    )
+    rl.add_argument(
+        "--observation",
+        choices=("residuals", "features"),  # rover_fdir_env.observations.OBSERVATIONS (a test)
+        help="what the policy observes: each step's residuals, or their causal window features "
+        "(a memory for a memoryless policy); " + FROM_CONFIG % "RL",
     )
     rl.add_argument("--sampler", type=Path, help="TOML file of SamplerConfig fields")
     rl.add_argument(

@@ -52,21 +52,29 @@ FROM_REWARD = RLConfig(
     gradient_steps=4,
     exploration_fraction=0.2,
     exploration_final_eps=0.05,
+    observation="features",
 )
-"""RL from the env's reward alone on the ``diagnose`` task (gamma 0, the task's): DQN.  With
-gamma 0 the task is a contextual bandit and DQN regresses each action's expected reward from a
-replay of past steps, every action tried with probability at least epsilon / 21; an on-policy
-learner (PPO) sees a class's reward only while its own policy still names that class, and once
-"no fault" dominates (false alarms cost most) a class it has not yet learnt is named too seldom
-to be learnt.  On the easy sampler (``benchmarks/rl_training.py``: greedy, 367 faulty held-out
-episodes): DQN 0.733 [0.685, 0.776] after 120k steps, 0.888 after 500k, 0.932 after 1M and
-1.000 [0.990, 1.000] after 2M; PPO (``FROM_REWARD_PPO``) 0.537 [0.486, 0.587] after 2M.  On the
-training sampler (noise, mismatch, loads) DQN's greedy policy reaches 0.64 after 500k steps and
-0.69-0.70 after 1-2M, about what a classifier trained by labels on the same single observation
-reaches (0.73 from 2,048 episodes): a memoryless policy is held there, not by the reward.  In
-the default benchmark run, at 1 false alarm per hour: 0.666 [0.615, 0.713] in distribution.  A
-256x256 net learnt no better (0.63 after 500k), nor a window of 5 decision steps (0.64 after
-1M).  256 envs keep the env's share of the training time under 30 %."""
+"""RL from the env's reward alone on the ``diagnose`` task (gamma 0, the task's): DQN on the
+residuals' causal window features.  With gamma 0 the task is a contextual bandit and DQN
+regresses each action's expected reward from a replay of past steps, every action tried with
+probability at least epsilon / 21; an on-policy learner (PPO) sees a class's reward only while
+its own policy still names that class, and once "no fault" dominates (false alarms cost most) a
+class it has not yet learnt is named too seldom to be learnt.
+
+The policy is an MLP, with no memory of its own, so it observes ``observation="features"``
+(:mod:`rover_fdir_env.residual_features`: each residual's level, 3-s mean, shift from the run's
+start level, recent and episode-long extremes of its 1-s change, 1-s spread).  On the training
+sampler (noise, mismatch, loads; ``benchmarks/rl_training.py --sampler training``, greedy, 367
+faulty held-out episodes) it reaches 0.687 [0.637, 0.732] after 500k steps, 0.790 after 1M and
+0.823 [0.781, 0.859] after 2M; observing one step's residuals the same DQN reached 0.640, 0.703
+and 0.692, about what a classifier trained by labels on that single observation reaches (0.76
+from 2,048 episodes, against 0.87 on the features): a memoryless policy was held there by what
+it saw, not by the reward.  A 256x256 net on the residuals learnt no better (0.63 after 500k),
+nor a window of 5 decision steps (0.64 after 1M).  On the easy sampler, observing the
+residuals: 0.733 [0.685, 0.776] after 120k steps, 0.888 after 500k, 0.932 after 1M and 1.000
+[0.990, 1.000] after 2M; PPO (``FROM_REWARD_PPO``) 0.537 [0.486, 0.587] after 2M.  Computing
+the features costs env time: the env's share of DQN's training time is about 40-50 % with
+them, under 30 % without."""
 
 FROM_REWARD_PPO = RLConfig(
     total_timesteps=2_000_000,

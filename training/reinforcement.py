@@ -54,7 +54,7 @@ from classifiers.policies import (
     PolicyIsolator,
     algorithm_class,
     policy_kind,
-    stack_window,
+    policy_observations,
 )
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.envs.tasks import (
@@ -66,7 +66,7 @@ from rover_fdir_env.envs.tasks import (
     check_task,
 )
 from rover_fdir_env.jit import num_threads
-from rover_fdir_env.observations import sanitise
+from rover_fdir_env.observations import OBSERVATIONS
 from rover_fdir_env.plumbing import atomic_path, json_ready, reason, replace_checked, write_text
 from rover_fdir_env.scenarios import SamplerConfig
 from rover_fdir_env.timing import steps_in
@@ -85,6 +85,7 @@ class RLConfig:
     num_envs: int = 32
     decision_period: float = 0.1  # s
     window: int = 1  # decision steps the policy observes, stacked (the env's ``window``)
+    observation: str = OBSERVATIONS[0]  # the env's ``observation``: "residuals" or "features"
     learning_rate: float = 3e-4
     n_steps: int = 128  # PPO rollout length per env
     batch_size: int = 256
@@ -106,6 +107,15 @@ class RLConfig:
 
     def __post_init__(self) -> None:
         check_task(self.task)
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(
+                f"RLConfig.observation must be one of {', '.join(OBSERVATIONS)}; "
+                f"got {self.observation!r}"
+            )
+        if self.observation == "features" and self.window != 1:
+            raise ValueError(
+                f"RLConfig.window must be 1 with observation 'features', got {self.window!r}"
+            )
         if self.algorithm not in ALGORITHMS:
             raise ValueError(
                 f"RLConfig.algorithm must be one of {', '.join(ALGORITHMS)}; got {self.algorithm!r}"
@@ -170,6 +180,12 @@ class RLConfig:
         if self.wait_logit is not None:
             return float(self.wait_logit)
         return 8.0 if self.task == "declare" else 0.0
+
+    def isolator(self, model, normaliser: ObservationNormaliser) -> PolicyIsolator:
+        """The offline replay of a policy trained with these settings."""
+        return PolicyIsolator(
+            model, normaliser, self.window, self.observation, self.decision_period
+        )
 
     def reward(self, values: DiagnoseReward | DeclareReward | None = None):
         """``values``, or the task's default reward; a reward of the other task is refused."""
@@ -310,6 +326,7 @@ def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
             sampler=sampler,
             decision_period=config.decision_period,
             window=config.window,
+            observation=config.observation,
         )
         model = _build(config, venv)
         model.policy.load_state_dict(tensors["policy"])
@@ -329,7 +346,7 @@ def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
             f"{path} is not a rover-fdir policy checkpoint ({reason(error)})"
         ) from None
     return TrainedPolicy(
-        PolicyIsolator(model, normaliser, config.window),
+        config.isolator(model, normaliser),
         config,
         sampler,
         tuple(description["residual_names"]),
@@ -359,8 +376,10 @@ def _clone(
             f"demonstrations are sampled every {period:g} s; the policy decides every "
             f"{config.decision_period:g} s"
         )
-    rows = stack_window(demonstrations.residuals, config.window)
-    flat, _, _ = sanitise(rows.reshape(-1, rows.shape[-1]).astype(np.float64))
+    rows = policy_observations(
+        demonstrations.residuals, config.window, config.observation, config.decision_period
+    )
+    flat = rows.reshape(-1, rows.shape[-1]).astype(np.float64)
     venv.obs_rms.mean = flat.mean(axis=0)
     venv.obs_rms.var = flat.var(axis=0)
     venv.obs_rms.count = float(len(flat))
@@ -411,6 +430,7 @@ def train_policy(
         reward=reward,
         decision_period=config.decision_period,
         window=config.window,
+        observation=config.observation,
     )
     base.seed(config.seed)
     venv = VecNormalize(
@@ -446,7 +466,7 @@ def train_policy(
     normaliser = ObservationNormaliser.from_running(venv.obs_rms, OBSERVATION_CLIP)
     venv.close()
     return TrainedPolicy(
-        PolicyIsolator(model, normaliser, config.window),
+        config.isolator(model, normaliser),
         config,
         sampler,
         names,

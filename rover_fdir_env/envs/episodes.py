@@ -21,7 +21,8 @@ import numpy as np
 
 from ..diagnosis import CORRECT, FALSE_ALARM, WRONG_CLASS, step_outcomes
 from ..fault_classes import FAULT_CLASSES, NO_FAULT, fault_class
-from ..observations import sanitise
+from ..observations import OBSERVATIONS, check_observation, sanitise
+from ..residual_features import ResidualFeatures, feature_names
 from ..residuals import ResidualSuite, SuiteConfig
 from ..scenarios import SAMPLER_FIELDS, SamplerConfig, Scenario, ScenarioSampler
 from ..simulation import DiagnosedRover
@@ -65,7 +66,8 @@ def resolve_configs(
     if unknown:
         raise ValueError(
             f"unknown RoverFDIR options {unknown} for task={task!r}; allowed: task, sampler, "
-            "reward, decision_period, window, suite_config, render_mode, autoreset_mode (vector "
+            "reward, decision_period, window, observation, suite_config, render_mode, "
+            "autoreset_mode (vector "
             f"env), and the fields of SamplerConfig ({', '.join(SAMPLER_FIELDS)}) and "
             f"{reward_type.__name__} ({', '.join(reward_fields)})"
         )
@@ -116,7 +118,7 @@ def episode_seed(rng: np.random.Generator) -> int:
 class StepResult:
     """One decision step of every episode; arrays are ``(N, ...)``."""
 
-    observations: np.ndarray  # float32 (N, window * R)
+    observations: np.ndarray  # float32 (N, window * R), or (N, len(FEATURES) * R) for features
     rewards: np.ndarray  # float64
     terminated: np.ndarray  # bool: the task ended (declare: a declaration or the horizon)
     truncated: np.ndarray  # bool: the horizon was reached (diagnose)
@@ -138,6 +140,7 @@ class EpisodeBatch:
         suite_config: SuiteConfig | None = None,
         record_history: bool = False,
         task: str = TASKS[0],
+        observation: str = OBSERVATIONS[0],
     ) -> None:
         if isinstance(n_envs, bool) or not isinstance(n_envs, int | np.integer) or n_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {n_envs!r}")
@@ -152,6 +155,12 @@ class EpisodeBatch:
         self.steps_per_decision = steps_per_decision(decision_period)
         self.decision_period = float(decision_period)
         self.window = int(window)
+        self.observation = check_observation(observation)
+        if self.observation == "features" and self.window != 1:
+            raise ValueError(
+                f"window must be 1 with observation='features' (the features are the memory), "
+                f"got {window!r}"
+            )
         self.task = check_task(task)
         if not isinstance(reward, REWARDS[self.task]):
             raise ValueError(
@@ -172,16 +181,18 @@ class EpisodeBatch:
         self._rover: DiagnosedRover | None = None  # built on the first start (see `rover`)
         self.step_names = ResidualSuite(suite_config, n_envs=1).names
         n, r = self.n_envs, len(self.step_names)
+        self.features = (
+            ResidualFeatures(n, r, self.decision_period) if self.observation == "features" else None
+        )
+        step_entries = self.step_names if self.features is None else feature_names(self.step_names)
         self.observation_names = (
-            self.step_names
+            step_entries
             if self.window == 1
             else tuple(
-                f"{name}@-{lag}"
-                for lag in range(self.window - 1, -1, -1)
-                for name in self.step_names
+                f"{name}@-{lag}" for lag in range(self.window - 1, -1, -1) for name in step_entries
             )
         ) + ((TIME_TO_GO,) if self.task == "declare" else ())
-        self.windows = np.zeros((n, self.window, r), dtype=np.float32)
+        self.windows = np.zeros((n, self.window, len(step_entries)), dtype=np.float32)
         self.decisions = np.zeros(n, dtype=np.int64)
         self.horizons = np.ones(n, dtype=np.int64)
         # Faults of each episode: onset [s] (inf pads) and FAULT_CLASSES index (-1 pads).
@@ -233,6 +244,8 @@ class EpisodeBatch:
         horizons = [self.horizon_steps(s.duration) for s in scenarios]
         self.rover.reset_envs(envs, scenarios)
         self.windows[envs] = 0.0
+        if self.features is not None:
+            self.features.reset(envs)
         self.decisions[envs] = 0
         self.horizons[envs] = horizons
         n_faults = max(len(s.faults) for s in scenarios)
@@ -254,7 +267,7 @@ class EpisodeBatch:
 
     def observations(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:
         """Current observations ``(len(envs), len(observation_names))`` (new arrays)."""
-        flat = self.windows[envs].reshape(-1, self.window * len(self.step_names))
+        flat = self.windows[envs].reshape(-1, self.windows[0].size)
         if self.task == "diagnose":
             return flat.copy()
         time_to_go = (self.horizons[envs] - self.decisions[envs]) * self.decision_period
@@ -285,12 +298,16 @@ class EpisodeBatch:
         steps = self.steps_per_decision
         measured, result = self.rover.advance(steps, mean_block=steps)  # the kernel's means
         values, bad, big = sanitise(result.residuals[:, 0])
+        entries = values
+        if self.features is not None:  # features of bounded residuals: finite, maybe > bound
+            entries, _, big_features = sanitise(self.features.update(values, rows))
+            big = big + big_features
         non_finite[rows] = bad[rows]
         clipped[rows] = big[rows]
         self.decisions[rows] += 1
         if self.window > 1:
             self.windows[rows, :-1] = self.windows[rows, 1:]
-        self.windows[rows, -1] = values[rows]
+        self.windows[rows, -1] = entries[rows]
         if self.record_history:
             self._record(np.flatnonzero(rows), measured.true_states[:, -1, :2], values)
         return non_finite, clipped

@@ -26,8 +26,12 @@ fault" (diagnose) or keeps watching (declare); under ``declare`` a class ends th
 :meth:`SuiteConfig.for_measurements` picks (88 robust residuals with sensor noise, the default;
 the paper's 94 with exact sensors):
 the mean residual vector over the latest decision period, or with ``window > 1`` the last
-``window`` of them, oldest first (zeros before the first step).  Under ``task="declare"`` one
-entry follows, ``task.time_to_go_s``: seconds left to the horizon.
+``window`` of them, oldest first (zeros before the first step).  With ``observation="features"``
+each residual is described instead by 8 causal window statistics of its past in the episode
+(``rover_fdir_env.residual_features``: the level, its 3-s mean, its shift from the run's start
+level, the largest and smallest recent and episode-long 1-s changes, its 1-s spread), a memory
+for a memoryless policy: ``(8 R,)``, named ``<residual>#<feature>``.  Under
+``task="declare"`` one entry follows, ``task.time_to_go_s``: seconds left to the horizon.
 ``env.unwrapped.residual_names`` names every entry (``output.accel_x:measured-forward``; with a
 window, ``output.accel_x:measured-forward@-2`` is two decision steps old).  Units are the
 residual's own (m, rad, m/s^2, rad/s, V, N m, A).  An entry that is not finite, or beyond the
@@ -76,7 +80,7 @@ were sanitised).
 ```python
 gymnasium.make("RoverFDIR-v0", task="diagnose", sampler=SamplerConfig(...),
                decision_period=0.1, window=1, reward=DiagnoseReward(...), suite_config=None,
-               render_mode=None, **fields)
+               render_mode=None, observation="residuals", **fields)
 ```
 
 ``sampler`` is a ``SamplerConfig`` or a mapping of its fields, ``reward`` the task's reward
@@ -97,7 +101,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ..fault_classes import FAULT_CLASSES
-from ..observations import OBSERVATION_BOUND
+from ..observations import OBSERVATION_BOUND, OBSERVATIONS
 from ..residuals import SuiteConfig
 from ..scenarios import SamplerConfig, Scenario
 from .episodes import EpisodeBatch, resolve_configs
@@ -129,6 +133,7 @@ class EpisodeBatchView:
         suite_config: SuiteConfig | None,
         render_mode: str | None,
         fields: Mapping[str, Any],
+        observation: str = OBSERVATIONS[0],
     ) -> None:
         check_render_mode(render_mode)
         self.sampler_config, self.reward_config = resolve_configs(task, sampler, reward, fields)
@@ -141,6 +146,7 @@ class EpisodeBatchView:
             suite_config,
             record_history=render_mode is not None,
             task=task,
+            observation=observation,
         )
         self.residual_names: tuple[str, ...] = self._batch.observation_names
         self.render_mode = render_mode
@@ -155,6 +161,11 @@ class EpisodeBatchView:
     def task(self) -> str:
         """``"diagnose"`` or ``"declare"`` (:mod:`rover_fdir_env.envs.tasks`)."""
         return self._batch.task
+
+    @property
+    def observation(self) -> str:
+        """``"residuals"`` or ``"features"`` (:data:`~rover_fdir_env.observations.OBSERVATIONS`)."""
+        return self._batch.observation
 
     @property
     def decision_period(self) -> float:
@@ -201,10 +212,20 @@ class RoverFDIREnv(EpisodeBatchView, gym.Env[np.ndarray, np.int64]):
         reward: DiagnoseReward | DeclareReward | Mapping[str, Any] | None = None,
         suite_config: SuiteConfig | None = None,
         render_mode: str | None = None,
+        observation: str = OBSERVATIONS[0],
         **fields: Any,
     ) -> None:
         self._build_batch(
-            1, task, sampler, decision_period, window, reward, suite_config, render_mode, fields
+            1,
+            task,
+            sampler,
+            decision_period,
+            window,
+            reward,
+            suite_config,
+            render_mode,
+            fields,
+            observation,
         )
         self.observation_space = self._observation_space()
         self.action_space = spaces.Discrete(1 + len(FAULT_CLASSES))

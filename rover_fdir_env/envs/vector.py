@@ -35,6 +35,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..fault_classes import FAULT_CLASSES
+from ..observations import OBSERVATIONS
 from ..residuals import SuiteConfig
 from ..scenarios import SamplerConfig, Scenario
 from .rover_fdir import RENDER_MODES, EpisodeBatchView
@@ -61,6 +62,7 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
         suite_config: SuiteConfig | None = None,
         render_mode: str | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        observation: str = OBSERVATIONS[0],
         **fields: Any,
     ) -> None:
         modes = (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP)
@@ -80,6 +82,7 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
             suite_config,
             render_mode,
             fields,
+            observation,
         )
         self.metadata["autoreset_mode"] = self.autoreset_mode
         self._pending_reset = np.zeros(self._batch.n_envs, dtype=bool)  # NEXT_STEP
