@@ -243,10 +243,16 @@ def _demonstrations(n_episodes: int, seed: int, sampler: SamplerConfig = SAMPLER
     )
 
 
-def test_cloning_from_demonstrations_imitates_their_labels():
+@pytest.mark.parametrize("observation", ["residuals", "features"])
+def test_cloning_from_demonstrations_imitates_their_labels(observation: str):
+    """Cloned on the demonstrations as the env observes them (residuals or their features)."""
     demonstrations = _demonstrations(12, seed=3)
     config = dataclasses.replace(
-        TINY, total_timesteps=32, demonstration_epochs=300, demonstration_learning_rate=3e-3
+        TINY,
+        total_timesteps=32,
+        demonstration_epochs=300,
+        demonstration_learning_rate=3e-3,
+        observation=observation,
     )
     untrained = train_policy(
         SAMPLER,

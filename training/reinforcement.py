@@ -8,9 +8,11 @@ learner that works (``training.presets.FROM_REWARD``, the benchmark's ``rl_from_
 what ``train-rl`` trains on this task unless told otherwise): it regresses every action's
 expected reward from a replay buffer, each action tried at least ``exploration_final_eps / 21``
 of the time, where PPO sees a class's reward only while its own policy still names that class
-(the preset's docstring has both learning curves).  The greedy policy is then an isolator: the
-benchmark scores ``1 - P(no fault)`` and the most probable class at each step, as for a
-supervised classifier.
+(the preset's docstring has both learning curves).  An MLP policy has no memory, so the preset
+observes the residuals' causal window features (``RLConfig.observation = "features"``,
+:mod:`rover_fdir_env.residual_features`) rather than one step's residuals.  The greedy policy
+is then an isolator: the benchmark scores ``1 - P(no fault)`` and the most probable class at
+each step, as for a supervised classifier.
 
 ``task="declare"`` is the one-shot speed/accuracy game.  An untrained policy that picks among 21
 actions uniformly declares at the first step of nearly every episode, so it would never see a
@@ -18,10 +20,11 @@ fault; its policy starts with a prior of watching: the logit of action 0 is rais
 ``wait_logit`` (8 by default for ``declare``: P(wait) about 0.99 per step, so a first declaration
 lands anywhere in a 30 s episode), and learning moves it from there.
 
-Given *demonstrations* (a training dataset, whose rows are exactly the env's observations at the
-decision period) a ``diagnose`` policy is first cloned from their labels (the per-step diagnosis:
-no fault before the onset and on fault-free runs, the fault's class after it) by maximum
-likelihood; PPO then fine-tunes it on the env with small steps (``training.presets.FINE_TUNING``).
+Given *demonstrations* (a training dataset, whose rows are the env's residuals at the decision
+period, observed as the env observes them: :func:`classifiers.policies.policy_observations`)
+a ``diagnose`` policy is first cloned from their labels (the per-step diagnosis: no fault
+before the onset and on fault-free runs, the fault's class after it) by maximum likelihood; PPO
+then fine-tunes it on the env with small steps (``training.presets.FINE_TUNING``).
 Observations are normalised by SB3's ``VecNormalize`` (residuals span many orders of magnitude);
 its statistics travel with the checkpoint.  ``VecMonitor`` records each episode's return and
 length (``rollout/ep_rew_mean`` in TensorBoard).  Checkpoints hold only the policy's tensors and
