@@ -89,7 +89,12 @@ FROM_REWARD_PPO = RLConfig(
 """PPO from the reward alone, the best of the settings tried: SB3's 4 epochs at 3e-4 gave 0.48
 after 2M steps on the easy sampler, 10 epochs at 1e-3 (these) 0.54-0.57, a 256x256 net with no
 entropy bonus 0.60 at 1.6x the time; bigger rollouts (64 steps, batches of 4096) 0.44, an entropy
-bonus of 0.05 (clip 0.3) 0.47 after 1M, an ``undetected_cost`` of 0.1 0.47 after 250k."""
+bonus of 0.05 (clip 0.3) 0.47 after 1M, an ``undetected_cost`` of 0.1 0.47 after 250k.  Later:
+``undetected_cost`` 0.15 (saying "no fault" after the onset costs more than a wrong class) 0.47
+after 500k with an entropy bonus of 0.01, 0.46 with 0.03; ReLU in place of SB3's Tanh 0.35
+after 250k; no advantage normalisation 0.45 after 250k; clip 0.5 with 20 epochs 0.35 after
+250k, with false alarms in 0.67 of the episodes.  Every variant plateaus at 0.45-0.60 from
+about 250k steps on."""
 
 EASY_SAMPLER = SamplerConfig(
     profiles=("step",),
