@@ -4,7 +4,8 @@ For each batch size (64 and 1024 envs) it times
 
 * the bare kernel: ``RoverBatch.advance`` + ``ResidualSuite.advance`` over ``decision_period / dt``
   steps, no env around them (the floor);
-* the native vector env (``make_vec(..., vectorization_mode="vector_entry_point")``);
+* the native vector env (``make_vec(..., vectorization_mode="vector_entry_point")``), observing
+  the residuals (the default) and their causal window features (``observation="features"``);
 * gymnasium's ``SyncVectorEnv`` of single envs;
 
 and the single env once.  Every env keeps watching (action 0), so episodes end at the horizon and
@@ -131,6 +132,13 @@ def main() -> None:
             timed(vector_step(native, args.declare_rate), min_seconds, min_calls),
             kernel,
         )
+        featured = make_native(n_envs, observation="features")
+        report(
+            "  observing features",
+            n_envs,
+            timed(vector_step(featured, args.declare_rate), min_seconds, min_calls),
+            kernel,
+        )
         sync = SyncVectorEnv(
             [lambda: gym.make("RoverFDIR-v0", decision_period=DECISION_PERIOD)] * n_envs,
             autoreset_mode=AutoresetMode.SAME_STEP,
@@ -144,12 +152,13 @@ def main() -> None:
     report("single env", 1, timed(single_step(args.declare_rate), min_seconds, 100), None)
 
 
-def make_native(n_envs: int) -> gym.vector.VectorEnv:
+def make_native(n_envs: int, observation: str = "residuals") -> gym.vector.VectorEnv:
     return gym.make_vec(
         "RoverFDIR-v0",
         num_envs=n_envs,
         vectorization_mode="vector_entry_point",
         decision_period=DECISION_PERIOD,
+        observation=observation,
     )
 
 

@@ -117,39 +117,49 @@ class ResidualFeatures:
             state[rows] = 0.0
         self.steps[rows] = 0
 
-    def _step_ago(self, rows: np.ndarray, t: np.ndarray, lag: int) -> np.ndarray:
-        """The residuals of ``rows`` ``lag`` steps before their step ``t`` (0 before the first)."""
-        return self.recent[rows, (t - lag) % self.recent.shape[1]]
-
-    def _push_change(self, rows: np.ndarray, slots: np.ndarray, change: np.ndarray) -> None:
-        """Write ``change`` of ``rows`` into their ring at ``slots`` and keep its extremes."""
-        leaving = self.recent_changes[rows, slots]
-        self.recent_changes[rows, slots] = change
+    def _push_change(self, rows: np.ndarray, at: tuple, change: np.ndarray) -> None:
+        """Write ``change`` of ``rows`` into their ring of changes at ``at`` and keep its
+        extremes (``rows`` index the ring too when ``at`` is a single slot of every row)."""
+        index = at[0]
+        leaving = self.recent_changes[at].copy()
+        self.recent_changes[at] = change
         for extreme, pick in ((self.change_max, np.maximum), (self.change_min, np.minimum)):
-            current = extreme[rows]
-            rescan = leaving == current  # the extreme may have left: look at the whole ring
+            current = extreme[index]
+            # The extreme may have left and the new value does not replace it: rescan the ring.
+            rescan = (leaving == current) & (pick(change, current) != change)
             current = pick(current, change)
             row, residual = np.nonzero(rescan)
             current[row, residual] = pick.reduce(
                 self.recent_changes[rows[row], :, residual], axis=1
             )
-            extreme[rows] = current
+            extreme[index] = current
 
     def update(self, values: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         """Take the next step's residuals ``values`` ``(n_envs, R)`` on ``rows`` (bool mask;
         all by default; the other rows keep their state) and return every row's features
         ``(n_envs, len(FEATURES) R)`` float64 (those of the other rows are not meaningful)."""
-        rows = np.arange(len(self.steps)) if rows is None else np.flatnonzero(rows)
-        t = self.steps[rows]  # the new step's index in its episode
-        x = np.asarray(values, dtype=np.float64)[rows]
-        short, long = self.short, self.long
-        leaving_short = self._step_ago(rows, t, short)
-        self.sum_short[rows] += x - leaving_short
-        self.sum_short_before[rows] += leaving_short - self._step_ago(rows, t, 2 * short)
-        self.sum_long[rows] += x - self._step_ago(rows, t, long)
-        self.sum_squares_short[rows] += x * x - leaving_short * leaving_short
-        self.recent[rows, t % self.recent.shape[1]] = x
-        self.steps[rows] += 1
+        every = rows is None
+        rows = np.arange(len(self.steps)) if every else np.flatnonzero(rows)
+        index = slice(None) if every else rows  # the rows in the (n_envs, R) states
+        t = self.steps[index].copy()  # the new step's index in its episode (not a view)
+        # Every row at the same step (the usual case): one slot of each ring, by basic slicing.
+        aligned = every and t.min() == t.max()
+
+        def at(lag: int, length: int) -> tuple:
+            """Where step ``t - lag`` of the rows sits in a ring of ``length``."""
+            if aligned:
+                return slice(None), int(t[0] - lag) % length
+            return rows, (t - lag) % length
+
+        x = np.asarray(values, dtype=np.float64)[index]
+        short, long, size = self.short, self.long, self.recent.shape[1]
+        leaving_short = self.recent[at(short, size)]
+        self.sum_short[index] += x - leaving_short
+        self.sum_short_before[index] += leaving_short - self.recent[at(2 * short, size)]
+        self.sum_squares_short[index] += x * x - leaving_short * leaving_short
+        self.sum_long[index] += x - self.recent[at(long, size)]
+        self.recent[at(0, size)] = x
+        self.steps[index] += 1
         referencing = rows[(t >= self.warmup) & (t < self.reference_end)]
         self.reference_sum[referencing] += np.asarray(values, dtype=np.float64)[referencing]
 
@@ -161,13 +171,14 @@ class ResidualFeatures:
         reference = self.reference_sum / np.maximum(reference_count, 1)[:, None]
         shift = np.where((t >= self.warmup)[:, None], mean_short - reference, 0.0)
         change = np.where((t >= self.warmup + short)[:, None], mean_short - mean_before, 0.0)
-        self._push_change(rows, t[rows] % long, change[rows])
-        self.jump_max[rows] = np.maximum(self.jump_max[rows], change[rows])
-        self.jump_min[rows] = np.minimum(self.jump_min[rows], change[rows])
+        t = t[index]
+        self._push_change(rows, at(0, long), change[index])
+        self.jump_max[index] = np.maximum(self.jump_max[index], change[index])
+        self.jump_min[index] = np.minimum(self.jump_min[index], change[index])
         variance = self.sum_squares_short / n_short - mean_short**2
         return np.concatenate(
             [
-                self.recent[np.arange(len(t)), t % self.recent.shape[1]],
+                self.recent[np.arange(len(self.steps)), (self.steps - 1) % size],
                 self.sum_long / np.clip(self.steps, 1, long)[:, None],
                 shift,
                 self.change_max,
