@@ -20,7 +20,7 @@ from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 
-from rover_fdir_env.observations import OBSERVATIONS, sanitise
+from rover_fdir_env.observations import OBSERVATIONS, bounded, sanitise
 from rover_fdir_env.plumbing import require_extra
 from rover_fdir_env.residual_features import episode_features
 
@@ -89,13 +89,13 @@ def policy_observations(
     """Residual episodes ``(E, T, R)`` (one row per decision step) as the env observes them
     with ``window`` and ``observation``: sanitised, then stacked (:func:`stack_window`) or
     turned into their causal features
-    (:func:`~rover_fdir_env.residual_features.episode_features`, sanitised again); float32."""
+    (:func:`~rover_fdir_env.residual_features.episode_features`, clipped to the bound); float32."""
     episodes, steps, width = residuals.shape
     values, _, _ = sanitise(residuals.reshape(-1, width).astype(np.float64))
     values = values.reshape(episodes, steps, width)
     if observation == "features":
         features = episode_features(values, decision_period)
-        return sanitise(features.reshape(episodes * steps, -1))[0].reshape(episodes, steps, -1)
+        return bounded(features.reshape(episodes * steps, -1))[0].reshape(episodes, steps, -1)
     return stack_window(values, window)
 
 

@@ -41,13 +41,18 @@ def sanitise(residuals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     """
     finite = np.isfinite(residuals)
     non_finite = residuals.shape[1] - np.count_nonzero(finite, axis=1)
-    clipped = np.count_nonzero(finite & (np.abs(residuals) > OBSERVATION_BOUND), axis=1)
-    values = np.clip(
-        np.where(np.isnan(residuals), OBSERVATION_BOUND, residuals),
-        -OBSERVATION_BOUND,
-        OBSERVATION_BOUND,
-    )
-    return values.astype(np.float32), non_finite, clipped
+    if non_finite.any():  # each at the bound, so not counted as clipped
+        at_bound = np.where(np.isnan(residuals), 1.0, np.sign(residuals)) * OBSERVATION_BOUND
+        residuals = np.where(finite, residuals, at_bound)
+    values, clipped = bounded(residuals)
+    return values, non_finite, clipped
+
+
+def bounded(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Finite values ``(N, K)`` as float32 within ``+-OBSERVATION_BOUND``, and per row the
+    number of entries clipped."""
+    clipped = np.count_nonzero(np.abs(values) > OBSERVATION_BOUND, axis=1)
+    return np.clip(values, -OBSERVATION_BOUND, OBSERVATION_BOUND).astype(np.float32), clipped
 
 
 def check_observation(observation: object) -> str:

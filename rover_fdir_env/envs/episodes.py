@@ -21,7 +21,7 @@ import numpy as np
 
 from ..diagnosis import CORRECT, FALSE_ALARM, WRONG_CLASS, step_outcomes
 from ..fault_classes import FAULT_CLASSES, NO_FAULT, fault_class
-from ..observations import OBSERVATIONS, check_observation, sanitise
+from ..observations import OBSERVATIONS, bounded, check_observation, sanitise
 from ..residual_features import ResidualFeatures, feature_names
 from ..residuals import ResidualSuite, SuiteConfig
 from ..scenarios import SAMPLER_FIELDS, SamplerConfig, Scenario, ScenarioSampler
@@ -300,7 +300,7 @@ class EpisodeBatch:
         values, bad, big = sanitise(result.residuals[:, 0])
         entries = values
         if self.features is not None:  # features of bounded residuals: finite, maybe > bound
-            entries, _, big_features = sanitise(self.features.update(values, rows))
+            entries, big_features = bounded(self.features.update(values, rows))
             big = big + big_features
         non_finite[rows] = bad[rows]
         clipped[rows] = big[rows]
