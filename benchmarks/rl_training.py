@@ -4,11 +4,13 @@
     python benchmarks/rl_training.py --quick             # 200k steps
     python benchmarks/rl_training.py --sampler training
     python benchmarks/rl_training.py --algorithm ppo     # PPO in place of the preset's DQN
+    python benchmarks/rl_training.py --observation residuals  # one step's residuals
 
 ``training.presets.FROM_REWARD`` (256 envs, ``task="diagnose"``, gamma 0, no cloning and no
-prior; DQN unless ``--algorithm ppo``, then with ``FROM_REWARD_PPO``'s settings) learns on
-``RoverFDIR-v0``; at checkpoints along the way the greedy policy is scored
-on held-out episodes (a seed no training episode uses) by the benchmark's metrics
+prior; DQN unless ``--algorithm ppo``, then with ``FROM_REWARD_PPO``'s settings; observing the
+residuals' causal window features unless ``--observation`` says otherwise) learns on
+``RoverFDIR-v0``; at checkpoints along the way the greedy policy is scored on held-out episodes
+(a seed no training episode uses) by the benchmark's metrics
 (``training.metrics.evaluate``; the per-step decision is the policy's argmax, no threshold),
 with the Wilson 95 % interval.  The env's share of the training time is the time spent inside the
 env's ``step`` over the wall time of ``learn`` (scoring the checkpoints included), in the same
@@ -86,8 +88,8 @@ class Curve(BaseCallback):
         return True
 
 
-def env_only_steps_per_second(sampler, num_envs: int, steps: int = 200) -> float:
-    venv = RoverFDIRSB3VecEnv(num_envs=num_envs, sampler=sampler)
+def env_only_steps_per_second(sampler, num_envs: int, observation: str, steps: int = 200) -> float:
+    venv = RoverFDIRSB3VecEnv(num_envs=num_envs, sampler=sampler, observation=observation)
     venv.seed(0)
     venv.reset()
     actions = np.zeros(num_envs, dtype=np.int64)
@@ -136,14 +138,13 @@ def main() -> None:
         generate_dataset(folder, config, progress=False)
         test = regenerate_arrays(folder)
 
-    env_rate = env_only_steps_per_second(sampler, preset.num_envs)
+    env_rate = env_only_steps_per_second(sampler, preset.num_envs, preset.observation)
     print(f"sampler {args.sampler}; {len(test.residuals)} test episodes (seed {TEST_SEED})")
-    print(f"env only, {preset.num_envs} envs: {env_rate:,.0f} steps/s")
+    print(f"env only, {preset.num_envs} envs, {preset.observation}: {env_rate:,.0f} steps/s")
     print(
         f"{'steps':>10} {args.algorithm.upper() + ' steps/s':>12} {'env share':>10} "
         f"{'accuracy':>9} {'95 % CI':>15}"
     )
-    print(f"observation: {preset.observation}")
     curve = Curve(checkpoints, test, preset)
     train_policy(sampler, preset, progress=False, callbacks=[curve])
     curve = curve.points

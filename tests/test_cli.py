@@ -492,16 +492,28 @@ def test_benchmark_takes_methods_and_the_operating_point(capsys, tmp_path, bench
         assert message in err
 
 
-@pytest.mark.parametrize(("flags", "algorithm"), [((), "dqn"), (("--task", "declare"), "ppo")])
-def test_train_rl_picks_the_learner_that_works_for_the_task(capsys, tmp_path, flags, algorithm):
-    """From the reward alone, ``diagnose`` (a contextual bandit) trains DQN and ``declare``
-    PPO, unless ``--algorithm`` says otherwise."""
+@pytest.mark.parametrize(
+    ("flags", "algorithm", "observation"),
+    [
+        ((), "dqn", "features"),
+        (("--window", "2"), "dqn", "residuals"),  # a window is a memory of its own
+        (("--task", "declare"), "ppo", "residuals"),
+    ],
+)
+def test_train_rl_picks_the_learner_that_works_for_the_task(
+    capsys, tmp_path, flags, algorithm, observation
+):
+    """From the reward alone, ``diagnose`` (a contextual bandit) trains DQN on the residuals'
+    window features and ``declare`` PPO on the residuals, unless ``--algorithm`` says
+    otherwise."""
     argv = ["train-rl", "--timesteps", "64", "--num-envs", "2", *flags, "--out", tmp_path]
     code, _, err = run_main(capsys, argv)
     assert code == 0, err
     description = json.loads((tmp_path / "policy" / "policy.json").read_text())
     assert description["config"]["algorithm"] == algorithm
+    assert description["config"]["observation"] == observation
     code, _, err = run_main(capsys, [*argv[:-2], "--algorithm", "ppo", "--out", tmp_path / "b"])
     assert code == 0, err
     description = json.loads((tmp_path / "b" / "policy" / "policy.json").read_text())
     assert description["config"]["algorithm"] == "ppo"
+    assert description["config"]["observation"] == observation

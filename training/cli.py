@@ -209,12 +209,14 @@ def _train_rl(args: argparse.Namespace) -> None:
     # A sweep's winner was trained on its sweep's sampler and cloned from its training episodes;
     # both are the defaults with --config, so the command repeats the winning trial.
     best = None if args.config is None else read_best(args.config, "rl")
-    algorithm = args.algorithm
+    algorithm, observation = args.algorithm, args.observation
+    alone = (args.task or RLConfig.task) == "diagnose" and args.demonstrations is None
     if algorithm is None and best is None:
         # The learner that works for the task (training.presets.FROM_REWARD): DQN for a
         # diagnosis learnt from the reward alone, PPO for declare and for cloning.
-        alone = (args.task or RLConfig.task) == "diagnose" and args.demonstrations is None
         algorithm = "dqn" if alone else "ppo"
+    if observation is None and best is None and alone and args.window in (None, 1):
+        observation = "features"  # what a memoryless policy learns from (FROM_REWARD)
     config = _with_flags(
         RLConfig() if best is None else best.config,
         algorithm=algorithm,
@@ -224,7 +226,7 @@ def _train_rl(args: argparse.Namespace) -> None:
         task=args.task,
         device=args.device,
         window=args.window,
-        observation=args.observation,
+        observation=observation,
     )
     if args.sampler is not None or best is None or best.sampler is None:
         sampler = _sampler(args.sampler)
@@ -484,7 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--observation",
         choices=("residuals", "features"),  # rover_fdir_env.observations.OBSERVATIONS (a test)
         help="what the policy observes: each step's residuals, or their causal window features "
-        "(a memory for a memoryless policy); " + FROM_CONFIG % "RL",
+        "(a memory for a memoryless policy; the default for --task diagnose from the reward "
+        "alone); " + FROM_CONFIG % "RL",
     )
     rl.add_argument("--sampler", type=Path, help="TOML file of SamplerConfig fields")
     rl.add_argument(

@@ -58,8 +58,8 @@ FROM_REWARD = RLConfig(
 residuals' causal window features.  With gamma 0 the task is a contextual bandit and DQN
 regresses each action's expected reward from a replay of past steps, every action tried with
 probability at least epsilon / 21; an on-policy learner (PPO) sees a class's reward only while
-its own policy still names that class, and once "no fault" dominates (false alarms cost most) a
-class it has not yet learnt is named too seldom to be learnt.
+its own policy still names that class.  On one step's residuals that held PPO at 0.45-0.60
+where DQN learnt; on the features both learn (``FROM_REWARD_PPO``), DQN faster.
 
 The policy is an MLP, with no memory of its own, so it observes ``observation="features"``
 (:mod:`rover_fdir_env.residual_features`: each residual's level, 3-s mean, shift from the run's
@@ -72,11 +72,10 @@ Observing one step's residuals the same DQN reached 0.640, 0.703 and 0.692 (0.66
 benchmark), about what a classifier trained by labels on that single observation reaches (0.76
 from 2,048 episodes, against 0.87 on the features): a memoryless policy was held there by what
 it saw, not by the reward.  A 256x256 net on the residuals learnt no better (0.63 after 500k),
-nor a window of 5 decision steps (0.64 after 1M).  On the easy sampler, observing the
-residuals: 0.733 [0.685, 0.776] after 120k steps, 0.888 after 500k, 0.932 after 1M and 1.000
-[0.990, 1.000] after 2M; PPO (``FROM_REWARD_PPO``) 0.537 [0.486, 0.587] after 2M.  Computing
-the features costs env time: the env's share of DQN's training time is about 40-50 % with
-them, under 30 % without."""
+nor a window of 5 decision steps (0.64 after 1M).  On the easy sampler: 0.924 [0.892, 0.947]
+after 120k steps and 1.000 [0.990, 1.000] after 250k (observing the residuals: 0.733 after 120k,
+0.888 after 500k, 1.000 after 2M).  The env's share of the training time, features included,
+was 19-22 % there."""
 
 FROM_REWARD_PPO = RLConfig(
     total_timesteps=2_000_000,
@@ -85,16 +84,24 @@ FROM_REWARD_PPO = RLConfig(
     batch_size=1024,
     n_epochs=10,
     learning_rate=1e-3,
+    observation="features",
 )
-"""PPO from the reward alone, the best of the settings tried: SB3's 4 epochs at 3e-4 gave 0.48
-after 2M steps on the easy sampler, 10 epochs at 1e-3 (these) 0.54-0.57, a 256x256 net with no
-entropy bonus 0.60 at 1.6x the time; bigger rollouts (64 steps, batches of 4096) 0.44, an entropy
-bonus of 0.05 (clip 0.3) 0.47 after 1M, an ``undetected_cost`` of 0.1 0.47 after 250k.  Later:
-``undetected_cost`` 0.15 (saying "no fault" after the onset costs more than a wrong class) 0.47
-after 500k with an entropy bonus of 0.01, 0.46 with 0.03; ReLU in place of SB3's Tanh 0.35
+"""PPO from the reward alone (``benchmarks/rl_training.py --algorithm ppo``).  Observing the
+residuals' causal window features, on the easy sampler (greedy, 367 faulty held-out episodes):
+0.659 after 120k steps, 0.850 [0.810, 0.883] after 250k, 0.861 after 500k and 0.886 [0.849,
+0.914] after 1M, with the env at 16-20 % of the training time.
+
+Observing one step's residuals instead, every setting tried plateaued at 0.45-0.60 from about
+250k steps on: SB3's 4 epochs at 3e-4 gave 0.48 after 2M steps, 10 epochs at 1e-3 (these)
+0.54-0.57, a 256x256 net with no entropy bonus 0.60 at 1.6x the time; bigger rollouts (64
+steps, batches of 4096) 0.44, an entropy bonus of 0.05 (clip 0.3) 0.47 after 1M; an
+``undetected_cost`` of 0.15 (saying "no fault" after the onset costs more than a wrong class)
+0.47 after 500k with an entropy bonus of 0.01, 0.46 with 0.03; ReLU in place of SB3's Tanh 0.35
 after 250k; no advantage normalisation 0.45 after 250k; clip 0.5 with 20 epochs 0.35 after
-250k, with false alarms in 0.67 of the episodes.  Every variant plateaus at 0.45-0.60 from
-about 250k steps on."""
+250k, with false alarms in 0.67 of the episodes.  Why the features help PPO far more than DQN
+(which learnt from the residuals too, ``FROM_REWARD``) is not established; a guess: an onset
+held for the rest of the episode (the extremes of the 1-s change) makes each class's steps look
+alike, so the few steps where the policy names a class generalise to the others."""
 
 EASY_SAMPLER = SamplerConfig(
     profiles=("step",),
