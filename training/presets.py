@@ -78,7 +78,7 @@ after 120k steps and 1.000 [0.990, 1.000] after 250k (observing the residuals: 0
 was 19-22 % there."""
 
 FROM_REWARD_PPO = RLConfig(
-    total_timesteps=2_000_000,
+    total_timesteps=1_000_000,
     num_envs=256,
     n_steps=16,
     batch_size=1024,
@@ -89,7 +89,10 @@ FROM_REWARD_PPO = RLConfig(
 """PPO from the reward alone (``benchmarks/rl_training.py --algorithm ppo``).  Observing the
 residuals' causal window features, on the easy sampler (greedy, 367 faulty held-out episodes):
 0.659 after 120k steps, 0.850 [0.810, 0.883] after 250k, 0.861 after 500k and 0.886 [0.849,
-0.914] after 1M, with the env at 16-20 % of the training time.
+0.914] after 1M, with no false alarm and the env at 16-20 % of the training time.  It stops
+there: carried on to 2M at the same constant learning rate, the greedy policy named a fault at
+every fault-free step of the 512 test episodes (isolation accuracy 0.918, but false alarms in
+all of them); a decaying learning rate is the next thing to try.
 
 Observing one step's residuals instead, every setting tried plateaued at 0.45-0.60 from about
 250k steps on: SB3's 4 epochs at 3e-4 gave 0.48 after 2M steps, 10 epochs at 1e-3 (these)
