@@ -141,17 +141,18 @@ class ResidualFeatures:
         every = rows is None
         rows = np.arange(len(self.steps)) if every else np.flatnonzero(rows)
         index = slice(None) if every else rows  # the rows in the (n_envs, R) states
-        t = self.steps[index].copy()  # the new step's index in its episode (not a view)
+        step = self.steps[index].copy()  # the new step's index in its episode (not a view)
         # Every row at the same step (the usual case): one slot of each ring, by basic slicing.
-        aligned = every and t.min() == t.max()
+        aligned = every and step.min() == step.max()
 
         def at(lag: int, length: int) -> tuple:
-            """Where step ``t - lag`` of the rows sits in a ring of ``length``."""
+            """Where step ``step - lag`` of the rows sits in a ring of ``length``."""
             if aligned:
-                return slice(None), int(t[0] - lag) % length
-            return rows, (t - lag) % length
+                return slice(None), int(step[0] - lag) % length
+            return rows, (step - lag) % length
 
-        x = np.asarray(values, dtype=np.float64)[index]
+        values = np.asarray(values, dtype=np.float64)
+        x = values[index]
         short, long, size = self.short, self.long, self.recent.shape[1]
         leaving_short = self.recent[at(short, size)]
         self.sum_short[index] += x - leaving_short
@@ -160,8 +161,8 @@ class ResidualFeatures:
         self.sum_long[index] += x - self.recent[at(long, size)]
         self.recent[at(0, size)] = x
         self.steps[index] += 1
-        referencing = rows[(t >= self.warmup) & (t < self.reference_end)]
-        self.reference_sum[referencing] += np.asarray(values, dtype=np.float64)[referencing]
+        referencing = rows[(step >= self.warmup) & (step < self.reference_end)]
+        self.reference_sum[referencing] += values[referencing]
 
         t = self.steps - 1  # every row's latest step
         n_short = np.clip(self.steps, 1, short)[:, None]
@@ -171,7 +172,6 @@ class ResidualFeatures:
         reference = self.reference_sum / np.maximum(reference_count, 1)[:, None]
         shift = np.where((t >= self.warmup)[:, None], mean_short - reference, 0.0)
         change = np.where((t >= self.warmup + short)[:, None], mean_short - mean_before, 0.0)
-        t = t[index]
         self._push_change(rows, at(0, long), change[index])
         self.jump_max[index] = np.maximum(self.jump_max[index], change[index])
         self.jump_min[index] = np.minimum(self.jump_min[index], change[index])
