@@ -1,8 +1,9 @@
 """How well the residual suite stands up to model mismatch, loads and random paths.
 
 For the old suite (the paper's, run on filtered derivatives, as the project ran noisy episodes
-before the robust-residuals work) and the new default (:meth:`SuiteConfig.for_measurements`),
-in one run on the same episodes:
+before the robust-residuals work), the new default (:meth:`SuiteConfig.for_measurements`) and
+the new default without its nominal fit (``no fit``, what the fit buys), in one run on the same
+episodes:
 
 * per residual, the nominal spread of its 2-s window means under noise only and under the full
   training conditions (noise, +-5 % mismatch, loads on 20 % of runs, random paths), their ratio,
@@ -46,6 +47,9 @@ SILENT_SPREAD = 1e-12
 SuiteFor = Callable[[Scenario], SuiteConfig]
 SUITES: dict[str, SuiteFor] = {
     "old": lambda s: SuiteConfig(parameters=s.parameters, derivatives="filter"),
+    "no fit": lambda s: dataclasses.replace(
+        SuiteConfig.for_measurements(True, s.parameters), fit_nominal=False
+    ),
     "new": lambda s: SuiteConfig.for_measurements(True, s.parameters),
 }
 NEW_ESTIMATORS = ("redundant",)

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from . import identification, redundancy
+from . import identification, nominal_fit, redundancy
 from .filters import second_order_step_row, state_variable_filter
 from .identification import apply_coefficients_row, identification_step_row
 from .integrators import RK4_SCRATCH_ROWS, rk4_step_row
@@ -153,6 +153,15 @@ class SuiteConfig:
     * ``redundancy_bandwidth`` [rad/s]: the order-3 filter of the ``redundant`` estimator and of
       the identification.
     * ``newton.input_bound``: InvSim's voltage bound.
+    * ``fit_nominal``: every model-based residual has its nominal behaviour fitted per run on the
+      operating point (speed, turn, their rates) from data at least ``fit_delay`` [s] old, in
+      ``fit_block`` [s] block means from ``identification_time`` on, and reports what the fit
+      does not explain (:mod:`~rover_fdir_env.nominal_fit`: what it absorbs, why the delay keeps
+      a fault at full size for that long, and the zeros until the fit is ready).  Needs
+      ``derivatives="filter"``.
+
+    Defaults for noisy runs (:meth:`for_measurements`): the filter, like with like, motor
+    identification, no open-loop pose, InvSim bounded to the supply and the nominal fit.
     """
 
     modules: tuple[InvSimModule, ...] = (IMU_MODULE, ENCODER_MODULE)
@@ -165,6 +174,9 @@ class SuiteConfig:
     identification_time: float = 1.0  # s
     open_loop_pose: bool = True
     redundancy_bandwidth: float = 10.0  # rad/s
+    fit_nominal: bool = False
+    fit_delay: float = 2.5  # s
+    fit_block: float = 0.5  # s
     dt: float = KERNEL_STEP  # s
 
     def __post_init__(self) -> None:
@@ -177,7 +189,7 @@ class SuiteConfig:
                 f"SuiteConfig.derivatives must be one of {', '.join(DERIVATIVE_SOURCES)}; "
                 f"got {self.derivatives!r}"
             )
-        for name in ("filter_bandwidth", "redundancy_bandwidth", "dt"):
+        for name in ("filter_bandwidth", "redundancy_bandwidth", "fit_delay", "fit_block", "dt"):
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0.0:
                 raise ValueError(f"SuiteConfig.{name} must be positive, got {value!r}")
@@ -187,6 +199,8 @@ class SuiteConfig:
             )
         if self.compare_filtered and self.derivatives != "filter":
             raise ValueError("SuiteConfig.compare_filtered needs derivatives='filter'")
+        if self.fit_nominal and self.derivatives != "filter":
+            raise ValueError("SuiteConfig.fit_nominal needs derivatives='filter'")
 
     @classmethod
     def for_measurements(
@@ -196,8 +210,8 @@ class SuiteConfig:
 
         Exact sensors: exact derivatives, the paper's suite unchanged.  Noisy sensors: the
         derivative filter, like-with-like comparisons, motor identification, no open-loop pose
-        comparisons and InvSim bounded to the supply limit, the settings the robust-residuals
-        measurements (``benchmarks/residual_robustness.py``) were made with.
+        comparisons, InvSim bounded to the supply limit and the nominal fit, the settings the
+        robust-residuals measurements (``benchmarks/residual_robustness.py``) were made with.
         """
         parameters = parameters or RoverParameters()
         if not noisy:
@@ -209,6 +223,7 @@ class SuiteConfig:
             identify_motors=True,
             open_loop_pose=False,
             newton=replace(NewtonSettings(), input_bound=parameters.voltage_limit),
+            fit_nominal=True,
         )
 
     @property
@@ -332,6 +347,11 @@ def advance_suite_env(
     identified,
     identification_covariances,
     identification_filters,
+    fit_pending,
+    fit_gram,
+    fit_cross,
+    fit_factor,
+    fit_records,
     steps_taken,
     parameters,
     modules,
@@ -343,6 +363,9 @@ def advance_suite_env(
     redundancy_gains,
     use_filter,
     identification_steps,
+    fit_start_steps,
+    fit_block_steps,
+    fit_rows,
     dt,
     table,
     residuals_out,
@@ -356,7 +379,9 @@ def advance_suite_env(
     ``(N, K, records, 42)`` to record every estimator's variables and the filtered measurements
     (:attr:`SuiteConfig.record_names`), or ``(N, 0, ...)`` not to.  ``identification_steps``
     is the number of steps from the episode's start that identify the motors (0: none);
-    ``parameters`` rows get the identified values.
+    ``parameters`` rows get the identified values.  The first ``fit_rows`` residuals are
+    regressed on the operating point (0: none; :mod:`~rover_fdir_env.nominal_fit`), in blocks of
+    ``fit_block_steps`` from step ``fit_start_steps`` on.
     """
     n_steps = inputs.shape[1]
     n_modules = modules.shape[0]
@@ -377,6 +402,12 @@ def advance_suite_env(
     coefficients = identified[env]
     covariance = identification_covariances[env]
     identification_filter = identification_filters[env]
+    pending = fit_pending[env]
+    gram = fit_gram[env]
+    cross = fit_cross[env]
+    factor = fit_factor[env]
+    fit_record = fit_records[env]
+    in_progress = pending.shape[0] - 1  # the running sum of the block in progress
     steps = steps_taken[env]
     scratch = workspace[:RK4_SCRATCH_ROWS]
     work = workspace[RK4_SCRATCH_ROWS:GENISA_WORK_END]
@@ -394,6 +425,8 @@ def advance_suite_env(
     guess = workspace[SMALL_VECTORS_ROW, 4:6]
     previous = workspace[SMALL_VECTORS_ROW, 6:8]
     identification_work = workspace[SMALL_VECTORS_ROW, 8 : 8 + identification.N_COEFFICIENTS]
+    regressor = workspace[FIT_ROW, : nominal_fit.N_REGRESSORS]
+    fit_weights = workspace[FIT_ROW, nominal_fit.N_REGRESSORS : 2 * nominal_fit.N_REGRESSORS]
     values[:, :] = np.nan
     for step in range(n_steps):
         side_voltage[0] = inputs[env, step, 0]
@@ -501,6 +534,16 @@ def advance_suite_env(
             _fill_model_variables(
                 next_state, voltage, env_parameters, zeros4, zeros6, values[2 + module]
             )
+        # The nominal fit: this step's operating point joins the block in progress, and the fit
+        # learnt so far (blocks older than the delay) gives each regressed residual's nominal value.
+        fitting = fit_rows > 0 and steps > fit_start_steps
+        fit_ready = fitting and gram[0, 0] >= nominal_fit.MIN_FIT_BLOCKS
+        if fitting:
+            nominal_fit.operating_point_row(filtered_value, filtered_rate, regressor)
+            for k in range(nominal_fit.N_REGRESSORS):
+                pending[in_progress, k] += regressor[k]
+            if fit_ready:
+                nominal_fit.fit_weights_row(factor, regressor, fit_weights)
         # Each output row is the mean of ``block`` steps (1: every step), summed in step order
         # and divided once, as numpy's mean over the steps would.
         out_row = step // block
@@ -513,12 +556,25 @@ def advance_suite_env(
                 table[row, 2],
             )
             value = values[estimate, variable] - values[reference, variable]
+            if row < fit_rows:
+                if fitting:
+                    pending[in_progress, nominal_fit.N_REGRESSORS + row] += value
+                if fit_ready:
+                    for k in range(nominal_fit.N_REGRESSORS):
+                        value -= fit_weights[k] * cross[k, row]
+                else:
+                    value = 0.0  # no nominal behaviour to compare with yet
             if first:
                 residuals_out[env, out_row, row] = value
             else:
                 residuals_out[env, out_row, row] += value
             if last and block > 1:
                 residuals_out[env, out_row, row] /= block
+        if fitting and (steps - fit_start_steps) % fit_block_steps == 0:
+            closed = (steps - fit_start_steps) // fit_block_steps - 1
+            nominal_fit.close_block_row(
+                pending, gram, cross, factor, fit_record, fit_weights, closed, fit_block_steps
+            )
         if record:
             for estimator in range(n_estimators + 2):
                 for variable in range(N_VARIABLES):
@@ -535,7 +591,8 @@ MEASURED_RATE_ROW = MEASURED_ROW + 1
 FILTERED_VALUE_ROW = MEASURED_RATE_ROW + 1
 FILTERED_RATE_ROW = FILTERED_VALUE_ROW + 1
 SMALL_VECTORS_ROW = FILTERED_RATE_ROW + 1  # voltage, target, guess, previous, RLS gain
-SUITE_WORK_ROWS = SMALL_VECTORS_ROW + 1
+FIT_ROW = SMALL_VECTORS_ROW + 1  # the nominal fit's regressors and weights
+SUITE_WORK_ROWS = FIT_ROW + 1
 
 
 @inline_kernel
@@ -612,6 +669,23 @@ class ResidualSuite:
         self.identified_coefficients = np.zeros(shape)  # (a0, a1, a2) per env
         self.identification_covariances = np.zeros(shape + (identification.N_COEFFICIENTS,))
         self.identification_filters = np.zeros((n, identification.N_FILTER_ROWS, 3))
+        # The nominal fit (a single unused slot when off): the first ``fit_rows`` residuals, the
+        # model-based ones, are regressed; the redundant estimator's come last (residual_table).
+        self._fit_rows = (
+            int(np.sum(table[:, 1] != self.estimator_names.index("redundant")))
+            if self.config.fit_nominal
+            else 0
+        )
+        self._fit_start_steps = steps_in(self.config.identification_time, self.config.dt)
+        self._fit_block_steps = max(1, steps_in(self.config.fit_block, self.config.dt))
+        ring = nominal_fit.ring_length(self.config.fit_delay, self.config.fit_block)
+        p = nominal_fit.N_REGRESSORS
+        fit_shape = (ring + 1, p + self._fit_rows) if self._fit_rows else (1, 1)
+        self.fit_pending = np.zeros((n, *fit_shape))
+        self.fit_gram = np.zeros((n, p, p) if self._fit_rows else (n, 1, 1))
+        self.fit_cross = np.zeros((n, p, self._fit_rows) if self._fit_rows else (n, 1, 1))
+        self.fit_factor = np.zeros_like(self.fit_gram)
+        self.fit_records = np.zeros((n, 2 + self._fit_rows))  # frozen, blocks scored, deviations
         self.steps_taken = np.zeros(n, dtype=np.int64)
         self.last_diagnostics = np.zeros((n, m, N_DIAGNOSTICS))
         self._is_reset = False
@@ -678,6 +752,14 @@ class ResidualSuite:
                 self.identification_covariances[env],
             )
         self.identification_filters[envs] = 0.0  # at rest: no voltage
+        for fit_state in (
+            self.fit_pending,
+            self.fit_gram,
+            self.fit_cross,
+            self.fit_factor,
+            self.fit_records,
+        ):
+            fit_state[envs] = 0.0
         self.steps_taken[envs] = 0
         self.last_diagnostics[envs] = 0.0
         self._is_reset = True
@@ -756,6 +838,11 @@ class ResidualSuite:
             self.identified_coefficients,
             self.identification_covariances,
             self.identification_filters,
+            self.fit_pending,
+            self.fit_gram,
+            self.fit_cross,
+            self.fit_factor,
+            self.fit_records,
             self.steps_taken,
             self.parameters,
             self._modules,
@@ -764,6 +851,9 @@ class ResidualSuite:
             *self._redundancy_constants,
             use_filter,
             self._identification_steps,
+            self._fit_start_steps,
+            self._fit_block_steps,
+            self._fit_rows,
             self.config.dt,
             self.table,
             out.residuals,

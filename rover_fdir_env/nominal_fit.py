@@ -1,0 +1,198 @@
+"""Each residual's nominal behaviour, fitted per run on the operating point, and taken out.
+
+Why.  A true rover a few per cent off its datasheet (mass, friction, yaw inertia, the torque a
+current makes) or pulled by a steady load moves every model-based residual by an amount that
+follows what the rover is doing: to first order in the parameter errors, a linear function of
+its speed, its turn and their rates.  Under the benchmark's training conditions that made the
+InvSim family (voltages, torques, motor currents, encoder estimates) 5-10 times wider than with
+exact parameters, and it hid torque faults.  Identifying the body parameters from the first
+second failed (``identification.py`` says why: the start barely excites yaw), but each run has
+plenty of excitation *later*.
+
+What.  Every model-based residual ``r`` (all but the ``redundant`` estimator's, which use no
+parameter) is regressed, per run, on the operating point ``phi``::
+
+    phi = (1, wheel speed, left - right wheel speed, wheel acceleration,
+           yaw rate, yaw acceleration, cos yaw, sin yaw)
+
+from the derivative filter's value and rate of the encoders, the gyro and the yaw (the signals
+InvSim is driven by), each divided by its typical size so one ridge weight suits all.  The
+heading terms take a steady pull fixed in the world (a slope) as the body sees it while turning;
+a steady drag or yaw moment fixed to the body goes into the constant.  The fit is least
+squares over 0.5 s block means of ``(phi, r)`` from ``fit_start`` on, using only blocks older
+than ``delay``; the suite reports ``r - phi . theta``.  Blocks wait their turn in a ring of
+``ceil(delay / block)`` block means; ridge regularisation (``RIDGE`` times the number of blocks,
+on every coefficient but the constant) keeps a short or poorly excited fit near a constant.
+
+The delay is what keeps faults visible: a fault enters the fit only ``delay`` seconds after its
+onset (2.5 s, the window in which the robust-residuals measurement looks for a fault's response),
+so until then it shows at its full size.  After that it is learnt as normal behaviour little by
+little: a constant fault that has lasted ``T_f`` of a fit over ``T`` seconds is absorbed in about
+the share ``T_f / T`` of its constant part.  Isolators catch it by its onset (the change memory of
+the window features), not by its level an episode later.  Until the fit holds
+``MIN_FIT_BLOCKS`` blocks (``fit_start + delay + 1 s``, 4.5 s by default) the regressed residuals
+read 0: there is no nominal behaviour to compare with yet.
+
+A block holding a non-finite value is not learnt (an InvSim blow-up must not poison the rest of
+the run); the residual of that step is non-finite as before.
+
+Measured (``benchmarks/residual_robustness.py``, training conditions): see the README's robust
+residuals table.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .jit import inline_kernel
+from .model import OUTPUT_NAMES
+
+N_REGRESSORS = 8
+REGRESSOR_NAMES = (
+    "constant",
+    "wheel_speed",
+    "wheel_speed_difference",
+    "wheel_acceleration",
+    "yaw_rate",
+    "yaw_acceleration",
+    "cos_yaw",
+    "sin_yaw",
+)
+# Typical sizes under the sampler's random paths (RMS over 32 nominal runs, rounded), so the
+# normalised regressors are all about 1.
+WHEEL_SPEED_SCALE = 5.0  # rad/s, mean of the four encoders and left minus right
+WHEEL_ACCELERATION_SCALE = 1.0  # rad/s^2
+YAW_RATE_SCALE = 0.3  # rad/s
+YAW_ACCELERATION_SCALE = 1.0  # rad/s^2
+RIDGE = 1e-2
+"""Ridge weight per block on the normalised coefficients other than the constant."""
+MIN_FIT_BLOCKS = 2
+"""Blocks the fit must hold before the regressed residuals are reported (1 s of 0.5 s blocks)."""
+MIN_SCORED_BLOCKS = 8
+"""Blocks scored against the fit before a change can freeze it (their deviations set the scale)."""
+FREEZE_SIGMAS = 10.0
+"""A block that deviates from the fit by more than this many of a residual's RMS deviations is a
+change (a fault, a new load): the fit stops learning for the rest of the run."""
+
+_GYRO_Z = OUTPUT_NAMES.index("gyro_z")
+_YAW = OUTPUT_NAMES.index("yaw")
+_ENCODER_1 = OUTPUT_NAMES.index("encoder_1")  # motors 1, 2 left; 3, 4 right
+
+
+def ring_length(delay: float, block: float) -> int:
+    """Block means waiting for the delay to pass: the fit uses data at least ``delay`` s old."""
+    return max(1, math.ceil(delay / block - 1e-9))
+
+
+@inline_kernel
+def operating_point_row(filtered_value, filtered_rate, out) -> None:
+    """The normalised regressors of one step from the derivative filter's value and rate."""
+    left = 0.5 * (filtered_value[_ENCODER_1] + filtered_value[_ENCODER_1 + 1])
+    right = 0.5 * (filtered_value[_ENCODER_1 + 2] + filtered_value[_ENCODER_1 + 3])
+    acceleration = 0.25 * (
+        filtered_rate[_ENCODER_1]
+        + filtered_rate[_ENCODER_1 + 1]
+        + filtered_rate[_ENCODER_1 + 2]
+        + filtered_rate[_ENCODER_1 + 3]
+    )
+    out[0] = 1.0
+    out[1] = 0.5 * (left + right) / WHEEL_SPEED_SCALE
+    out[2] = (left - right) / WHEEL_SPEED_SCALE
+    out[3] = acceleration / WHEEL_ACCELERATION_SCALE
+    out[4] = filtered_value[_GYRO_Z] / YAW_RATE_SCALE
+    out[5] = filtered_rate[_GYRO_Z] / YAW_ACCELERATION_SCALE
+    out[6] = math.cos(filtered_value[_YAW])
+    out[7] = math.sin(filtered_value[_YAW])
+
+
+@inline_kernel
+def fit_weights_row(factor, regressor, weights) -> None:
+    """``weights = A^-1 phi`` from the Cholesky factor ``L`` of the regularised normal matrix
+    ``A = L L^T``: the fitted value of every residual is then ``weights . cross[:, row]``."""
+    n = N_REGRESSORS
+    for i in range(n):
+        total = regressor[i]
+        for j in range(i):
+            total -= factor[i, j] * weights[j]
+        weights[i] = total / factor[i, i]
+    for i in range(n - 1, -1, -1):
+        total = weights[i]
+        for j in range(i + 1, n):
+            total -= factor[j, i] * weights[j]
+        weights[i] = total / factor[i, i]
+
+
+@inline_kernel
+def _learn_block_row(block, gram, cross, factor) -> None:
+    """Add one block mean ``(phi, r)`` to the normal equations and refactor them."""
+    n = N_REGRESSORS
+    for i in range(n):
+        for j in range(n):
+            gram[i, j] += block[i] * block[j]
+        for row in range(cross.shape[1]):
+            cross[i, row] += block[i] * block[n + row]
+    ridge = RIDGE * gram[0, 0]
+    for i in range(n):  # Cholesky of gram + ridge (not on the constant), lower triangle
+        for j in range(i + 1):
+            total = gram[i, j] + (ridge if i == j and i > 0 else 0.0)
+            for k in range(j):
+                total -= factor[i, k] * factor[j, k]
+            if i == j:
+                factor[i, i] = math.sqrt(max(total, 1e-12 * gram[0, 0]))
+            else:
+                factor[i, j] = total / factor[j, j]
+
+
+@inline_kernel
+def _block_deviations_row(block, cross, factor, weights, record, learn) -> float:
+    """Score one block against the fit so far: the largest squared deviation of a residual in
+    units of that residual's mean square deviation over the blocks scored before (0 while fewer
+    than ``MIN_SCORED_BLOCKS``), and, when ``learn``, add its deviations to ``record``."""
+    n = N_REGRESSORS
+    fit_weights_row(factor, block[:n], weights)
+    scored = record[1]
+    worst = 0.0
+    for row in range(cross.shape[1]):
+        deviation = block[n + row]
+        for k in range(n):
+            deviation -= weights[k] * cross[k, row]
+        squared = deviation * deviation
+        if learn:
+            record[2 + row] += squared
+        elif scored >= MIN_SCORED_BLOCKS and record[2 + row] > 0.0:
+            worst = max(worst, squared * scored / record[2 + row])
+    if learn:
+        record[1] = scored + 1.0
+    return worst
+
+
+@inline_kernel
+def close_block_row(pending, gram, cross, factor, record, weights, closed, block_steps) -> None:
+    """Block ``closed`` (0-based) of the run has ended: learn the block that is now older than
+    the delay, unless it shows a change, and put the new block's mean in its place in the ring.
+
+    ``pending`` is ``(ring + 1, N_REGRESSORS + R)``: the ring of block means, then the running
+    sum of the block in progress, which is cleared.  ``record`` is ``(2 + R,)``: frozen (1.0)
+    or not, the blocks scored, and each residual's sum of squared deviations from the fit.
+    ``weights`` is scratch of ``N_REGRESSORS``.
+    """
+    ring = pending.shape[0] - 1
+    slot = closed % ring
+    if closed >= ring and record[0] == 0.0:
+        oldest = pending[slot]
+        total = 0.0
+        for k in range(oldest.shape[0]):
+            total += oldest[k]
+        if math.isfinite(total):
+            if gram[0, 0] >= MIN_FIT_BLOCKS:
+                worst = _block_deviations_row(oldest, cross, factor, weights, record, False)
+                if worst > FREEZE_SIGMAS * FREEZE_SIGMAS:
+                    record[0] = 1.0  # a change: hold the fit for the rest of the run
+                else:
+                    _block_deviations_row(oldest, cross, factor, weights, record, True)
+            if record[0] == 0.0:
+                _learn_block_row(oldest, gram, cross, factor)
+    current = pending[ring]
+    for k in range(pending.shape[1]):
+        pending[slot, k] = current[k] / block_steps
+        current[k] = 0.0

@@ -1,0 +1,197 @@
+"""The nominal fit (``SuiteConfig.fit_nominal``), each claim against a reference outside it.
+
+* the kernel's streaming fit against a batch least-squares fit written here in numpy, on the
+  same measurements (block means, delay, ridge, the zeros until the fit is ready);
+* a mismatched rover's residuals against the same rover with exact parameters, and unfitted;
+* a fault within the delay, and long after it, against its own size;
+* a block with a non-finite value against the fit without it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from rover_fdir_env import Fault, SensorNoise, nominal_fit, simulate
+from rover_fdir_env.filters import state_variable_filter
+from rover_fdir_env.model import OUTPUT_NAMES
+from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
+from rover_fdir_env.rover import RoverBatch
+from rover_fdir_env.scenarios import Scenario
+from rover_fdir_env.timing import steps_in
+
+FITTED = SuiteConfig.for_measurements(True)
+UNFITTED = dataclasses.replace(FITTED, fit_nominal=False)
+BODY_MISMATCH = {"mass": 0.05, "inertia_zz": -0.05, "friction_surge": 0.05, "torque_constant": 0.04}
+
+
+def _operating_point(outputs: np.ndarray, initial: np.ndarray, config: SuiteConfig) -> np.ndarray:
+    """The regressors of every step, from the order-2 filter run here over the raw outputs."""
+    a, b = state_variable_filter(2, config.filter_bandwidth, config.dt)
+    channels = [OUTPUT_NAMES.index(c) for c in ("encoder_1", "encoder_2", "encoder_3")]
+    channels += [OUTPUT_NAMES.index(c) for c in ("encoder_4", "gyro_z", "yaw")]
+    value = np.zeros((len(outputs), len(channels)))
+    rate = np.zeros_like(value)
+    for column, channel in enumerate(channels):
+        state = np.array([initial[channel], 0.0])
+        for k, sample in enumerate(outputs[:, channel]):
+            state = a @ state + b * sample
+            value[k, column], rate[k, column] = state
+    left, right = value[:, :2].mean(1), value[:, 2:4].mean(1)
+    return np.column_stack(
+        [
+            np.ones(len(outputs)),
+            0.5 * (left + right) / nominal_fit.WHEEL_SPEED_SCALE,
+            (left - right) / nominal_fit.WHEEL_SPEED_SCALE,
+            rate[:, :4].mean(1) / nominal_fit.WHEEL_ACCELERATION_SCALE,
+            value[:, 4] / nominal_fit.YAW_RATE_SCALE,
+            rate[:, 4] / nominal_fit.YAW_ACCELERATION_SCALE,
+            np.cos(value[:, 5]),
+            np.sin(value[:, 5]),
+        ]
+    )
+
+
+def _batch_fit(raw: np.ndarray, phi: np.ndarray, config: SuiteConfig) -> np.ndarray:
+    """The fitted residuals by the module docstring, one normal-equation solve per step."""
+    start = steps_in(config.identification_time, config.dt)
+    block = steps_in(config.fit_block, config.dt)
+    ring = nominal_fit.ring_length(config.fit_delay, config.fit_block)
+    data = np.column_stack([phi, raw])[start:]
+    means = data[: len(data) // block * block].reshape(-1, block, data.shape[1]).mean(1)
+    out = np.zeros_like(raw)
+    for step in range(start + 1, len(raw) + 1):  # ``step`` steps taken: residual row step - 1
+        learnt = max(0, (step - start - 1) // block - ring)
+        if learnt < nominal_fit.MIN_FIT_BLOCKS:
+            continue
+        x, y = means[:learnt, : phi.shape[1]], means[:learnt, phi.shape[1] :]
+        ridge = nominal_fit.RIDGE * learnt * np.diag([0.0] + [1.0] * (phi.shape[1] - 1))
+        theta = np.linalg.solve(x.T @ x + ridge, x.T @ y)
+        out[step - 1] = raw[step - 1] - phi[step - 1] @ theta
+    return out
+
+
+def test_streaming_fit_equals_a_batch_least_squares_fit():
+    scenario = Scenario(noise=SensorNoise.realistic(), parameter_mismatch=BODY_MISMATCH, seed=4)
+    rovers = RoverBatch([scenario])
+    initial_states, initial_outputs = rovers.states.copy(), rovers.measured_outputs.copy()
+    measured = rovers.advance(1200)  # 12 s: the fit learns 19 blocks
+    residuals = {}
+    for name, config in (("fitted", FITTED), ("raw", UNFITTED)):
+        suite = ResidualSuite(config)
+        suite.reset(initial_states, initial_outputs)
+        residuals[name] = suite.advance(measured.inputs, measured.outputs).residuals[0]
+    rows = sum(not n.endswith("-redundant") for n in suite.names)  # redundant residuals last
+    assert all(n.endswith("-redundant") for n in suite.names[rows:])
+    phi = _operating_point(measured.outputs[0], initial_outputs[0], FITTED)
+    expected = _batch_fit(residuals["raw"][:, :rows], phi, FITTED)
+    np.testing.assert_allclose(residuals["fitted"][:, :rows], expected, rtol=1e-7, atol=1e-10)
+    # Zeros until 1 s + 2.5 s delay + 2 blocks, then the fit; redundant residuals untouched.
+    ready = steps_in(4.5) + 1
+    assert not residuals["fitted"][: ready - 1, :rows].any()
+    assert np.abs(residuals["fitted"][ready:, :rows]).max() > 0.0
+    np.testing.assert_array_equal(residuals["fitted"][:, rows:], residuals["raw"][:, rows:])
+
+
+def _late_spread(run, name: str) -> float:
+    """Standard deviation of the residual's 1-s means after the fit is ready."""
+    late = run.residual(name)[run.time > 5.0]
+    return float(np.std(late[: len(late) // 100 * 100].reshape(-1, 100).mean(1)))
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "process.torque_1:invsim_imu-invsim_encoder",
+        "input.voltage_left:invsim_imu-measured",
+        "output.encoder_3:invsim_imu-measured",
+    ],
+)
+def test_mismatched_rover_stays_near_the_exact_rovers_spread(name):
+    """Body and torque-map mismatch, which the motor identification cannot see, widens the
+    residual more than 3x against the same rover with exact parameters; the fit takes out more
+    than half of the mismatched rover's spread."""
+    noise = SensorNoise.realistic()
+    spreads = {}
+    for label, config in (("fitted", FITTED), ("unfitted", UNFITTED)):
+        for mismatch in ("exact", "mismatched"):
+            run = simulate(
+                noise=noise,
+                seed=7,
+                parameter_mismatch=BODY_MISMATCH if mismatch == "mismatched" else None,
+                suite_config=config,
+            )
+            spreads[label, mismatch] = _late_spread(run, name)
+    assert spreads["unfitted", "mismatched"] > 3.0 * spreads["unfitted", "exact"]
+    assert spreads["fitted", "mismatched"] < 0.5 * spreads["unfitted", "mismatched"]
+
+
+def test_a_fault_within_the_delay_shows_at_its_size():
+    """A 0.03 N m torque step on the left pair, under mismatch: the InvSim torque difference
+    moves by the fault's size in the 2 s after onset, before the fit can learn it."""
+    fault = Fault("process", "torque_left", 0.03, onset=12.0)
+    run = simulate(
+        [fault],
+        noise=SensorNoise.realistic(),
+        seed=7,
+        parameter_mismatch=BODY_MISMATCH,
+        suite_config=FITTED,
+    )
+    residual = run.residual("process.torque_1:invsim_imu-invsim_encoder")
+    before = residual[(run.time > 10.0) & (run.time < 12.0)].mean()
+    after = residual[(run.time > 12.5) & (run.time < 14.5)].mean()
+    assert abs(after - before) == pytest.approx(0.03, rel=0.3)
+
+
+def test_a_fault_older_than_the_delay_stays_at_its_size():
+    """The fit stops learning at the change a 1 V input fault makes: 15 s after onset the input
+    residual still reads the fault's size (a fit that went on learning absorbed 85 % of it within
+    5 s, measured before the change test was added)."""
+    fault = Fault("input", "voltage_left", 1.0, onset=12.0)
+    run = simulate(
+        [fault],
+        noise=SensorNoise.realistic(),
+        seed=7,
+        parameter_mismatch=BODY_MISMATCH,
+        suite_config=FITTED,
+    )
+    residual = run.residual("input.voltage_left:invsim_encoder-measured")
+    before = residual[(run.time > 8.0) & (run.time < 12.0)].mean()
+    for start in (13.0, 18.0, 23.0, 27.0):
+        window = (run.time > start) & (run.time < start + 2.0)
+        assert residual[window].mean() - before == pytest.approx(1.0, abs=0.05), start
+
+
+def test_a_non_finite_block_is_not_learnt():
+    width = nominal_fit.N_REGRESSORS + 2
+    rng = np.random.default_rng(0)
+    blocks = rng.normal(size=(6, width))
+    blocks[:, 0] = 1.0
+    blocks[3, -1] = np.nan
+
+    def learn(rows):
+        ring = 2
+        pending = np.zeros((ring + 1, width))
+        gram = np.zeros((nominal_fit.N_REGRESSORS,) * 2)
+        cross = np.zeros((nominal_fit.N_REGRESSORS, 2))
+        factor, record = np.zeros_like(gram), np.zeros(4)
+        weights = np.zeros(nominal_fit.N_REGRESSORS)
+        for closed, row in enumerate(rows):
+            pending[ring] = row  # a block of one step
+            nominal_fit.close_block_row(pending, gram, cross, factor, record, weights, closed, 1)
+        return gram, cross
+
+    gram, cross = learn(blocks)  # blocks 0..3 learnt, 3 holds the NaN
+    kept = blocks[[0, 1, 2]]
+    p = nominal_fit.N_REGRESSORS
+    np.testing.assert_allclose(gram, kept[:, :p].T @ kept[:, :p])
+    np.testing.assert_allclose(cross, kept[:, :p].T @ kept[:, p:])
+
+
+def test_fit_needs_the_derivative_filter():
+    with pytest.raises(ValueError, match="fit_nominal needs derivatives='filter'"):
+        SuiteConfig(fit_nominal=True)
+    with pytest.raises(ValueError, match="fit_delay must be positive"):
+        dataclasses.replace(FITTED, fit_delay=0.0)
