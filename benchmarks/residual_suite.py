@@ -7,8 +7,8 @@ Prints, each beside the baselines run on the same model in the same process, wit
   with the ``Run`` records it builds) and of the closed loop alone (``DiagnosedRover.advance``,
   called a 0.1 s decision period at a time as the vector env does: controller, faulted true
   rover, sensors, forward model and both Genisa InvSim modules), on all threads and on one;
-* one residual-suite step per env on recorded measurements (the paper's suite and the robust
-  one);
+* one residual-suite step per env on recorded measurements (the paper's suite, the robust one
+  over 10 s, and the robust one without its nominal fit, what the fit costs);
 * the bytes per env of the batch state and of what a 0.1 s call returns, and what 100,000 envs
   take.
 
@@ -30,6 +30,7 @@ timings are warm (compiled first) and the best of ``repeats``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import time
@@ -62,6 +63,7 @@ from rover_fdir_env.simulation import DiagnosedRover
 from rover_fdir_env.timing import KERNEL_STEP
 
 ROBUST = SuiteConfig.for_measurements(True)
+ROBUST_UNFITTED = dataclasses.replace(ROBUST, fit_nominal=False)
 
 EPISODE = 30.0
 IVP = {"method": "RK45", "rtol": 1e-10, "atol": 1e-12}
@@ -430,11 +432,14 @@ def main() -> None:
     steps = 200 if args.quick else 500
     env_many = env_step_time(batch, steps, repeats)
     suite_many = suite_step_time(batch, steps, repeats)
-    robust_many = suite_step_time(batch, steps, repeats, ROBUST)
+    # The robust suite over 10 s, so that its nominal fit (ready at 4.5 s) is most of the time.
+    robust_many = suite_step_time(batch, 1000, repeats, ROBUST)
+    unfitted_many = suite_step_time(batch, 1000, repeats, ROBUST_UNFITTED)
     with num_threads(1):
         env_one = env_step_time(batch, steps, repeats)
         suite_one = suite_step_time(1, steps, repeats)
-        robust_one = suite_step_time(1, steps, repeats, ROBUST)
+        robust_one = suite_step_time(1, 1000, repeats, ROBUST)
+        unfitted_one = suite_step_time(1, 1000, repeats, ROBUST_UNFITTED)
     persistent_bytes, returned_bytes = batch_bytes(min(batch, 256))
 
     # Baselines: a short stretch, with the input fault halfway, checked against the library.
@@ -483,6 +488,8 @@ def main() -> None:
         (f"suite step, {batch} envs, {threads} threads [us]", *per_step(suite_many, "suite")),
         ("robust suite step, 1 env, 1 thread [us]", *per_step(robust_one, "suite")),
         (f"robust suite step, {batch} envs, {threads} thr [us]", *per_step(robust_many, "suite")),
+        ("  the same without its nominal fit, 1 env [us]", *per_step(unfitted_one, "suite")),
+        (f"  the same without the fit, {batch} envs [us]", *per_step(unfitted_many, "suite")),
     ]
     print()
     print(

@@ -26,12 +26,18 @@ on every coefficient but the constant) keeps a short or poorly excited fit near 
 
 The delay is what keeps faults visible: a fault enters the fit only ``delay`` seconds after its
 onset (2.5 s, the window in which the robust-residuals measurement looks for a fault's response),
-so until then it shows at its full size.  After that it is learnt as normal behaviour little by
-little: a constant fault that has lasted ``T_f`` of a fit over ``T`` seconds is absorbed in about
-the share ``T_f / T`` of its constant part.  Isolators catch it by its onset (the change memory of
-the window features), not by its level an episode later.  Until the fit holds
-``MIN_FIT_BLOCKS`` blocks (``fit_start + delay + 1 s``, 4.5 s by default) the regressed residuals
-read 0: there is no nominal behaviour to compare with yet.
+so until then it shows at its full size.  Learnt, a fault would vanish fast: the operating point
+moves with it (the controller answers a voltage fault with a turn), so a fit that went on
+learning explained 85 % of a 1 V input fault within 5 s.  So each block, before it is learnt, is
+scored against the fit so far: a residual off by more than ``FREEZE_SIGMAS`` of its RMS
+deviation over the blocks scored before (after ``MIN_SCORED_BLOCKS`` of them) is a change, and
+the fit holds what it has for the rest of the run.  A fault then stays at its size; so does a
+new load.  Fault-free runs also stop at some sharp manoeuvre (74 % of the training sampler's
+runs, after a median 8 s of scored blocks), which only means their fit learns no more.  A fault
+that creeps in below the change test, or starts before the fit is ready, is partly learnt as
+normal behaviour.  Until the fit holds ``MIN_FIT_BLOCKS`` blocks (``fit_start + delay + 1 s``,
+4.5 s by default) the regressed residuals read 0: there is no nominal behaviour to compare with
+yet.
 
 A block holding a non-finite value is not learnt (an InvSim blow-up must not poison the rest of
 the run); the residual of that step is non-finite as before.
@@ -72,7 +78,9 @@ MIN_SCORED_BLOCKS = 8
 """Blocks scored against the fit before a change can freeze it (their deviations set the scale)."""
 FREEZE_SIGMAS = 10.0
 """A block that deviates from the fit by more than this many of a residual's RMS deviations is a
-change (a fault, a new load): the fit stops learning for the rest of the run."""
+change (a fault, a new load): the fit stops learning for the rest of the run.  Measured on the
+training sampler's fault-free runs: 6 sigmas after 4 scored blocks froze every one of them after
+a median 3.5 s of scoring; 10 after 8 freezes 74 %, after a median 8 s."""
 
 _GYRO_Z = OUTPUT_NAMES.index("gyro_z")
 _YAW = OUTPUT_NAMES.index("yaw")

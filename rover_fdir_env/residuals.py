@@ -154,11 +154,12 @@ class SuiteConfig:
       the identification.
     * ``newton.input_bound``: InvSim's voltage bound.
     * ``fit_nominal``: every model-based residual has its nominal behaviour fitted per run on the
-      operating point (speed, turn, their rates) from data at least ``fit_delay`` [s] old, in
-      ``fit_block`` [s] block means from ``identification_time`` on, and reports what the fit
-      does not explain (:mod:`~rover_fdir_env.nominal_fit`: what it absorbs, why the delay keeps
-      a fault at full size for that long, and the zeros until the fit is ready).  Needs
-      ``derivatives="filter"``.
+      operating point (speed, turn, their rates, heading) from data at least ``fit_delay`` [s]
+      old, in ``fit_block`` [s] block means from ``identification_time`` on, until the first
+      block that deviates from the fit (a fault, a new load); it reports what the fit does not
+      explain (:mod:`~rover_fdir_env.nominal_fit`: why the delay and the change test keep a
+      fault at its size, what is still learnt as normal, and the zeros until the fit is ready).
+      Needs ``derivatives="filter"``.
 
     Defaults for noisy runs (:meth:`for_measurements`): the filter, like with like, motor
     identification, no open-loop pose, InvSim bounded to the supply and the nominal fit.
