@@ -128,17 +128,21 @@ def test_mismatched_rover_stays_near_the_exact_rovers_spread(name):
     assert spreads["fitted", "mismatched"] < 0.5 * spreads["unfitted", "mismatched"]
 
 
-def test_a_fault_within_the_delay_shows_at_its_size():
-    """A 0.03 N m torque step on the left pair, under mismatch: the InvSim torque difference
-    moves by the fault's size in the 2 s after onset, before the fit can learn it."""
-    fault = Fault("process", "torque_left", 0.03, onset=12.0)
-    run = simulate(
+def _mismatched_run(fault: Fault):
+    """One noisy episode of the mismatched rover with ``fault``, under the fitted suite."""
+    return simulate(
         [fault],
         noise=SensorNoise.realistic(),
         seed=7,
         parameter_mismatch=BODY_MISMATCH,
         suite_config=FITTED,
     )
+
+
+def test_a_fault_within_the_delay_shows_at_its_size():
+    """A 0.03 N m torque step on the left pair, under mismatch: the InvSim torque difference
+    moves by the fault's size in the 2 s after onset, before the fit can learn it."""
+    run = _mismatched_run(Fault("process", "torque_left", 0.03, onset=12.0))
     residual = run.residual("process.torque_1:invsim_imu-invsim_encoder")
     before = residual[(run.time > 10.0) & (run.time < 12.0)].mean()
     after = residual[(run.time > 12.5) & (run.time < 14.5)].mean()
@@ -149,14 +153,7 @@ def test_a_fault_older_than_the_delay_stays_at_its_size():
     """The fit stops learning at the change a 1 V input fault makes: 15 s after onset the input
     residual still reads the fault's size (a fit that went on learning absorbed 85 % of it within
     5 s, measured before the change test was added)."""
-    fault = Fault("input", "voltage_left", 1.0, onset=12.0)
-    run = simulate(
-        [fault],
-        noise=SensorNoise.realistic(),
-        seed=7,
-        parameter_mismatch=BODY_MISMATCH,
-        suite_config=FITTED,
-    )
+    run = _mismatched_run(Fault("input", "voltage_left", 1.0, onset=12.0))
     residual = run.residual("input.voltage_left:invsim_encoder-measured")
     before = residual[(run.time > 8.0) & (run.time < 12.0)].mean()
     for start in (13.0, 18.0, 23.0, 27.0):
