@@ -53,7 +53,6 @@ import math
 from .jit import inline_kernel
 from .model import OUTPUT_NAMES
 
-N_REGRESSORS = 8
 REGRESSOR_NAMES = (
     "constant",
     "wheel_speed",
@@ -64,6 +63,8 @@ REGRESSOR_NAMES = (
     "cos_yaw",
     "sin_yaw",
 )
+"""The operating point's entries, in the order of :func:`operating_point_row`."""
+N_REGRESSORS = len(REGRESSOR_NAMES)
 # Typical sizes under the sampler's random paths (RMS over 32 nominal runs, rounded), so the
 # normalised regressors are all about 1.
 WHEEL_SPEED_SCALE = 5.0  # rad/s, mean of the four encoders and left minus right
