@@ -537,14 +537,17 @@ def advance_suite_env(
             )
         # The nominal fit: this step's operating point joins the block in progress, and the fit
         # learnt so far (blocks older than the delay) gives each regressed residual's nominal value.
+        # A frozen fit (``fit_record[0]``) learns no more: its blocks are not gathered.
         fitting = fit_rows > 0 and steps > fit_start_steps
+        learning = fitting and fit_record[0] == 0.0
         fit_ready = fitting and gram[0, 0] >= nominal_fit.MIN_FIT_BLOCKS
         if fitting:
             nominal_fit.operating_point_row(filtered_value, filtered_rate, regressor)
+        if learning:
             for k in range(nominal_fit.N_REGRESSORS):
                 pending[in_progress, k] += regressor[k]
-            if fit_ready:
-                nominal_fit.fit_weights_row(factor, regressor, fit_weights)
+        if fit_ready:
+            nominal_fit.fit_weights_row(factor, regressor, fit_weights)
         # Each output row is the mean of ``block`` steps (1: every step), summed in step order
         # and divided once, as numpy's mean over the steps would.
         out_row = step // block
@@ -558,7 +561,7 @@ def advance_suite_env(
             )
             value = values[estimate, variable] - values[reference, variable]
             if row < fit_rows:
-                if fitting:
+                if learning:
                     pending[in_progress, nominal_fit.N_REGRESSORS + row] += value
                 if fit_ready:
                     for k in range(nominal_fit.N_REGRESSORS):
@@ -571,7 +574,7 @@ def advance_suite_env(
                 residuals_out[env, out_row, row] += value
             if last and block > 1:
                 residuals_out[env, out_row, row] /= block
-        if fitting and (steps - fit_start_steps) % fit_block_steps == 0:
+        if learning and (steps - fit_start_steps) % fit_block_steps == 0:
             closed = (steps - fit_start_steps) // fit_block_steps - 1
             nominal_fit.close_block_row(
                 pending, gram, cross, factor, fit_record, fit_weights, closed, fit_block_steps
