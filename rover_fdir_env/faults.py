@@ -241,10 +241,12 @@ def apply_faults_row(faults, held, time, values, first_slot) -> None:
     """Apply the faults on slots ``first_slot .. first_slot + len(values)`` to ``values`` in place.
 
     ``held`` (one entry per fault row, NaN until onset) remembers what a stuck signal froze at.
+    ``first_slot`` is a float: numba compiles a version of a kernel for every int constant it is
+    called with, and it is called with two.
     """
     for row_index in range(faults.shape[0]):
         row = faults[row_index]
-        channel = int(row[SLOT]) - first_slot
+        channel = int(row[SLOT] - first_slot)
         if channel < 0 or channel >= values.shape[0] or not _is_active(row, time):
             continue
         profile = int(row[PROFILE])

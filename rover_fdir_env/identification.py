@@ -40,7 +40,7 @@ from __future__ import annotations
 
 from . import redundancy
 from .filters import third_order_step_row
-from .jit import inline_kernel
+from .jit import inline_kernel, kernel
 from .parameters import (
     BACK_EMF_CONSTANT,
     BASE_FRICTION,
@@ -134,7 +134,7 @@ VOLTAGE_LEFT, VOLTAGE_RIGHT = range(2)
 N_FILTER_ROWS = 2
 
 
-@inline_kernel
+@kernel
 def identification_step_row(
     filters, redundancy_state, side_voltage, transition, input_gain, coefficients, covariance, work
 ) -> None:

@@ -36,7 +36,7 @@ def rk4_step_row(
     dt,
     scratch,
     state_out,
-    body_slope_known=0.0,
+    body_slope_known,
 ) -> None:
     """Advance one rover by ``dt`` seconds; ``scratch`` is a ``(5, 20)`` work array.
 
@@ -47,8 +47,7 @@ def rk4_step_row(
     entries from a step of this same ``state`` (under any voltages: the body's rates do not
     depend on them), so only the motors' are computed; Genisa steps one state under several
     voltages.  A float, not a bool: numba compiles a version of a kernel for each bool literal
-    it is called with.  So there are two: the default (the branch folded away) and Genisa's,
-    called with a runtime value.
+    it is called with, and every caller passes it (one compiled version in all).
     """
     stage = scratch[4]
     for i in range(N_STATES):
@@ -78,17 +77,17 @@ def motor_rk4_step_row(state, side_voltage, parameters, dt, scratch, state_out) 
     The motors do not depend on the body (:mod:`~rover_fdir_env.model`), so these entries come
     out bit for bit as the whole-state step gives them, for a fifth of its work.
     """
-    k1, k2, k3, k4, stage = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4]
-    motor_derivative_row(state, side_voltage, parameters, k1)
+    stage = scratch[4]
     for i in range(CURRENT, SPEED + N_MOTORS):
-        stage[i] = state[i] + 0.5 * dt * k1[i]
-    motor_derivative_row(stage, side_voltage, parameters, k2)
-    for i in range(CURRENT, SPEED + N_MOTORS):
-        stage[i] = state[i] + 0.5 * dt * k2[i]
-    motor_derivative_row(stage, side_voltage, parameters, k3)
-    for i in range(CURRENT, SPEED + N_MOTORS):
-        stage[i] = state[i] + dt * k3[i]
-    motor_derivative_row(stage, side_voltage, parameters, k4)
+        stage[i] = state[i]
+    for k in range(4):  # one inlined right-hand side, as in rk4_step_row
+        slope = scratch[k]
+        motor_derivative_row(stage, side_voltage, parameters, slope)
+        if k < 3:
+            fraction = 0.5 if k < 2 else 1.0
+            for i in range(CURRENT, SPEED + N_MOTORS):
+                stage[i] = state[i] + fraction * dt * slope[i]
+    k1, k2, k3, k4 = scratch[0], scratch[1], scratch[2], scratch[3]
     for i in range(CURRENT, SPEED + N_MOTORS):
         state_out[i] = state[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
@@ -108,6 +107,7 @@ def _rk4_step_batch(states, side_voltages, torque_gain, torque_offset, disturban
             dt,
             scratch,
             next_states[env],
+            0.0,
         )
     return next_states
 

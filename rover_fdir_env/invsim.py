@@ -433,6 +433,7 @@ def genisa_step_row(
             dt,
             work[:RK4_SCRATCH_ROWS],
             next_state_out,
+            0.0,
         )
     return iterations, converged, error
 

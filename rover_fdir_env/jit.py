@@ -15,6 +15,16 @@ guard their own singular cases):
   helpers, which are as small as a call.  Each inlined copy is compiled again, so a kernel calls
   them from one place where it can (a loop over the RK4 stages, over the filter bank).
 
+Which of the two a helper is, is a trade of run time against compile time.  Inlining is what
+makes the right-hand side fast: with every helper a called ``kernel`` instead, the closed loop
+and the suite ran 1.35-1.5x slower.  But numba copies and re-runs its untyped passes on an
+inlined body at every call site, nested ones included: a quarter of a cold start went there.
+So a helper with a large body called once per step (the nominal fit's block update, the
+redundancy filters, the motor identification) is a ``kernel``, compiled once; its call costs
+nothing measurable beside its work.  A kernel is also compiled once per distinct argument type,
+and numba gives every int constant a type of its own: a flag or offset that callers pass as a
+constant is a float (one version), not an int or bool (one version per value).
+
 numba's cache tracks only the file that defines each function, so a change in a callee in another
 file would reuse stale machine code.  The cache folder is therefore keyed by a hash of every
 source file of this package that compiles kernels (``NUMBA_CACHE_DIR`` still wins when set).

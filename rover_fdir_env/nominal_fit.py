@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import math
 
-from .jit import inline_kernel
+from .jit import inline_kernel, kernel
 from .model import OUTPUT_NAMES
 
 REGRESSOR_NAMES = (
@@ -175,7 +175,7 @@ def _block_deviations_row(block, cross, factor, weights, record, learn) -> float
     return worst
 
 
-@inline_kernel
+@kernel
 def close_block_row(pending, gram, cross, factor, record, weights, closed, block_steps) -> None:
     """Block ``closed`` (0-based) of the run has ended: learn the block that is now older than
     the delay, unless it shows a change, and put the new block's mean in its place in the ring.

@@ -37,7 +37,7 @@ import math
 import numpy as np
 
 from .filters import state_variable_filter, third_order_step_row
-from .jit import inline_kernel
+from .jit import inline_kernel, kernel
 from .model import ACCEL_X, ENCODER, GYRO_Z, N_MOTORS, YAW
 
 REDUNDANT_CHANNELS = (
@@ -192,7 +192,7 @@ def _filter_sample(row, measured, world_accel_x, world_accel_y) -> float:
     return measured[ENCODER + row - ENCODERS]
 
 
-@inline_kernel
+@kernel
 def redundant_estimates_row(
     states, transition, input_gain, gains, measured, time, dt, estimate, filtered
 ) -> None:

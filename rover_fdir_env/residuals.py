@@ -449,6 +449,7 @@ def advance_suite_env(
             dt,
             scratch,
             next_state,
+            0.0,
         )
         for index in range(N_STATES):
             forward_state[index] = next_state[index]

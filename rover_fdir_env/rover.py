@@ -90,7 +90,7 @@ def corrupt_outputs_row(
             if quantum[channel] > 0.0:
                 value = np.round(value / quantum[channel]) * quantum[channel]
             output_out[channel] = value
-    apply_faults_row(faults, held, time, output_out, 0)
+    apply_faults_row(faults, held, time, output_out, 0.0)
 
 
 @allocating_kernel
@@ -203,7 +203,7 @@ def advance_rover_env(
         )
         applied[0] = command[0]
         applied[1] = command[1]
-        apply_faults_row(env_faults, env_held, time, applied, FIRST_INPUT_SLOT)
+        apply_faults_row(env_faults, env_held, time, applied, float(FIRST_INPUT_SLOT))
         torque_fault_row(env_faults, time, torque_gain, torque_offset)
         disturbance_row(disturbance, state[YAW], time, load)
         rk4_step_row(
@@ -216,6 +216,7 @@ def advance_rover_env(
             dt,
             scratch,
             next_state,
+            0.0,
         )
         for index in range(N_STATES):
             state[index] = next_state[index]
