@@ -20,7 +20,12 @@ input and process faults, the fault's size.  Everything is causal (sample ``t`` 
    the median and ``sigma_i`` the robust spread (1.4826 x MAD) of the fault-free samples after
    the reference stretch (the rover driving, not starting off).  ``z`` is zero in the warm-up
    and bounded by ``+-z_limit`` (NaN, a failed estimate, reads as ``+z_limit``); a residual that
-   never moves without a fault (the redundant encoder pairs) gets ``sigma = min_scale``.
+   never moves without a fault (the redundant encoder pairs) gets ``sigma = min_scale``.  With
+   ``noise_adaptive`` (the default) each run's ``z`` is divided by its noise ratio
+   (:mod:`classifiers.noise_level`: its own sample-to-sample noise over the reference stretch
+   against the training runs', at least 1), so sensors noisier than the training's do not trip
+   every noise-dominated residual; ``z`` is also zero at the stretch's first sample, where no
+   change has been seen yet to measure the noise by.
 3. **A two-sided test per residual**, in normalised units: the CUSUM
    ``g+ = max(0, g+ + z - k)``, ``g- = max(0, g- - z - k)``, statistic ``max(g+, g-)``
    (``statistic="cusum"``, ``k = cusum_drift``), or the windowed GLR of a change in mean,
@@ -67,6 +72,7 @@ import numpy as np
 
 from rover_fdir_env.fault_classes import FAULT_CLASSES, MERGED_MODES, NO_FAULT
 
+from .noise_level import noise_ratio, nominal_noise_level, run_noise_level
 from .protocol import Episodes, IsolatorOutput
 from .signatures import structural_signature
 
@@ -118,6 +124,7 @@ class AnalyticConfig:
       share of its trace (a direction no training fault took stays possible, if unlikely).
     * ``z_limit``: bound on ``|z|``.
     * ``min_scale``: floor of every residual's spread, in the residual's unit.
+    * ``noise_adaptive``: divide each run's ``z`` by its noise ratio (module docstring, step 2).
     """
 
     statistic: str = "cusum"
@@ -132,6 +139,7 @@ class AnalyticConfig:
     pattern_ridge: float = 1e-4
     z_limit: float = 1e3
     min_scale: float = 1e-9
+    noise_adaptive: bool = True
 
     def __post_init__(self) -> None:
         if self.statistic not in STATISTICS:
@@ -157,6 +165,10 @@ class AnalyticConfig:
         ):
             raise ValueError(
                 f"AnalyticConfig.hold_samples must be an integer >= 1, got {self.hold_samples!r}"
+            )
+        if not isinstance(self.noise_adaptive, bool):
+            raise ValueError(
+                f"AnalyticConfig.noise_adaptive must be True or False, got {self.noise_adaptive!r}"
             )
 
 
@@ -231,6 +243,7 @@ class AnalyticBaseline:
         self.weight = np.empty(0)  # (R,) share of the reference level subtracted
         self.location = np.empty(0)  # (R,) median of d, residual units
         self.scale = np.empty(0)  # (R,) robust spread of d, residual units
+        self.nominal_noise = np.empty(0)  # (R,) RMS change of z in the reference stretch
         self.trips = np.empty(0)  # (R,) trips of the statistic, normalised units
         self.factors = np.empty((0, 0))  # (R, C * R): [L_1 ... L_C], L_c L_c' = S_c^-1
         self.log_det = np.empty(0)  # (C,) log det S_c
@@ -265,6 +278,7 @@ class AnalyticBaseline:
                 f"(to {config.reference_end_s} s) and beyond"
             )
         self._fit_normalisation(residuals, time, later)
+        self._fit_noise_level(residuals, time, usable)
         onsets = _onsets(train.episodes)
         acting = (labels > 0) & (time[None, :] >= onsets[:, None] + config.settle_s)
         statistic, response, deviation_end = self._evaluate_all(residuals, time, acting)
@@ -319,6 +333,26 @@ class AnalyticBaseline:
         self.location = location.astype(np.float64)
         self.scale = np.maximum(np.nan_to_num(spread), self.config.min_scale)
 
+    def _reference_bounds(self, time: np.ndarray) -> tuple[int, int]:
+        """First and end sample of the reference stretch (its samples are consecutive)."""
+        samples = np.flatnonzero(self._reference_mask(time))
+        return int(samples[0]), int(samples[-1]) + 1
+
+    def _fit_noise_level(self, residuals: np.ndarray, time: np.ndarray, usable: np.ndarray) -> None:
+        """The nominal noise level of ``z`` over the training runs whose reference stretch is
+        fault-free (``usable``), before any ratio divides it."""
+        self.nominal_noise = np.empty(0)
+        if not self.config.noise_adaptive:
+            return
+        start, stop = self._reference_bounds(time)
+        rows = np.flatnonzero(usable)
+        levels = [np.empty((0, residuals.shape[2]))]
+        for part in _chunks(len(rows)):
+            z = self._deviation(residuals[rows[part]], time) / self.scale.astype(np.float32)
+            z = np.nan_to_num(z, nan=0.0, posinf=0.0, neginf=0.0)  # as _normalised reads it
+            levels.append(run_noise_level(z, start, stop)[:, stop - 1])
+        self.nominal_noise = nominal_noise_level(np.concatenate(levels))
+
     def _deviation(self, residuals: np.ndarray, time: np.ndarray) -> np.ndarray:
         """``d - mu`` ``(E, T, R)`` float32, in the residuals' units (causal)."""
         residuals = np.asarray(residuals, dtype=np.float64)
@@ -330,7 +364,15 @@ class AnalyticBaseline:
     def _normalised(self, deviation: np.ndarray, time: np.ndarray) -> np.ndarray:
         """``z`` from the deviation: zero in the warm-up, NaN -> ``+z_limit``, clipped."""
         limit = self.config.z_limit
-        z = np.nan_to_num(deviation / self.scale.astype(np.float32), nan=limit)
+        z = deviation / self.scale.astype(np.float32)
+        if self.nominal_noise.size:  # a failed estimate counts as no change in the noise
+            start, stop = self._reference_bounds(time)
+            ratio = noise_ratio(
+                np.nan_to_num(z, posinf=0.0, neginf=0.0), start, stop, self.nominal_noise
+            )
+            z /= ratio[..., None].astype(np.float32)
+            z[:, start] = 0.0  # its noise is not measured yet: one more sample of warm-up
+        z = np.nan_to_num(z, nan=limit, copy=False)
         z[:, time < self.config.warmup_s] = 0.0
         return np.clip(z, -limit, limit, out=z)
 

@@ -21,6 +21,12 @@ training samples after the warm-up, so features are in units of the nominal spre
 column that is an exact copy (or negative) of an earlier one over the whole training set
 carries nothing of its own and is dropped (20 of the 88 of the robust suite).
 
+**Noise adaptation** (``noise_adaptive``, on by default).  Each run's normalised residuals are
+divided by its noise ratio (:mod:`classifiers.noise_level`: its own sample-to-sample noise over
+the reference window against the training runs', at least 1), so noisier sensors than the
+training's do not read as faults: trees trained at one noise level cannot know that a larger
+spread is not one.
+
 **Features** (:data:`FEATURE_NAMES`; windows are ``FeatureConfig`` fields, defaults in
 brackets; ``z`` is a normalised residual, ``mean_w(t)`` its mean over the last ``w`` s up to
 and including sample ``t``, over the samples there are near the start).  Per residual, in
@@ -77,6 +83,7 @@ from sklearn.ensemble import HistGradientBoostingClassifier
 
 from rover_fdir_env.fault_classes import FAULT_CLASSES
 
+from .noise_level import noise_ratio, nominal_noise_level, run_noise_level
 from .protocol import Episodes, IsolatorOutput
 from .signatures import robust_scale
 
@@ -138,6 +145,7 @@ class FeatureConfig:
     max_leaf_nodes: int = 31
     early_stopping: bool = True  # stop each model on its loss over the validation episodes
     chunk_episodes: int = 16  # episodes whose features are in memory at once (~25 MB)
+    noise_adaptive: bool = True  # scale each run by its own noise ratio (module docstring)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -180,10 +188,11 @@ class FeatureConfig:
             raise ValueError(
                 f"FeatureConfig.learning_rate must be in (0, 1], got {self.learning_rate!r}"
             )
-        if not isinstance(self.early_stopping, bool):
-            raise ValueError(
-                f"FeatureConfig.early_stopping must be True or False, got {self.early_stopping!r}"
-            )
+        for name in ("early_stopping", "noise_adaptive"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(
+                    f"FeatureConfig.{name} must be True or False, got {getattr(self, name)!r}"
+                )
 
 
 def _steps(seconds: float, period_s: float) -> int:
@@ -324,6 +333,7 @@ class FeatureIsolator:
         self.location = np.empty(0)  # per kept residual, in its own unit
         self.scale = np.empty(0)  # per kept residual, in its own unit
         self.whitening: dict[str, np.ndarray] = {}  # per distance's base feature, (R, R)
+        self.nominal_noise = np.empty(0)  # per kept residual, RMS change in nominal spreads
         self.detector: HistGradientBoostingClassifier | None = None
         self.isolator: HistGradientBoostingClassifier | None = None
 
@@ -352,7 +362,15 @@ class FeatureIsolator:
         """``(e, T, C)`` features of some episodes."""
         raw = np.asarray(arrays.residuals[episodes], dtype=np.float64)[..., self.columns]
         z = (raw - self.location) / self.scale
+        if config.noise_adaptive and self.nominal_noise.size:
+            start, stop = self._reference_window(period_s, z.shape[1])
+            z /= noise_ratio(z, start, stop, self.nominal_noise)[..., None]
         return window_features(z, period_s, config, self.whitening)
+
+    def _reference_window(self, period_s: float, n_samples: int) -> tuple[int, int]:
+        """First and end sample of the reference window (the run's start level, noise)."""
+        warm = self._warm(period_s, n_samples)
+        return warm, min(warm + _steps(self.config.reference_s, period_s), n_samples)
 
     def _chunks(self, n_episodes: int) -> list[slice]:
         """Consecutive slices of at most ``chunk_episodes`` episodes."""
@@ -372,6 +390,22 @@ class FeatureIsolator:
         scale = robust_scale(samples, floor=0.0)
         fallback = samples.std(axis=0)
         self.scale = np.where(scale > 0, scale, np.where(fallback > 0, fallback, 1.0))
+
+    def _nominal_noise(self, train: Episodes, labels: np.ndarray, period_s: float) -> None:
+        """Per kept residual, the nominal noise level of the training runs that are fault-free
+        through the reference window (:func:`~classifiers.noise_level.nominal_noise_level`)."""
+        self.nominal_noise = np.empty(0)
+        if not self.config.noise_adaptive:
+            return
+        start, stop = self._reference_window(period_s, labels.shape[1])
+        clean = np.flatnonzero((labels[:, :stop] == 0).all(axis=1))
+        levels = [np.empty((0, len(self.columns)))]
+        for lo in range(0, len(clean), self.config.chunk_episodes):
+            episodes = clean[lo : lo + self.config.chunk_episodes]
+            raw = np.asarray(train.residuals[episodes], dtype=np.float64)[..., self.columns]
+            z = (raw - self.location) / self.scale
+            levels.append(run_noise_level(z, start, stop)[:, stop - 1])
+        self.nominal_noise = nominal_noise_level(np.concatenate(levels))
 
     def _whiten(self, train: Episodes, quiet: np.ndarray, period_s: float) -> None:
         """Nominal whitening of every distance's base feature, from the fault-free samples of
@@ -493,6 +527,7 @@ class FeatureIsolator:
         if not (labels > 0).any() or not quiet.any():
             raise ValueError("the training episodes need both fault-free and faulty samples")
         self._normalise(residuals, quiet)
+        self._nominal_noise(train, labels, period_s)
         self._whiten(train, quiet, period_s)
         rng = np.random.default_rng(config.seed)
         x_detect, y_detect, x_isolate, y_isolate = self._tables(train, rng)

@@ -54,15 +54,18 @@ def synthetic(
     offset: np.ndarray | None = None,
     sizes: tuple[float, float] = (4.0, 10.0),
     rows: np.ndarray | None = None,
+    noise: float = 1.0,
 ) -> Arrays:
     """One episode per entry of ``faults`` (a class, or None for none) over the residuals
-    ``rows`` (default all): white noise of spread ``SCALE``, plus a run offset ``N(0, offset)``
-    spreads per residual; a fault, from an onset in [5, 20) s, shifts exactly its structural
-    column by ``s`` spreads, ``|s|`` uniform in ``sizes``, random sign (``magnitude = s``)."""
+    ``rows`` (default all): white noise of spread ``noise`` x ``SCALE``, plus a run offset
+    ``N(0, offset)`` spreads per residual; a fault, from an onset in [5, 20) s, shifts exactly
+    its structural column by ``s`` spreads, ``|s|`` uniform in ``sizes``, random sign
+    (``magnitude = s``)."""
     rows = np.arange(R) if rows is None else rows
     n, width = len(faults), len(rows)
     offset = np.zeros(width) if offset is None else offset
-    z = rng.standard_normal((n, len(TIME), width)) + offset * rng.standard_normal((n, 1, width))
+    z = noise * rng.standard_normal((n, len(TIME), width))
+    z += offset * rng.standard_normal((n, 1, width))
     labels = np.zeros((n, len(TIME)), dtype=np.int64)
     episodes = []
     for k, fault in enumerate(faults):
@@ -126,7 +129,11 @@ def test_trips_meet_the_joint_rate_on_gaussian_noise() -> None:
     faults = ["output.gyro_x", "output.gyro_y", "output.gyro_z"]
     train = synthetic(rng, [None] * 400 + faults, rows=rows)
     config = AnalyticConfig(
-        statistic="window", window_s=PERIOD, hold_samples=1, target_false_alarms_per_hour=40.0
+        statistic="window",
+        window_s=PERIOD,
+        hold_samples=1,
+        target_false_alarms_per_hour=40.0,
+        noise_adaptive=False,  # z is the Gaussian itself, not scaled by the runs' noise
     )
     iso = AnalyticBaseline(config)
     iso.fit(train, train)
@@ -166,6 +173,27 @@ def test_run_offsets_are_referred_to_the_early_level() -> None:
     pooled = train.residuals[train.labels == 0]  # the spread without the run's own level
     pooled_spread = 1.4826 * np.median(np.abs(pooled - np.median(pooled, axis=0)), axis=0)
     assert np.all(pooled_spread[biased > 0] / SCALE[biased > 0] > 10.0)
+
+
+def test_sensors_noisier_than_the_training_do_not_trip() -> None:
+    """Fault-free runs at twice the training's noise: scaled by their noise ratio they alarm
+    as rarely as the training's; unscaled, nearly all of them trip."""
+    rng = np.random.default_rng(7)
+    train = synthetic(rng, [None] * 200 + _some_faults(1))
+    adaptive, plain = AnalyticBaseline(), AnalyticBaseline(AnalyticConfig(noise_adaptive=False))
+    adaptive.fit(train, train)
+    plain.fit(train, train)
+    # The nominal level is unit white noise's RMS change, sqrt(2), in spreads.
+    np.testing.assert_allclose(
+        adaptive.nominal_noise, math.sqrt(2.0) * SCALE / adaptive.scale, rtol=0.1
+    )
+    louder = synthetic(rng, [None] * 100, noise=2.0)
+
+    def alarmed(iso: AnalyticBaseline) -> float:
+        return float((persistent(iso.output(louder).score, 3) >= 1.0).any(axis=1).mean())
+
+    assert alarmed(plain) >= 0.5
+    assert alarmed(adaptive) <= 0.05
 
 
 WEAK = NAMES.index("output.gyro_x:invsim_encoder-measured")
@@ -280,6 +308,7 @@ def test_trip_levels_sit_below_the_faults_they_must_catch(fitted) -> None:
         ("hold_samples", 2.5),
         ("pattern_ridge", math.nan),
         ("target_false_alarms_per_hour", True),
+        ("noise_adaptive", "yes"),
     ],
 )
 def test_config_names_the_bad_field(field: str, value: object) -> None:

@@ -3,6 +3,7 @@ deterministic, computes its features as documented and rejects bad settings."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
@@ -49,13 +50,13 @@ class SyntheticEpisodes:
         )
 
 
-def synthetic(n_episodes: int, seed: int) -> SyntheticEpisodes:
-    """Noisy residuals with a per-episode offset; a quarter of the episodes fault-free, the
-    others a step of 3 spreads on their class's residual from an onset in [3, 5] s.  The
-    last column is a copy of the first, as the robust suite has."""
+def synthetic(n_episodes: int, seed: int, noise_scale: float = 1.0) -> SyntheticEpisodes:
+    """Noisy residuals (unit noise times ``noise_scale``) with a per-episode offset; a quarter
+    of the episodes fault-free, the others a step of 3 spreads on their class's residual from
+    an onset in [3, 5] s.  The last column is a copy of the first, as the robust suite has."""
     rng = np.random.default_rng(seed)
     time = PERIOD_S * np.arange(1, N_SAMPLES + 1)
-    noise = rng.normal(size=(n_episodes, N_SAMPLES, N_RESIDUALS - 1))
+    noise = noise_scale * rng.normal(size=(n_episodes, N_SAMPLES, N_RESIDUALS - 1))
     residuals = 0.5 * rng.normal(size=(n_episodes, 1, N_RESIDUALS - 1)) + noise
     labels = np.zeros((n_episodes, N_SAMPLES), dtype=np.int64)
     episodes = []
@@ -136,6 +137,32 @@ def test_same_seed_same_outputs(fitted: tuple[FeatureIsolator, SyntheticEpisodes
     np.testing.assert_array_equal(first.fault_class, second.fault_class)
 
 
+def test_nominal_noise_is_the_training_noise(
+    fitted: tuple[FeatureIsolator, SyntheticEpisodes],
+) -> None:
+    isolator, _ = fitted
+    # Unit white noise changes by sqrt(2) from sample to sample, in nominal spreads / scale.
+    np.testing.assert_allclose(isolator.nominal_noise, np.sqrt(2.0) / isolator.scale, rtol=0.1)
+
+
+def test_noisier_sensors_do_not_read_as_faults(
+    fitted: tuple[FeatureIsolator, SyntheticEpisodes],
+) -> None:
+    adaptive, _ = fitted
+    plain = FeatureIsolator(dataclasses.replace(FAST, noise_adaptive=False))
+    plain.fit(synthetic(160, seed=1), synthetic(48, seed=2))
+    warm = round(FAST.warmup_s / PERIOD_S)
+
+    def alarm_share(isolator: FeatureIsolator, noise_scale: float) -> float:
+        """Share of fault-free samples after the warm-up whose score passes 0.5."""
+        arrays = synthetic(160, seed=5, noise_scale=noise_scale)
+        score = isolator.output(arrays).score[:, warm:]
+        return float(np.mean(score[arrays.labels[:, warm:] == 0] > 0.5))
+
+    assert alarm_share(plain, 2.0) >= 0.2  # without the ratio, noise reads as faults
+    assert alarm_share(adaptive, 2.0) <= alarm_share(adaptive, 1.0) + 0.03
+
+
 def test_window_features_follow_their_definitions() -> None:
     config = FeatureConfig(features=FEATURE_NAMES)
     rng = np.random.default_rng(0)
@@ -212,6 +239,7 @@ def test_distinct_columns_drop_copies_and_negatives() -> None:
         ({"post_onset_share": 1.5}, "post_onset_share"),
         ({"learning_rate": 0.0}, "learning_rate"),
         ({"early_stopping": "yes"}, "early_stopping"),
+        ({"noise_adaptive": 1}, "noise_adaptive"),
     ],
 )
 def test_config_rejects_bad_values(changes: dict, field_name: str) -> None:
