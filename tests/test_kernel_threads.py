@@ -96,7 +96,7 @@ def test_motor_step_equals_the_whole_state_step_on_the_motors() -> None:
         state[2:5] = 0.0
         voltage = rng.uniform(-12.0, 12.0, size=2)
         whole = np.empty(N_STATES)
-        rk4_step_row(state, voltage, zeros4, zeros4, zeros6, parameters, 0.01, scratch, whole)
+        rk4_step_row(state, voltage, zeros4, zeros4, zeros6, parameters, 0.01, scratch, whole, 0.0)
         motors = np.full(N_STATES, 7.0)
         motor_rk4_step_row(state, voltage, parameters, 0.01, scratch, motors)
         assert np.array_equal(motors[CURRENT:], whole[CURRENT:])
