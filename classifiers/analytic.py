@@ -349,8 +349,7 @@ class AnalyticBaseline:
         levels = [np.empty((0, residuals.shape[2]))]
         for part in _chunks(len(rows)):
             z = self._deviation(residuals[rows[part]], time) / self.scale.astype(np.float32)
-            z = np.nan_to_num(z, nan=0.0, posinf=0.0, neginf=0.0)  # as _normalised reads it
-            levels.append(run_noise_level(z, start, stop)[:, stop - 1])
+            levels.append(run_noise_level(_noise_input(z), start, stop)[:, stop - 1])
         self.nominal_noise = nominal_noise_level(np.concatenate(levels))
 
     def _deviation(self, residuals: np.ndarray, time: np.ndarray) -> np.ndarray:
@@ -365,11 +364,9 @@ class AnalyticBaseline:
         """``z`` from the deviation: zero in the warm-up, NaN -> ``+z_limit``, clipped."""
         limit = self.config.z_limit
         z = deviation / self.scale.astype(np.float32)
-        if self.nominal_noise.size:  # a failed estimate counts as no change in the noise
+        if self.nominal_noise.size:
             start, stop = self._reference_bounds(time)
-            ratio = noise_ratio(
-                np.nan_to_num(z, posinf=0.0, neginf=0.0), start, stop, self.nominal_noise
-            )
+            ratio = noise_ratio(_noise_input(z), start, stop, self.nominal_noise)
             z /= ratio[..., None].astype(np.float32)
             z[:, start] = 0.0  # its noise is not measured yet: one more sample of warm-up
         z = np.nan_to_num(z, nan=limit, copy=False)
@@ -578,6 +575,11 @@ class AnalyticBaseline:
                 size = window_mean(deviation[..., rows], n_response).sum(axis=-1)
                 magnitude[part] = np.where(named == c, size, magnitude[part])
         return IsolatorOutput(score, classes, magnitude)
+
+
+def _noise_input(z: np.ndarray) -> np.ndarray:
+    """``z`` as the noise level reads it: a failed estimate (NaN, inf) reads 0."""
+    return np.nan_to_num(z, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def _magnitude_rows(names: Sequence[str]) -> dict[int, list[int]]:

@@ -360,12 +360,16 @@ class FeatureIsolator:
         config: FeatureConfig,
     ) -> np.ndarray:
         """``(e, T, C)`` features of some episodes."""
-        raw = np.asarray(arrays.residuals[episodes], dtype=np.float64)[..., self.columns]
-        z = (raw - self.location) / self.scale
+        z = self._normalised(arrays, episodes)
         if config.noise_adaptive and self.nominal_noise.size:
             start, stop = self._reference_window(period_s, z.shape[1])
             z /= noise_ratio(z, start, stop, self.nominal_noise)[..., None]
         return window_features(z, period_s, config, self.whitening)
+
+    def _normalised(self, arrays: Episodes, episodes: slice | np.ndarray) -> np.ndarray:
+        """``(e, T, R)`` the kept residuals of some episodes in nominal spreads."""
+        raw = np.asarray(arrays.residuals[episodes], dtype=np.float64)[..., self.columns]
+        return (raw - self.location) / self.scale
 
     def _reference_window(self, period_s: float, n_samples: int) -> tuple[int, int]:
         """First and end sample of the reference window (the run's start level, noise)."""
@@ -401,9 +405,7 @@ class FeatureIsolator:
         clean = np.flatnonzero((labels[:, :stop] == 0).all(axis=1))
         levels = [np.empty((0, len(self.columns)))]
         for lo in range(0, len(clean), self.config.chunk_episodes):
-            episodes = clean[lo : lo + self.config.chunk_episodes]
-            raw = np.asarray(train.residuals[episodes], dtype=np.float64)[..., self.columns]
-            z = (raw - self.location) / self.scale
+            z = self._normalised(train, clean[lo : lo + self.config.chunk_episodes])
             levels.append(run_noise_level(z, start, stop)[:, stop - 1])
         self.nominal_noise = nominal_noise_level(np.concatenate(levels))
 
