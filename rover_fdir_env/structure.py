@@ -21,6 +21,8 @@ import numpy as np
 import scipy.sparse
 from scipy.sparse.csgraph import maximum_bipartite_matching
 
+from .fault_classes import FAULT_CLASSES
+from .faults import PAIRED_TORQUES
 from .invsim import InvSimModule, measured_quantities_row
 from .model import (
     INPUT_NAMES,
@@ -208,6 +210,64 @@ def derive_structural_model(
         constant_states=tuple(STATE_NAMES[i] for i in sorted(constant)),
         lumped_torques=tuple(tuple(PROCESS_NAMES[m] for m in g) for g in groups if len(g) > 1),
     )
+
+
+def load_equivalent_classes(
+    parameters: RoverParameters | None = None, n_points: int = 8, seed: int = 0
+) -> tuple[str, ...]:
+    """Input and process fault classes whose effect on the rover an external load reproduces.
+
+    At each of ``n_points`` random points of the plane (random voltages), the change a fault
+    makes to the right-hand side and the sensor outputs is compared with the changes of the six
+    body-frame load components (:class:`~rover_fdir_env.disturbances.Disturbance`'s force and
+    moment).  A class whose change lies in their span at every point (least-squares residual
+    below 1e-9 of its size) acts on the rover as some load does, so no residual of these
+    sensors can tell the two apart; only the time course can (a fault's onset against a load's
+    slow variation).  The wheel torques are such a class: they enter only the body's force and
+    yaw moment (the motors are not loaded by the body), and so does a load.  Output faults are
+    not tested: they change the sensors alone, where a load always changes the motion.
+    """
+    p = (parameters or RoverParameters()).to_vector()
+    constant = {
+        STATE_NAMES.index(name) for name in derive_structural_model(parameters).constant_states
+    }
+    rng = np.random.default_rng(seed)
+    states = _random_points(rng, n_points, constant)
+    voltages = rng.uniform(-6.0, 6.0, (n_points, 2))
+
+    def response(
+        volts: np.ndarray, offset: np.ndarray | None = None, load: np.ndarray | None = None
+    ) -> np.ndarray:
+        """``(n, states + outputs)``: right-hand side and sensor outputs at the points."""
+        derivative = state_derivative(states, volts, p, torque_offset=offset, disturbance=load)
+        outputs = sensor_outputs(states, p, torque_offset=offset, disturbance=load)
+        return np.concatenate([derivative, outputs], axis=1)
+
+    base = response(voltages)
+    loads = np.stack(
+        [response(voltages, load=np.tile(np.eye(6)[k], (n_points, 1))) - base for k in range(6)],
+        axis=-1,
+    )
+    effects = {}
+    for side, name in enumerate(INPUT_NAMES):
+        shifted = voltages.copy()
+        shifted[:, side] += 0.5
+        effects[f"input.{name}"] = response(shifted) - base
+    for channel, motors in PAIRED_TORQUES.items():
+        offset = np.zeros((n_points, N_MOTORS))
+        offset[:, [PROCESS_NAMES.index(m) for m in motors]] = 0.01
+        effects[f"process.{channel}"] = response(voltages, offset=offset) - base
+    equivalent = []
+    for name, effect in effects.items():
+        residuals = [
+            np.linalg.norm(
+                loads[k] @ np.linalg.lstsq(loads[k], effect[k], rcond=None)[0] - effect[k]
+            )
+            for k in range(n_points)
+        ]
+        if max(residuals) <= 1e-9 * np.abs(effect).max():
+            equivalent.append(name)
+    return tuple(name for name in FAULT_CLASSES if name in equivalent)
 
 
 def _matching(equations: Sequence[Equation], unknowns: Sequence[str]) -> np.ndarray:

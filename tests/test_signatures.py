@@ -18,9 +18,24 @@ from classifiers.signatures import (
 )
 from rover_fdir_env import ResidualSuite
 from rover_fdir_env.fault_classes import MERGED_MODES, NO_FAULT, all_fault_modes
-from rover_fdir_env.model import INPUT_NAMES, OUTPUT_NAMES
+from rover_fdir_env.model import (
+    INPUT_NAMES,
+    N_MOTORS,
+    N_STATES,
+    OUTPUT_NAMES,
+    STATE_NAMES,
+    VELOCITY,
+    sensor_outputs,
+    state_derivative,
+)
+from rover_fdir_env.parameters import RoverParameters
 from rover_fdir_env.plots import save_figure
-from rover_fdir_env.structure import Equation, derive_structural_model, overdetermined_part
+from rover_fdir_env.structure import (
+    Equation,
+    derive_structural_model,
+    load_equivalent_classes,
+    overdetermined_part,
+)
 
 NAMES = ResidualSuite().names
 FORWARD_OUTPUTS = [n for n in NAMES if n.startswith("output.") and n.endswith(":measured-forward")]
@@ -169,3 +184,31 @@ def test_disagreements_are_reported(structural, empirical, tmp_path) -> None:
     path = tmp_path / "signature.png"
     save_figure(signature_figure(structural, "structural"), path)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_wheel_torque_faults_act_as_an_external_load_does() -> None:
+    """By hand (the model's eqs 13-15): a wheel torque offset d enters only the propulsion d / r
+    along the traction and the yaw moment side x arm x d / r; with no sway the traction is along
+    the body, so a body-frame load (2 d / r, 0, 0, 0, 0, 2 d arm / r) moves the rover exactly as
+    a left-side offset d on both motors.  No load reproduces a voltage fault (it acts on the
+    motors, which the body does not load)."""
+    parameters = RoverParameters()
+    p = parameters.to_vector()
+    rng = np.random.default_rng(3)
+    states = np.zeros((5, N_STATES))
+    states[:, VELOCITY] = rng.uniform(0.1, 0.5, 5)  # surge only: no slip angle
+    states[:, STATE_NAMES.index("yaw_rate")] = rng.uniform(-1.0, 1.0, 5)
+    states[:, -2 * N_MOTORS :] = rng.uniform(-3.0, 3.0, (5, 2 * N_MOTORS))  # currents, speeds
+    offset, voltages = 0.01, rng.uniform(-6.0, 6.0, (5, 2))
+    torque = np.zeros((5, N_MOTORS))
+    torque[:, :2] = offset
+    push = 2 * offset / parameters.wheel_radius
+    load = np.tile([push, 0.0, 0.0, 0.0, 0.0, push * parameters.wheel_moment_arm], (5, 1))
+    for function, args in (
+        (state_derivative, (states, voltages, p)),
+        (sensor_outputs, (states, p)),
+    ):
+        np.testing.assert_allclose(
+            function(*args, torque_offset=torque), function(*args, disturbance=load), atol=1e-12
+        )
+    assert load_equivalent_classes() == ("process.torque_left", "process.torque_right")

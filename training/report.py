@@ -15,6 +15,7 @@ from rover_fdir_env.fault_classes import NO_FAULT
 from rover_fdir_env.plots import new_figure, save_figure
 from rover_fdir_env.plumbing import write_text
 from rover_fdir_env.scenarios import FAULT_SCALES
+from rover_fdir_env.structure import load_equivalent_classes
 from training.metrics import wilson_interval
 
 HEADLINE = (
@@ -294,7 +295,8 @@ def class_accuracy(metrics: dict) -> dict[str, tuple[float | None, int]]:
 
 def _ambiguity(residual_names: tuple[str, ...]) -> dict[str, str]:
     """Why a class may be physically ambiguous in this residual suite: it shares its
-    structural signature with another class, or no residual can see it."""
+    structural signature with another class, no residual can see it, or an external load acts
+    on the rover exactly as it does (:func:`~rover_fdir_env.structure.load_equivalent_classes`)."""
     signature = structural_signature(residual_names).merged()
     notes = {}
     for group in isolability_classes(signature, exoneration=True):
@@ -305,6 +307,9 @@ def _ambiguity(residual_names: tuple[str, ...]) -> dict[str, str]:
     for mode in signature.fault_modes:
         if not signature.column(mode).any():
             notes[mode] = "no residual is structurally sensitive to it"
+    for mode in load_equivalent_classes():
+        load = "acts on the body as an external load does: told from a load by its onset only"
+        notes[mode] = f"{notes[mode]}; {load}" if mode in notes else load
     return notes
 
 
