@@ -6,29 +6,48 @@ step by step as the residual suite does.  Class 0 is ``no_fault``.
 
 Residuals span many orders of magnitude (volts, newton-metres, and huge values when InvSim
 cannot match), so every model starts with :class:`ResidualScaler`: a per-residual robust
-normalisation fitted on training data (kept in the checkpoint) followed by ``asinh``, which is
-linear near zero and logarithmic for outliers.
+normalisation fitted on training data (kept in the checkpoint), divided by the run's own noise
+ratio (:mod:`classifiers.noise_level`, as the ``features`` and ``analytic`` isolators do) and
+followed by ``asinh``, which is linear near zero and logarithmic for outliers.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import torch
+from scipy.stats import chi2
 from torch import nn
+
+from .noise_level import nominal_noise_level, run_noise_level
 
 MODEL_KINDS = ("cnn", "gru")
 
 
 class ResidualScaler(nn.Module):
-    """``asinh((x - centre) / scale)`` per residual; centre and scale are buffers."""
+    """``asinh((x - centre) / scale / ratio)`` per residual; every setting is a buffer.
+
+    ``ratio`` is the run's noise ratio over the reference window (samples ``[start, stop)``):
+    :func:`classifiers.noise_level.noise_ratio`, computed causally in torch (a constant of the
+    data, so no gradient flows through it).  Before :meth:`fit` is given a reference window the
+    nominal levels are NaN and the ratio is 1.
+    """
 
     def __init__(self, n_residuals: int) -> None:
         super().__init__()
         self.register_buffer("centre", torch.zeros(n_residuals))
         self.register_buffer("scale", torch.ones(n_residuals))
+        self.register_buffer("nominal_noise", torch.full((n_residuals,), float("nan")))
+        self.register_buffer("reference", torch.zeros(2, dtype=torch.long))
 
-    def fit(self, residuals: np.ndarray) -> ResidualScaler:
-        """Median and a robust spread (the larger of the IQR/1.349 and a floor) per residual."""
+    def fit(
+        self,
+        residuals: np.ndarray,
+        labels: np.ndarray | None = None,
+        reference: tuple[int, int] | None = None,
+    ) -> ResidualScaler:
+        """Median and a robust spread (the larger of the IQR/1.349 and a floor) per residual;
+        with a ``reference`` window, the nominal noise levels of the runs fault-free through it
+        (``labels`` 0, or all runs without labels)."""
         flat = residuals.reshape(-1, residuals.shape[-1]).astype(np.float64)
         centre = np.median(flat, axis=0)
         q25, q75 = np.percentile(flat, [25, 75], axis=0)
@@ -36,10 +55,40 @@ class ResidualScaler(nn.Module):
         scale = np.maximum(spread, 1e-6 + 1e-3 * np.abs(flat).mean(axis=0))
         self.centre.copy_(torch.as_tensor(centre, dtype=torch.float32))
         self.scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
+        if reference is not None:
+            start, stop = reference
+            clean = np.ones(len(residuals), bool) if labels is None else ~labels[:, :stop].any(1)
+            z = (residuals[:, :stop][clean].astype(np.float64) - centre) / scale
+            levels = run_noise_level(z, start, stop)[:, -1]
+            self.nominal_noise.copy_(torch.as_tensor(nominal_noise_level(levels)))
+            self.reference.copy_(torch.as_tensor(reference))
         return self
 
+    @torch.no_grad()
+    def noise_ratio(self, z: torch.Tensor) -> torch.Tensor:
+        """``(B, T)`` each run's noise ratio at each sample, 1 where it is not measured yet."""
+        moving = torch.isfinite(self.nominal_noise)
+        n_samples = z.shape[1]
+        ratio = torch.ones(z.shape[:2], dtype=z.dtype)
+        start = min(int(self.reference[0]), n_samples)
+        stop = min(max(int(self.reference[1]), start), n_samples)
+        if not bool(moving.any()) or stop - start < 2:
+            return ratio
+        z = z[..., moving]
+        squares = torch.zeros_like(z)
+        squares[:, start + 1 : stop] = torch.diff(z[:, start:stop], dim=1) ** 2
+        changes = np.clip(np.arange(n_samples) - start, 1, stop - start - 1)
+        median_rms = np.sqrt(chi2.median(changes) / changes)
+        divisor = torch.as_tensor(np.sqrt(changes) * median_rms, dtype=z.dtype)
+        levels = torch.sqrt(torch.cumsum(squares, dim=1)) / divisor[:, None]
+        ordered = torch.sort(levels[:, start + 1 :] / self.nominal_noise[moving], dim=-1).values
+        low, high = (ordered.shape[-1] - 1) // 2, ordered.shape[-1] // 2  # numpy's median
+        ratio[:, start + 1 :] = torch.clamp((ordered[..., low] + ordered[..., high]) / 2, min=1.0)
+        return ratio
+
     def forward(self, residuals: torch.Tensor) -> torch.Tensor:
-        return torch.asinh((residuals - self.centre) / self.scale)
+        z = (residuals - self.centre) / self.scale
+        return torch.asinh(z / self.noise_ratio(z)[..., None])
 
 
 class CausalConvClassifier(nn.Module):

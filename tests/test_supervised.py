@@ -11,7 +11,8 @@ import pytest
 import torch
 from torch import nn
 
-from classifiers.networks import MODEL_KINDS, build_model
+from classifiers.networks import MODEL_KINDS, ResidualScaler, build_model
+from classifiers.noise_level import noise_ratio
 from training.datasets import EpisodeArrays
 from training.supervised import (
     SupervisedConfig,
@@ -72,7 +73,7 @@ def trained() -> dict[str, TrainedClassifier]:
 def fitted_model(kind: str) -> nn.Module:
     torch.manual_seed(0)
     model = build_model(kind, N_RESIDUALS, len(CLASSES))
-    model.scaler.fit(np.random.default_rng(0).normal(size=(4, 30, N_RESIDUALS)))
+    model.scaler.fit(np.random.default_rng(0).normal(size=(4, 30, N_RESIDUALS)), reference=(10, 30))
     return model.eval()
 
 
@@ -90,6 +91,38 @@ def test_output_at_t_ignores_inputs_after_t(kind):
             output = model(changed)
             torch.testing.assert_close(output[:, : t + 1], reference[:, : t + 1], rtol=0, atol=0)
             assert not torch.allclose(output[:, t + 1 :], reference[:, t + 1 :])
+
+
+def test_scaler_noise_ratio_is_the_isolators_noise_ratio():
+    """The torch ratio against classifiers.noise_level's numpy one (tested against a loop)."""
+    rng = np.random.default_rng(3)
+    spreads = np.array([1.0, 2.0, 0.5, 3.0, 1.0, 0.0])  # the last residual is silent
+    nominal = rng.normal(size=(64, 50, N_RESIDUALS)) * spreads + rng.normal(size=(64, 1, 6))
+    scaler = ResidualScaler(N_RESIDUALS).fit(nominal, reference=(10, 30))
+    assert torch.isnan(scaler.nominal_noise[-1]) and torch.isfinite(scaler.nominal_noise[:-1]).all()
+    runs = rng.normal(size=(8, 50, N_RESIDUALS)) * spreads * rng.uniform(0.5, 3.0, (8, 1, 1))
+    z = (runs - scaler.centre.double().numpy()) / scaler.scale.double().numpy()
+    expected = noise_ratio(z, 10, 30, scaler.nominal_noise.double().numpy())
+    got = scaler.noise_ratio(torch.as_tensor(z, dtype=torch.float32)).numpy()
+    np.testing.assert_allclose(got, expected, rtol=1e-5)
+    assert (expected[:, 30:] > 1.2).any()  # some runs are noisier than the nominal ones
+
+
+def test_noise_adaptive_scaler_reads_a_noisier_run_as_a_nominal_one():
+    rng = np.random.default_rng(4)
+    spreads = np.array([1.0, 2.0, 0.5, 3.0, 1.0, 4.0])
+    nominal = rng.normal(size=(64, 50, N_RESIDUALS)) * spreads
+    adaptive = ResidualScaler(N_RESIDUALS).fit(nominal, reference=(10, 30))
+    plain = ResidualScaler(N_RESIDUALS).fit(nominal)
+
+    def spread(scaler: ResidualScaler, noise: float) -> float:
+        """Standard deviation of the scaled inputs after the reference window."""
+        runs = torch.as_tensor(rng.normal(size=(32, 50, N_RESIDUALS)) * spreads * noise)
+        with torch.no_grad():
+            return float(scaler(runs.float())[:, 30:].std())
+
+    assert spread(plain, 2.0) > 1.4 * spread(plain, 1.0)  # without the ratio: much wider
+    assert spread(adaptive, 2.0) == pytest.approx(spread(adaptive, 1.0), rel=0.1)
 
 
 def test_cnn_receptive_field_is_61_samples():
@@ -241,6 +274,7 @@ def test_checkpoint_of_another_shape_is_refused(trained, tmp_path):
         ("window", 0),
         ("window", 2.5),
         ("window_stride", 0),
+        ("noise_adaptive", 1),
     ],
 )
 def test_bad_supervised_config_names_the_field(field, value):

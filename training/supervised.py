@@ -26,6 +26,11 @@ from classifiers.networks import MODEL_KINDS, build_model
 from rover_fdir_env.plumbing import atomic_path, reason
 from training.datasets import EpisodeArrays, ResidualWindows
 
+NOISE_REFERENCE_S = (1.0, 3.0)
+"""The window [s] whose sample-to-sample changes measure a run's noise (``noise_adaptive``): after
+the estimators' first second, before the benchmark's earliest onset, as the ``features`` and
+``analytic`` isolators' defaults."""
+
 
 @dataclass(frozen=True)
 class SupervisedConfig:
@@ -41,6 +46,7 @@ class SupervisedConfig:
     seed: int = 0
     window: int | None = None  # samples per training window; None: whole episodes
     window_stride: int = 1  # samples between the ends of consecutive windows
+    noise_adaptive: bool = True  # divide each run by its own noise ratio (networks.ResidualScaler)
 
     def __post_init__(self) -> None:
         if self.model not in MODEL_KINDS:
@@ -64,6 +70,11 @@ class SupervisedConfig:
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0:
                 raise ValueError(f"SupervisedConfig.{name} must be finite and >= 0, got {value!r}")
+        if not isinstance(self.noise_adaptive, bool):
+            raise ValueError(
+                "SupervisedConfig.noise_adaptive must be True or False, "
+                f"got {self.noise_adaptive!r}"
+            )
 
 
 @dataclass
@@ -168,7 +179,11 @@ def train_classifier(
     generator = np.random.default_rng(config.seed)
     n_classes = len(train.class_names)
     model = build_model(config.model, train.residuals.shape[-1], n_classes, config.width)
-    model.scaler.fit(train.residuals)
+    reference = None
+    if config.noise_adaptive:
+        period_s = float(train.time[1] - train.time[0])
+        reference = tuple(int(round(t / period_s)) for t in NOISE_REFERENCE_S)
+    model.scaler.fit(train.residuals, train.labels, reference)
     optimiser = torch.optim.AdamW(
         model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
     )
