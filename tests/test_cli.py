@@ -344,7 +344,14 @@ def test_train_supervised_takes_a_sweeps_best_config(capsys, tmp_path, tiny_data
     code, out, err = run_main(capsys, argv)
     assert code == 0, err
     trained = TrainedClassifier.load(tmp_path / "run" / "classifier-gru.pt")
-    expected = {**config, "epochs": 1, "width": 64, "window": None, "window_stride": 1}  # flag wins
+    expected = {
+        **config,
+        "epochs": 1,
+        "width": 64,
+        "window": None,
+        "window_stride": 1,
+        "noise_adaptive": True,
+    }  # flag wins; the rest defaults
     assert dataclasses.asdict(trained.config) == expected
     assert len(trained.history) == 1
 
