@@ -46,7 +46,9 @@ class SupervisedConfig:
     seed: int = 0
     window: int | None = None  # samples per training window; None: whole episodes
     window_stride: int = 1  # samples between the ends of consecutive windows
-    noise_adaptive: bool = True  # divide each run by its own noise ratio (networks.ResidualScaler)
+    # Divide each run by its own noise ratio (networks.ResidualScaler).  Whole episodes only: a
+    # training window does not start at its run's start, where the reference window is.
+    noise_adaptive: bool = True
 
     def __post_init__(self) -> None:
         if self.model not in MODEL_KINDS:
@@ -180,7 +182,7 @@ def train_classifier(
     n_classes = len(train.class_names)
     model = build_model(config.model, train.residuals.shape[-1], n_classes, config.width)
     reference = None
-    if config.noise_adaptive:
+    if config.noise_adaptive and config.window is None:
         period_s = float(train.time[1] - train.time[0])
         reference = tuple(int(round(t / period_s)) for t in NOISE_REFERENCE_S)
     model.scaler.fit(train.residuals, train.labels, reference)
