@@ -137,9 +137,44 @@ def test_tradeoff_curve_sweeps_the_detection_threshold() -> None:
     assert curve["mean_detection_delay_s"] == [None, 2.0, 2.0, None]
 
 
+def test_tradeoff_curve_equals_evaluate_on_the_latched_decisions() -> None:
+    """The closed form against its definition: every figure is evaluate()'s on the latched
+    decisions at each threshold, bit for bit (NaN scores, a score equal to a threshold, onsets
+    at the start, mid-run and past the end, fault-free runs, thresholds below and above every
+    score)."""
+    rng = np.random.default_rng(7)
+    time = np.arange(1, 61) * 0.1
+    records, scores = [], []
+    for k in range(60):
+        onset = [None, 0.05, float(rng.uniform(0.5, 5.5)), 7.0][k % 4]
+        truth = () if onset is None else (FAULT_CLASSES[k % len(FAULT_CLASSES)],)
+        records.append(EpisodeRecord(time, np.array([N] * len(time)), truth, onset))
+        score = np.cumsum(rng.normal(0.0, 0.1, len(time))).astype(np.float32)
+        score[rng.random(len(time)) < 0.05] = np.nan
+        score[k % 7] = np.float32(0.1)  # a tie with a threshold: equal does not exceed
+        scores.append(score)
+    thresholds = [-np.inf, -0.5, 0.0, float(np.float32(0.1)), 0.37, 1.0, np.inf]
+    curve = tradeoff_curve(scores, records, thresholds)
+    for column, threshold in enumerate(thresholds):
+        latched = [
+            EpisodeRecord(
+                r.time,
+                np.where(np.logical_or.accumulate(s.astype(np.float64) > threshold), U, N),
+                r.true_classes,
+                r.onset,
+            )
+            for s, r in zip(scores, records, strict=True)
+        ]
+        expected = evaluate(latched)
+        for key in list(curve)[1:]:
+            assert curve[key][column] == expected[key], (key, threshold)
+
+
 def test_records_are_validated() -> None:
     with pytest.raises(ValueError):
         _record([N] * 9)
+    with pytest.raises(ValueError, match="increase"):
+        EpisodeRecord(TIME[::-1], np.array([N] * 10))
     with pytest.raises(ValueError):
         _record(["output.bogus"] * 10)
     with pytest.raises(ValueError):

@@ -254,6 +254,7 @@ class MethodResult:
     outputs: dict[str, IsolatorOutput]
     decisions: dict[str, np.ndarray]
     fit_s: float
+    output_s: float  # its outputs on the validation and test sets, and the operating point
     trip_levels: list[dict] | None = None  # an analytic scheme's trips (``trip_levels()``)
 
 
@@ -277,7 +278,8 @@ def score_method(
         for name, output in outputs.items()
     }
     trips = isolator.trip_levels() if hasattr(isolator, "trip_levels") else None
-    return MethodResult(point, outputs, decided, fit_s, trips)
+    output_s = time.perf_counter() - started - fit_s
+    return MethodResult(point, outputs, decided, fit_s, output_s, trips)
 
 
 def magnitude_errors(arrays: EpisodeArrays, output: IsolatorOutput, decided: np.ndarray) -> list:
@@ -378,6 +380,7 @@ def run_benchmark(
         isolator = given.get(method) or build_isolator(method, config, out / method, progress)
         results[isolator.name] = score_method(isolator, train, validation, tests, config)
         timings[f"{isolator.name}_fit"] = round(results[isolator.name].fit_s, 1)
+        timings[f"{isolator.name}_outputs"] = round(results[isolator.name].output_s, 1)
     clock = time.perf_counter()
     metrics = _metrics(results, tests, config)
     timings["evaluation"] = round(time.perf_counter() - clock, 1)

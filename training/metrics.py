@@ -87,6 +87,8 @@ class EpisodeRecord:
         object.__setattr__(self, "true_classes", tuple(self.true_classes))
         if self.time.ndim != 1 or self.decisions.shape != self.time.shape:
             raise ValueError("EpisodeRecord.time and .decisions must be (T,) arrays of one length")
+        if not np.all(np.diff(self.time) > 0):  # so the fault-free steps are a prefix
+            raise ValueError("EpisodeRecord.time must increase from step to step")
         unknown = set(np.unique(self.decisions)) - set(DECISION_LABELS)
         if unknown:
             raise ValueError(f"EpisodeRecord.decisions holds unknown labels {sorted(unknown)}")
@@ -116,6 +118,11 @@ class EpisodeRecord:
     def fault_free_mask(self) -> np.ndarray:
         """Steps at which no fault acts."""
         return np.ones(len(self.time), bool) if self.onset is None else self.time < self.onset
+
+    def fault_free_s(self) -> float:
+        """Fault-free driving time [s]: the fault-free steps times the median step."""
+        dt = float(np.median(np.diff(self.time))) if len(self.time) > 1 else 0.0
+        return float(np.sum(self.fault_free_mask())) * dt
 
     def diagnosed(self) -> np.ndarray:
         """``(T, C)`` diagnosed fault set per step."""
@@ -150,7 +157,6 @@ def score_episode(record: EpisodeRecord) -> EpisodeScore:
     alarm = record.decisions != NO_FAULT
     quiet = record.fault_free_mask()
     rising = alarm & ~np.concatenate([[False], alarm[:-1]])
-    dt = float(np.median(np.diff(time))) if len(time) > 1 else 0.0
     sets = record.diagnosed()
     truth = record.true_set()
     outcomes = step_outcomes(alarm, sets, truth[None, :] & ~quiet[:, None])
@@ -175,7 +181,7 @@ def score_episode(record: EpisodeRecord) -> EpisodeScore:
     return EpisodeScore(
         false_alarm=bool(np.any(false_alarms)),
         false_alarm_events=int(np.sum(rising & false_alarms)),
-        fault_free_s=float(np.sum(quiet)) * dt,
+        fault_free_s=record.fault_free_s(),
         detected=detected,
         detection_delay_s=detection_delay,
         isolated=isolated,
@@ -253,25 +259,59 @@ def tradeoff_curve(
 
     ``scores[k]`` ``(T,)`` is episode ``k``'s detection score (the analytic baseline's
     ``detection_score``, a classifier's ``1 - p(no_fault)``); at threshold ``h`` the episode's
-    decisions are "alarm" where the score exceeds ``h`` from then on (latched).  Only detection
-    is swept; ``records`` give the time grids and the truth.
+    decisions are "alarm" where the score exceeds ``h`` from then on (latched; compared in
+    float64, and a NaN score never exceeds).  Only detection is swept; ``records`` give the
+    time grids and the truth.
+
+    The figures are :func:`evaluate`'s on those latched decisions, in closed form: a latched
+    alarm is fixed by its first step, the first where the running maximum of the score exceeds
+    ``h`` (one ``searchsorted`` per episode for all thresholds), so the sweep costs no
+    per-threshold scoring of every episode.  Before the onset it is one false alarm; at or after
+    it, a detection after ``time[first] - onset``.
     """
-    out: dict[str, list[float | None]] = {
-        "threshold": [],
-        "false_alarm_rate": [],
-        "false_alarms_per_hour": [],
-        "missed_detection_rate": [],
-        "mean_detection_delay_s": [],
-        "median_detection_delay_s": [],
-    }
-    for threshold in thresholds:
-        swept = []
-        for score, record in zip(scores, records, strict=True):
-            alarm = np.logical_or.accumulate(np.asarray(score) > threshold)
-            decisions = np.where(alarm, UNKNOWN, NO_FAULT)
-            swept.append(EpisodeRecord(record.time, decisions, record.true_classes, record.onset))
-        metrics = evaluate(swept)
+    names = (
+        "false_alarm_rate",
+        "false_alarms_per_hour",
+        "missed_detection_rate",
+        "mean_detection_delay_s",
+        "median_detection_delay_s",
+    )
+    if not records:
+        raise ValueError("tradeoff_curve needs at least one episode")
+    out: dict[str, list[float | None]] = {"threshold": [], **{name: [] for name in names}}
+    levels = np.asarray(thresholds, dtype=np.float64)
+    n_episodes = len(records)
+    first = np.empty((n_episodes, len(levels)), dtype=np.int64)  # first alarm step (T: none)
+    quiet_steps = np.empty(n_episodes, dtype=np.int64)  # the fault-free steps are a prefix
+    lengths = np.empty(n_episodes, dtype=np.int64)
+    for k, (score, record) in enumerate(zip(scores, records, strict=True)):
+        score = np.asarray(score, dtype=np.float64)
+        if score.shape != record.time.shape:
+            raise ValueError(f"tradeoff_curve: scores[{k}] must be (T,) like its record's time")
+        peak = np.maximum.accumulate(np.where(np.isnan(score), -np.inf, score))
+        first[k] = np.searchsorted(peak, levels, side="right")
+        quiet_steps[k] = int(np.sum(record.fault_free_mask()))
+        lengths[k] = len(record.time)
+    fault_free_hours = sum(record.fault_free_s() for record in records) / 3600.0
+    faulty = np.array([record.faulty for record in records], dtype=bool)
+    for column, threshold in enumerate(levels):
+        alarm_at = first[:, column]
+        false_alarm = alarm_at < quiet_steps
+        detected = np.maximum(alarm_at, quiet_steps) < lengths
+        delays = [
+            float(records[k].time[alarm_at[k]] - records[k].onset)
+            for k in np.flatnonzero(faulty & detected & ~false_alarm)
+        ]
+        events = int(false_alarm.sum())
         out["threshold"].append(float(threshold))
-        for key in list(out)[1:]:
-            out[key].append(metrics[key])
+        out["false_alarm_rate"].append(float(np.mean(false_alarm)))
+        out["false_alarms_per_hour"].append(
+            None if fault_free_hours == 0 else events / fault_free_hours
+        )
+        out["missed_detection_rate"].append(
+            float(np.mean(~detected[faulty])) if faulty.any() else None
+        )
+        summary = _summary(delays, "detection_delay")
+        out["mean_detection_delay_s"].append(summary["mean_detection_delay_s"])
+        out["median_detection_delay_s"].append(summary["median_detection_delay_s"])
     return out

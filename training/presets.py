@@ -11,6 +11,7 @@ alone, so the quick split (100 faulty per condition) is a prefix of the default 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import re
@@ -18,9 +19,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from rover_fdir_env.fault_classes import NO_FAULT
 from rover_fdir_env.scenarios import SamplerConfig
-from training.datasets import DatasetConfig, episode_record, episode_scenario
+from training.datasets import DatasetConfig, episode_scenario
 from training.reinforcement import RLConfig
 
 TRAIN_SAMPLER = SamplerConfig(
@@ -157,12 +157,14 @@ def with_overrides(sampler: SamplerConfig, overrides: Mapping[str, Any]) -> Samp
     return SamplerConfig.from_mapping({**sampler_mapping(sampler), **dict(overrides)})
 
 
+@functools.lru_cache(maxsize=64)
 def episodes_for_faulty(config: DatasetConfig, n_faulty: int) -> int:
     """The fewest leading episodes of ``config``'s seed that hold ``n_faulty`` faulty ones
-    (scenarios only are drawn, nothing is simulated)."""
+    (scenarios only are drawn, nothing is simulated; remembered per config, since the split's
+    fingerprint and its datasets both ask)."""
     count = episode = 0
     while count < n_faulty:
-        if episode_record(episode_scenario(config, episode), episode)["fault_class"] != NO_FAULT:
+        if episode_scenario(config, episode).faults:
             count += 1
         episode += 1
         if episode > 100 * n_faulty + 1000:
