@@ -69,7 +69,7 @@ class ResidualScaler(nn.Module):
         """``(B, T)`` each run's noise ratio at each sample, 1 where it is not measured yet."""
         moving = torch.isfinite(self.nominal_noise)
         n_samples = z.shape[1]
-        ratio = torch.ones(z.shape[:2], dtype=z.dtype)
+        ratio = torch.ones(z.shape[:2], dtype=z.dtype, device=z.device)
         start = min(int(self.reference[0]), n_samples)
         stop = min(max(int(self.reference[1]), start), n_samples)
         if not bool(moving.any()) or stop - start < 2:
@@ -79,11 +79,14 @@ class ResidualScaler(nn.Module):
         squares[:, start + 1 : stop] = torch.diff(z[:, start:stop], dim=1) ** 2
         changes = np.clip(np.arange(n_samples) - start, 1, stop - start - 1)
         median_rms = np.sqrt(chi2.median(changes) / changes)
-        divisor = torch.as_tensor(np.sqrt(changes) * median_rms, dtype=z.dtype)
+        divisor = torch.as_tensor(np.sqrt(changes) * median_rms, dtype=z.dtype, device=z.device)
         levels = torch.sqrt(torch.cumsum(squares, dim=1)) / divisor[:, None]
         ordered = torch.sort(levels[:, start + 1 :] / self.nominal_noise[moving], dim=-1).values
         low, high = (ordered.shape[-1] - 1) // 2, ordered.shape[-1] // 2  # numpy's median
-        ratio[:, start + 1 :] = torch.clamp((ordered[..., low] + ordered[..., high]) / 2, min=1.0)
+        median = (ordered[..., low] + ordered[..., high]) / 2
+        # numpy's median is NaN where any level is (torch sorts NaN last) and fmax makes it 1.
+        unmeasured = torch.isnan(ordered).any(dim=-1) | torch.isnan(median)
+        ratio[:, start + 1 :] = torch.where(unmeasured, 1.0, torch.clamp(median, min=1.0))
         return ratio
 
     def forward(self, residuals: torch.Tensor) -> torch.Tensor:

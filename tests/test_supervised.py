@@ -3,6 +3,7 @@ early stopping, checkpoints, config checks.  Training runs on a tiny synthetic d
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 
@@ -101,11 +102,14 @@ def test_scaler_noise_ratio_is_the_isolators_noise_ratio():
     scaler = ResidualScaler(N_RESIDUALS).fit(nominal, reference=(10, 30))
     assert torch.isnan(scaler.nominal_noise[-1]) and torch.isfinite(scaler.nominal_noise[:-1]).all()
     runs = rng.normal(size=(8, 50, N_RESIDUALS)) * spreads * rng.uniform(0.5, 3.0, (8, 1, 1))
+    runs[6, 24, 1] = np.nan  # a NaN in one residual, and in three of five: numpy's ratio is 1
+    runs[7, 20, :3] = np.nan
     z = (runs - scaler.centre.double().numpy()) / scaler.scale.double().numpy()
     expected = noise_ratio(z, 10, 30, scaler.nominal_noise.double().numpy())
     got = scaler.noise_ratio(torch.as_tensor(z, dtype=torch.float32)).numpy()
     np.testing.assert_allclose(got, expected, rtol=1e-5)
-    assert (expected[:, 30:] > 1.2).any()  # some runs are noisier than the nominal ones
+    assert (expected[:6, 30:] > 1.2).any()  # some runs are noisier than the nominal ones
+    assert (expected[6:, 25:] == 1.0).all()
 
 
 def test_noise_adaptive_scaler_reads_a_noisier_run_as_a_nominal_one():
@@ -218,6 +222,31 @@ def test_checkpoint_round_trips(trained, tmp_path, kind):
     assert probabilities.shape == (16, 60, len(CLASSES))
     np.testing.assert_allclose(probabilities.sum(axis=-1), 1.0, rtol=1e-5)
     np.testing.assert_array_equal(loaded.probabilities(VALIDATION.residuals), probabilities)
+
+
+def test_checkpoint_from_before_noise_adaptation_loads_without_it(trained, tmp_path):
+    """A checkpoint without the scaler's noise buffers (and config field) loads with the ratio
+    off, computing what the same weights compute with no nominal noise level."""
+    path = tmp_path / "old.pt"
+    trained["gru"].save(path)
+    payload = torch.load(path, weights_only=True)
+    for key in ("scaler.nominal_noise", "scaler.reference"):
+        del payload["state_dict"][key]
+    del payload["config"]["noise_adaptive"]
+    torch.save(payload, path)
+    loaded = TrainedClassifier.load(path)
+    assert loaded.config.noise_adaptive is False
+    original = trained["gru"]
+    state = {k: v.clone() for k, v in original.model.state_dict().items()}
+    state["scaler.nominal_noise"].fill_(float("nan"))
+    reference = copy.deepcopy(original)
+    reference.model.load_state_dict(state)
+    np.testing.assert_array_equal(
+        loaded.probabilities(VALIDATION.residuals), reference.probabilities(VALIDATION.residuals)
+    )
+    assert not np.array_equal(
+        loaded.probabilities(VALIDATION.residuals), original.probabilities(VALIDATION.residuals)
+    )
 
 
 def _write_other_torch_file(path):

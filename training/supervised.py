@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import os
 import pickle
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
@@ -26,6 +26,9 @@ from classifiers.networks import MODEL_KINDS, build_model
 from rover_fdir_env.plumbing import atomic_path, reason
 from training.datasets import EpisodeArrays, ResidualWindows
 
+NOISE_BUFFERS = frozenset({"scaler.nominal_noise", "scaler.reference"})
+"""The scaler's noise-adaptation state; a checkpoint written before it had none and loads with
+``noise_adaptive=False`` (a ratio of 1)."""
 NOISE_REFERENCE_S = (1.0, 3.0)
 """The window [s] whose sample-to-sample changes measure a run's noise (``noise_adaptive``): after
 the estimators' first second, before the benchmark's earliest onset, as the ``features`` and
@@ -116,7 +119,12 @@ class TrainedClassifier:
             config = SupervisedConfig(**payload["config"])
             names, classes = tuple(payload["residual_names"]), tuple(payload["class_names"])
             model = build_model(config.model, len(names), len(classes), config.width)
-            model.load_state_dict(payload["state_dict"])
+            state = dict(payload["state_dict"])
+            if NOISE_BUFFERS.isdisjoint(state):  # written before noise adaptation: no ratio
+                defaults = model.state_dict()
+                state.update({key: defaults[key] for key in NOISE_BUFFERS})
+                config = replace(config, noise_adaptive=False)
+            model.load_state_dict(state)
         except (KeyError, TypeError, RuntimeError, pickle.UnpicklingError, EOFError) as error:
             raise ValueError(
                 f"{path} is not a rover-fdir classifier checkpoint ({reason(error)})"
