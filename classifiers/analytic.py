@@ -65,7 +65,7 @@ input and process faults, the fault's size.  Everything is causal (sample ``t`` 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -547,10 +547,9 @@ class AnalyticBaseline:
             named[start : start + PATTERN_ROWS] = np.argmax(likelihood, axis=1)
         return named.reshape(response.shape[:-1])
 
-    def output(self, arrays: Episodes) -> IsolatorOutput:
-        """Causal score ``(E, T)`` (``max_i statistic_i / trip_i``), the most likely class of
-        the response vector, and the magnitude of input and process classes (V, N m; NaN for
-        sensor classes)."""
+    def _readable(self, arrays: Episodes) -> tuple[np.ndarray, np.ndarray]:
+        """The episodes' residuals and time grid, checked against the training's names and
+        sample period."""
         if not self.residual_names:
             raise RuntimeError("call AnalyticBaseline.fit() before output()")
         residuals = np.asarray(arrays.residuals)
@@ -562,13 +561,35 @@ class AnalyticBaseline:
                 f"output needs the training's sample period {self.sample_period} s, got "
                 f"{_sample_period(time)} s"
             )
+        return residuals, time
+
+    def _parts(
+        self, residuals: np.ndarray, time: np.ndarray
+    ) -> Iterator[tuple[slice, np.ndarray, np.ndarray]]:
+        """Per chunk of episodes: its slice, the deviation and the normalised ``z``."""
+        for part in _chunks(len(residuals)):
+            deviation = self._deviation(residuals[part], time)
+            yield part, deviation, self._normalised(deviation, time)
+
+    def detection_score(self, arrays: Episodes) -> np.ndarray:
+        """``(E, T)`` the score of :meth:`output` alone, without naming classes (what the
+        benchmark's operating point reads on the validation driving)."""
+        residuals, time = self._readable(arrays)
+        score = np.empty(residuals.shape[:2])
+        for part, _, z in self._parts(residuals, time):
+            score[part] = self._score(self._statistic(z))
+        return score
+
+    def output(self, arrays: Episodes) -> IsolatorOutput:
+        """Causal score ``(E, T)`` (``max_i statistic_i / trip_i``), the most likely class of
+        the response vector, and the magnitude of input and process classes (V, N m; NaN for
+        sensor classes)."""
+        residuals, time = self._readable(arrays)
         shape = residuals.shape[:2]
         score, classes = np.empty(shape), np.empty(shape, dtype=np.int64)
         magnitude = np.full(shape, np.nan)
         n_response = self._steps(self.config.response_window_s)
-        for part in _chunks(len(residuals)):
-            deviation = self._deviation(residuals[part], time)
-            z = self._normalised(deviation, time)
+        for part, deviation, z in self._parts(residuals, time):
             score[part] = self._score(self._statistic(z))
             classes[part] = named = self.name_classes(window_mean(z, n_response))
             for c, rows in self.magnitude_rows.items():

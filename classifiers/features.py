@@ -543,9 +543,13 @@ class FeatureIsolator:
 
     # -- output -----------------------------------------------------------------------------
 
-    def probabilities(self, arrays: Episodes) -> tuple[np.ndarray, np.ndarray]:
+    def probabilities(
+        self, arrays: Episodes, with_classes: bool = True
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """Per sample, the detector's ``p(fault)`` ``(E, T)`` and the isolator's
-        ``p(class | fault)`` ``(E, T, len(FAULT_CLASSES))`` (0 for a class never trained on)."""
+        ``p(class | fault)`` ``(E, T, len(FAULT_CLASSES))`` (0 for a class never trained on;
+        None without ``with_classes``: the isolator's trees, 20 per iteration, are most of the
+        prediction's cost)."""
         if self.detector is None or self.isolator is None:
             raise RuntimeError("FeatureIsolator.output needs fit first")
         residuals = np.asarray(arrays.residuals)
@@ -554,7 +558,7 @@ class FeatureIsolator:
         period_s = self._period_s(arrays)
         n_episodes, n_samples = residuals.shape[:2]
         fault = np.zeros((n_episodes, n_samples))
-        classes = np.zeros((n_episodes, n_samples, len(FAULT_CLASSES)))
+        classes = np.zeros((n_episodes, n_samples, len(FAULT_CLASSES))) if with_classes else None
         fault_column = list(self.detector.classes_).index(True)
         known = self.isolator.classes_ - 1  # labels 1..20 are FAULT_CLASSES[0..19]
         for chunk in self._chunks(n_episodes):
@@ -562,7 +566,8 @@ class FeatureIsolator:
             rows = features.reshape(-1, features.shape[-1])
             shape = features.shape[:2]
             fault[chunk] = self.detector.predict_proba(rows)[:, fault_column].reshape(shape)
-            classes[chunk][..., known] = self.isolator.predict_proba(rows).reshape(*shape, -1)
+            if classes is not None:
+                classes[chunk][..., known] = self.isolator.predict_proba(rows).reshape(*shape, -1)
         return fault, classes
 
     def score(self, fault: np.ndarray, period_s: float) -> np.ndarray:
@@ -577,6 +582,12 @@ class FeatureIsolator:
         else:
             score[:, warm:] = fault[:, warm:]
         return score
+
+    def detection_score(self, arrays: Episodes) -> np.ndarray:
+        """``(E, T)`` the score of :meth:`output` alone, without the isolator's trees (what the
+        benchmark's operating point reads on the validation driving)."""
+        fault, _ = self.probabilities(arrays, with_classes=False)
+        return self.score(fault, self._period_s(arrays))
 
     def output(self, arrays: Episodes) -> IsolatorOutput:
         """Per sample, the detection :meth:`score` and the isolator's most likely class."""

@@ -10,7 +10,9 @@ methods differ only in what they compute.
 
 A user's method is any class with ``name``, ``fit`` and ``output`` (and an optional
 ``declares_once``); ``rover-fdir benchmark --method my_module:MyIsolator`` loads it
-(:func:`load_isolator`) and scores it beside the built-in ones on the same split.
+(:func:`load_isolator`) and scores it beside the built-in ones on the same split.  A method
+whose classes cost more than its score may also give ``detection_score(arrays)``, the score of
+``output`` alone: the benchmark reads it where it needs no classes (:func:`detection_score`).
 """
 
 from __future__ import annotations
@@ -97,6 +99,27 @@ class Isolator(Protocol):
     def output(self, arrays: Episodes) -> IsolatorOutput:
         """Causal per-sample scores, classes and (optionally) magnitudes."""
         ...
+
+
+def detection_score(isolator: Isolator, arrays: Episodes) -> np.ndarray:
+    """``(E, T)`` float64 the isolator's detection score of some episodes: its
+    ``detection_score(arrays)`` where it has one, else ``output(arrays).score``; checked as
+    :class:`IsolatorOutput` checks a score."""
+    method = getattr(isolator, "detection_score", None)
+    if method is None:
+        return isolator.output(arrays).score
+    score = np.asarray(method(arrays), dtype=np.float64)
+    if score.shape != np.shape(arrays.residuals)[:2]:
+        raise ValueError(
+            f"{type(isolator).__name__}.detection_score must be (episodes, samples), got "
+            f"{score.shape}"
+        )
+    if np.isnan(score).any():
+        raise ValueError(
+            f"{type(isolator).__name__}.detection_score holds NaN; a score must be a number or "
+            "+-inf"
+        )
+    return score
 
 
 def load_isolator(spec: str) -> Isolator:

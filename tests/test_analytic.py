@@ -21,7 +21,7 @@ from classifiers.analytic import (
     window_glr,
     window_mean,
 )
-from classifiers.protocol import Isolator
+from classifiers.protocol import Isolator, detection_score
 from classifiers.signatures import structural_signature
 from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
@@ -257,6 +257,13 @@ def test_magnitude_is_the_invsim_voltage_and_torque_deviation(fitted) -> None:
         assert output.magnitude[k, -1] == pytest.approx(shift, abs=noise)
         estimated += 1
     assert estimated == 16  # every input and process fault (4 classes x 4 runs)
+
+
+def test_detection_score_is_the_output_score(fitted) -> None:
+    iso, _, test = fitted
+    score = detection_score(iso, test)
+    np.testing.assert_array_equal(score, iso.output(test).score)
+    assert (score > 1.0).any()
 
 
 def test_output_is_causal(fitted) -> None:

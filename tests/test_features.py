@@ -19,7 +19,7 @@ from classifiers.features import (
     nominal_whitening,
     window_features,
 )
-from classifiers.protocol import Isolator
+from classifiers.protocol import Isolator, detection_score
 from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 
 PERIOD_S = 0.1
@@ -126,6 +126,16 @@ def test_output_is_causal(fitted: tuple[FeatureIsolator, SyntheticEpisodes]) -> 
         part = isolator.output(arrays.truncated(n_samples))
         np.testing.assert_array_equal(part.score, whole.score[:, :n_samples])
         np.testing.assert_array_equal(part.fault_class, whole.fault_class[:, :n_samples])
+
+
+def test_detection_score_is_the_output_score(
+    fitted: tuple[FeatureIsolator, SyntheticEpisodes],
+) -> None:
+    """The score without the isolator's trees is the output's, bit for bit."""
+    isolator, arrays = fitted
+    score = detection_score(isolator, arrays)
+    np.testing.assert_array_equal(score, isolator.output(arrays).score)
+    assert score.dtype == np.float64 and (score > 0.5).any()
 
 
 def test_same_seed_same_outputs(fitted: tuple[FeatureIsolator, SyntheticEpisodes]) -> None:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from classifiers.protocol import IsolatorOutput
+from classifiers.protocol import IsolatorOutput, detection_score
 from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, FAULT_CLASSES, NO_FAULT
 from training.datasets import EpisodeArrays
 from training.metrics import evaluate
@@ -155,3 +155,32 @@ def test_persistent_is_the_causal_sliding_minimum(persistence):
 def test_isolator_outputs_are_checked(score, classes, message):
     with pytest.raises(ValueError, match=message):
         IsolatorOutput(score, classes)
+
+
+class _ScoreOnly:
+    """A user's isolator: ``output`` and, optionally, a cheaper ``detection_score``."""
+
+    name = "score-only"
+
+    def fit(self, train, validation) -> None:
+        pass
+
+    def output(self, arrays) -> IsolatorOutput:
+        score = np.linspace(0.0, 1.0, arrays.labels.size).reshape(arrays.labels.shape)
+        return IsolatorOutput(score, np.zeros(arrays.labels.shape, int))
+
+
+def test_detection_score_falls_back_to_the_output_and_is_checked():
+    arrays = hand_made([None, 5.0])
+    plain = _ScoreOnly()
+    np.testing.assert_array_equal(detection_score(plain, arrays), plain.output(arrays).score)
+    own = _ScoreOnly()
+    own.detection_score = lambda episodes: np.full(episodes.labels.shape, 0.25, np.float32)
+    score = detection_score(own, arrays)
+    assert score.dtype == np.float64 and (score == 0.25).all()
+    own.detection_score = lambda episodes: np.zeros(3)
+    with pytest.raises(ValueError, match="detection_score must be \\(episodes, samples\\)"):
+        detection_score(own, arrays)
+    own.detection_score = lambda episodes: np.full(episodes.labels.shape, np.nan)
+    with pytest.raises(ValueError, match="detection_score holds NaN"):
+        detection_score(own, arrays)

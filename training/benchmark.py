@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 from classifiers.analytic import AnalyticConfig
 from classifiers.features import FeatureConfig
-from classifiers.protocol import Isolator, IsolatorOutput
+from classifiers.protocol import Isolator, IsolatorOutput, detection_score
 from rover_fdir_env.envs.tasks import DiagnoseReward
 from rover_fdir_env.fault_classes import NO_FAULT
 from rover_fdir_env.plumbing import json_ready, read_toml, write_json
@@ -269,7 +269,7 @@ def score_method(
     started = time.perf_counter()
     isolator.fit(train, validation[0])
     fit_s = time.perf_counter() - started
-    held = [persistent(isolator.output(v).score, config.persistence) for v in validation]
+    held = [persistent(detection_score(isolator, v), config.persistence) for v in validation]
     point = match_alarm_rate(held, validation, config.false_alarms_per_hour)
     once = bool(getattr(isolator, "declares_once", False))
     outputs = {name: isolator.output(arrays) for name, arrays in tests.items()}
