@@ -126,6 +126,14 @@ def test_metrics_json_is_strict_and_complete(benchmark):
         assert values["false_alarms_per_hour"] >= 0.0
         for key in ("mean_detection_delay_s", "mean_isolation_delay_s"):
             assert values[key] is None or values[key] >= 0.0, (method, key)
+        assert 0 <= values["n_visible"] <= values["n_faulty"]
+        if values["n_visible"]:
+            low, high = values["visible_isolation_accuracy_ci95"]
+            assert 0.0 <= low <= values["visible_isolation_accuracy"] <= high <= 1.0
+    visibility = metrics["visibility"]
+    assert visibility["n_faulty"] == metrics["n_faulty"]
+    assert visibility["n_faulty"] - visibility["n_buried"] == values["n_visible"]
+    assert 0.0 <= visibility["buried_share"] <= 1.0
     assert set(metrics["conditions"]) == set(CONDITIONS)
     for condition in CONDITIONS:
         assert set(metrics["conditions"][condition]) == set(NAMES)

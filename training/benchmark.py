@@ -16,7 +16,9 @@ The story in four steps (``rover-fdir benchmark --out DIR``):
    ``false_alarms_per_hour`` alarm onsets per hour of fault-free driving
    (``training.operating_point``); test faults never tune anything.
 4. **Scoring.**  ``training.metrics`` scores every method on every test episode, with 95 %
-   intervals; ``metrics.json`` holds the numbers and ``report.md`` the tables and plots.
+   intervals, and on the faults the residuals show at all (``training.visibility``: each test
+   fault against its fault-free twin); ``metrics.json`` holds the numbers and ``report.md`` the
+   tables and plots.
 
 ``--scenarios FILE`` takes a TOML file: a ``[train]`` table of ``SamplerConfig`` fields for the
 training sampler, and ``[test.NAME]`` tables of overrides, each a held-out condition (when any is
@@ -53,7 +55,7 @@ from training.datasets import (
     load_dataset,
 )
 from training.isolators import BUILT_IN, build_isolator
-from training.metrics import evaluate, score_episode, tradeoff_curve
+from training.metrics import evaluate, score_episode, tradeoff_curve, wilson_interval
 from training.operating_point import (
     OperatingPoint,
     decisions,
@@ -72,6 +74,12 @@ from training.presets import (
 )
 from training.reinforcement import RLConfig
 from training.supervised import SupervisedConfig
+from training.visibility import (
+    RESPONSE_DELAY_S,
+    RESPONSE_WINDOW_S,
+    VISIBLE_RATIO,
+    fault_visibility,
+)
 
 SUPERVISED = SupervisedConfig(model="gru", width=128, epochs=10, patience=3, batch_size=32)
 """The benchmark's classifier: a GRU of 128 units over the 0.1 s block means (a measured choice:
@@ -373,6 +381,17 @@ def run_benchmark(
         scenarios_only=True,
     )
     timings["datasets"] = round(time.perf_counter() - started, 1)
+    clock = time.perf_counter()
+    visibility = {
+        name: fault_visibility(
+            split.dataset_config(name, config.train_sampler),
+            arrays,
+            validation[1].residuals,
+            progress,
+        )
+        for name, arrays in tests.items()
+    }
+    timings["visibility"] = round(time.perf_counter() - clock, 1)
 
     given = dict(isolators or {})
     results: dict[str, MethodResult] = {}
@@ -382,7 +401,7 @@ def run_benchmark(
         timings[f"{isolator.name}_fit"] = round(results[isolator.name].fit_s, 1)
         timings[f"{isolator.name}_outputs"] = round(results[isolator.name].output_s, 1)
     clock = time.perf_counter()
-    metrics = _metrics(results, tests, config)
+    metrics = _metrics(results, tests, config, visibility)
     timings["evaluation"] = round(time.perf_counter() - clock, 1)
     timings["total"] = round(time.perf_counter() - started, 1)
     metrics = json_ready(
@@ -426,16 +445,23 @@ def _metrics(
     results: Mapping[str, MethodResult],
     tests: Mapping[str, EpisodeArrays],
     config: BenchmarkConfig,
+    visibility: Mapping[str, np.ndarray],
 ) -> dict[str, Any]:
-    """``methods``, ``conditions``, the trade-off curves and the accuracy by fault-to-noise."""
+    """``methods``, ``conditions``, the trade-off curves, the accuracy by fault-to-noise and the
+    faults the residuals show (``visibility``, per test set: each episode's, NaN if fault-free)."""
     out: dict[str, Any] = {
         "methods": {},
         "conditions": {name: {} for name in tests},
         "tradeoff_curves": {},
         "accuracy_by_fault_to_noise": {},
+        "visibility": _visibility_summary(tests, visibility),
     }
     for method, result in results.items():
         records = {name: episode_records(tests[name], result.decisions[name]) for name in tests}
+        isolated = {
+            name: np.array([bool(score_episode(r).isolated) for r in records[name]])
+            for name in tests
+        }
         errors = {
             name: magnitude_errors(tests[name], result.outputs[name], result.decisions[name])
             for name in tests
@@ -443,12 +469,17 @@ def _metrics(
         every = [r for name in tests for r in records[name]]
         out["methods"][method] = {
             **evaluate(every),
+            **_visible_accuracy(
+                np.concatenate([isolated[name] for name in tests]),
+                np.concatenate([visibility[name] for name in tests]),
+            ),
             "magnitude": _magnitude_summary([e for name in tests for e in errors[name]]),
             **({"trip_levels": result.trip_levels} if result.trip_levels else {}),
         }
         for name in tests:
             out["conditions"][name][method] = {
                 **evaluate(records[name]),
+                **_visible_accuracy(isolated[name], visibility[name]),
                 "magnitude": _magnitude_summary(errors[name]),
             }
         held = np.concatenate(
@@ -457,24 +488,59 @@ def _metrics(
         finite = held[np.isfinite(held)]
         sweep = np.unique(np.quantile(finite, np.linspace(0.0, 1.0, 41))) if finite.size else []
         out["tradeoff_curves"][method] = tradeoff_curve(list(held), every, sweep)
-        out["accuracy_by_fault_to_noise"][method] = _accuracy_by_ratio(tests, records, config)
+        out["accuracy_by_fault_to_noise"][method] = _accuracy_by_ratio(tests, isolated, config)
     return out
+
+
+def _visible_accuracy(isolated: np.ndarray, visibility: np.ndarray) -> dict[str, Any]:
+    """Isolation accuracy on the visible faults (``training.visibility``) and its interval."""
+    visible = visibility >= VISIBLE_RATIO  # NaN (fault-free) is not
+    hits, n = int(isolated[visible].sum()), int(visible.sum())
+    return {
+        "n_visible": n,
+        "visible_isolation_accuracy": hits / n if n else None,
+        "visible_isolation_accuracy_ci95": list(wilson_interval(hits, n)) if n else None,
+    }
+
+
+def _visibility_summary(
+    tests: Mapping[str, EpisodeArrays], visibility: Mapping[str, np.ndarray]
+) -> dict[str, Any]:
+    """The criterion, and the buried share of the test faults overall and per true class."""
+    by_class: dict[str, list[bool]] = {}
+    for name, arrays in tests.items():
+        for episode, ratio in zip(arrays.episodes, visibility[name], strict=True):
+            if episode["fault_class"] != NO_FAULT:
+                by_class.setdefault(episode["fault_class"], []).append(not ratio >= VISIBLE_RATIO)
+    buried = [flag for flags in by_class.values() for flag in flags]
+    return {
+        "visible_ratio": VISIBLE_RATIO,
+        "response_window_s": [RESPONSE_DELAY_S, RESPONSE_DELAY_S + RESPONSE_WINDOW_S],
+        "n_faulty": len(buried),
+        "n_buried": int(sum(buried)),
+        "buried_share": sum(buried) / len(buried) if buried else None,
+        "buried_share_by_class": {
+            label: sum(flags) / len(flags) for label, flags in sorted(by_class.items())
+        },
+    }
 
 
 RATIO_BINS = (0.0, 2.0, 5.0, 10.0, 20.0, 50.0, math.inf)
 
 
 def _accuracy_by_ratio(
-    tests: Mapping[str, EpisodeArrays], records: Mapping[str, list], config: BenchmarkConfig
+    tests: Mapping[str, EpisodeArrays],
+    isolated_by_set: Mapping[str, np.ndarray],
+    config: BenchmarkConfig,
 ) -> dict[str, list]:
     ratios, isolated = [], []
     for name, arrays in tests.items():
         level = config.condition_sampler(name).noise_level
-        for episode, record in zip(arrays.episodes, records[name], strict=True):
+        for episode, hit in zip(arrays.episodes, isolated_by_set[name], strict=True):
             ratio = fault_to_noise_ratio(episode, level)
             if math.isfinite(ratio):
                 ratios.append(ratio)
-                isolated.append(bool(score_episode(record).isolated))
+                isolated.append(bool(hit))
     ratios_array, isolated_array = np.array(ratios), np.array(isolated)
     out: dict[str, list] = {"bin_low": [], "bin_high": [], "episodes": [], "isolation_accuracy": []}
     for low, high in zip(RATIO_BINS[:-1], RATIO_BINS[1:], strict=True):

@@ -280,6 +280,25 @@ def _trip_lines(results: dict) -> list[str]:
     return ["", *lines]
 
 
+def _visibility_lines(results: dict) -> list[str]:
+    """The buried share of the test faults, its worst classes, and what it bounds."""
+    summary = results["visibility"]
+    if not summary["n_faulty"]:
+        return ["No faulty test episode."]
+    low, high = summary["response_window_s"]
+    worst = sorted(summary["buried_share_by_class"].items(), key=lambda item: -item[1])[:5]
+    return [
+        f"{summary['n_buried']} of {summary['n_faulty']} test faults "
+        f"({summary['buried_share']:.1%}) are buried: no residual's mean response from "
+        f"{low:g} to {high:g} s after the onset, against the episode's fault-free twin, reaches "
+        f"{summary['visible_ratio']:g} nominal spreads (`training/visibility.py`).  No method "
+        "can be expected to isolate them, so they bound every accuracy above; the table's "
+        "'visible faults' row scores the others.  Most buried: "
+        + ", ".join(f"{label} {share:.0%}" for label, share in worst if share > 0)
+        + "."
+    ]
+
+
 def class_accuracy(metrics: dict) -> dict[str, tuple[float | None, int]]:
     """Isolation accuracy and episode count per true fault class, from a confusion matrix (the
     diagonal over the row: an episode is isolated when its final decision is its class)."""
@@ -391,6 +410,15 @@ def write_report(out: Path, results: dict, tests: dict, methods: dict) -> Path:
             + " |"
         )
     lines.append(
+        "| isolation_accuracy, visible faults | "
+        + " | ".join(
+            f"{_with_interval(results['methods'][m], 'visible_isolation_accuracy')} "
+            f"(n={results['methods'][m]['n_visible']})"
+            for m in names
+        )
+        + " |"
+    )
+    lines.append(
         "| magnitude: median relative error (step faults isolated) | "
         + " | ".join(
             _fmt(results["methods"][m]["magnitude"]["median_relative_error"])
@@ -399,6 +427,7 @@ def write_report(out: Path, results: dict, tests: dict, methods: dict) -> Path:
         )
         + " |"
     )
+    lines += ["", "## Faults the residuals show", "", *_visibility_lines(results)]
     lines += ["", "## False alarms", "", *_false_alarm_lines(results)]
     lines += ["", "## Who wins where", "", *_winner_lines(results)]
     lines += [
