@@ -17,7 +17,7 @@ import pytest
 import training.reinforcement
 from classifiers.features import FeatureConfig
 from rover_fdir_env.envs.tasks import DiagnoseReward
-from rover_fdir_env.fault_classes import NO_FAULT
+from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, NO_FAULT
 from rover_fdir_env.scenarios import SamplerConfig
 from training.benchmark import (
     BenchmarkConfig,
@@ -26,8 +26,10 @@ from training.benchmark import (
     run_benchmark,
 )
 from training.datasets import episode_record, episode_scenario
+from training.metrics import DECISION_LABELS
 from training.presets import DEFAULT_CONDITIONS, TRAIN_SAMPLER, TestSplit
 from training.reinforcement import RLConfig
+from training.report import _class_lines
 from training.supervised import SupervisedConfig
 
 SHORT_TRAIN = dataclasses.replace(TRAIN_SAMPLER, duration=12.0, onset=(3.0, 9.0))
@@ -350,3 +352,27 @@ def test_fault_to_noise_ratio():
     gain = {**additive, "profile": "gain"}
     assert math.isnan(fault_to_noise_ratio(gain, 1.0))
     assert math.isnan(fault_to_noise_ratio({**additive, "fault_class": NO_FAULT}, 1.0))
+
+
+def test_report_explains_a_weak_condition_with_its_buried_share():
+    """A condition below 0.75 lists its weakest classes and how many of its faults no residual
+    shows, with its best method's accuracy on the visible ones."""
+    labels = list(DECISION_LABELS)
+    matrix = [[0] * len(labels) for _ in CLASSES_WITH_NO_FAULT]
+    matrix[labels.index("output.accel_x")][labels.index("output.accel_x")] = 3
+    matrix[labels.index("output.accel_x")][labels.index(NO_FAULT)] = 1
+    scored = {
+        "confusion_labels": labels,
+        "confusion_matrix": matrix,
+        "isolation_accuracy": 0.6,
+        "n_faulty": 20,
+        "n_visible": 15,
+        "visible_isolation_accuracy": 0.8,
+    }
+    results = {"methods": {"features": scored}, "conditions": {"hard": {"features": scored}}}
+    lines = _class_lines(results, ("output.accel_x:measured-redundant",))
+    weak = next(line for line in lines if line.startswith("- **hard**"))
+    assert "output.accel_x 0.75 of 4" in weak
+    assert weak.endswith(
+        "25% of its faults are buried, and on the visible ones features scores 0.80"
+    )

@@ -363,8 +363,15 @@ def _class_lines(results: dict, residual_names: tuple[str, ...]) -> list[str]:
             f"{label} {a:.2f} of {n}" + (f" ({notes[label]})" if label in notes else "")
             for a, label, n in worst
         )
+        shown = known[best]
+        visible = (
+            f"; {1 - shown['n_visible'] / shown['n_faulty']:.0%} of its faults are buried, and "
+            f"on the visible ones {best} scores {shown['visible_isolation_accuracy']:.2f}"
+            if shown.get("n_visible") and shown["n_faulty"]
+            else ""
+        )
         held_back.append(
-            f"- **{condition}** ({best} {known[best]['isolation_accuracy']:.2f}): {listed}"
+            f"- **{condition}** ({best} {shown['isolation_accuracy']:.2f}): {listed}{visible}"
         )
     lines += [
         "",
