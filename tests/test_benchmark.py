@@ -29,7 +29,7 @@ from training.datasets import episode_record, episode_scenario
 from training.metrics import DECISION_LABELS
 from training.presets import DEFAULT_CONDITIONS, TRAIN_SAMPLER, TestSplit
 from training.reinforcement import RLConfig
-from training.report import _class_lines
+from training.report import _class_lines, _visibility_lines
 from training.supervised import SupervisedConfig
 
 SHORT_TRAIN = dataclasses.replace(TRAIN_SAMPLER, duration=12.0, onset=(3.0, 9.0))
@@ -369,10 +369,30 @@ def test_report_explains_a_weak_condition_with_its_buried_share():
         "n_visible": 15,
         "visible_isolation_accuracy": 0.8,
     }
-    results = {"methods": {"features": scored}, "conditions": {"hard": {"features": scored}}}
+    lost = {**scored, "n_visible": 0, "visible_isolation_accuracy": None}
+    results = {
+        "methods": {"features": scored},
+        "conditions": {"hard": {"features": scored}, "lost": {"features": lost}},
+    }
     lines = _class_lines(results, ("output.accel_x:measured-redundant",))
     weak = next(line for line in lines if line.startswith("- **hard**"))
     assert "output.accel_x 0.75 of 4" in weak
     assert weak.endswith(
         "25% of its faults are buried, and on the visible ones features scores 0.80"
     )
+    assert next(line for line in lines if line.startswith("- **lost**")).endswith(
+        "100% of its faults are buried"
+    )
+    summary = {
+        "n_faulty": 20,
+        "n_buried": 0,
+        "buried_share": 0.0,
+        "buried_share_by_class": {"output.accel_x": 0.0},
+        "visible_ratio": 5.0,
+        "response_window_s": [0.5, 2.5],
+    }
+    (line,) = _visibility_lines({"visibility": summary})
+    assert line.startswith("0 of 20 test faults (0.0%) are buried") and "Most buried" not in line
+    summary.update(n_buried=5, buried_share=0.25, buried_share_by_class={"output.accel_x": 0.25})
+    (line,) = _visibility_lines({"visibility": summary})
+    assert line.endswith("Most buried: output.accel_x 25%.")

@@ -31,6 +31,10 @@ def test_nominal_spread_of_white_noise_is_its_window_mean_difference_std():
     np.testing.assert_allclose(nominal_window_spread(runs, PERIOD_S), expected, rtol=0.06)
     with pytest.raises(ValueError, match="longer than 5 s"):
         nominal_window_spread(runs[:, :40], PERIOD_S)
+    runs[7, 100, 1] = np.nan  # a failed estimate in one run widens nothing much, breaks nothing
+    spread = nominal_window_spread(runs, PERIOD_S)
+    assert np.isfinite(spread).all()
+    np.testing.assert_allclose(spread, expected, rtol=0.06)
 
 
 def test_response_is_the_window_mean_difference_over_the_spread():

@@ -287,15 +287,14 @@ def _visibility_lines(results: dict) -> list[str]:
         return ["No faulty test episode."]
     low, high = summary["response_window_s"]
     worst = sorted(summary["buried_share_by_class"].items(), key=lambda item: -item[1])[:5]
+    listed = ", ".join(f"{label} {share:.0%}" for label, share in worst if share > 0)
     return [
         f"{summary['n_buried']} of {summary['n_faulty']} test faults "
         f"({summary['buried_share']:.1%}) are buried: no residual's mean response from "
         f"{low:g} to {high:g} s after the onset, against the episode's fault-free twin, reaches "
         f"{summary['visible_ratio']:g} nominal spreads (`training/visibility.py`).  No method "
         "can be expected to isolate them, so they bound every accuracy above; the table's "
-        "'visible faults' row scores the others.  Most buried: "
-        + ", ".join(f"{label} {share:.0%}" for label, share in worst if share > 0)
-        + "."
+        "'visible faults' row scores the others." + (f"  Most buried: {listed}." if listed else "")
     ]
 
 
@@ -364,12 +363,12 @@ def _class_lines(results: dict, residual_names: tuple[str, ...]) -> list[str]:
             for a, label, n in worst
         )
         shown = known[best]
-        visible = (
-            f"; {1 - shown['n_visible'] / shown['n_faulty']:.0%} of its faults are buried, and "
-            f"on the visible ones {best} scores {shown['visible_isolation_accuracy']:.2f}"
-            if shown.get("n_visible") and shown["n_faulty"]
-            else ""
-        )
+        visible = ""
+        if shown.get("n_visible") is not None and shown["n_faulty"]:
+            visible = f"; {1 - shown['n_visible'] / shown['n_faulty']:.0%} of its faults are buried"
+            if shown["n_visible"]:
+                score = shown["visible_isolation_accuracy"]
+                visible += f", and on the visible ones {best} scores {score:.2f}"
         held_back.append(
             f"- **{condition}** ({best} {shown['isolation_accuracy']:.2f}): {listed}{visible}"
         )

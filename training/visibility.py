@@ -55,11 +55,20 @@ def _samples(seconds: float, period_s: float) -> int:
     return int(round(seconds / period_s))
 
 
+def _readable(residuals: np.ndarray) -> np.ndarray:
+    """float64 residuals, a failed estimate (NaN, inf) read as +-``FAILED_ESTIMATE``."""
+    values = np.asarray(residuals, dtype=np.float64)
+    return np.nan_to_num(
+        values, nan=FAILED_ESTIMATE, posinf=FAILED_ESTIMATE, neginf=-FAILED_ESTIMATE
+    )
+
+
 def nominal_window_spread(residuals: np.ndarray, period_s: float) -> np.ndarray:
     """``(R,)`` robust spread of 2-s window means of fault-free runs ``(E, T, R)``, each
     window minus its run's level over ``REFERENCE_S``; windows start at ``FIRST_WINDOW_S``,
-    every 2 s, while a whole one fits (module docstring)."""
-    runs = np.asarray(residuals, dtype=np.float64)
+    every 2 s, the last ending before the run's end (as the issue's tool has them); a failed
+    estimate reads as ``FAILED_ESTIMATE``, so it widens the spread instead of making it NaN."""
+    runs = _readable(residuals)
     width = _samples(RESPONSE_WINDOW_S, period_s)
     reference = runs[:, _samples(REFERENCE_S[0], period_s) : _samples(REFERENCE_S[1], period_s)]
     starts = range(_samples(FIRST_WINDOW_S, period_s), runs.shape[1] - width, width)
@@ -88,9 +97,7 @@ def response_ratio(
     stop = min(len(time), first + _samples(RESPONSE_WINDOW_S, period_s))
     if stop <= first:
         return 0.0
-    readable = {"nan": FAILED_ESTIMATE, "posinf": FAILED_ESTIMATE, "neginf": -FAILED_ESTIMATE}
-    difference = np.nan_to_num(faulty[first:stop].astype(np.float64), **readable)
-    difference -= np.nan_to_num(clean[first:stop].astype(np.float64), **readable)
+    difference = _readable(faulty[first:stop]) - _readable(clean[first:stop])
     return float(np.max(np.abs(difference.mean(axis=0)) / spread))
 
 
@@ -132,7 +139,7 @@ def fault_visibility(
         for k, run in zip(chunk, runs, strict=True):
             clean = sample_residuals(config, run)
             onset_s = float(arrays.episodes[k]["onset"])
-            before = arrays.time < onset_s - period_s  # samples wholly before the onset
+            before = arrays.time < onset_s  # a sample ends at its time: wholly before the onset
             if not np.array_equal(arrays.residuals[k][before], clean[before], equal_nan=True):
                 raise RuntimeError(
                     f"episode {arrays.episodes[k]['episode']}: its fault-free twin does not "
