@@ -55,7 +55,7 @@ from training.datasets import (
     load_dataset,
 )
 from training.isolators import BUILT_IN, build_isolator
-from training.metrics import evaluate, score_episode, tradeoff_curve, wilson_interval
+from training.metrics import evaluate, score_episode, share_with_interval, tradeoff_curve
 from training.operating_point import (
     OperatingPoint,
     decisions,
@@ -79,6 +79,7 @@ from training.visibility import (
     RESPONSE_WINDOW_S,
     VISIBLE_RATIO,
     fault_visibility,
+    visible,
 )
 
 SUPERVISED = SupervisedConfig(model="gru", width=128, epochs=10, patience=3, batch_size=32)
@@ -494,12 +495,12 @@ def _metrics(
 
 def _visible_accuracy(isolated: np.ndarray, visibility: np.ndarray) -> dict[str, Any]:
     """Isolation accuracy on the visible faults (``training.visibility``) and its interval."""
-    visible = visibility >= VISIBLE_RATIO  # NaN (fault-free) is not
-    hits, n = int(isolated[visible].sum()), int(visible.sum())
+    shown = visible(visibility)
+    accuracy, interval = share_with_interval(list(isolated[shown]))
     return {
-        "n_visible": n,
-        "visible_isolation_accuracy": hits / n if n else None,
-        "visible_isolation_accuracy_ci95": list(wilson_interval(hits, n)) if n else None,
+        "n_visible": int(shown.sum()),
+        "visible_isolation_accuracy": accuracy,
+        "visible_isolation_accuracy_ci95": interval,
     }
 
 
@@ -509,9 +510,9 @@ def _visibility_summary(
     """The criterion, and the buried share of the test faults overall and per true class."""
     by_class: dict[str, list[bool]] = {}
     for name, arrays in tests.items():
-        for episode, ratio in zip(arrays.episodes, visibility[name], strict=True):
+        for episode, shown in zip(arrays.episodes, visible(visibility[name]), strict=True):
             if episode["fault_class"] != NO_FAULT:
-                by_class.setdefault(episode["fault_class"], []).append(not ratio >= VISIBLE_RATIO)
+                by_class.setdefault(episode["fault_class"], []).append(not shown)
     buried = [flag for flags in by_class.values() for flag in flags]
     return {
         "visible_ratio": VISIBLE_RATIO,

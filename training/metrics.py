@@ -57,7 +57,7 @@ def poisson_rate_interval(events: int, exposure: float) -> tuple[float, float]:
     return float(low / exposure), float(high / exposure)
 
 
-def _share(flags: Sequence[bool]) -> tuple[float | None, list[float] | None]:
+def share_with_interval(flags: Sequence[bool]) -> tuple[float | None, list[float] | None]:
     """A share of episodes and its Wilson interval (None, None without episodes)."""
     if not flags:
         return None, None
@@ -219,9 +219,9 @@ def evaluate(records: Sequence[EpisodeRecord]) -> dict:
         (s.isolated if s.detected is not None else s.final_label == NO_FAULT) for s in scores
     ]
     matrix = confusion_matrix(truth, final, labels=list(DECISION_LABELS))
-    false_alarm_rate, false_alarm_rate_ci = _share([s.false_alarm for s in scores])
-    missed, missed_ci = _share([not s.detected for s in faulty])
-    isolated, isolated_ci = _share([bool(s.isolated) for s in faulty])
+    false_alarm_rate, false_alarm_rate_ci = share_with_interval([s.false_alarm for s in scores])
+    missed, missed_ci = share_with_interval([not s.detected for s in faulty])
+    isolated, isolated_ci = share_with_interval([bool(s.isolated) for s in faulty])
     events = sum(s.false_alarm_events for s in scores)
     return {
         "n_episodes": len(records),

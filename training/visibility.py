@@ -51,6 +51,12 @@ TWIN_BATCH = 64  # twins simulated per batch
 MIN_NOMINAL_RUNS = 8  # fault-free episodes a set needs to give its own nominal spread
 
 
+def visible(visibility: np.ndarray) -> np.ndarray:
+    """Which faults are visible: at least ``VISIBLE_RATIO`` (NaN, a fault-free episode, is
+    not)."""
+    return np.asarray(visibility) >= VISIBLE_RATIO
+
+
 def _samples(seconds: float, period_s: float) -> int:
     return int(round(seconds / period_s))
 
