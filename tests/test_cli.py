@@ -68,6 +68,17 @@ def test_version_and_module_entry_point():
     assert version.stdout.strip() == f"rover-fdir {rover_fdir_env.__version__}"
 
 
+def test_benchmark_help_names_every_built_in_method(capsys):
+    from training.isolators import BUILT_IN
+
+    with pytest.raises(SystemExit):
+        cli.main(["benchmark", "--help"])
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps the help
+    listed = text.split("a method to score", 1)[1].split("--false-alarms-per-hour", 1)[0]
+    for method in BUILT_IN:
+        assert re.search(rf"\b{method}\b", listed), method
+
+
 def test_a_bad_option_names_its_subcommand(capsys):
     code, out, err = run_main(capsys, ["simulate", "--duration", "x", "--out", "run.npz"])
     assert_one_line_refusal(code, out, err)

@@ -515,8 +515,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         dest="methods",
         metavar="NAME",
-        help="a method to score (repeat for several): analytic, features, supervised, rl, or "
-        "module:Class for your own isolator (default: the four built-in ones)",
+        help="a method to score (repeat for several): analytic, features, supervised, rl, "
+        "rl_from_reward, or module:Class for your own isolator (default: every built-in "
+        "one)",
     )
     benchmark.add_argument(
         "--false-alarms-per-hour",
