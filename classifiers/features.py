@@ -307,7 +307,10 @@ def distinct_columns(residuals: np.ndarray) -> np.ndarray:
     """Indices of the columns of ``residuals`` ``(..., R)`` that are not an exact copy or
     negative of an earlier column."""
     flat = np.asarray(residuals).reshape(-1, residuals.shape[-1])
-    probe = flat[:: max(1, len(flat) // 4096)]  # a cheap first comparison
+    # A cheap first comparison on rows drawn at random: evenly spaced rows would fall on one
+    # sample time of every episode (at the start, where most residuals are still 0, so every
+    # pair passed it and was compared in full: 70 s of a 4,096-episode fit).
+    probe = flat[np.sort(np.random.default_rng(0).integers(0, len(flat), min(len(flat), 4096)))]
     kept: list[int] = []
     for column in range(flat.shape[1]):
         copies = (
