@@ -14,7 +14,7 @@ from .noise import SensorNoise
 from .parameters import RoverParameters
 from .residuals import ResidualSuite, SuiteConfig
 from .scenarios import SamplerConfig, Scenario, ScenarioSampler
-from .simulation import Run, simulate, simulate_batch
+from .simulation import Run, simulate, simulate_batch, simulate_means
 
 __version__ = "0.1.0"
 
@@ -40,4 +40,5 @@ __all__ = [
     "set_num_threads",
     "simulate",
     "simulate_batch",
+    "simulate_means",
 ]

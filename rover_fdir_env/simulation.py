@@ -187,6 +187,20 @@ def suite_config_for(scenario: Scenario, config: SuiteConfig | None = None) -> S
     return SuiteConfig.for_measurements(not scenario.noise.is_silent, scenario.parameters)
 
 
+def _batch_settings(
+    caller: str, scenarios: Sequence[Scenario], suite_config: SuiteConfig | None, dt: float
+) -> tuple[SuiteConfig, int]:
+    """The suite settings and step count of a batch of scenarios, which must share a duration
+    (and, without an explicit ``suite_config``, be all noisy or all exact)."""
+    durations = {s.duration for s in scenarios}
+    if len(durations) != 1:
+        raise ValueError(f"{caller} needs scenarios of one duration, got {sorted(durations)}")
+    if suite_config is None and len({s.noise.is_silent for s in scenarios}) > 1:
+        raise ValueError("mixing noisy and exact scenarios needs an explicit suite_config")
+    config = replace(suite_config_for(scenarios[0], suite_config), dt=dt)
+    return config, steps_in(durations.pop(), dt)  # refuses a duration off the step grid
+
+
 def simulate_batch(
     scenarios: Sequence[Scenario],
     suite_config: SuiteConfig | None = None,
@@ -194,14 +208,7 @@ def simulate_batch(
     dt: float = KERNEL_STEP,
 ) -> list[Run]:
     """Simulate several scenarios in one batch (they must share a duration)."""
-    durations = {s.duration for s in scenarios}
-    if len(durations) != 1:
-        raise ValueError(f"simulate_batch needs scenarios of one duration, got {sorted(durations)}")
-    config = suite_config_for(scenarios[0], suite_config)
-    if suite_config is None and len({s.noise.is_silent for s in scenarios}) > 1:
-        raise ValueError("mixing noisy and exact scenarios needs an explicit suite_config")
-    config = replace(config, dt=dt)
-    n_steps = steps_in(durations.pop(), dt)  # refuses a duration off the step grid
+    config, n_steps = _batch_settings("simulate_batch", scenarios, suite_config, dt)
     rover = DiagnosedRover(scenarios, config)
     suite = rover.suite
     n = len(scenarios)
@@ -242,6 +249,41 @@ def simulate_batch(
         )
         for env, scenario in enumerate(scenarios)
     ]
+
+
+def simulate_means(
+    scenarios: Sequence[Scenario],
+    block: int,
+    suite_config: SuiteConfig | None = None,
+    dt: float = KERNEL_STEP,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The residuals of several scenarios as means of ``block`` consecutive steps, and which
+    runs diverged: what a dataset stores, without :func:`simulate_batch`'s every-step arrays.
+
+    Returns ``(N, T // block, R)`` means (block ``k`` ends at step ``(k + 1) block - 1``, bit
+    for bit ``observations.block_means`` of the every-step residuals; a trailing part block is
+    not simulated) and ``(N,)`` flags, True where the rover's state left the finite range
+    before the last block's end (:attr:`Run.divergence_time`).  The kernel averages as it goes
+    (``DiagnosedRover.advance(mean_block=...)``), so a 30 s batch of 256 runs keeps 54 MB of
+    means instead of 0.8 GB of every-step arrays, and copies none of them.
+    """
+    if isinstance(block, bool) or not isinstance(block, int) or block < 1:
+        raise ValueError(f"simulate_means: block must be an integer >= 1 (steps), got {block!r}")
+    config, n_steps = _batch_settings("simulate_means", scenarios, suite_config, dt)
+    n_blocks = n_steps // block
+    if n_blocks < 1:
+        raise ValueError(f"simulate_means: block is {block} steps, the runs {n_steps}")
+    rover = DiagnosedRover(scenarios, config)
+    means = np.empty((len(scenarios), n_blocks, rover.suite.n_residuals))
+    diverged = np.zeros(len(scenarios), dtype=bool)
+    chunk = max(1, CHUNK_STEPS // block)  # blocks per kernel call
+    for start in range(0, n_blocks, chunk):
+        stop = min(start + chunk, n_blocks)
+        measured, result = rover.advance((stop - start) * block, mean_block=block)
+        means[:, start:stop] = result.residuals
+        states = measured.true_states
+        diverged |= ~np.all(np.isfinite(states) & (np.abs(states) < 1e6), axis=(1, 2))
+    return means, diverged
 
 
 def simulate(

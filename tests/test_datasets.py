@@ -27,6 +27,7 @@ from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, NO_FAULT, fault_
 from rover_fdir_env.parameters import RoverParameters
 from rover_fdir_env.residuals import ResidualSuite
 from rover_fdir_env.scenarios import SamplerConfig, ScenarioSampler
+from rover_fdir_env.simulation import simulate_batch
 from training.datasets import (
     DatasetConfig,
     RegeneratedEpisodes,
@@ -38,7 +39,7 @@ from training.datasets import (
     load_dataset,
     make_shard,
     read_manifest,
-    simulate_episodes,
+    sample_rows,
     store_shard,
     suite_config,
 )
@@ -214,16 +215,16 @@ def test_labels_agree_with_episode_records(arrays):
 
 
 def test_stored_residuals_equal_a_fresh_simulation(arrays):
-    """A shard batches two episodes; simulating one alone gives the same numbers, each sample
-    the mean of the 100 Hz residuals over the stride that ends at its time."""
+    """A shard batches two episodes; simulating one alone, every 10 ms row kept
+    (``simulate_batch``), gives the same numbers, each sample the mean of the 100 Hz residuals
+    over the stride that ends at its time (bit for bit, as float32)."""
+    rows = sample_rows(CONFIG)
     for k in (0, 3, 4):
-        runs, rows = simulate_episodes(CONFIG, [k])
-        run = runs[0]
+        run = simulate_batch([episode_scenario(CONFIG, k)], suite_config(CONFIG))[0]
         for sample in (0, 7, len(rows) - 1):
             block = run.residuals[rows[sample] - CONFIG.stride + 1 : rows[sample] + 1]
-            np.testing.assert_allclose(
-                arrays.residuals[k, sample], block.mean(axis=0), rtol=1e-6, atol=1e-7
-            )
+            stored = arrays.residuals[k, sample]
+            assert np.array_equal(stored, block.mean(axis=0).astype(np.float32), equal_nan=True)
 
 
 # --- determinism -----------------------------------------------------------------------------

@@ -19,6 +19,7 @@ from rover_fdir_env import (
     num_threads,
     set_num_threads,
     simulate_batch,
+    simulate_means,
 )
 from rover_fdir_env.integrators import RK4_SCRATCH_ROWS, motor_rk4_step_row, rk4_step_row
 from rover_fdir_env.model import CURRENT, N_STATES
@@ -143,6 +144,23 @@ def test_noise_streams_give_what_each_generator_gives_directly() -> None:
         if n_steps == 7:  # a restarted env reads its new generator from its first number
             streams.restart(2, np.random.default_rng(99))
             direct[2] = np.random.default_rng(99)
+
+
+def test_simulate_means_equals_every_step_runs_averaged() -> None:
+    """``simulate_means`` (what datasets store) gives bit for bit ``block_means`` of
+    ``simulate_batch``'s every-step residuals, over the kernel's chunk boundary, a trailing part
+    block left out, and no divergence flagged where ``Run.divergence_time`` sees none; bad
+    blocks are refused."""
+    scenarios = sampled(3, duration=6.05)  # 605 steps: a 500-step chunk, 10 blocks, 5 steps
+    runs = simulate_batch(scenarios)
+    means, diverged = simulate_means(scenarios, 10)
+    assert means.shape == (3, 60, len(runs[0].names))
+    for run, mean in zip(runs, means, strict=True):
+        assert np.array_equal(block_means(run.residuals, 10), mean, equal_nan=True)
+    assert not diverged.any() and all(run.divergence_time is None for run in runs)
+    for block in (0, 2.5, True, 700):
+        with pytest.raises(ValueError, match="block"):
+            simulate_means(scenarios, block)
 
 
 def test_kernel_block_means_equal_the_means_of_every_step() -> None:

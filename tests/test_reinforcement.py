@@ -22,7 +22,7 @@ from rover_fdir_env.fault_classes import FAULT_CLASSES
 from rover_fdir_env.observations import sanitise
 from rover_fdir_env.residual_features import FEATURES
 from rover_fdir_env.scenarios import SamplerConfig
-from training.datasets import DatasetConfig, sample_residuals, simulate_episodes
+from training.datasets import DatasetConfig, simulate_samples
 from training.presets import FROM_REWARD
 from training.reinforcement import RLConfig, _build, load_policy, train_policy
 
@@ -47,8 +47,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def observations() -> np.ndarray:
     """Residual episodes ``(6, 40, R)`` at the 0.1 s decision period, noise and faults on."""
     config = DatasetConfig(sampler=SAMPLER, n_episodes=6, seed=0, stride=10)
-    runs, _ = simulate_episodes(config, range(6))
-    return np.stack([sample_residuals(config, run) for run in runs])
+    return simulate_samples(config, range(6))[1]
 
 
 @pytest.fixture(scope="module")
@@ -225,21 +224,21 @@ def _demonstrations(n_episodes: int, seed: int, sampler: SamplerConfig = SAMPLER
     from training.datasets import (
         EpisodeArrays,
         episode_record,
-        sample_residuals,
         sample_times,
         step_labels,
+        suite_names,
     )
 
     config = DatasetConfig(sampler=sampler, n_episodes=n_episodes, seed=seed, stride=stride)
-    runs, _ = simulate_episodes(config, range(n_episodes))
+    scenarios, residuals, _ = simulate_samples(config, range(n_episodes))
     time = sample_times(config)
     return EpisodeArrays(
-        residuals=np.stack([sample_residuals(config, run) for run in runs]),
-        labels=np.stack([step_labels(run.scenario, time) for run in runs]).astype(np.int64),
+        residuals=residuals,
+        labels=np.stack([step_labels(s, time) for s in scenarios]).astype(np.int64),
         time=time,
-        residual_names=runs[0].names,
+        residual_names=suite_names(config),
         class_names=CLASSES_WITH_NO_FAULT,
-        episodes=[episode_record(run.scenario, k) for k, run in enumerate(runs)],
+        episodes=[episode_record(s, k) for k, s in enumerate(scenarios)],
     )
 
 

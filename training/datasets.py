@@ -61,7 +61,6 @@ from classifiers.signatures import structural_signature
 from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, NO_FAULT, fault_class
 from rover_fdir_env.faults import Fault
 from rover_fdir_env.jit import get_num_threads, num_threads
-from rover_fdir_env.observations import block_means
 from rover_fdir_env.plumbing import (
     check_count,
     check_seed,
@@ -72,7 +71,7 @@ from rover_fdir_env.plumbing import (
 )
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig, residual_unit, variable_unit
 from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
-from rover_fdir_env.simulation import Run, simulate_batch
+from rover_fdir_env.simulation import simulate_means
 from rover_fdir_env.timing import KERNEL_STEP, steps_in
 
 log = logging.getLogger(__name__)
@@ -97,7 +96,7 @@ class DatasetConfig:
     """What to generate: ``n_episodes`` scenarios from ``sampler``, seeded by ``seed``.
 
     Residuals are stored every ``stride`` control steps (10 x 0.01 s = 0.1 s by default, the
-    env's decision period) as their mean over that stride (:func:`sample_residuals`, what the
+    env's decision period) as their mean over that stride (:func:`simulate_samples`, what the
     env observes), ``shard_size`` episodes per file.
     """
 
@@ -158,6 +157,11 @@ def suite_config(config: DatasetConfig) -> SuiteConfig:
     return SuiteConfig.for_measurements(config.sampler.noise_level > 0.0)
 
 
+def suite_names(config: DatasetConfig) -> tuple[str, ...]:
+    """The names of the residuals a dataset stores, in column order."""
+    return ResidualSuite(suite_config(config)).names
+
+
 def step_labels(scenario: Scenario, time: np.ndarray) -> np.ndarray:
     """Class index (into ``CLASSES_WITH_NO_FAULT``) at each time: the first fault's class while
     it acts (from onset to its end), ``no_fault`` otherwise."""
@@ -215,49 +219,43 @@ def sample_times(config: DatasetConfig) -> np.ndarray:
     return (sample_rows(config) + 1) * KERNEL_STEP
 
 
-def sample_residuals(config: DatasetConfig, run: Run) -> np.ndarray:
-    """A run's stored residuals ``(samples, R)`` float32: the mean over each stride that ends at a
-    stored row (:func:`~rover_fdir_env.observations.block_means`, as the env observes them)."""
-    return block_means(run.residuals, config.stride).astype(np.float32)
-
-
-def simulate_episodes(
+def simulate_samples(
     config: DatasetConfig, episodes: Sequence[int]
-) -> tuple[list[Run], np.ndarray]:
-    """Simulate the given episodes in one batch; return the runs and the stored sample rows."""
+) -> tuple[list[Scenario], np.ndarray, np.ndarray]:
+    """Simulate the given episodes in one batch: their scenarios, their stored residuals
+    ``(n, samples, R)`` float32 (the mean over each stride that ends at a stored row, as the env
+    observes them; :func:`~rover_fdir_env.simulation.simulate_means`) and ``(n,)`` divergence
+    flags."""
     scenarios = [episode_scenario(config, k) for k in episodes]
-    return simulate_batch(scenarios, suite_config(config), dt=KERNEL_STEP), sample_rows(config)
+    means, diverged = simulate_means(scenarios, config.stride, suite_config(config), KERNEL_STEP)
+    return scenarios, means.astype(np.float32), diverged
 
 
 def warm_up(config: DatasetConfig) -> None:
     """Compile (or load) the kernels in this process once, so that worker processes started
     after it on this machine load them from the cache instead of each compiling them."""
-    simulate_episodes(config, [0])
+    simulate_samples(config, [0])
 
 
 def _shard_table(config: DatasetConfig, shard: int) -> pa.Table:
     start = shard * config.shard_size
     episodes = list(range(start, min(start + config.shard_size, config.n_episodes)))
-    runs, rows = simulate_episodes(config, episodes)
-    names = runs[0].names
-    time = runs[0].time[rows]
-    residuals = np.concatenate([sample_residuals(config, run) for run in runs])
+    scenarios, samples, diverged = simulate_samples(config, episodes)
+    names = suite_names(config)
+    time = sample_times(config)
+    residuals = samples.reshape(-1, samples.shape[-1])
     columns = {
-        "episode": pa.array(np.repeat(np.array(episodes, dtype=np.int32), len(rows))),
-        "time": pa.array(np.tile(time, len(runs)).astype(np.float32)),
-        "label": pa.array(np.concatenate([step_labels(run.scenario, time) for run in runs])),
+        "episode": pa.array(np.repeat(np.array(episodes, dtype=np.int32), len(time))),
+        "time": pa.array(np.tile(time, len(scenarios)).astype(np.float32)),
+        "label": pa.array(np.concatenate([step_labels(s, time) for s in scenarios])),
     }
     for index, name in enumerate(names):
         columns[name] = pa.array(residuals[:, index])
     metadata = {
         "fingerprint": fingerprint(config),
         "shard": shard,
-        "episodes": [
-            episode_record(run.scenario, k) for run, k in zip(runs, episodes, strict=True)
-        ],
-        "diverged": [  # flagged: no ordinary result
-            k for run, k in zip(runs, episodes, strict=True) if run.divergence_time is not None
-        ],
+        "episodes": [episode_record(s, k) for s, k in zip(scenarios, episodes, strict=True)],
+        "diverged": [k for k, bad in zip(episodes, diverged, strict=True) if bad],  # flagged
     }
     schema = pa.schema(
         [
@@ -421,7 +419,7 @@ def _indexed_shard(task: tuple[dict, int, int]) -> tuple[int, bytes]:
 
 
 def _manifest(config: DatasetConfig) -> dict:
-    names = ResidualSuite(suite_config(config)).names
+    names = suite_names(config)
     signature = structural_signature(names)
     return {
         "format": FORMAT,
@@ -682,7 +680,7 @@ def manifest_config(folder: str | os.PathLike[str], manifest: dict) -> DatasetCo
         raise ValueError(f"{path}: config is not a DatasetConfig ({error})") from None
     if fingerprint(config) != manifest["fingerprint"]:
         raise ValueError(f"{path}: its config does not match its fingerprint (edited by hand?)")
-    names = ResidualSuite(suite_config(config)).names
+    names = suite_names(config)
     if tuple(manifest["residual_names"]) != names:
         raise ValueError(f"{path}: residual_names are not those of the dataset's suite")
     if tuple(manifest["class_names"]) != CLASSES_WITH_NO_FAULT:
@@ -824,33 +822,39 @@ class RegeneratedEpisodes(torch.utils.data.IterableDataset):
         episodes = range(self.config.n_episodes)
         if info is not None:
             episodes = episodes[info.id :: info.num_workers]
+        time = sample_times(self.config)
         for start in range(0, len(episodes), self.batch_size):
             chunk = list(episodes[start : start + self.batch_size])
-            runs, rows = simulate_episodes(self.config, chunk)
-            for run in runs:
+            scenarios, samples, _ = simulate_samples(self.config, chunk)
+            for scenario, values in zip(scenarios, samples, strict=True):
                 yield (
-                    torch.from_numpy(sample_residuals(self.config, run)),
-                    torch.from_numpy(step_labels(run.scenario, run.time[rows]).astype(np.int64)),
+                    torch.from_numpy(values),
+                    torch.from_numpy(step_labels(scenario, time).astype(np.int64)),
                 )
 
 
 def regenerate_arrays(folder: str | os.PathLike[str], progress: bool = False) -> EpisodeArrays:
-    """All episodes of a dataset, simulated from its manifest, as arrays."""
-    dataset = RegeneratedEpisodes(folder, batch_size=REGENERATION_BATCH)
-    config = dataset.config
-    names = tuple(dataset.manifest["residual_names"])
+    """All episodes of a dataset, simulated from its manifest, as arrays (the same as
+    :class:`RegeneratedEpisodes` yields, batch by batch into one array)."""
+    manifest = read_manifest(folder)
+    config = manifest_config(folder, manifest)
+    names = tuple(manifest["residual_names"])
     times = sample_times(config)
     residuals = np.empty((config.n_episodes, len(times), len(names)), dtype=np.float32)
     labels = np.empty((config.n_episodes, len(times)), dtype=np.int64)
-    bar = tqdm(dataset, desc=f"simulate {Path(folder).name}", unit="episode", disable=not progress)
-    for k, (values, steps) in enumerate(bar):  # filled in place: no second copy of the set
-        residuals[k], labels[k] = values.numpy(), steps.numpy()
-    episodes = [episode_record(episode_scenario(config, k), k) for k in range(config.n_episodes)]
-    return EpisodeArrays(
-        residuals,
-        labels,
-        times,
-        names,
-        tuple(dataset.manifest["class_names"]),
-        episodes,
-    )
+    episodes = []
+    with tqdm(
+        total=config.n_episodes,
+        desc=f"simulate {Path(folder).name}",
+        unit="episode",
+        disable=not progress,
+    ) as bar:
+        for start in range(0, config.n_episodes, REGENERATION_BATCH):
+            chunk = range(start, min(start + REGENERATION_BATCH, config.n_episodes))
+            scenarios, samples, _ = simulate_samples(config, chunk)
+            residuals[chunk.start : chunk.stop] = samples
+            for k, scenario in zip(chunk, scenarios, strict=True):
+                labels[k] = step_labels(scenario, times)
+                episodes.append(episode_record(scenario, k))
+            bar.update(len(chunk))
+    return EpisodeArrays(residuals, labels, times, names, tuple(manifest["class_names"]), episodes)

@@ -30,13 +30,12 @@ import numpy as np
 from tqdm import tqdm
 
 from rover_fdir_env.fault_classes import NO_FAULT
-from rover_fdir_env.simulation import simulate_batch
+from rover_fdir_env.simulation import simulate_means
 from rover_fdir_env.timing import KERNEL_STEP
 from training.datasets import (
     DatasetConfig,
     EpisodeArrays,
     episode_scenario,
-    sample_residuals,
     suite_config,
 )
 
@@ -141,9 +140,8 @@ def fault_visibility(
             )
             for k in chunk
         ]
-        runs = simulate_batch(twins, suite_config(config), dt=KERNEL_STEP)
-        for k, run in zip(chunk, runs, strict=True):
-            clean = sample_residuals(config, run)
+        means, _ = simulate_means(twins, config.stride, suite_config(config), KERNEL_STEP)
+        for k, clean in zip(chunk, means.astype(np.float32), strict=True):
             onset_s = float(arrays.episodes[k]["onset"])
             before = arrays.time < onset_s  # a sample ends at its time: wholly before the onset
             if not np.array_equal(arrays.residuals[k][before], clean[before], equal_nan=True):
