@@ -152,11 +152,17 @@ class BenchmarkConfig:
 
     @classmethod
     def quick(cls, **changes: Any) -> BenchmarkConfig:
-        """The small default ``make demo`` runs (under 10 minutes on 2 cores)."""
+        """The small default ``make demo`` runs (under 10 minutes on 2 cores).
+
+        Its 4,096 training episodes are the fewest at which the best method's accuracy comes
+        within 0.05 of the default run's (``features``: 0.829 from 2,048, 0.859 from 4,096,
+        0.889 from the default 16,384); the GRU sees each of them 4 times, as many gradient
+        steps as 8 epochs of 2,048.
+        """
         base = dict(
-            train_episodes=2048,
+            train_episodes=4096,
             faulty_per_condition=100,
-            supervised=dataclasses.replace(SUPERVISED, epochs=8),
+            supervised=dataclasses.replace(SUPERVISED, epochs=4),
             rl=dataclasses.replace(FINE_TUNING, total_timesteps=50_000),
             rl_demonstrations=1024,
             rl_from_reward=dataclasses.replace(FROM_REWARD, total_timesteps=500_000),
