@@ -66,8 +66,9 @@ The policy is an MLP, with no memory of its own, so it observes ``observation="f
 start level, recent and episode-long extremes of its 1-s change, 1-s spread).  On the training
 sampler (noise, mismatch, loads; ``benchmarks/rl_training.py --sampler training``, greedy, 367
 faulty held-out episodes) it reaches 0.687 [0.637, 0.732] after 500k steps, 0.790 after 1M and
-0.823 [0.781, 0.859] after 2M, and in the default benchmark, at 1 false alarm per hour, 0.757
-[0.710, 0.799] in distribution (0.82x the features isolator's 0.923) and 0.678 overall.
+0.823 [0.781, 0.859] after 2M (on an earlier residual suite, before its nominal fit), and in the
+default benchmark on the current suite, at 1 false alarm per hour, 0.689 [0.638, 0.735] in
+distribution (0.75x the features isolator's 0.917) and 0.635 overall (0.757 and 0.678 before).
 Observing one step's residuals the same DQN reached 0.640, 0.703 and 0.692 (0.666 in the
 benchmark), about what a classifier trained by labels on that single observation reaches (0.76
 from 2,048 episodes, against 0.87 on the features): a memoryless policy was held there by what
