@@ -309,7 +309,7 @@ def distinct_columns(residuals: np.ndarray) -> np.ndarray:
     flat = np.asarray(residuals).reshape(-1, residuals.shape[-1])
     # A cheap first comparison on rows drawn at random: evenly spaced rows would fall on one
     # sample time of every episode (at the start, where most residuals are still 0, so every
-    # pair passed it and was compared in full: 70 s of a 4,096-episode fit).
+    # pair passed it and was compared in full: 85 s of a 4,096-episode fit).
     probe = flat[np.sort(np.random.default_rng(0).integers(0, len(flat), min(len(flat), 4096)))]
     kept: list[int] = []
     for column in range(flat.shape[1]):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import inspect
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
@@ -54,7 +55,7 @@ class Run:
     def divergence_time(self) -> float | None:
         """First time [s] the simulated rover's state is not finite (or beyond ``1e6``), None
         when it stayed sound: a diverged run is no result and is flagged, never stored as one."""
-        bad = ~np.all(np.isfinite(self.true_states) & (np.abs(self.true_states) < 1e6), axis=1)
+        bad = _unsound(self.true_states)
         return float(self.time[np.argmax(bad)]) if bad.any() else None
 
     def residual(self, name: str) -> np.ndarray:
@@ -187,6 +188,12 @@ def suite_config_for(scenario: Scenario, config: SuiteConfig | None = None) -> S
     return SuiteConfig.for_measurements(not scenario.noise.is_silent, scenario.parameters)
 
 
+def _unsound(true_states: np.ndarray) -> np.ndarray:
+    """Where the rover's state ``(..., N_STATES)`` is not finite or beyond ``1e6``: the
+    simulation diverged there."""
+    return ~np.all(np.isfinite(true_states) & (np.abs(true_states) < 1e6), axis=-1)
+
+
 def _batch_settings(
     caller: str, scenarios: Sequence[Scenario], suite_config: SuiteConfig | None, dt: float
 ) -> tuple[SuiteConfig, int]:
@@ -261,14 +268,19 @@ def simulate_means(
     runs diverged: what a dataset stores, without :func:`simulate_batch`'s every-step arrays.
 
     Returns ``(N, T // block, R)`` means (block ``k`` ends at step ``(k + 1) block - 1``, bit
-    for bit ``observations.block_means`` of the every-step residuals; a trailing part block is
-    not simulated) and ``(N,)`` flags, True where the rover's state left the finite range
-    before the last block's end (:attr:`Run.divergence_time`).  The kernel averages as it goes
-    (``DiagnosedRover.advance(mean_block=...)``), so a 30 s batch of 256 runs keeps 54 MB of
-    means instead of 0.8 GB of every-step arrays, and copies none of them.
+    for bit ``observations.block_means`` of the every-step residuals; a trailing part block
+    gives none) and ``(N,)`` flags, True where the rover's state left the finite range at any
+    step, the trailing ones included (:attr:`Run.divergence_time` is not None).  The kernel
+    averages as it goes (``DiagnosedRover.advance(mean_block=...)``), so a 30 s batch of 256
+    runs keeps 54 MB of means instead of 0.8 GB of every-step arrays, and copies none of them.
     """
-    if isinstance(block, bool) or not isinstance(block, int) or block < 1:
+    try:
+        steps = 0 if isinstance(block, bool) else operator.index(block)  # numpy ints too
+    except TypeError:
+        steps = 0
+    if steps < 1:
         raise ValueError(f"simulate_means: block must be an integer >= 1 (steps), got {block!r}")
+    block = steps
     config, n_steps = _batch_settings("simulate_means", scenarios, suite_config, dt)
     n_blocks = n_steps // block
     if n_blocks < 1:
@@ -281,8 +293,10 @@ def simulate_means(
         stop = min(start + chunk, n_blocks)
         measured, result = rover.advance((stop - start) * block, mean_block=block)
         means[:, start:stop] = result.residuals
-        states = measured.true_states
-        diverged |= ~np.all(np.isfinite(states) & (np.abs(states) < 1e6), axis=(1, 2))
+        diverged |= _unsound(measured.true_states).any(axis=1)
+    if n_steps % block:  # the trailing steps: no mean, but a divergence there still counts
+        measured, _ = rover.advance(n_steps % block, mean_block=n_steps % block)
+        diverged |= _unsound(measured.true_states).any(axis=1)
     return means, diverged
 
 

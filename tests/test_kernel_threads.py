@@ -6,6 +6,7 @@ thread count; the threads are Python's, so a process that has stepped a batch ma
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 
@@ -148,19 +149,32 @@ def test_noise_streams_give_what_each_generator_gives_directly() -> None:
 
 def test_simulate_means_equals_every_step_runs_averaged() -> None:
     """``simulate_means`` (what datasets store) gives bit for bit ``block_means`` of
-    ``simulate_batch``'s every-step residuals, over the kernel's chunk boundary, a trailing part
-    block left out, and no divergence flagged where ``Run.divergence_time`` sees none; bad
-    blocks are refused."""
-    scenarios = sampled(3, duration=6.05)  # 605 steps: a 500-step chunk, 10 blocks, 5 steps
+    ``simulate_batch``'s every-step residuals, across the kernel's chunks (10 and 7 steps a
+    block: 605 steps are 60 blocks and 5 left over, or 86 and 3), a trailing part block left
+    out; bad blocks are refused."""
+    scenarios = sampled(3, duration=6.05)
     runs = simulate_batch(scenarios)
-    means, diverged = simulate_means(scenarios, 10)
-    assert means.shape == (3, 60, len(runs[0].names))
-    for run, mean in zip(runs, means, strict=True):
-        assert np.array_equal(block_means(run.residuals, 10), mean, equal_nan=True)
-    assert not diverged.any() and all(run.divergence_time is None for run in runs)
+    for block in (10, np.int64(7)):
+        means, diverged = simulate_means(scenarios, block)
+        assert means.shape == (3, 605 // block, len(runs[0].names))
+        for run, mean in zip(runs, means, strict=True):
+            assert np.array_equal(block_means(run.residuals, int(block)), mean, equal_nan=True)
+        assert not diverged.any() and all(run.divergence_time is None for run in runs)
     for block in (0, 2.5, True, 700):
         with pytest.raises(ValueError, match="block"):
             simulate_means(scenarios, block)
+
+
+def test_simulate_means_flags_the_runs_that_diverge_even_in_the_trailing_steps() -> None:
+    """At a 0.1 s step RK4 cannot hold the motors' electrical dynamics: these runs diverge at
+    0.4 s (the first) and 0.5 s (the other two).  Over 0.5 s in blocks of 4 steps, two of them
+    diverge only in the fifth step, which no block covers; all three are flagged, as
+    ``Run.divergence_time`` sees them."""
+    scenarios = [dataclasses.replace(s, duration=0.5, faults=()) for s in sampled(3)]
+    runs = simulate_batch(scenarios, dt=0.1)
+    assert [run.divergence_time for run in runs] == pytest.approx([0.4, 0.5, 0.5])
+    _, diverged = simulate_means(scenarios, 4, dt=0.1)
+    assert diverged.tolist() == [True, True, True]
 
 
 def test_kernel_block_means_equal_the_means_of_every_step() -> None:
