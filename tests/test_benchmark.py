@@ -174,6 +174,8 @@ def test_report_references_png_files_that_exist(benchmark):
         assert method in report
     assert "trip level" in report  # the analytic trips beside the faults they must catch
     assert not re.search(r"\bnan\b|\binf\b", report, flags=re.IGNORECASE)
+    assert "1 false alarm per hour" in report and "alarm(s)" not in report
+    assert not re.search(r"\b(\d+)-\1\b", report)  # no "350-350": one count is one number
 
 
 def test_benchmark_keeps_its_datasets_and_checkpoints(benchmark):

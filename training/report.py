@@ -228,10 +228,19 @@ def _sample_size_line(results: dict) -> str:
     faulty = [next(iter(c.values()))["n_faulty"] for c in results["conditions"].values()]
     episodes = [next(iter(c.values()))["n_episodes"] for c in results["conditions"].values()]
     return (
-        f"Each condition holds {min(episodes)}-{max(episodes)} episodes, {min(faulty)}-"
-        f"{max(faulty)} of them faulty; brackets are 95 % Wilson intervals: read overlapping "
-        "ones as ties."
+        f"Each condition holds {_span(episodes)} episodes, {_span(faulty)} of them faulty; "
+        "brackets are 95 % Wilson intervals: read overlapping ones as ties."
     )
+
+
+def _span(counts: list[int]) -> str:
+    """``"350"`` when every count is 350, else ``"low-high"``."""
+    return f"{min(counts)}" if min(counts) == max(counts) else f"{min(counts)}-{max(counts)}"
+
+
+def _alarms_per_hour(rate: float) -> str:
+    """``"1 false alarm per hour"``, ``"0.5 false alarms per hour"``."""
+    return f"{rate:g} false alarm{'' if rate == 1 else 's'} per hour"
 
 
 def _false_alarm_lines(results: dict) -> list[str]:
@@ -239,7 +248,7 @@ def _false_alarm_lines(results: dict) -> list[str]:
     point = results["operating_point"]
     target = point["target_false_alarms_per_hour"]
     lines = [
-        f"Every threshold was matched to {target:g} false alarm(s) per hour on "
+        f"Every threshold was matched to {_alarms_per_hour(target)} on "
         f"{point['validation_hours']:.1f} h of fault-free validation driving.  Measured on the "
         "test set:",
         "",
@@ -400,8 +409,8 @@ def write_report(out: Path, results: dict, tests: dict, methods: dict) -> Path:
         f"{results['test_episodes']} held-out test episodes ({results['n_faulty']} faulty) in "
         f"{len(tests)} conditions of the split {split['name']} v{split['version']} (fingerprint "
         f"`{split['fingerprint']}`).  Every method's threshold was set on validation driving for "
-        f"{results['operating_point']['target_false_alarms_per_hour']:g} false alarm(s) per "
-        "hour, never on test faults.  Brackets: 95 % intervals (Wilson for shares, exact "
+        f"{_alarms_per_hour(results['operating_point']['target_false_alarms_per_hour'])}, "
+        "never on test faults.  Brackets: 95 % intervals (Wilson for shares, exact "
         "Poisson for alarms per hour).",
         "",
         "## All test episodes",
