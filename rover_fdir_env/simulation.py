@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import inspect
-import operator
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
@@ -16,6 +15,7 @@ from .invsim import DIAGNOSTIC_NAMES
 from .jit import allocating_kernel, for_each_env
 from .model import N_OUTPUTS, N_STATES
 from .noise import SensorNoise
+from .plumbing import check_count
 from .residuals import (
     VARIABLE_NAMES,
     ResidualSuite,
@@ -274,13 +274,8 @@ def simulate_means(
     averages as it goes (``DiagnosedRover.advance(mean_block=...)``), so a 30 s batch of 256
     runs keeps 54 MB of means instead of 0.8 GB of every-step arrays, and copies none of them.
     """
-    try:
-        steps = 0 if isinstance(block, bool) else operator.index(block)  # numpy ints too
-    except TypeError:
-        steps = 0
-    if steps < 1:
-        raise ValueError(f"simulate_means: block must be an integer >= 1 (steps), got {block!r}")
-    block = steps
+    check_count("simulate_means: block (steps)", block)
+    block = int(block)
     config, n_steps = _batch_settings("simulate_means", scenarios, suite_config, dt)
     n_blocks = n_steps // block
     if n_blocks < 1:

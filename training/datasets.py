@@ -822,15 +822,22 @@ class RegeneratedEpisodes(torch.utils.data.IterableDataset):
         episodes = range(self.config.n_episodes)
         if info is not None:
             episodes = episodes[info.id :: info.num_workers]
-        time = sample_times(self.config)
-        for start in range(0, len(episodes), self.batch_size):
-            chunk = list(episodes[start : start + self.batch_size])
-            scenarios, samples, _ = simulate_samples(self.config, chunk)
-            for scenario, values in zip(scenarios, samples, strict=True):
-                yield (
-                    torch.from_numpy(values),
-                    torch.from_numpy(step_labels(scenario, time).astype(np.int64)),
-                )
+        for _, _, samples, labels in _simulated_batches(self.config, episodes, self.batch_size):
+            for values, steps in zip(samples, labels, strict=True):
+                yield torch.from_numpy(values), torch.from_numpy(steps)
+
+
+def _simulated_batches(
+    config: DatasetConfig, episodes: Sequence[int], batch_size: int
+) -> Iterator[tuple[list[int], list[Scenario], np.ndarray, np.ndarray]]:
+    """``episodes`` simulated ``batch_size`` at a time: each batch's indices, scenarios, stored
+    residuals ``(n, samples, R)`` float32 and labels ``(n, samples)`` int64."""
+    time = sample_times(config)
+    for start in range(0, len(episodes), batch_size):
+        chunk = list(episodes[start : start + batch_size])
+        scenarios, samples, _ = simulate_samples(config, chunk)
+        labels = np.stack([step_labels(s, time) for s in scenarios]).astype(np.int64)
+        yield chunk, scenarios, samples, labels
 
 
 def regenerate_arrays(folder: str | os.PathLike[str], progress: bool = False) -> EpisodeArrays:
@@ -843,18 +850,16 @@ def regenerate_arrays(folder: str | os.PathLike[str], progress: bool = False) ->
     residuals = np.empty((config.n_episodes, len(times), len(names)), dtype=np.float32)
     labels = np.empty((config.n_episodes, len(times)), dtype=np.int64)
     episodes = []
+    batches = _simulated_batches(config, range(config.n_episodes), REGENERATION_BATCH)
     with tqdm(
         total=config.n_episodes,
         desc=f"simulate {Path(folder).name}",
         unit="episode",
         disable=not progress,
     ) as bar:
-        for start in range(0, config.n_episodes, REGENERATION_BATCH):
-            chunk = range(start, min(start + REGENERATION_BATCH, config.n_episodes))
-            scenarios, samples, _ = simulate_samples(config, chunk)
-            residuals[chunk.start : chunk.stop] = samples
-            for k, scenario in zip(chunk, scenarios, strict=True):
-                labels[k] = step_labels(scenario, times)
-                episodes.append(episode_record(scenario, k))
+        for chunk, scenarios, samples, steps in batches:  # filled in place: no second copy
+            rows = slice(chunk[0], chunk[-1] + 1)
+            residuals[rows], labels[rows] = samples, steps
+            episodes += [episode_record(s, k) for s, k in zip(scenarios, chunk, strict=True)]
             bar.update(len(chunk))
     return EpisodeArrays(residuals, labels, times, names, tuple(manifest["class_names"]), episodes)
