@@ -5,17 +5,13 @@ episodes, it gives at every sample a detection score, the fault class it would n
 input and process faults, the fault's size.  Everything is causal (sample ``t`` reads samples
 ``0..t``) and vectorised over episodes.  The scheme, per residual ``i``:
 
-1. **Deviation from the run's own level.**  Sensor biases and model mismatch are drawn once per
-   run, so a residual's level differs from run to run by more than it moves within a run (a gyro
-   residual reads the gyro's bias; the IMU InvSim turns an accelerometer bias into an offset of
-   the velocity and of all that follows from it).  Each run is referred to its level ``L_i``,
-   the mean of the residual over the early **reference stretch** ``[warmup_s, reference_end_s)``
-   (while the stretch lasts, the mean of its samples so far; frozen after):
-   ``d_i = r_i - w_i L_i``.  The weight ``w_i`` in ``[0, 1]`` is the least-squares coefficient
-   of ``L_i`` on the residual's later fault-free samples: the share of the early level that
-   persists (about 1 for a bias, about 0 where the stretch, the rover starting off, says nothing
-   of the rest of the run).  The stretch must be fault-free: the datasets' faults start at 3 s
-   or later; a fault inside it is partly absorbed into the level.
+1. **Deviation from the run's own level** (:class:`~classifiers.run_level.RunLevel`).  Sensor
+   biases and model mismatch are drawn once per run, so each run is referred to its level
+   ``L_i``, the mean of the residual over the early **reference stretch**
+   ``[warmup_s, reference_end_s)``: ``d_i = r_i - w_i L_i``, with ``w_i`` in ``[0, 1]`` the
+   share of the early level that persists in the later fault-free training samples.  The
+   stretch must be fault-free: the datasets' faults start at 3 s or later; a fault inside it is
+   partly absorbed into the level.
 2. **Normalisation at the operating point.**  ``z_i = (d_i - mu_i) / sigma_i``, with ``mu_i``
    the median and ``sigma_i`` the robust spread (1.4826 x MAD) of the fault-free samples after
    the reference stretch (the rover driving, not starting off).  ``z`` is zero in the warm-up
@@ -53,13 +49,9 @@ input and process faults, the fault's size.  Everything is causal (sample ``t`` 
    restricting the learned patterns to its columns named 0.74 of the detected validation faults
    right from their final response vectors, against 0.92 without; it does say which faults
    each residual must catch (:meth:`AnalyticBaseline.trip_levels`).
-6. **Magnitude** of input and process faults, from the InvSim residuals' deviations averaged
-   over ``response_window_s``: a voltage fault is the deviation of
-   ``input.voltage_<side>:invsim_encoder-measured`` (V; gain 1.00 on the training steps); a
-   torque fault is the summed deviation of its side's ``process.torque_<k>:invsim_imu-forward``
-   (N m; the body sees only a side's sum, which the IMU InvSim splits evenly, so a fault of m on
-   one wheel reads m, and one of m on each wheel of the side reads 2m).  A gain fault reads as
-   its present additive equivalent.  Sensor classes get NaN.
+6. **Magnitude** of input and process faults: the InvSim residuals' deviations of the class
+   named, averaged over ``response_window_s`` (:mod:`classifiers.magnitude`, which every
+   built-in isolator uses); sensor classes get NaN.
 """
 
 from __future__ import annotations
@@ -70,10 +62,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rover_fdir_env.fault_classes import FAULT_CLASSES, MERGED_MODES, NO_FAULT
+from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 
+from .magnitude import MagnitudeConfig, MagnitudeEstimator
 from .noise_level import noise_ratio, nominal_noise_level, run_noise_level
 from .protocol import Episodes, IsolatorOutput
+from .run_level import RunLevel, window_mean, window_sum
 from .signatures import structural_signature
 
 STATISTICS = ("cusum", "window")
@@ -86,9 +80,6 @@ MAX_EXCEEDANCE = 0.05
 MIN_TRIP = 1.0
 """Smallest trip, in normalised units: a residual that never moves without a fault (at
 ``min_scale``) trips on a deviation of its floor, not on zero."""
-VOLTAGE_ESTIMATE = "invsim_encoder-measured"
-TORQUE_ESTIMATE = "invsim_imu-forward"
-"""The residuals whose deviation is a voltage or torque fault's size (see the module docstring)."""
 
 
 def _check_number(name: str, value: object, low: float, strict: bool) -> None:
@@ -190,26 +181,11 @@ def cusum(z: np.ndarray, drift: float) -> np.ndarray:
     return np.moveaxis(out, 0, 1)
 
 
-def window_sum(x: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Causal sums of ``x`` ``(E, T, R)`` over the last ``n`` samples along axis 1 (accumulated
-    in float64), and the number of samples each holds ``(T,)`` (fewer than ``n`` at the start)."""
-    total = np.cumsum(x, axis=1, dtype=np.float64)
-    out = total.copy()
-    out[:, n:] -= total[:, :-n]
-    return out, np.minimum(np.arange(1, x.shape[1] + 1), n).astype(np.float64)
-
-
 def window_glr(z: np.ndarray, n: int) -> np.ndarray:
     """Windowed GLR of a mean change ``(E, T, R)``: ``|sum of the last n samples of z|`` over
     the square root of the samples summed."""
     total, count = window_sum(z, n)
     return (np.abs(total) / np.sqrt(count)[None, :, None]).astype(z.dtype)
-
-
-def window_mean(x: np.ndarray, n: int) -> np.ndarray:
-    """Causal mean of ``x`` ``(E, T, R)`` over the last ``n`` samples along axis 1."""
-    total, count = window_sum(x, n)
-    return (total / count[None, :, None]).astype(x.dtype)
 
 
 def _chunks(n: int) -> list[slice]:
@@ -240,15 +216,18 @@ class AnalyticBaseline:
         self.config = config or AnalyticConfig()
         self.residual_names: tuple[str, ...] = ()  # empty until fitted
         self.sample_period = 0.0  # s
-        self.weight = np.empty(0)  # (R,) share of the reference level subtracted
-        self.location = np.empty(0)  # (R,) median of d, residual units
+        self.level = RunLevel(self.config.warmup_s, self.config.reference_end_s)  # w, mu
         self.scale = np.empty(0)  # (R,) robust spread of d, residual units
         self.nominal_noise = np.empty(0)  # (R,) RMS change of z in the reference stretch
         self.trips = np.empty(0)  # (R,) trips of the statistic, normalised units
         self.factors = np.empty((0, 0))  # (R, C * R): [L_1 ... L_C], L_c L_c' = S_c^-1
         self.log_det = np.empty(0)  # (C,) log det S_c
         self.seen = np.empty(0, dtype=bool)  # (C,) classes with a pattern (others never named)
-        self.magnitude_rows: dict[int, list[int]] = {}  # class -> residuals summed for its size
+        self.magnitudes = MagnitudeEstimator(
+            MagnitudeConfig(
+                self.config.warmup_s, self.config.reference_end_s, self.config.response_window_s
+            )
+        )
         self._trip_rows: list[dict] = []
 
     # -- fitting ----------------------------------------------------------------------------
@@ -270,13 +249,7 @@ class AnalyticBaseline:
         self.residual_names = ()
         self.sample_period = _sample_period(time)
         quiet = labels == 0
-        usable = quiet[:, self._reference_mask(time)].all(axis=1)  # fault-free reference
-        later = quiet & usable[:, None] & (time >= config.reference_end_s)[None, :]
-        if not later.any():
-            raise ValueError(
-                "fit needs training episodes fault-free through the reference stretch "
-                f"(to {config.reference_end_s} s) and beyond"
-            )
+        usable, later = self.level.fault_free(labels, time)
         self._fit_normalisation(residuals, time, later)
         self._fit_noise_level(residuals, time, usable)
         onsets = _onsets(train.episodes)
@@ -285,19 +258,9 @@ class AnalyticBaseline:
         self.trips = self._allocate_trips(statistic, quiet)
         detected = self._score(statistic)[acting] > 1.0
         self._fit_patterns(response, labels[acting] - 1, detected)
-        self.magnitude_rows = _magnitude_rows(names)
+        self.magnitudes.fit(train)
         self._trip_rows = self._trip_level_rows(names, deviation_end, train.episodes)
         self.residual_names = names
-
-    def _reference_mask(self, time: np.ndarray) -> np.ndarray:
-        """``(T,)`` the samples of the reference stretch."""
-        reference = (time >= self.config.warmup_s) & (time < self.config.reference_end_s)
-        if not reference.any():
-            raise ValueError(
-                f"no sample lies in the reference stretch [{self.config.warmup_s}, "
-                f"{self.config.reference_end_s}) s"
-            )
-        return reference
 
     def _steps(self, seconds: float) -> int:
         """Samples in ``seconds`` (at least one)."""
@@ -306,37 +269,12 @@ class AnalyticBaseline:
     def _fit_normalisation(
         self, residuals: np.ndarray, time: np.ndarray, later: np.ndarray
     ) -> None:
-        """Weights ``w`` (least squares of each ``later`` fault-free sample on its run's
-        reference level), then median and robust spread of ``r - w L`` over those samples."""
-        rows = np.flatnonzero(later.any(axis=1))
-        level = residuals[:, self._reference_mask(time)][rows].mean(axis=1, dtype=np.float64)
-        counts = later[rows].sum(axis=1).astype(np.float64)  # (E',)
-        sums = np.stack([residuals[e][later[e]].sum(axis=0, dtype=np.float64) for e in rows])
-        n = counts.sum()
-        mean_r = sums.sum(axis=0) / n
-        mean_level = (counts[:, None] * level).sum(axis=0) / n
-        covariance = (level * sums).sum(axis=0) / n - mean_level * mean_r
-        variance = (counts[:, None] * level**2).sum(axis=0) / n - mean_level**2
-        ratio = np.divide(covariance, variance, out=np.zeros_like(covariance), where=variance > 0)
-        self.weight = np.clip(ratio, 0.0, 1.0)
-        samples = np.concatenate(  # (R, N): a residual's samples contiguous, for the medians
-            [
-                (residuals[e][later[e]] - self.weight * level[k]).astype(np.float32).T
-                for k, e in enumerate(rows)
-            ],
-            axis=1,
-        )
-        if not np.all(np.isfinite(samples)):
-            raise ValueError("the fault-free training residuals must be finite")
-        location = np.median(samples, axis=1)
+        """The run levels' weights and locations (:class:`RunLevel`), then the robust spread of
+        the ``later`` fault-free samples of ``d``."""
+        samples = self.level.fit(residuals, time, later)
+        location = self.level.location.astype(np.float32)
         spread = 1.4826 * np.median(np.abs(samples - location[:, None]), axis=1)
-        self.location = location.astype(np.float64)
         self.scale = np.maximum(np.nan_to_num(spread), self.config.min_scale)
-
-    def _reference_bounds(self, time: np.ndarray) -> tuple[int, int]:
-        """First and end sample of the reference stretch (its samples are consecutive)."""
-        samples = np.flatnonzero(self._reference_mask(time))
-        return int(samples[0]), int(samples[-1]) + 1
 
     def _fit_noise_level(self, residuals: np.ndarray, time: np.ndarray, usable: np.ndarray) -> None:
         """The nominal noise level of ``z`` over the training runs whose reference stretch is
@@ -344,28 +282,20 @@ class AnalyticBaseline:
         self.nominal_noise = np.empty(0)
         if not self.config.noise_adaptive:
             return
-        start, stop = self._reference_bounds(time)
+        start, stop = self.level.reference_bounds(time)
         rows = np.flatnonzero(usable)
         levels = [np.empty((0, residuals.shape[2]))]
         for part in _chunks(len(rows)):
-            z = self._deviation(residuals[rows[part]], time) / self.scale.astype(np.float32)
+            z = self.level.deviation(residuals[rows[part]], time) / self.scale.astype(np.float32)
             levels.append(run_noise_level(_noise_input(z), start, stop)[:, stop - 1])
         self.nominal_noise = nominal_noise_level(np.concatenate(levels))
-
-    def _deviation(self, residuals: np.ndarray, time: np.ndarray) -> np.ndarray:
-        """``d - mu`` ``(E, T, R)`` float32, in the residuals' units (causal)."""
-        residuals = np.asarray(residuals, dtype=np.float64)
-        reference = self._reference_mask(time).astype(np.float64)
-        level = np.cumsum(residuals * reference[None, :, None], axis=1)
-        level /= np.maximum(np.cumsum(reference), 1.0)[None, :, None]
-        return (residuals - self.weight * level - self.location).astype(np.float32)
 
     def _normalised(self, deviation: np.ndarray, time: np.ndarray) -> np.ndarray:
         """``z`` from the deviation: zero in the warm-up, NaN -> ``+z_limit``, clipped."""
         limit = self.config.z_limit
         z = deviation / self.scale.astype(np.float32)
         if self.nominal_noise.size:
-            start, stop = self._reference_bounds(time)
+            start, stop = self.level.reference_bounds(time)
             ratio = noise_ratio(_noise_input(z), start, stop, self.nominal_noise)
             z /= ratio[..., None].astype(np.float32)
             z[:, start] = 0.0  # its noise is not measured yet: one more sample of warm-up
@@ -398,7 +328,7 @@ class AnalyticBaseline:
         deviation_end = np.empty((residuals.shape[0], residuals.shape[2]))
         n_response = self._steps(self.config.response_window_s)
         for part in _chunks(len(residuals)):
-            deviation = self._deviation(residuals[part], time)
+            deviation = self.level.deviation(residuals[part], time)
             z = self._normalised(deviation, time)
             statistic[part] = self._statistic(z)
             response.append(window_mean(z, n_response)[acting[part]])
@@ -563,20 +493,17 @@ class AnalyticBaseline:
             )
         return residuals, time
 
-    def _parts(
-        self, residuals: np.ndarray, time: np.ndarray
-    ) -> Iterator[tuple[slice, np.ndarray, np.ndarray]]:
-        """Per chunk of episodes: its slice, the deviation and the normalised ``z``."""
+    def _parts(self, residuals: np.ndarray, time: np.ndarray) -> Iterator[tuple[slice, np.ndarray]]:
+        """Per chunk of episodes: its slice and the normalised ``z``."""
         for part in _chunks(len(residuals)):
-            deviation = self._deviation(residuals[part], time)
-            yield part, deviation, self._normalised(deviation, time)
+            yield part, self._normalised(self.level.deviation(residuals[part], time), time)
 
     def detection_score(self, arrays: Episodes) -> np.ndarray:
         """``(E, T)`` the score of :meth:`output` alone, without naming classes (what the
         benchmark's operating point reads on the validation driving)."""
         residuals, time = self._readable(arrays)
         score = np.empty(residuals.shape[:2])
-        for part, _, z in self._parts(residuals, time):
+        for part, z in self._parts(residuals, time):
             score[part] = self._score(self._statistic(z))
         return score
 
@@ -587,34 +514,13 @@ class AnalyticBaseline:
         residuals, time = self._readable(arrays)
         shape = residuals.shape[:2]
         score, classes = np.empty(shape), np.empty(shape, dtype=np.int64)
-        magnitude = np.full(shape, np.nan)
         n_response = self._steps(self.config.response_window_s)
-        for part, deviation, z in self._parts(residuals, time):
+        for part, z in self._parts(residuals, time):
             score[part] = self._score(self._statistic(z))
-            classes[part] = named = self.name_classes(window_mean(z, n_response))
-            for c, rows in self.magnitude_rows.items():
-                size = window_mean(deviation[..., rows], n_response).sum(axis=-1)
-                magnitude[part] = np.where(named == c, size, magnitude[part])
-        return IsolatorOutput(score, classes, magnitude)
+            classes[part] = self.name_classes(window_mean(z, n_response))
+        return IsolatorOutput(score, classes, self.magnitudes.estimate(arrays, classes))
 
 
 def _noise_input(z: np.ndarray) -> np.ndarray:
     """``z`` as the noise level reads it: a failed estimate (NaN, inf) reads 0."""
     return np.nan_to_num(z, nan=0.0, posinf=0.0, neginf=0.0)
-
-
-def _magnitude_rows(names: Sequence[str]) -> dict[int, list[int]]:
-    """Per input or process class (index into ``FAULT_CLASSES``), the residuals whose summed
-    deviation is its size (classes whose residuals are missing from ``names`` get none)."""
-    rows = {}
-    for c, fault in enumerate(FAULT_CLASSES):
-        if fault.startswith("input."):
-            wanted = [f"{fault}:{VOLTAGE_ESTIMATE}"]
-        elif fault.startswith("process."):
-            modes = [m for m, merged in MERGED_MODES.items() if merged == fault] or [fault]
-            wanted = [f"{mode}:{TORQUE_ESTIMATE}" for mode in modes]
-        else:
-            continue
-        if all(name in names for name in wanted):
-            rows[c] = [list(names).index(name) for name in wanted]
-    return rows

@@ -12,8 +12,9 @@ and two :class:`~sklearn.ensemble.HistGradientBoostingClassifier` models read th
 Two models rather than one 21-class model: boosting grows one tree per class and iteration, so
 a 21-class model on every row costs about 20 times the detector, while the isolator needs only
 post-onset rows; and the isolator's classes are not blurred by the first samples after an
-onset, where a fault is not visible yet.  No magnitude is estimated (``magnitude`` is None):
-the features live in residual units, not in the fault's own.
+onset, where a fault is not visible yet.  The features live in nominal spreads, not in the
+fault's unit, so the magnitude of an input or process class named is read from its InvSim
+residuals (:mod:`classifiers.magnitude`).
 
 **Normalisation.**  Each residual is centred and scaled by its median and robust spread
 (1.4826 x MAD; the standard deviation where the MAD is 0; 1 where both are) over fault-free
@@ -83,6 +84,7 @@ from sklearn.ensemble import HistGradientBoostingClassifier
 
 from rover_fdir_env.fault_classes import FAULT_CLASSES
 
+from .magnitude import MagnitudeEstimator
 from .noise_level import noise_ratio, nominal_noise_level, run_noise_level
 from .protocol import Episodes, IsolatorOutput
 from .signatures import robust_scale
@@ -339,6 +341,7 @@ class FeatureIsolator:
         self.nominal_noise = np.empty(0)  # per kept residual, RMS change in nominal spreads
         self.detector: HistGradientBoostingClassifier | None = None
         self.isolator: HistGradientBoostingClassifier | None = None
+        self.magnitudes = MagnitudeEstimator()
 
     # -- features ---------------------------------------------------------------------------
 
@@ -543,6 +546,7 @@ class FeatureIsolator:
         self.isolator = self._fit_model(
             config.isolator_max_iter, x_isolate, y_isolate, v_isolate, w_isolate
         )
+        self.magnitudes.fit(train)
 
     # -- output -----------------------------------------------------------------------------
 
@@ -593,6 +597,12 @@ class FeatureIsolator:
         return self.score(fault, self._period_s(arrays))
 
     def output(self, arrays: Episodes) -> IsolatorOutput:
-        """Per sample, the detection :meth:`score` and the isolator's most likely class."""
-        fault, classes = self.probabilities(arrays)
-        return IsolatorOutput(self.score(fault, self._period_s(arrays)), classes.argmax(axis=-1))
+        """Per sample, the detection :meth:`score`, the isolator's most likely class and, for an
+        input or process class, its magnitude."""
+        fault, probabilities = self.probabilities(arrays)
+        classes = probabilities.argmax(axis=-1)
+        return IsolatorOutput(
+            self.score(fault, self._period_s(arrays)),
+            classes,
+            self.magnitudes.estimate(arrays, classes),
+        )

@@ -6,7 +6,9 @@
 Any class with ``name``, ``fit(train, validation)`` and ``output(arrays)`` will do
 (``classifiers.protocol.Isolator``).  This one normalises each residual by its fault-free spread,
 smooths it over the last second, scores the largest normalised deviation, and names the class
-whose mean deviation pattern (learnt from the training faults) is nearest.
+whose mean deviation pattern (learnt from the training faults) is nearest.  It reports no
+fault magnitude (``IsolatorOutput.magnitude`` is optional); ``classifiers.magnitude``'s
+``MagnitudeEstimator`` would give one from the InvSim residuals, as the built-in methods do.
 """
 
 from __future__ import annotations

@@ -12,16 +12,10 @@ import pytest
 from scipy.optimize import brentq
 from scipy.stats import binom, norm
 
-from classifiers.analytic import (
-    TORQUE_ESTIMATE,
-    VOLTAGE_ESTIMATE,
-    AnalyticBaseline,
-    AnalyticConfig,
-    cusum,
-    window_glr,
-    window_mean,
-)
+from classifiers.analytic import AnalyticBaseline, AnalyticConfig, cusum, window_glr
+from classifiers.magnitude import TORQUE_ESTIMATE, VOLTAGE_ESTIMATE
 from classifiers.protocol import Isolator, detection_score
+from classifiers.run_level import window_mean
 from classifiers.signatures import structural_signature
 from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
@@ -164,8 +158,8 @@ def test_run_offsets_are_referred_to_the_early_level() -> None:
     train = synthetic(rng, [None] * 200 + _some_faults(1), offset=biased)
     iso = AnalyticBaseline()
     iso.fit(train, train)
-    assert np.all(iso.weight[biased > 0] > 0.95)
-    assert np.median(iso.weight[biased == 0]) < 0.2
+    assert np.all(iso.level.weight[biased > 0] > 0.95)
+    assert np.median(iso.level.weight[biased == 0]) < 0.2
     # The spread is the noise's (sqrt(1 + 1/20) with the level's noise), not the offsets'.
     np.testing.assert_allclose(iso.scale[biased > 0] / SCALE[biased > 0], 1.025, rtol=0.05)
     fresh = synthetic(rng, [None] * 100, offset=biased)

@@ -12,16 +12,20 @@ import json
 import math
 import re
 
+import numpy as np
 import pytest
 
+import training.benchmark
 import training.reinforcement
 from classifiers.features import FeatureConfig
+from classifiers.protocol import IsolatorOutput
 from rover_fdir_env.envs.tasks import DiagnoseReward
-from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, NO_FAULT
+from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, FAULT_CLASSES, NO_FAULT
 from rover_fdir_env.scenarios import SamplerConfig
 from training.benchmark import (
     BenchmarkConfig,
     fault_to_noise_ratio,
+    magnitude_errors,
     read_scenarios_file,
     run_benchmark,
 )
@@ -62,6 +66,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 REWARD = DiagnoseReward(false_alarm_cost=1.7)
 ENV_REWARDS: list[DiagnoseReward] = []  # the reward of every env the RL training made
+OUTPUTS: list[IsolatorOutput] = []  # every method's output on every condition, in order
 
 
 @pytest.fixture(scope="module")
@@ -88,8 +93,13 @@ def benchmark(tmp_path_factory):
             ENV_REWARDS.append(kwargs["reward"])
             super().__init__(**kwargs)
 
+    def errors_spy(arrays, output, decided):
+        OUTPUTS.append(output)
+        return magnitude_errors(arrays, output, decided)
+
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(training.reinforcement, "RoverFDIRSB3VecEnv", EnvSpy)
+        patch.setattr(training.benchmark, "magnitude_errors", errors_spy)
         results = run_benchmark(out, config, workers=1, progress=False)
     return out, config, results
 
@@ -344,6 +354,34 @@ def test_bad_user_methods_are_refused_by_name(spec, message):
 
     with pytest.raises(ValueError, match=message):
         load_isolator(spec)
+
+
+def test_every_built_in_method_estimates_input_and_process_magnitudes(benchmark):
+    """The five built-in methods give a size wherever they name an input or process class and
+    none for a sensor class; the user's centroid method gives none at all."""
+    assert len(OUTPUTS) == len(NAMES) * len(CONDITIONS)
+    for k, output in enumerate(OUTPUTS):
+        if NAMES[k // len(CONDITIONS)] == "centroid":
+            assert output.magnitude is None
+            continue
+        sized = np.array([c.startswith(("input.", "process.")) for c in FAULT_CLASSES])
+        assert np.isfinite(output.magnitude[sized[output.fault_class]]).all()
+        assert np.isnan(output.magnitude[~sized[output.fault_class]]).all()
+
+
+def test_magnitude_errors_compare_a_side_torque_fault_with_its_two_wheels():
+    """A whole-side torque fault of 0.01 N m per wheel reads 0.02 in the side's sum: no error;
+    a fault not isolated, or of another profile, is not scored."""
+    torque = {"fault_class": "process.torque_left", "fault_mode": "process.torque_left",
+              "profile": "step", "magnitude": 0.01}  # fmt: skip
+    episodes = [torque, {**torque, "fault_mode": "process.torque_1"}, {**torque, "profile": "ramp"}]
+    arrays = dataclasses.make_dataclass("Arrays", ["episodes"])(episodes)
+    c = FAULT_CLASSES.index("process.torque_left")
+    output = IsolatorOutput(np.zeros((3, 2)), np.full((3, 2), c), np.full((3, 2), 0.02))
+    decided = np.array([["no_fault", "process.torque_left"]] * 3)
+    assert magnitude_errors(arrays, output, decided) == pytest.approx([0.0, 1.0])
+    decided[0, -1] = "input.voltage_left"
+    assert magnitude_errors(arrays, output, decided) == pytest.approx([1.0])
 
 
 def test_fault_to_noise_ratio():

@@ -105,7 +105,7 @@ def test_learns_which_residual_moved(fitted: tuple[FeatureIsolator, SyntheticEpi
     isolator, arrays = fitted
     output = isolator.output(arrays)
     assert output.score.shape == output.fault_class.shape == arrays.labels.shape
-    assert output.magnitude is None
+    assert np.isnan(output.magnitude).all()  # no InvSim residual in this suite: no size
     true = arrays.labels[:, -1]
     faulty = true > 0
     # The final class is the one whose residual moved, the score high once a fault acts.

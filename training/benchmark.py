@@ -41,6 +41,7 @@ from tqdm import tqdm
 
 from classifiers.analytic import AnalyticConfig
 from classifiers.features import FeatureConfig
+from classifiers.magnitude import class_magnitude
 from classifiers.protocol import Isolator, IsolatorOutput, detection_score
 from rover_fdir_env.envs.tasks import DiagnoseReward
 from rover_fdir_env.fault_classes import NO_FAULT
@@ -299,7 +300,8 @@ def score_method(
 
 def magnitude_errors(arrays: EpisodeArrays, output: IsolatorOutput, decided: np.ndarray) -> list:
     """Relative errors ``|estimate - true| / |true|`` of the final magnitude estimate, on the
-    step faults the method isolated and estimated."""
+    step faults the method isolated and estimated (``true``: what the estimate should read,
+    ``classifiers.magnitude.class_magnitude``)."""
     if output.magnitude is None:
         return []
     errors = []
@@ -311,7 +313,8 @@ def magnitude_errors(arrays: EpisodeArrays, output: IsolatorOutput, decided: np.
             and math.isfinite(estimate)
             and episode["magnitude"]
         ):
-            errors.append(abs(estimate - episode["magnitude"]) / abs(episode["magnitude"]))
+            true = class_magnitude(episode["fault_mode"], episode["magnitude"])
+            errors.append(abs(estimate - true) / abs(true))
     return errors
 
 

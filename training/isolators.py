@@ -8,7 +8,9 @@
 * ``rl_from_reward``: an SB3 policy that learns from the env's reward alone, no cloning.
 
 Both RL methods solve the env's default task, ``diagnose``: their per-step diagnosis is scored
-like a classifier's (``1 - P(no fault)`` and the most probable class).
+like a classifier's (``1 - P(no fault)`` and the most probable class).  Every method gives the
+magnitude of an input or process class it names from that class's InvSim residuals
+(``classifiers.magnitude``).
 
 :func:`build_isolator` makes one by name from the settings of each method
 (:class:`MethodSettings`, which ``training.benchmark.BenchmarkConfig`` satisfies); anything
@@ -25,6 +27,7 @@ import numpy as np
 
 from classifiers.analytic import AnalyticBaseline, AnalyticConfig
 from classifiers.features import FeatureConfig, FeatureIsolator
+from classifiers.magnitude import MagnitudeEstimator
 from classifiers.protocol import Episodes, Isolator, IsolatorOutput, load_isolator
 from rover_fdir_env.envs.tasks import DeclareReward, DiagnoseReward
 from rover_fdir_env.scenarios import SamplerConfig
@@ -46,6 +49,7 @@ class SupervisedIsolator:
     def __init__(self, config: SupervisedConfig, out: Path | None, progress: bool) -> None:
         self.config, self.out, self.progress = config, out, progress
         self.classifier: TrainedClassifier | None = None
+        self.magnitudes = MagnitudeEstimator()
 
     def fit(self, train: Episodes, validation: Episodes) -> None:
         log_dir = None if self.out is None else self.out / "tensorboard"
@@ -54,6 +58,7 @@ class SupervisedIsolator:
         )
         if self.out is not None:
             self.classifier.save(self.out / f"classifier-{self.config.model}.pt")
+        self.magnitudes.fit(train)
 
     def output(self, arrays: Episodes) -> IsolatorOutput:
         if self.classifier is None:
@@ -64,7 +69,10 @@ class SupervisedIsolator:
                 for start in range(0, len(arrays.residuals), OUTPUT_BATCH)
             ]
         )
-        return IsolatorOutput(1.0 - probabilities[..., 0], probabilities[..., 1:].argmax(-1))
+        classes = probabilities[..., 1:].argmax(-1)
+        return IsolatorOutput(
+            1.0 - probabilities[..., 0], classes, self.magnitudes.estimate(arrays, classes)
+        )
 
 
 class ReinforcementIsolator:
@@ -90,6 +98,7 @@ class ReinforcementIsolator:
         self.sampler, self.config, self.reward = sampler, config, reward
         self.out, self.progress, self.demonstrations = out, progress, demonstrations
         self.policy: TrainedPolicy | None = None
+        self.magnitudes = MagnitudeEstimator()
 
     def fit(self, train: Episodes, validation: Episodes) -> None:
         shown = None
@@ -103,12 +112,13 @@ class ReinforcementIsolator:
             demonstrations=shown,
             reward=self.reward,
         )
+        self.magnitudes.fit(train)
 
     def output(self, arrays: Episodes) -> IsolatorOutput:
         if self.policy is None:
             raise RuntimeError("ReinforcementIsolator.output before fit")
         score, classes = self.policy.isolator.scores(arrays.residuals)
-        return IsolatorOutput(score, classes)
+        return IsolatorOutput(score, classes, self.magnitudes.estimate(arrays, classes))
 
 
 class MethodSettings(Protocol):
