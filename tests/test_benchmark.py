@@ -139,6 +139,13 @@ def test_metrics_json_is_strict_and_complete(benchmark):
         for key in ("mean_detection_delay_s", "mean_isolation_delay_s"):
             assert values[key] is None or values[key] >= 0.0, (method, key)
         assert 0 <= values["n_visible"] <= values["n_faulty"]
+        magnitude = values["magnitude"]
+        if magnitude["n_estimated"]:
+            low, high = magnitude["within_10_percent_ci95"]
+            assert 0.0 <= low <= magnitude["within_10_percent"] <= high <= 1.0
+            assert magnitude["median_relative_error"] >= 0.0
+        else:
+            assert magnitude["within_10_percent"] is None
         if values["n_visible"]:
             low, high = values["visible_isolation_accuracy_ci95"]
             assert 0.0 <= low <= values["visible_isolation_accuracy"] <= high <= 1.0

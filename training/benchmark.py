@@ -318,10 +318,19 @@ def magnitude_errors(arrays: EpisodeArrays, output: IsolatorOutput, decided: np.
     return errors
 
 
+MAGNITUDE_TOLERANCE = 0.1
+"""Relative error within which a magnitude estimate counts as right (``within_10_percent``)."""
+
+
 def _magnitude_summary(errors: list) -> dict[str, Any]:
+    """How many step faults were isolated and estimated, the median relative error, and the
+    share within ``MAGNITUDE_TOLERANCE`` with its Wilson interval."""
+    within, interval = share_with_interval([e <= MAGNITUDE_TOLERANCE for e in errors])
     return {
         "n_estimated": len(errors),
         "median_relative_error": float(np.median(errors)) if errors else None,
+        "within_10_percent": within,
+        "within_10_percent_ci95": interval,
     }
 
 

@@ -434,9 +434,12 @@ def write_report(out: Path, results: dict, tests: dict, methods: dict) -> Path:
         + " |"
     )
     lines.append(
-        "| magnitude: median relative error (step faults isolated) | "
+        "| magnitude of the input and process steps isolated: median relative error; share "
+        "within 10 % | "
         + " | ".join(
             _fmt(results["methods"][m]["magnitude"]["median_relative_error"])
+            + "; "
+            + _with_interval(results["methods"][m]["magnitude"], "within_10_percent")
             + f" (n={results['methods'][m]['magnitude']['n_estimated']})"
             for m in names
         )
