@@ -8,6 +8,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .cold_start import compile_closed_loop
 from .disturbances import Disturbance
 from .faults import Fault
 from .guidance import DEFAULT_PATH
@@ -126,6 +127,7 @@ class DiagnosedRover:
     """
 
     def __init__(self, scenarios: Sequence[Scenario], suite_config: SuiteConfig) -> None:
+        compile_closed_loop(advance_diagnosed)  # a cold start on two cores
         scenarios = list(scenarios)
         self.rovers = RoverBatch(scenarios, dt=suite_config.dt)
         self.suite = ResidualSuite(suite_config, n_envs=len(scenarios))
