@@ -109,12 +109,17 @@ class NormalStreams:
     envs whose block has run out cost a Python-level draw: drawing ``(10, 16)`` from each of
     1024 generators took 5.7 ms, about half the kernel time of a 0.1 s step of those envs.
     The blocks of all envs together take at most ``max_bytes`` (more only while one call asks
-    for more steps than a block holds).
+    for more steps than a block holds), and each holds at most ``max_rows`` rows: a few envs
+    would otherwise each draw a block of 32 MB, and a restart drops what was drawn ahead (with
+    no cap, a single noisy 30 s ``simulate()`` spent 55 of its 66 ms drawing 262,144 rows for
+    the 3,000 it read).
     """
 
-    def __init__(self, n_envs: int, width: int, max_bytes: int = 32 * 2**20) -> None:
+    def __init__(
+        self, n_envs: int, width: int, max_bytes: int = 32 * 2**20, max_rows: int = 1024
+    ) -> None:
         self.width = width
-        block = max(1, max_bytes // (n_envs * width * 8))
+        block = max(1, min(max_rows, max_bytes // (n_envs * width * 8)))
         self._generators: list[np.random.Generator | None] = [None] * n_envs
         self._blocks = np.empty((n_envs, block, width))
         self._next = np.zeros(n_envs, dtype=np.int64)  # first unread row of each env's block

@@ -128,10 +128,15 @@ def test_diagnosed_rover_reuses_its_step_buffers() -> None:
     assert batch.advance(3).inputs.shape == (2, 3, 2)
 
 
-def test_noise_streams_give_what_each_generator_gives_directly() -> None:
+@pytest.mark.parametrize(
+    "limits",
+    [{"max_bytes": 3 * 4 * 16 * 8}, {"max_rows": 4}],  # 4 rows a block, by either bound
+)
+def test_noise_streams_give_what_each_generator_gives_directly(limits) -> None:
     """Blocks drawn ahead (small here, so calls top them up, outgrow them and restart envs)
     hand out each env's standard normals in the order its own generator gives them."""
-    streams = NormalStreams(3, 16, max_bytes=3 * 4 * 16 * 8)  # 4 rows a block
+    streams = NormalStreams(3, 16, **limits)
+    assert streams.nbytes == 3 * 4 * 16 * 8
     direct = {}
     for env in range(3):
         streams.restart(env, np.random.default_rng(env))
@@ -145,6 +150,13 @@ def test_noise_streams_give_what_each_generator_gives_directly() -> None:
         if n_steps == 7:  # a restarted env reads its new generator from its first number
             streams.restart(2, np.random.default_rng(99))
             direct[2] = np.random.default_rng(99)
+
+
+def test_a_few_envs_draw_small_noise_blocks() -> None:
+    """One env's block is 1,024 rows (128 kB), not the batch budget of 32 MB: 1,024 single
+    envs (a ``SyncVectorEnv``) would otherwise draw 32 GB."""
+    assert NormalStreams(1, 16).nbytes == 1024 * 16 * 8
+    assert NormalStreams(4096, 16).nbytes <= 32 * 2**20
 
 
 def test_simulate_means_equals_every_step_runs_averaged() -> None:
