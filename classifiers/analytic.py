@@ -67,12 +67,10 @@ from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from .magnitude import MagnitudeConfig, MagnitudeEstimator
 from .noise_level import noise_ratio, nominal_noise_level, run_noise_level
 from .protocol import Episodes, IsolatorOutput
-from .run_level import RunLevel, window_mean, window_sum
+from .run_level import CHUNK, RunLevel, sample_period, window_mean, window_sum
 from .signatures import structural_signature
 
 STATISTICS = ("cusum", "window")
-CHUNK = 256
-"""Episodes evaluated at once (bounds the memory of ``fit`` and ``output``)."""
 PATTERN_ROWS = 8192
 """Response vectors whose class likelihoods are evaluated at once (bounds memory)."""
 MAX_EXCEEDANCE = 0.05
@@ -193,13 +191,6 @@ def _chunks(n: int) -> list[slice]:
     return [slice(start, min(start + CHUNK, n)) for start in range(0, n, CHUNK)]
 
 
-def _sample_period(time: np.ndarray) -> float:
-    """The grid's sample period [s]."""
-    if time.ndim != 1 or len(time) < 2 or not np.all(np.diff(time) > 0):
-        raise ValueError("time must be an increasing (T,) grid of at least two samples")
-    return float(np.median(np.diff(time)))
-
-
 def _onsets(episodes: list[dict]) -> np.ndarray:
     """``(E,)`` fault onsets [s], inf for a fault-free episode."""
     return np.array([e["onset"] if e["fault_class"] != NO_FAULT else np.inf for e in episodes])
@@ -247,7 +238,7 @@ class AnalyticBaseline:
             raise ValueError("train.residual_names must name every residual column")
         time = np.asarray(train.time, dtype=np.float64)
         self.residual_names = ()
-        self.sample_period = _sample_period(time)
+        self.sample_period = sample_period(time)
         quiet = labels == 0
         usable, later = self.level.fault_free(labels, time)
         self._fit_normalisation(residuals, time, later)
@@ -486,10 +477,10 @@ class AnalyticBaseline:
         if residuals.ndim != 3 or tuple(arrays.residual_names) != self.residual_names:
             raise ValueError("output needs (E, T, R) residuals named as the training ones")
         time = np.asarray(arrays.time, dtype=np.float64)
-        if not math.isclose(_sample_period(time), self.sample_period, rel_tol=1e-6):
+        if not math.isclose(sample_period(time), self.sample_period, rel_tol=1e-6):
             raise ValueError(
                 f"output needs the training's sample period {self.sample_period} s, got "
-                f"{_sample_period(time)} s"
+                f"{sample_period(time)} s"
             )
         return residuals, time
 

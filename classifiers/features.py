@@ -534,6 +534,7 @@ class FeatureIsolator:
         quiet[:, : self._warm(period_s, labels.shape[1])] = False
         if not (labels > 0).any() or not quiet.any():
             raise ValueError("the training episodes need both fault-free and faulty samples")
+        self.magnitudes.fit(train)  # first: it can refuse the set, before the costly part
         self._normalise(residuals, quiet)
         self._nominal_noise(train, labels, period_s)
         self._whiten(train, quiet, period_s)
@@ -546,7 +547,6 @@ class FeatureIsolator:
         self.isolator = self._fit_model(
             config.isolator_max_iter, x_isolate, y_isolate, v_isolate, w_isolate
         )
-        self.magnitudes.fit(train)
 
     # -- output -----------------------------------------------------------------------------
 

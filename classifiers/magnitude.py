@@ -29,15 +29,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from rover_fdir_env.fault_classes import FAULT_CLASSES, MERGED_MODES
+from rover_fdir_env.faults import PAIRED_TORQUES
 
 from .protocol import Episodes
-from .run_level import RunLevel, window_mean
+from .run_level import CHUNK, RunLevel, sample_period, window_mean, window_sum
 
 VOLTAGE_ESTIMATE = "invsim_encoder-measured"
 TORQUE_ESTIMATE = "invsim_imu-forward"
 """The residuals whose deviation is a voltage or torque fault's size (see the module docstring)."""
-CHUNK = 256
-"""Episodes per pass (bounds memory)."""
 
 
 def class_magnitude(fault_mode: str, magnitude: float) -> float:
@@ -45,8 +44,9 @@ def class_magnitude(fault_mode: str, magnitude: float) -> float:
     ``fault_mode``: the magnitude itself, but for a torque fault on a whole side
     (``process.torque_left``, ``..._right``: ``magnitude`` on each of its two wheels), which the
     side's sum reads twice."""
-    if fault_mode.startswith("process.") and fault_mode not in MERGED_MODES:
-        return 2.0 * magnitude
+    location, _, channel = fault_mode.partition(".")
+    if location == "process":
+        return len(PAIRED_TORQUES.get(channel, (channel,))) * magnitude
     return magnitude
 
 
@@ -104,6 +104,7 @@ class MagnitudeEstimator:
         self.rows: dict[int, list[int]] = {}  # class -> its residuals among ``columns``
         self.columns = np.empty(0, dtype=np.int64)  # the residuals read, into residual_names
         self.level = RunLevel(self.config.warmup_s, self.config.reference_end_s)
+        self.sample_period = 0.0  # s, the training's
 
     def fit(self, train: Episodes) -> None:
         """Find the InvSim residuals of each class and fit their run levels on the fault-free
@@ -113,15 +114,17 @@ class MagnitudeEstimator:
         self.columns = np.array(sorted({r for rows in by_name.values() for r in rows}), int)
         position = {int(r): k for k, r in enumerate(self.columns)}
         self.rows = {c: [position[r] for r in rows] for c, rows in by_name.items()}
+        time = np.asarray(train.time, dtype=np.float64)
+        self.sample_period = sample_period(time)
         if self.columns.size:
-            time = np.asarray(train.time)
             _, later = self.level.fault_free(train.labels, time)
             self.level.fit(np.asarray(train.residuals)[..., self.columns], time, later)
         self.residual_names = names
 
     def estimate(self, arrays: Episodes, classes: np.ndarray) -> np.ndarray:
         """``(E, T)`` the size of the class named at each sample (``classes``, indices into
-        ``FAULT_CLASSES``), in its own unit; NaN for a sensor class."""
+        ``FAULT_CLASSES``), in its own unit; NaN for a sensor class, and while a non-finite
+        residual (a failed InvSim estimate) is in the averaging window."""
         if tuple(arrays.residual_names) != self.residual_names or not self.residual_names:
             raise ValueError("MagnitudeEstimator.estimate needs the residuals it was fitted on")
         residuals = np.asarray(arrays.residuals)
@@ -130,15 +133,23 @@ class MagnitudeEstimator:
             raise ValueError(
                 f"classes must be (episodes, samples) = {residuals.shape[:2]}, got {classes.shape}"
             )
-        time = np.asarray(arrays.time)
-        n_response = max(1, round(self.config.response_window_s / float(np.median(np.diff(time)))))
+        time = np.asarray(arrays.time, dtype=np.float64)
+        if not math.isclose(sample_period(time), self.sample_period, rel_tol=1e-6):
+            raise ValueError(
+                f"MagnitudeEstimator.estimate needs the training's sample period "
+                f"{self.sample_period} s, got {sample_period(time)} s"
+            )
+        n_response = max(1, round(self.config.response_window_s / self.sample_period))
         size = np.full(classes.shape, np.nan)
         if not self.columns.size:
             return size
         for start in range(0, len(residuals), CHUNK):
             part = slice(start, start + CHUNK)
             deviation = self.level.deviation(residuals[part][..., self.columns], time)
+            finite = np.isfinite(deviation)
+            means = window_mean(np.where(finite, deviation, 0.0).astype(np.float32), n_response)
+            means[window_sum(~finite, n_response)[0] > 0] = np.nan
             for c, rows in self.rows.items():
-                sums = window_mean(deviation[..., rows], n_response).sum(axis=-1)
+                sums = means[..., rows].sum(axis=-1)
                 size[part] = np.where(classes[part] == c, sums, size[part])
         return size

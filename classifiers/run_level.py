@@ -20,6 +20,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+CHUNK = 256
+"""Episodes evaluated at once by the isolators that use these (bounds their memory)."""
+
+
+def sample_period(time: np.ndarray) -> float:
+    """The grid's sample period [s] (``time`` an increasing ``(T,)`` grid)."""
+    if time.ndim != 1 or len(time) < 2 or not np.all(np.diff(time) > 0):
+        raise ValueError("time must be an increasing (T,) grid of at least two samples")
+    return float(np.median(np.diff(time)))
+
 
 def window_sum(x: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Causal sums of ``x`` ``(E, T, R)`` over the last ``n`` samples along axis 1 (accumulated
@@ -102,9 +112,10 @@ class RunLevel:
         return samples
 
     def deviation(self, residuals: np.ndarray, time: np.ndarray) -> np.ndarray:
-        """``d = r - w L - mu`` ``(E, T, R)`` float32, in the residuals' units (causal)."""
+        """``d = r - w L - mu`` ``(E, T, R)`` float32, in the residuals' units (causal).  A
+        non-finite sample outside the reference stretch is non-finite in ``d`` alone."""
         residuals = np.asarray(residuals, dtype=np.float64)
-        reference = self.reference_mask(time).astype(np.float64)
-        level = np.cumsum(residuals * reference[None, :, None], axis=1)
-        level /= np.maximum(np.cumsum(reference), 1.0)[None, :, None]
+        reference = self.reference_mask(time)
+        level = np.cumsum(np.where(reference[None, :, None], residuals, 0.0), axis=1)
+        level /= np.maximum(np.cumsum(reference), 1)[None, :, None]
         return (residuals - self.weight * level - self.location).astype(np.float32)

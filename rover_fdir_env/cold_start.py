@@ -16,9 +16,15 @@ a helper took 26-27 s when called from ``simulate()`` (16 s from ``simulate_batc
 not found), which made the whole slower than one process; from two helpers every entry point
 takes the same time (``benchmarks/cold_start.py`` prints it against one process).
 
+Both helpers compile the few kernels the two halves share (the RK4 step, Genisa's mismatch);
+numba's cache index is written without a lock, which is harmless while both write the same
+entries (they do: one signature per kernel).
+
 A warm cache, or a shell already compiled in this process, skips all of it; so does
-``ROVER_FDIR_PARALLEL_COMPILE=0`` (one process, as before).  If a helper fails, this process
-compiles what it left, so the results are the same either way.
+``ROVER_FDIR_PARALLEL_COMPILE=0`` (one process, as before).  If a helper fails, or has not
+finished after ``HELPER_TIMEOUT_S``, this process compiles what it left, so the results are
+the same either way.  Each cold process starts its own helpers: processes forked from a warm
+one find the cache and start none.
 """
 
 from __future__ import annotations
@@ -40,8 +46,19 @@ from .scenarios import Scenario
 
 STEPS = 3
 """Steps each warm-up runs: enough to compile, too few to cost anything."""
+HELPER_TIMEOUT_S = 600.0
+"""How long a helper may take before it is stopped and this process compiles instead."""
 _lock = threading.Lock()
 _checked = False
+
+
+def _new_lock_in_child() -> None:
+    """A forked child gets a free lock (the parent's may have been held by another thread)."""
+    global _lock
+    _lock = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_new_lock_in_child)
 
 
 def compile_rover_kernels() -> None:
@@ -79,7 +96,12 @@ def compile_closed_loop(shell: object) -> None:
         _checked = True
         if os.environ.get("ROVER_FDIR_PARALLEL_COMPILE", "1") == "0" or not is_cold(shell):
             return
-        environment = {**os.environ, "NUMBA_CACHE_DIR": numba.config.CACHE_DIR}
+        environment = {
+            **os.environ,
+            "NUMBA_CACHE_DIR": numba.config.CACHE_DIR,
+            "PYTHONPATH": os.pathsep.join(sys.path),  # this package, wherever it was found
+            "ROVER_FDIR_PARALLEL_COMPILE": "0",
+        }
         helpers = []
         try:
             for name in ("compile_suite_kernels", "compile_rover_kernels"):
@@ -95,4 +117,8 @@ def compile_closed_loop(shell: object) -> None:
         except OSError:  # no process to spare: this one compiles everything, as before
             pass
         for helper in helpers:
-            helper.wait()
+            try:
+                helper.wait(timeout=HELPER_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                helper.kill()
+                helper.wait()

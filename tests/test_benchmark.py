@@ -378,7 +378,8 @@ def test_every_built_in_method_estimates_input_and_process_magnitudes(benchmark)
 
 def test_magnitude_errors_compare_a_side_torque_fault_with_its_two_wheels():
     """A whole-side torque fault of 0.01 N m per wheel reads 0.02 in the side's sum: no error;
-    a fault not isolated, or of another profile, is not scored."""
+    a fault not isolated, of another profile, or whose estimate is of another class than the
+    one decided, is not scored."""
     torque = {"fault_class": "process.torque_left", "fault_mode": "process.torque_left",
               "profile": "step", "magnitude": 0.01}  # fmt: skip
     episodes = [torque, {**torque, "fault_mode": "process.torque_1"}, {**torque, "profile": "ramp"}]
@@ -389,6 +390,11 @@ def test_magnitude_errors_compare_a_side_torque_fault_with_its_two_wheels():
     assert magnitude_errors(arrays, output, decided) == pytest.approx([0.0, 1.0])
     decided[0, -1] = "input.voltage_left"
     assert magnitude_errors(arrays, output, decided) == pytest.approx([1.0])
+    # a declares_once method decided the torque class, but its output now names another class
+    other = output.fault_class.copy()
+    other[1, -1] = FAULT_CLASSES.index("input.voltage_left")
+    renamed = IsolatorOutput(output.score, other, output.magnitude)
+    assert magnitude_errors(arrays, renamed, decided) == []
 
 
 def test_fault_to_noise_ratio():

@@ -146,13 +146,39 @@ def test_simulated_voltage_and_torque_steps_read_their_injected_size(simulated) 
 
 
 def test_the_features_isolator_reports_the_size_of_the_class_it_names(simulated) -> None:
-    """A learned method names the class; its output's magnitude is that class's estimate."""
+    """A learned method names the class; where it names a simulated step right, its output's
+    magnitude is the injected size to within 15 %; sensor classes get none."""
     train, test = simulated
     isolator = FeatureIsolator(FeatureConfig(detector_max_iter=20, isolator_max_iter=20))
     isolator.fit(train, test)
     output = isolator.output(test)
-    expected = isolator.magnitudes.estimate(test, output.fault_class)
-    np.testing.assert_array_equal(output.magnitude, expected)
+    named_right = 0
+    for k, episode in enumerate(test.episodes):
+        if FAULT_CLASSES[output.fault_class[k, -1]] != episode["fault_class"]:
+            continue  # fault-free, or named wrong
+        true = class_magnitude(episode["fault_mode"], episode["magnitude"])
+        assert abs(output.magnitude[k, -1] - true) < 0.15 * abs(true)
+        named_right += 1
+    assert named_right >= 10
     sensor = np.array([not FAULT_CLASSES[c].startswith(("input", "process")) for c in range(20)])
     assert np.isnan(output.magnitude[sensor[output.fault_class]]).all()
     assert np.isfinite(output.magnitude[~sensor[output.fault_class]]).all()
+
+
+def test_a_failed_estimate_blanks_only_the_windows_that_hold_it() -> None:
+    """A NaN residual (a failed InvSim step) at 20 s makes the size NaN for the 5 s whose
+    window holds it, and no longer; a test set on another time grid is refused."""
+    rng = np.random.default_rng(2)
+    train = _synthetic(rng, [None] * 20)
+    estimator = MagnitudeEstimator()
+    estimator.fit(train)
+    test = _synthetic(rng, [("input.voltage_left", 0.3)])
+    test.residuals[0, 199, 1] = np.nan  # t = 20.0 s
+    classes = np.full((1, len(TIME)), FAULT_CLASSES.index("input.voltage_left"))
+    size = estimator.estimate(test, classes)
+    blank = np.isnan(size[0])
+    np.testing.assert_array_equal(np.flatnonzero(blank), np.arange(199, 249))
+    assert size[0, -1] == pytest.approx(0.3, abs=0.012)
+    coarse = dataclasses.replace(test, residuals=test.residuals[:, ::2], time=TIME[::2])
+    with pytest.raises(ValueError, match="sample period"):
+        estimator.estimate(coarse, classes[:, ::2])

@@ -44,7 +44,7 @@ from classifiers.features import FeatureConfig
 from classifiers.magnitude import class_magnitude
 from classifiers.protocol import Isolator, IsolatorOutput, detection_score
 from rover_fdir_env.envs.tasks import DiagnoseReward
-from rover_fdir_env.fault_classes import NO_FAULT
+from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from rover_fdir_env.plumbing import json_ready, read_toml, write_json
 from rover_fdir_env.scenarios import FAULT_SCALES, SamplerConfig
 from training.datasets import (
@@ -301,7 +301,9 @@ def score_method(
 def magnitude_errors(arrays: EpisodeArrays, output: IsolatorOutput, decided: np.ndarray) -> list:
     """Relative errors ``|estimate - true| / |true|`` of the final magnitude estimate, on the
     step faults the method isolated and estimated (``true``: what the estimate should read,
-    ``classifiers.magnitude.class_magnitude``)."""
+    ``classifiers.magnitude.class_magnitude``).  The estimate is that of the class the output
+    names at the last sample, which must be the class decided (a ``declares_once`` method's
+    decision is the class it named at its alarm)."""
     if output.magnitude is None:
         return []
     errors = []
@@ -310,6 +312,7 @@ def magnitude_errors(arrays: EpisodeArrays, output: IsolatorOutput, decided: np.
         if (
             episode["profile"] == "step"
             and decided[k, -1] == episode["fault_class"]
+            and FAULT_CLASSES[output.fault_class[k, -1]] == episode["fault_class"]
             and math.isfinite(estimate)
             and episode["magnitude"]
         ):

@@ -52,13 +52,13 @@ class SupervisedIsolator:
         self.magnitudes = MagnitudeEstimator()
 
     def fit(self, train: Episodes, validation: Episodes) -> None:
+        self.magnitudes.fit(train)  # first: it can refuse the set, before the costly part
         log_dir = None if self.out is None else self.out / "tensorboard"
         self.classifier = train_classifier(
             train, validation, self.config, log_dir=log_dir, progress=self.progress
         )
         if self.out is not None:
             self.classifier.save(self.out / f"classifier-{self.config.model}.pt")
-        self.magnitudes.fit(train)
 
     def output(self, arrays: Episodes) -> IsolatorOutput:
         if self.classifier is None:
@@ -101,6 +101,7 @@ class ReinforcementIsolator:
         self.magnitudes = MagnitudeEstimator()
 
     def fit(self, train: Episodes, validation: Episodes) -> None:
+        self.magnitudes.fit(train)  # first: it can refuse the set, before the costly part
         shown = None
         if self.demonstrations > 0:
             shown = train.subset(np.arange(min(self.demonstrations, len(train.residuals))))
@@ -112,7 +113,6 @@ class ReinforcementIsolator:
             demonstrations=shown,
             reward=self.reward,
         )
-        self.magnitudes.fit(train)
 
     def output(self, arrays: Episodes) -> IsolatorOutput:
         if self.policy is None:
