@@ -142,6 +142,9 @@ def structural_signature(
             for sensor in sensors if len(sensors) > 1 else ():  # one sensor alone: no structure
                 matrix[r, modes.index(f"output.{sensor}")] = 1
             continue
+        if group == "noise":  # its sensor's own noise level: only that sensor moves it
+            matrix[r, modes.index(f"output.{variable}")] = 1
+            continue
         for eq in overdetermined_part(residual_equations(name, model, modules)):
             for fault in eq.faults:
                 matrix[r, modes.index(fault)] = 1

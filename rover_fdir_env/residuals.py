@@ -14,8 +14,12 @@ variable between two estimators, named ``<group>.<variable>:<estimate>-<referenc
   motor currents);
 * between every pair of modules, their inputs, process variables and those states;
 * ``output.<channel>:measured-redundant`` for the channels of
-  :data:`~rover_fdir_env.redundancy.REDUNDANT_CHANNELS` (appended last, so the paper's residuals
-  keep their positions).
+  :data:`~rover_fdir_env.redundancy.REDUNDANT_CHANNELS` (appended after the model-based ones, so
+  the paper's residuals keep their positions);
+* ``noise.<channel>:measured-early`` for the channels of
+  :data:`~rover_fdir_env.sensor_noise_level.NOISE_CHANNELS` when ``SuiteConfig.noise_levels``
+  is on (last): the sensor's running noise level against its level early in the episode, which a
+  frozen sensor loses (:mod:`~rover_fdir_env.sensor_noise_level`).
 
 Comparisons that are identically zero (the forward model's input is the measured one) or mere
 sums of others (module-minus-forward outputs) are left out.
@@ -44,7 +48,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from . import identification, nominal_fit, redundancy
+from . import identification, nominal_fit, redundancy, sensor_noise_level
 from .filters import second_order_step_row, state_variable_filter
 from .identification import apply_coefficients_row, identification_step_row
 from .integrators import RK4_SCRATCH_ROWS, rk4_step_row
@@ -73,6 +77,7 @@ from .model import (
 )
 from .parameters import RoverParameters
 from .redundancy import redundant_estimates_row
+from .sensor_noise_level import noise_levels_row
 from .timing import KERNEL_STEP, steps_in
 
 MEASURED, FORWARD = 0, 1
@@ -125,6 +130,7 @@ def residual_unit(name: str) -> str:
 
 DERIVATIVE_SOURCES = ("exact", "filter")
 FILTERED_MEASUREMENTS = ("measured_derivative_filtered", "measured_redundancy_filtered")
+NOISE_LEVELS = ("measured_noise_level", "early_noise_level")
 N_FILTERED = N_OUTPUTS + len(INPUT_NAMES)  # derivative filter: every output and both voltages
 
 
@@ -152,6 +158,9 @@ class SuiteConfig:
       ``redundant`` estimator's pose residuals take their place.
     * ``redundancy_bandwidth`` [rad/s]: the order-3 filter of the ``redundant`` estimator and of
       the identification.
+    * ``noise_levels``: add the ``noise.<channel>:measured-early`` residuals, each sensor's noise
+      level now against early in the episode (:mod:`~rover_fdir_env.sensor_noise_level`): a
+      stuck sensor loses its noise, whatever value it froze at.  Only noisy sensors have a level.
     * ``newton.input_bound``: InvSim's voltage bound.
     * ``fit_nominal``: every model-based residual has its nominal behaviour fitted per run on the
       operating point (speed, turn, their rates, heading) from data at least ``fit_delay`` [s]
@@ -162,7 +171,8 @@ class SuiteConfig:
       Needs ``derivatives="filter"``.
 
     Defaults for noisy runs (:meth:`for_measurements`): the filter, like with like, motor
-    identification, no open-loop pose, InvSim bounded to the supply and the nominal fit.
+    identification, no open-loop pose, InvSim bounded to the supply, the nominal fit and the
+    noise levels.
     """
 
     modules: tuple[InvSimModule, ...] = (IMU_MODULE, ENCODER_MODULE)
@@ -175,6 +185,7 @@ class SuiteConfig:
     identification_time: float = 1.0  # s
     open_loop_pose: bool = True
     redundancy_bandwidth: float = 10.0  # rad/s
+    noise_levels: bool = False
     fit_nominal: bool = False
     fit_delay: float = 2.5  # s
     fit_block: float = 0.5  # s
@@ -211,8 +222,9 @@ class SuiteConfig:
 
         Exact sensors: exact derivatives, the paper's suite unchanged.  Noisy sensors: the
         derivative filter, like-with-like comparisons, motor identification, no open-loop pose
-        comparisons, InvSim bounded to the supply limit and the nominal fit, the settings the
-        robust-residuals measurements (``benchmarks/residual_robustness.py``) were made with.
+        comparisons, InvSim bounded to the supply limit, the nominal fit and the noise levels,
+        the settings the robust-residuals measurements (``benchmarks/residual_robustness.py``)
+        were made with.
         """
         parameters = parameters or RoverParameters()
         if not noisy:
@@ -224,6 +236,7 @@ class SuiteConfig:
             identify_motors=True,
             open_loop_pose=False,
             newton=replace(NewtonSettings(), input_bound=parameters.voltage_limit),
+            noise_levels=True,
             fit_nominal=True,
         )
 
@@ -236,8 +249,13 @@ class SuiteConfig:
     def record_names(self) -> tuple[str, ...]:
         """The rows a recorded run holds: the estimators, then the measurement through each
         filter (the references that residual names call ``measured`` when they compare like with
-        like, see :func:`residual_table`)."""
-        return self.estimator_names + FILTERED_MEASUREMENTS
+        like, see :func:`residual_table`), then the noise levels (running and early) when
+        ``noise_levels``."""
+        return (
+            self.estimator_names
+            + FILTERED_MEASUREMENTS
+            + (NOISE_LEVELS if self.noise_levels else ())
+        )
 
 
 def residual_table(config: SuiteConfig) -> tuple[tuple[str, ...], np.ndarray]:
@@ -246,18 +264,19 @@ def residual_table(config: SuiteConfig) -> tuple[tuple[str, ...], np.ndarray]:
     Rows index :attr:`SuiteConfig.record_names`.  A reference may be one of the two rows past the
     named estimators, the measurement through the derivative filter (InvSim's comparisons when
     ``compare_filtered``) or through the redundancy filter (the ``redundant`` estimator's); the
-    residual's name calls both ``measured``.
+    residual's name calls both ``measured``; of the noise levels, the running one is ``measured``
+    and the other ``early``.
     """
-    estimators = config.record_names
     n_modules = len(config.modules)
     modules = range(2, 2 + n_modules)
     redundant = 2 + n_modules
     derivative_filtered, redundancy_filtered = redundant + 1, redundant + 2
+    running_noise, early_noise = redundant + 3, redundant + 4
     module_reference = derivative_filtered if config.compare_filtered else MEASURED
     rows: list[tuple[str, int, int, int]] = []
+    names = config.estimator_names + ("measured",) * 3 + ("early",)  # as residual names say
 
     def add(group: str, variable: str, estimate: int, reference: int) -> None:
-        names = estimators[: len(config.estimator_names)] + ("measured",) * 2
         name = f"{group}.{variable}:{names[estimate]}-{names[reference]}"
         rows.append((name, estimate, reference, VARIABLE_NAMES.index(variable)))
 
@@ -289,6 +308,8 @@ def residual_table(config: SuiteConfig) -> tuple[tuple[str, ...], np.ndarray]:
     for channel in redundancy.REDUNDANT_CHANNELS:
         filtered = channel in redundancy.FILTERED_CHANNELS
         add("output", channel, redundancy_filtered if filtered else MEASURED, redundant)
+    for channel in sensor_noise_level.NOISE_CHANNELS if config.noise_levels else ():
+        add("noise", channel, running_noise, early_noise)
     names = tuple(r[0] for r in rows)
     table = np.array([r[1:] for r in rows], dtype=np.int64)
     return names, table
@@ -345,6 +366,7 @@ def advance_suite_env(
     module_jacobians,
     filter_states,
     redundancy_states,
+    noise_level_states,
     identified,
     identification_covariances,
     identification_filters,
@@ -362,6 +384,8 @@ def advance_suite_env(
     redundancy_transition,
     redundancy_input_gain,
     redundancy_gains,
+    noise_decay,
+    noise_reference_steps,
     use_filter,
     identification_steps,
     fit_start_steps,
@@ -382,14 +406,16 @@ def advance_suite_env(
     is the number of steps from the episode's start that identify the motors (0: none);
     ``parameters`` rows get the identified values.  The first ``fit_rows`` residuals are
     regressed on the operating point (0: none; :mod:`~rover_fdir_env.nominal_fit`), in blocks of
-    ``fit_block_steps`` from step ``fit_start_steps`` on.
+    ``fit_block_steps`` from step ``fit_start_steps`` on.  ``noise_level_states`` ``(N, 0, ...)``
+    turns the noise levels off (:mod:`~rover_fdir_env.sensor_noise_level`).
     """
     n_steps = inputs.shape[1]
     n_modules = modules.shape[0]
-    n_estimators = 3 + n_modules
     redundant = 2 + n_modules
     derivative_filtered = redundant + 1
     redundancy_filtered = redundant + 2
+    running_noise, early_noise = redundant + 3, redundant + 4
+    watch_noise = noise_level_states.shape[1] > 0
     record = estimates_out.shape[1] > 0
     block = n_steps // max(residuals_out.shape[1], 1)  # steps averaged into a residual row
     env_parameters = parameters[env]
@@ -400,6 +426,7 @@ def advance_suite_env(
     jacobians = module_jacobians[env]
     filter_state = filter_states[env]
     redundancy_state = redundancy_states[env]
+    noise_state = noise_level_states[env]
     coefficients = identified[env]
     covariance = identification_covariances[env]
     identification_filter = identification_filters[env]
@@ -468,6 +495,16 @@ def advance_suite_env(
             values[redundant],
             values[redundancy_filtered],
         )
+        if watch_noise:
+            noise_levels_row(
+                noise_state,
+                measured,
+                steps,
+                noise_decay,
+                noise_reference_steps,
+                values[running_noise],
+                values[early_noise],
+            )
         if steps < identification_steps:
             identification_step_row(
                 identification_filter,
@@ -581,7 +618,7 @@ def advance_suite_env(
                 pending, gram, cross, factor, fit_record, fit_weights, closed, fit_block_steps
             )
         if record:
-            for estimator in range(n_estimators + 2):
+            for estimator in range(values.shape[0]):
                 for variable in range(N_VARIABLES):
                     estimates_out[env, step, estimator, variable] = values[estimator, variable]
     steps_taken[env] = steps
@@ -670,16 +707,22 @@ class ResidualSuite:
         self.module_jacobians = np.full((n, m, 2, 2), np.nan)  # NaN: compute at the next step
         self.filter_states = np.zeros((n, N_FILTERED, 2))
         self.redundancy_states = np.zeros((n, redundancy.N_ROWS, 3))
+        watched = len(sensor_noise_level.NOISE_CHANNELS) if self.config.noise_levels else 0
+        self.noise_level_states = np.zeros((n, watched, sensor_noise_level.N_FIELDS))
+        self._noise_constants = (
+            self.config.dt / sensor_noise_level.NOISE_TIME_CONSTANT,
+            steps_in(sensor_noise_level.REFERENCE_TIME, self.config.dt),
+        )
         shape = (n, identification.N_COEFFICIENTS)
         self.identified_coefficients = np.zeros(shape)  # (a0, a1, a2) per env
         self.identification_covariances = np.zeros(shape + (identification.N_COEFFICIENTS,))
         self.identification_filters = np.zeros((n, identification.N_FILTER_ROWS, 3))
         # The nominal fit (a single unused slot when off): the first ``fit_rows`` residuals, the
-        # model-based ones, are regressed; the redundant estimator's come last (residual_table).
+        # model-based ones, are regressed; the model-free ones (the redundant estimator's and the
+        # noise levels) come after them (residual_table).
+        model_free = (self.estimator_names.index("redundant"), len(self.estimator_names) + 3)
         self._fit_rows = (
-            int(np.sum(table[:, 1] != self.estimator_names.index("redundant")))
-            if self.config.fit_nominal
-            else 0
+            int(np.sum(~np.isin(table[:, 1], model_free))) if self.config.fit_nominal else 0
         )
         self._fit_start_steps = steps_in(self.config.identification_time, self.config.dt)
         self._fit_block_steps = max(1, steps_in(self.config.fit_block, self.config.dt))
@@ -750,6 +793,9 @@ class ResidualSuite:
         redundant_states = self.redundancy_states[envs]
         redundancy.reset_redundancy(redundant_states, initial_outputs)
         self.redundancy_states[envs] = redundant_states
+        noise_states = self.noise_level_states[envs]
+        sensor_noise_level.reset_noise_levels(noise_states, initial_outputs)
+        self.noise_level_states[envs] = noise_states
         for env in envs:
             identification.reset_identification_row(
                 self.parameters[env],
@@ -840,6 +886,7 @@ class ResidualSuite:
             self.module_jacobians,
             self.filter_states,
             self.redundancy_states,
+            self.noise_level_states,
             self.identified_coefficients,
             self.identification_covariances,
             self.identification_filters,
@@ -854,6 +901,7 @@ class ResidualSuite:
             self._settings,
             *self._derivative_filter,
             *self._redundancy_constants,
+            *self._noise_constants,
             use_filter,
             self._identification_steps,
             self._fit_start_steps,

@@ -83,12 +83,13 @@ def test_streaming_fit_equals_a_batch_least_squares_fit():
         suite = ResidualSuite(config)
         suite.reset(initial_states, initial_outputs)
         residuals[name] = suite.advance(measured.inputs, measured.outputs).residuals[0]
-    rows = sum(not n.endswith("-redundant") for n in suite.names)  # redundant residuals last
-    assert all(n.endswith("-redundant") for n in suite.names[rows:])
+    model_free = ("-redundant", "-early")  # the redundant estimator's and the noise levels
+    rows = sum(not n.endswith(model_free) for n in suite.names)  # model-free residuals last
+    assert all(n.endswith(model_free) for n in suite.names[rows:])
     phi = _operating_point(measured.outputs[0], initial_outputs[0], FITTED)
     expected = _batch_fit(residuals["raw"][:, :rows], phi, FITTED)
     np.testing.assert_allclose(residuals["fitted"][:, :rows], expected, rtol=1e-7, atol=1e-10)
-    # Zeros until 1 s + 2.5 s delay + 2 blocks, then the fit; redundant residuals untouched.
+    # Zeros until 1 s + 2.5 s delay + 2 blocks, then the fit; model-free residuals untouched.
     ready = steps_in(4.5) + 1
     assert not residuals["fitted"][: ready - 1, :rows].any()
     assert np.abs(residuals["fitted"][ready:, :rows]).max() > 0.0

@@ -1,0 +1,91 @@
+"""Each sensor's own noise level, watched: a frozen sensor loses its noise.
+
+Why.  A ``stuck`` sensor holds the value it read at onset.  On a channel that hovers near a
+constant (the body accelerations on a straight, the yaw rate between turns) that value is within
+the noise of the truth, so every residual that compares *values* sees nothing: under the
+benchmark's training conditions 4 of 11 stuck ``accel_x`` faults and 3 of 8 stuck ``accel_y``
+faults were buried (``../shared/tools/buried_faults.py``, 1,024 faults).  What a frozen reading
+does lose at once is its noise.  A live MEMS accelerometer or a motion-capture marker is never
+exactly still from one sample to the next.
+
+What.  For each channel of :data:`NOISE_CHANNELS`, the third difference of the measurement
+``d_k = y_k - 3 y_{k-1} + 3 y_{k-2} - y_{k-3}`` removes a smooth signal (a rover's jerk over three
+10 ms steps is micrometres and millimetres per second squared, far below the noise) and keeps
+white noise ``sigma`` at variance ``20 sigma^2``.  So ``d_k^2 / 20`` estimates the noise variance
+at every sample.  Two averages of it are kept:
+
+* the *running* level, an exponential mean with time constant :data:`NOISE_TIME_CONSTANT` (an
+  expanding mean over its first samples, so it starts unbiased);
+* the *early* level, the plain mean over the first :data:`REFERENCE_TIME` of the episode, then
+  frozen: the stretch every sampled episode keeps fault-free (``scenarios.MIN_FAULT_FREE_START``).
+
+The residual ``noise.<channel>:measured-early`` is the square root of the first minus the square
+root of the second, in the channel's unit: about 0 on a healthy sensor, ``-sigma`` on a frozen
+one (within a time constant), ``+g sigma`` on a gain change ``g`` (the noise is scaled too), and a
+short positive spike at a jump.  It uses no model parameter, so mismatch and loads do not move it.
+
+Channels.  Those the sampler freezes (``scenarios.VALUE_FAULT_EXCLUSIONS`` lists the others) and
+whose realistic noise is continuous.  The encoders are left out: their only noise is the 0.052
+rad/s quantum, so at a steady speed a healthy encoder can read the same count for many samples
+and look frozen; their twin makes a stuck encoder plain anyway (``redundancy``).
+
+Until the first difference (three steps) and for a non-finite sample, the levels hold their
+value (both start at 0, so the residual reads 0, not NaN).
+"""
+
+from __future__ import annotations
+
+import math
+
+from .jit import kernel
+from .model import OUTPUT_NAMES
+
+NOISE_CHANNELS = ("position_x", "position_y", "yaw", "accel_x", "accel_y", "gyro_z")
+"""Outputs whose noise level the suite watches (``noise.<channel>:measured-early``)."""
+NOISE_OUTPUTS = tuple(OUTPUT_NAMES.index(c) for c in NOISE_CHANNELS)
+NOISE_TIME_CONSTANT = 0.5  # s, the running level's memory
+REFERENCE_TIME = 1.0  # s, the early level's stretch (scenarios.MIN_FAULT_FREE_START)
+WHITE_NOISE_GAIN = 20.0  # variance of a third difference of unit white noise: 1 + 9 + 9 + 1
+
+# Columns of a channel's row of the per-env state array ``(len(NOISE_CHANNELS), N_FIELDS)``.
+LAST, BEFORE_LAST, THIRD_LAST, RUNNING, EARLY_SUM, EARLY_COUNT, N_FIELDS = range(7)
+
+
+@kernel
+def noise_levels_row(states, measured, steps, decay, reference_steps, running, early) -> None:
+    """Advance one rover's noise levels by the sample ``measured`` (its ``steps``-th, from 0).
+
+    ``decay`` is ``dt / NOISE_TIME_CONSTANT`` and ``reference_steps`` the number of steps in
+    ``REFERENCE_TIME``.  ``running`` and ``early`` get each channel's two levels (standard
+    deviations, in the channel's unit) at the channel's output index.  The reset seeded the
+    history with the reading at rest, so the first third difference is the one of sample 2.
+    """
+    n_differences = steps - 1  # the reset seeds three samples; the first difference is at 2
+    for row in range(states.shape[0]):
+        output = NOISE_OUTPUTS[row]
+        state = states[row]
+        sample = measured[output]
+        difference = sample - 3.0 * state[LAST] + 3.0 * state[BEFORE_LAST] - state[THIRD_LAST]
+        variance = difference * difference / WHITE_NOISE_GAIN
+        if n_differences >= 1 and math.isfinite(variance):
+            weight = max(decay, 1.0 / n_differences)
+            state[RUNNING] += weight * (variance - state[RUNNING])
+            if steps < reference_steps:
+                state[EARLY_SUM] += variance
+                state[EARLY_COUNT] += 1.0
+        if math.isfinite(sample):
+            state[THIRD_LAST] = state[BEFORE_LAST]
+            state[BEFORE_LAST] = state[LAST]
+            state[LAST] = sample
+        running[output] = math.sqrt(state[RUNNING])
+        counted = state[EARLY_COUNT]
+        early[output] = math.sqrt(state[EARLY_SUM] / counted) if counted > 0.0 else 0.0
+
+
+def reset_noise_levels(states, initial_outputs) -> None:
+    """Start ``(N, len(NOISE_CHANNELS), N_FIELDS)`` states for rovers reading ``(N, 16)``."""
+    states[:] = 0.0
+    for row in range(states.shape[1]):  # none when the suite watches no noise
+        output = NOISE_OUTPUTS[row]
+        for column in (LAST, BEFORE_LAST, THIRD_LAST):
+            states[:, row, column] = initial_outputs[:, output]
