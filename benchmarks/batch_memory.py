@@ -42,7 +42,9 @@ def main() -> None:
     rover = DiagnosedRover(scenarios, SuiteConfig.for_measurements(True))
     built = time.perf_counter()
     after_build = peak_gib()
-    measured, result = rover.advance(DECISION_STEPS, mean_block=DECISION_STEPS)  # as the env
+    measured, result = rover.advance(
+        DECISION_STEPS, mean_block=DECISION_STEPS, every_state=False
+    )  # as the env
     stepped = time.perf_counter()
     assert np.isfinite(result.residuals).all()
     state_bytes = (

@@ -362,7 +362,9 @@ def batch_bytes(n_envs: int, decision_steps: int = 10) -> tuple[float, float]:
         for a in vars(part).values()
         if isinstance(a, np.ndarray)
     )
-    measured, result = rover.advance(decision_steps, mean_block=decision_steps)  # as the env
+    measured, result = rover.advance(
+        decision_steps, mean_block=decision_steps, every_state=False
+    )  # as the env
     returned = sum(a.nbytes for a in vars(measured).values()) + sum(
         a.nbytes for a in vars(result).values() if isinstance(a, np.ndarray)
     )

@@ -137,13 +137,28 @@ class NormalStreams:
 
     def draw(self, n_steps: int, envs: np.ndarray) -> np.ndarray:
         """The next ``n_steps`` rows of each env in ``envs``: ``(len(envs), n_steps, width)``."""
+        first = self._make_room(n_steps, envs)
+        self._next[envs] += n_steps
+        return self._blocks[envs[:, None], first[:, None] + np.arange(n_steps)]
+
+    def reserve(self, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """The next ``n_steps`` rows of every env, without copying them: ``(blocks, first)``,
+        env ``e``'s rows being ``blocks[e, first[e] : first[e] + n_steps]``.  The same numbers
+        as :meth:`draw`; the arrays are valid until the next call.  A vector env's 0.1 s step
+        of 100,000 envs would otherwise copy 0.13 GiB of them."""
+        envs = np.arange(len(self._generators))
+        first = self._make_room(n_steps, envs)
+        self._next += n_steps
+        return self._blocks, first
+
+    def _make_room(self, n_steps: int, envs: np.ndarray) -> np.ndarray:
+        """Top up the blocks of ``envs`` that hold fewer than ``n_steps`` unread rows; returns
+        the first unread row of each."""
         if n_steps > self._blocks.shape[1]:
             self._grow(n_steps)
         for env in envs[self._next[envs] + n_steps > self._end[envs]]:
             self._top_up(env)
-        rows = self._next[envs][:, None] + np.arange(n_steps)
-        self._next[envs] += n_steps
-        return self._blocks[envs[:, None], rows]
+        return self._next[envs].copy()
 
     def _top_up(self, env: int) -> None:
         """Move env ``env``'s unread rows to the front and fill the rest of its block."""

@@ -461,8 +461,9 @@ def advance_suite_env(
         side_voltage[1] = inputs[env, step, 1]
         for channel in range(N_OUTPUTS):
             measured[channel] = outputs[env, step, channel]
-            measured_rate[channel] = rates[env, step, channel]
             values[MEASURED, channel] = measured[channel]
+            if not use_filter:  # the filter estimates rates: then ``rates`` may be one row
+                measured_rate[channel] = rates[env, step, channel]
         values[MEASURED, FIRST_INPUT_VARIABLE] = side_voltage[0]
         values[MEASURED, FIRST_INPUT_VARIABLE + 1] = side_voltage[1]
         # Forward model driven by the measured inputs.
@@ -862,6 +863,8 @@ class ResidualSuite:
                 )
             rates = np.zeros_like(outputs)
         rates = np.ascontiguousarray(rates, dtype=np.float64)
+        if not use_filter and rates.shape != outputs.shape:
+            raise ValueError(f"rates must be shaped as outputs, {outputs.shape}; got {rates.shape}")
         if out is None:
             out = self.output_buffers(k, record_estimates)
         elif (

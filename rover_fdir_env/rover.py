@@ -158,7 +158,8 @@ def advance_rover_env(
     noise_std,
     noise_bias,
     quantum,
-    noise_draws,
+    noise_blocks,
+    noise_first,
     dt,
     inputs_out,
     outputs_out,
@@ -167,13 +168,16 @@ def advance_rover_env(
 ):
     """Advance rover ``env`` by ``inputs_out.shape[1]`` steps, writing what each step emits.
 
-    ``workspace`` is ``(ROVER_WORK_ROWS, 20)`` scratch.  ``noise_draws`` is ``(N, K, 16)``
-    standard normals, or ``(N, K, 0)`` for exact sensors.  ``step_index``, ``states``,
+    ``workspace`` is ``(ROVER_WORK_ROWS, 20)`` scratch.  Step ``k`` reads the standard normals
+    ``noise_blocks[env, noise_first[env] + k]`` (``NormalStreams.reserve``); ``noise_blocks`` is
+    ``(N, 0, 0)`` for exact sensors.  ``rates_out`` and ``true_states_out``
+    may hold fewer rows than steps: step ``k`` goes to row ``k`` modulo their length, so one row
+    keeps the last step's (:meth:`RoverBatch.measurement_buffers`).  ``step_index``, ``states``,
     ``measured_outputs``, ``controller_states`` and ``held`` are updated in place so the next
     call carries on.
     """
     n_steps = inputs_out.shape[1]
-    noisy = noise_draws.shape[2] > 0
+    noisy = noise_blocks.shape[2] > 0
     state = states[env]
     measured = measured_outputs[env]
     control = controller_states[env]
@@ -223,7 +227,7 @@ def advance_rover_env(
         step_index[env] += 1
         time = step_index[env] * dt
         for channel in range(draw.shape[0]):
-            draw[channel] = noise_draws[env, step, channel]
+            draw[channel] = noise_blocks[env, noise_first[env] + step, channel]
         # The readings and the exact output rates of the true system at t_{k+1} (one body force
         # serves both; measure_row is the same without the rates).
         torque_fault_row(env_faults, time, torque_gain, torque_offset)
@@ -238,11 +242,13 @@ def advance_rover_env(
         apply_fault_rates_row(env_faults, time, rates, 0)
         inputs_out[env, step, 0] = command[0]
         inputs_out[env, step, 1] = command[1]
+        rate_row = step % rates_out.shape[1]
+        state_row = step % true_states_out.shape[1]
         for channel in range(N_OUTPUTS):
             outputs_out[env, step, channel] = measured[channel]
-            rates_out[env, step, channel] = rates[channel]
+            rates_out[env, rate_row, channel] = rates[channel]
         for index in range(N_STATES):
-            true_states_out[env, step, index] = state[index]
+            true_states_out[env, state_row, index] = state[index]
 
 
 # Rows of a rover's workspace, each N_STATES wide.
@@ -271,7 +277,9 @@ def advance_rovers(first_env, stop_env, *arrays):
 
 @dataclass
 class Measurements:
-    """What ``K`` steps of ``N`` rovers emitted; arrays are ``(N, K, ...)``."""
+    """What ``K`` steps of ``N`` rovers emitted; arrays are ``(N, K, ...)``, except that
+    ``rates`` and ``true_states`` hold only the last step (``(N, 1, ...)``) where the buffers were
+    asked for so (:meth:`RoverBatch.measurement_buffers`)."""
 
     inputs: np.ndarray  # commanded (measured) side voltages u_k [V]
     outputs: np.ndarray  # sensor readings y_{k+1}
@@ -404,14 +412,21 @@ class RoverBatch:
             self.quantum[env] = scenario.noise.quantum_vector()
         self.noisy = not all(s.noise.is_silent for s in self.scenarios)
 
-    def measurement_buffers(self, n_steps: int) -> Measurements:
-        """Fresh arrays for what ``n_steps`` steps of this batch emit."""
+    def measurement_buffers(
+        self, n_steps: int, every_rate: bool = True, every_state: bool = True
+    ) -> Measurements:
+        """Fresh arrays for what ``n_steps`` steps of this batch emit.
+
+        ``every_rate=False`` or ``every_state=False``: that array holds the last step only.  A
+        vector env reads only the last true position, and a suite on the derivative filter no
+        rate; at 10 steps a call the two arrays would be 2.9 kB of the batch's memory per env.
+        """
         n = self.n_envs
         return Measurements(
             inputs=np.empty((n, n_steps, 2)),
             outputs=np.empty((n, n_steps, N_OUTPUTS)),
-            rates=np.empty((n, n_steps, N_OUTPUTS)),
-            true_states=np.empty((n, n_steps, N_STATES)),
+            rates=np.empty((n, n_steps if every_rate else 1, N_OUTPUTS)),
+            true_states=np.empty((n, n_steps if every_state else 1, N_STATES)),
         )
 
     def _draw_noise(self, n_steps: int, envs: np.ndarray | None = None) -> np.ndarray:
@@ -420,6 +435,12 @@ class RoverBatch:
         if not self.noisy:
             return np.zeros((len(envs), n_steps, 0))
         return self.noise_streams.draw(n_steps, envs)
+
+    def _reserve_noise(self, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Every env's next ``n_steps`` standard normals, in place (``NormalStreams.reserve``)."""
+        if not self.noisy:
+            return np.zeros((self.n_envs, 0, 0)), np.zeros(self.n_envs, dtype=np.int64)
+        return self.noise_streams.reserve(n_steps)
 
     def advance(self, n_steps: int, out: Measurements | None = None) -> Measurements:
         """Run every rover ``n_steps`` control periods further.
@@ -451,7 +472,7 @@ class RoverBatch:
             self.noise_std,
             self.noise_bias,
             self.quantum,
-            self._draw_noise(n_steps),
+            *self._reserve_noise(n_steps),
             self.dt,
             out.inputs,
             out.outputs,

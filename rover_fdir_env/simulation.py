@@ -137,7 +137,7 @@ class DiagnosedRover:
             parameters=np.stack([s.parameters.to_vector() for s in scenarios]),
         )
         self._buffers: tuple[Measurements, SuiteOutput] | None = None
-        self._buffers_key: tuple[int, bool, int] | None = None
+        self._buffers_key: tuple[int, bool, int, bool] | None = None
 
     def reset_envs(self, envs: np.ndarray, scenarios: Sequence[Scenario]) -> None:
         """New episodes on rows ``envs`` (one scenario each); the other rows carry on."""
@@ -150,20 +150,27 @@ class DiagnosedRover:
         )
 
     def advance(
-        self, n_steps: int, record_estimates: bool = False, mean_block: int = 1
+        self,
+        n_steps: int,
+        record_estimates: bool = False,
+        mean_block: int = 1,
+        every_state: bool = True,
     ) -> tuple[Measurements, SuiteOutput]:
         """``n_steps`` kernel steps of every rover, and the suite's residuals for them (means of
-        ``mean_block`` steps, see ``ResidualSuite.output_buffers``).
+        ``mean_block`` steps, see ``ResidualSuite.output_buffers``).  ``every_state=False``: the
+        true states of the last step only (``measured.true_states`` ``(N, 1, 20)``), as a vector
+        env needs; the rates are then kept only where the suite reads them (exact derivatives).
 
         The arrays returned are this object's buffers, written again by the next call of the
         same length: a vector env steps a thousand rovers every decision, and fresh arrays cost
         their page faults every time (about a third of the step at 10 kernel steps a call).
         Copy what must outlive the next call.
         """
-        key = (n_steps, record_estimates, mean_block)
+        key = (n_steps, record_estimates, mean_block, every_state)
         if self._buffers_key != key:
+            every_rate = every_state or self.suite.config.derivatives == "exact"
             self._buffers = (
-                self.rovers.measurement_buffers(n_steps),
+                self.rovers.measurement_buffers(n_steps, every_rate, every_state),
                 self.suite.output_buffers(n_steps, record_estimates, mean_block),
             )
             self._buffers_key = key

@@ -16,6 +16,7 @@ import pytest
 from rover_fdir_env import (
     SamplerConfig,
     ScenarioSampler,
+    SensorNoise,
     get_num_threads,
     num_threads,
     set_num_threads,
@@ -134,16 +135,23 @@ def test_diagnosed_rover_reuses_its_step_buffers() -> None:
 )
 def test_noise_streams_give_what_each_generator_gives_directly(limits) -> None:
     """Blocks drawn ahead (small here, so calls top them up, outgrow them and restart envs)
-    hand out each env's standard normals in the order its own generator gives them."""
+    hand out each env's standard normals in the order its own generator gives them, copied
+    (``draw``) or in place for every env (``reserve``, what the rover kernel reads)."""
     streams = NormalStreams(3, 16, **limits)
     assert streams.nbytes == 3 * 4 * 16 * 8
     direct = {}
     for env in range(3):
         streams.restart(env, np.random.default_rng(env))
         direct[env] = np.random.default_rng(env)
-    for n_steps, envs in [(1, [0, 1, 2]), (3, [0, 2]), (2, [0, 1, 2]), (7, [1]), (4, [0, 1, 2])]:
-        envs = np.array(envs)
-        got = streams.draw(n_steps, envs)
+    calls = [(1, [0, 1, 2]), (3, [0, 2]), (2, "reserve"), (7, [1]), (4, [0, 1, 2]), (5, "reserve")]
+    for n_steps, envs in calls:
+        if envs == "reserve":
+            blocks, first = streams.reserve(n_steps)
+            envs = np.arange(3)
+            got = np.stack([blocks[e, first[e] : first[e] + n_steps] for e in envs])
+        else:
+            envs = np.array(envs)
+            got = streams.draw(n_steps, envs)
         assert got.shape == (len(envs), n_steps, 16)
         for row, env in enumerate(envs):
             assert np.array_equal(got[row], direct[env].standard_normal((n_steps, 16)))
@@ -204,3 +212,22 @@ def test_kernel_block_means_equal_the_means_of_every_step() -> None:
     assert np.abs(means.residuals).max() > 0.0
     with pytest.raises(ValueError, match="mean_block must divide n_steps"):
         averaged.advance(10, mean_block=3)
+
+
+@pytest.mark.parametrize("noisy", [True, False])
+def test_keeping_the_last_state_only_changes_no_result(noisy: bool) -> None:
+    """``every_state=False`` (the vector env's buffers) gives the same residuals and the same
+    last true state as every step's arrays, with the derivative filter and with exact rates."""
+    scenarios = (
+        sampled(3) if noisy else [dataclasses.replace(s, noise=SensorNoise()) for s in sampled(3)]
+    )
+    config = SuiteConfig.for_measurements(noisy)
+    full, trimmed = DiagnosedRover(scenarios, config), DiagnosedRover(scenarios, config)
+    for _ in range(15):
+        every, rows = full.advance(10, mean_block=10)
+        last, means = trimmed.advance(10, mean_block=10, every_state=False)
+        assert np.array_equal(rows.residuals, means.residuals, equal_nan=True)
+        assert last.true_states.shape == (3, 1, N_STATES)
+        assert np.array_equal(every.true_states[:, -1:], last.true_states)
+        assert last.rates.shape[1] == (1 if noisy else 10)
+    assert np.abs(means.residuals).max() > 0.0

@@ -296,7 +296,8 @@ class EpisodeBatch:
         non_finite = np.zeros(self.n_envs, dtype=np.int64)
         clipped = np.zeros(self.n_envs, dtype=np.int64)
         steps = self.steps_per_decision
-        measured, result = self.rover.advance(steps, mean_block=steps)  # the kernel's means
+        # The kernel's means, and the true state of the decision's last step only.
+        measured, result = self.rover.advance(steps, mean_block=steps, every_state=False)
         values, bad, big = sanitise(result.residuals[:, 0])
         entries = values
         if self.features is not None:  # features of bounded residuals: finite, maybe > bound
