@@ -16,7 +16,7 @@ from classifiers.signatures import (
     signature_report,
     structural_signature,
 )
-from rover_fdir_env import ResidualSuite
+from rover_fdir_env import ResidualSuite, SuiteConfig
 from rover_fdir_env.fault_classes import MERGED_MODES, NO_FAULT, all_fault_modes
 from rover_fdir_env.model import (
     INPUT_NAMES,
@@ -212,3 +212,20 @@ def test_wheel_torque_faults_act_as_an_external_load_does() -> None:
             function(*args, torque_offset=torque), function(*args, disturbance=load), atol=1e-12
         )
     assert load_equivalent_classes() == ("process.torque_left", "process.torque_right")
+
+
+def test_a_noise_level_answers_to_its_own_sensor_only() -> None:
+    """``noise.<channel>:measured-early`` reads one sensor's noise: its signature is that
+    sensor's fault, every other column zero; the model-based rows are unchanged beside it."""
+    robust = ResidualSuite(SuiteConfig.for_measurements(True)).names
+    noise_names = [n for n in robust if n.startswith("noise.")]
+    assert noise_names
+    signature = structural_signature(robust)
+    for name in noise_names:
+        channel = name.split(".", 1)[1].split(":")[0]
+        row = signature.matrix[robust.index(name)]
+        assert [signature.modes[k] for k in np.flatnonzero(row)] == [f"output.{channel}"]
+    others = [n for n in robust if not n.startswith("noise.")]
+    np.testing.assert_array_equal(
+        signature.for_residuals(others).matrix, structural_signature(others).matrix
+    )
