@@ -158,7 +158,7 @@ class NormalStreams:
             self._grow(n_steps)
         for env in envs[self._next[envs] + n_steps > self._end[envs]]:
             self._top_up(env)
-        return self._next[envs].copy()
+        return self._next[envs]  # fancy indexing: a copy
 
     def _top_up(self, env: int) -> None:
         """Move env ``env``'s unread rows to the front and fill the rest of its block."""

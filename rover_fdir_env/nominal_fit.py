@@ -9,8 +9,8 @@ exact parameters, and it hid torque faults.  Identifying the body parameters fro
 second failed (``identification.py`` says why: the start barely excites yaw), but each run has
 plenty of excitation *later*.
 
-What.  Every model-based residual ``r`` (all but the ``redundant`` estimator's, which use no
-parameter) is regressed, per run, on the operating point ``phi``::
+What.  Every model-based residual ``r`` (all but the ``redundant`` estimator's and the sensor
+noise levels, which use no parameter) is regressed, per run, on the operating point ``phi``::
 
     phi = (1, wheel speed, left - right wheel speed, wheel acceleration,
            yaw rate, yaw acceleration, cos yaw, sin yaw)

@@ -261,11 +261,10 @@ class SuiteConfig:
 def residual_table(config: SuiteConfig) -> tuple[tuple[str, ...], np.ndarray]:
     """Residual names and the ``(R, 3)`` table (estimate, reference, variable) the kernel reads.
 
-    Rows index :attr:`SuiteConfig.record_names`.  A reference may be one of the two rows past the
-    named estimators, the measurement through the derivative filter (InvSim's comparisons when
-    ``compare_filtered``) or through the redundancy filter (the ``redundant`` estimator's); the
-    residual's name calls both ``measured``; of the noise levels, the running one is ``measured``
-    and the other ``early``.
+    Rows index :attr:`SuiteConfig.record_names`.  Past the named estimators come the measurement
+    through the derivative filter (InvSim's reference when ``compare_filtered``) and through the
+    redundancy filter (the ``redundant`` estimator's), both called ``measured`` in a residual's
+    name, then the noise levels, the running one (``measured``) and the early one (``early``).
     """
     n_modules = len(config.modules)
     modules = range(2, 2 + n_modules)
@@ -401,13 +400,15 @@ def advance_suite_env(
 
     ``workspace`` ``(SUITE_WORK_ROWS, 20)`` and ``values`` ``(records, 42)`` are scratch
     (:func:`advance_suite` gives one of each to every env of a block).  ``estimates_out`` is
-    ``(N, K, records, 42)`` to record every estimator's variables and the filtered measurements
-    (:attr:`SuiteConfig.record_names`), or ``(N, 0, ...)`` not to.  ``identification_steps``
-    is the number of steps from the episode's start that identify the motors (0: none);
-    ``parameters`` rows get the identified values.  The first ``fit_rows`` residuals are
-    regressed on the operating point (0: none; :mod:`~rover_fdir_env.nominal_fit`), in blocks of
-    ``fit_block_steps`` from step ``fit_start_steps`` on.  ``noise_level_states`` ``(N, 0, ...)``
-    turns the noise levels off (:mod:`~rover_fdir_env.sensor_noise_level`).
+    ``(N, K, records, 42)`` to record every estimator's variables, the filtered measurements and
+    the noise levels (:attr:`SuiteConfig.record_names`), or ``(N, 0, ...)`` not to.
+    ``identification_steps`` is the number of steps from the episode's start that identify the
+    motors (0: none); ``parameters`` rows get the identified values.  The first ``fit_rows``
+    residuals are regressed on the operating point (0: none; :mod:`~rover_fdir_env.nominal_fit`),
+    in blocks of ``fit_block_steps`` from step ``fit_start_steps`` on.  The noise levels
+    (:mod:`~rover_fdir_env.sensor_noise_level`) forget with ``noise_decay`` (``dt`` over their
+    time constant) and learn their early level over ``noise_reference_steps``;
+    ``noise_level_states`` ``(N, 0, ...)`` turns them off.
     """
     n_steps = inputs.shape[1]
     n_modules = modules.shape[0]
@@ -721,10 +722,15 @@ class ResidualSuite:
         # The nominal fit (a single unused slot when off): the first ``fit_rows`` residuals, the
         # model-based ones, are regressed; the model-free ones (the redundant estimator's and the
         # noise levels) come after them (residual_table).
-        model_free = (self.estimator_names.index("redundant"), len(self.estimator_names) + 3)
-        self._fit_rows = (
-            int(np.sum(~np.isin(table[:, 1], model_free))) if self.config.fit_nominal else 0
-        )
+        model_free = [
+            self.record_names.index(name)
+            for name in ("redundant", *NOISE_LEVELS[1:])
+            if name in self.record_names
+        ]  # the references of model-free residuals
+        is_model_based = ~np.isin(table[:, 1], model_free)
+        if is_model_based[np.argmin(is_model_based) :].any():
+            raise AssertionError("residual_table must list the model-based residuals first")
+        self._fit_rows = int(is_model_based.sum()) if self.config.fit_nominal else 0
         self._fit_start_steps = steps_in(self.config.identification_time, self.config.dt)
         self._fit_block_steps = max(1, steps_in(self.config.fit_block, self.config.dt))
         ring = nominal_fit.ring_length(self.config.fit_delay, self.config.fit_block)

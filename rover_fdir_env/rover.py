@@ -455,8 +455,13 @@ class RoverBatch:
     def kernel_arguments(self, n_steps: int, out: Measurements) -> tuple:
         """The arrays :func:`advance_rover_env` takes after its workspace, for ``n_steps``
         steps written into ``out``."""
-        if out.inputs.shape != (self.n_envs, n_steps, 2):
-            raise ValueError(f"out must hold {n_steps} steps of {self.n_envs} rovers")
+        n = self.n_envs
+        if out.inputs.shape != (n, n_steps, 2) or out.outputs.shape != (n, n_steps, N_OUTPUTS):
+            raise ValueError(f"out must hold {n_steps} steps of {n} rovers")
+        for name, width in (("rates", N_OUTPUTS), ("true_states", N_STATES)):
+            shape = getattr(out, name).shape
+            if shape[::2] != (n, width) or shape[1] not in (1, n_steps):
+                raise ValueError(f"out.{name} must hold 1 or {n_steps} steps of {n} rovers")
         return (
             self.step_index,
             self.states,

@@ -16,8 +16,10 @@ at every sample.  Two averages of it are kept:
 
 * the *running* level, an exponential mean with time constant :data:`NOISE_TIME_CONSTANT` (an
   expanding mean over its first samples, so it starts unbiased);
-* the *early* level, the plain mean over the first :data:`REFERENCE_TIME` of the episode, then
-  frozen: the stretch every sampled episode keeps fault-free (``scenarios.MIN_FAULT_FREE_START``).
+* the *early* level, the plain mean over the first :data:`REFERENCE_TIME` of the episode (the
+  readings up to and including the one at ``REFERENCE_TIME``, as the motor identification's),
+  then frozen: the stretch every sampled episode keeps fault-free
+  (``scenarios.MIN_FAULT_FREE_START``).
 
 The residual ``noise.<channel>:measured-early`` is the square root of the first minus the square
 root of the second, in the channel's unit: about 0 on a healthy sensor, ``-sigma`` on a frozen
@@ -29,13 +31,17 @@ whose realistic noise is continuous.  The encoders are left out: their only nois
 rad/s quantum, so at a steady speed a healthy encoder can read the same count for many samples
 and look frozen; their twin makes a stuck encoder plain anyway (``redundancy``).
 
-Until the first difference (three steps) and for a non-finite sample, the levels hold their
-value (both start at 0, so the residual reads 0, not NaN).
+Until the first difference (three steps) the levels read 0, so the residual does too, not NaN.
+A non-finite sample is skipped, and so are the three differences after it, which would span
+the gap (each new difference needs four finite samples in a row).  The yaw is read as the model
+gives it, unwrapped; a sensor that wraps it to +-pi would need its 2 pi jumps taken out first.
 """
 
 from __future__ import annotations
 
 import math
+
+import numpy as np
 
 from .jit import kernel
 from .model import OUTPUT_NAMES
@@ -47,8 +53,11 @@ NOISE_TIME_CONSTANT = 0.5  # s, the running level's memory
 REFERENCE_TIME = 1.0  # s, the early level's stretch (scenarios.MIN_FAULT_FREE_START)
 WHITE_NOISE_GAIN = 20.0  # variance of a third difference of unit white noise: 1 + 9 + 9 + 1
 
-# Columns of a channel's row of the per-env state array ``(len(NOISE_CHANNELS), N_FIELDS)``.
-LAST, BEFORE_LAST, THIRD_LAST, RUNNING, EARLY_SUM, EARLY_COUNT, N_FIELDS = range(7)
+# Columns of a channel's row of the per-env state array ``(len(NOISE_CHANNELS), N_FIELDS)``:
+# the last three samples, how many of them are finite samples in a row (at most 3), the running
+# level and the differences it has taken in, the early level's sum and count.
+LAST, BEFORE_LAST, THIRD_LAST, IN_A_ROW, RUNNING, TAKEN, EARLY_SUM, EARLY_COUNT = range(8)
+N_FIELDS = 8
 
 
 @kernel
@@ -57,35 +66,41 @@ def noise_levels_row(states, measured, steps, decay, reference_steps, running, e
 
     ``decay`` is ``dt / NOISE_TIME_CONSTANT`` and ``reference_steps`` the number of steps in
     ``REFERENCE_TIME``.  ``running`` and ``early`` get each channel's two levels (standard
-    deviations, in the channel's unit) at the channel's output index.  The reset seeded the
-    history with the reading at rest, so the first third difference is the one of sample 2.
+    deviations, in the channel's unit) at the channel's output index.  The reset put the
+    reading at rest in the history, so the first third difference is the one of sample 2.
     """
-    n_differences = steps - 1  # the reset seeds three samples; the first difference is at 2
     for row in range(states.shape[0]):
         output = NOISE_OUTPUTS[row]
         state = states[row]
         sample = measured[output]
-        difference = sample - 3.0 * state[LAST] + 3.0 * state[BEFORE_LAST] - state[THIRD_LAST]
-        variance = difference * difference / WHITE_NOISE_GAIN
-        if n_differences >= 1 and math.isfinite(variance):
-            weight = max(decay, 1.0 / n_differences)
-            state[RUNNING] += weight * (variance - state[RUNNING])
-            if steps < reference_steps:
-                state[EARLY_SUM] += variance
-                state[EARLY_COUNT] += 1.0
-        if math.isfinite(sample):
+        if not math.isfinite(sample):
+            state[IN_A_ROW] = 0.0  # the next three differences would span the gap
+        else:
+            if state[IN_A_ROW] >= 3.0:
+                difference = (
+                    sample - 3.0 * state[LAST] + 3.0 * state[BEFORE_LAST] - state[THIRD_LAST]
+                )
+                variance = difference * difference / WHITE_NOISE_GAIN
+                state[TAKEN] += 1.0
+                weight = max(decay, 1.0 / state[TAKEN])
+                state[RUNNING] += weight * (variance - state[RUNNING])
+                if steps < reference_steps:
+                    state[EARLY_SUM] += variance
+                    state[EARLY_COUNT] += 1.0
             state[THIRD_LAST] = state[BEFORE_LAST]
             state[BEFORE_LAST] = state[LAST]
             state[LAST] = sample
+            state[IN_A_ROW] = min(state[IN_A_ROW] + 1.0, 3.0)
         running[output] = math.sqrt(state[RUNNING])
         counted = state[EARLY_COUNT]
         early[output] = math.sqrt(state[EARLY_SUM] / counted) if counted > 0.0 else 0.0
 
 
-def reset_noise_levels(states, initial_outputs) -> None:
-    """Start ``(N, len(NOISE_CHANNELS), N_FIELDS)`` states for rovers reading ``(N, 16)``."""
+def reset_noise_levels(states: np.ndarray, initial_outputs: np.ndarray) -> None:
+    """Start ``(N, len(NOISE_CHANNELS), N_FIELDS)`` states for rovers at rest reading
+    ``(N, 16)``: that reading is the first sample of each history."""
     states[:] = 0.0
     for row in range(states.shape[1]):  # none when the suite watches no noise
         output = NOISE_OUTPUTS[row]
-        for column in (LAST, BEFORE_LAST, THIRD_LAST):
-            states[:, row, column] = initial_outputs[:, output]
+        states[:, row, LAST] = initial_outputs[:, output]
+        states[:, row, IN_A_ROW] = np.where(np.isfinite(initial_outputs[:, output]), 1.0, 0.0)

@@ -168,7 +168,7 @@ class DiagnosedRover:
         """
         key = (n_steps, record_estimates, mean_block, every_state)
         if self._buffers_key != key:
-            every_rate = every_state or self.suite.config.derivatives == "exact"
+            every_rate = every_state or self.suite.config.derivatives != "filter"
             self._buffers = (
                 self.rovers.measurement_buffers(n_steps, every_rate, every_state),
                 self.suite.output_buffers(n_steps, record_estimates, mean_block),

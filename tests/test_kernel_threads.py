@@ -121,6 +121,11 @@ def test_diagnosed_rover_reuses_its_step_buffers() -> None:
     assert other is not measured and other.inputs.shape[1] == 5
     with pytest.raises(ValueError, match="out must hold 3 steps of 2 rovers"):
         rover.rovers.advance(3, out=measured)
+    ring = rover.rovers.measurement_buffers(10, every_state=False)  # one row: the last step's
+    rover.rovers.advance(10, out=ring)
+    ring.true_states = np.empty((2, 4, 20))  # neither every step nor the last one
+    with pytest.raises(ValueError, match="out.true_states must hold 1 or 10 steps of 2 rovers"):
+        rover.rovers.advance(10, out=ring)
     batch = RoverBatch(sampled(2))
     with pytest.raises(ValueError, match="out must hold 4 steps of 2 envs"):
         rover.suite.advance(
@@ -229,5 +234,6 @@ def test_keeping_the_last_state_only_changes_no_result(noisy: bool) -> None:
         assert np.array_equal(rows.residuals, means.residuals, equal_nan=True)
         assert last.true_states.shape == (3, 1, N_STATES)
         assert np.array_equal(every.true_states[:, -1:], last.true_states)
+        assert np.array_equal(every.rates[:, -last.rates.shape[1] :], last.rates, equal_nan=True)
         assert last.rates.shape[1] == (1 if noisy else 10)
     assert np.abs(means.residuals).max() > 0.0

@@ -56,14 +56,19 @@ def smooth_signal_with_noise(sigma: np.ndarray, steps: int, seed: int) -> np.nda
 
 def test_levels_read_the_drawn_noise_through_a_smooth_signal() -> None:
     sigma = np.linspace(1e-4, 0.05, len(OUTPUT_NAMES))
-    running, early = run_levels(smooth_signal_with_noise(sigma, 3000, seed=0))
+    samples = smooth_signal_with_noise(sigma, 3000, seed=0)
+    running, early = run_levels(samples)
     watched = [OUTPUT_NAMES.index(c) for c in NOISE_CHANNELS]
-    # The early level: a mean of 97 squared differences, each white noise's variance 20 sigma^2.
+    # The early level: a mean of 98 squared differences, each white noise's variance 20 sigma^2.
     np.testing.assert_allclose(early[-1, watched], sigma[watched], rtol=0.2)
     np.testing.assert_array_equal(early[REFERENCE_STEPS + 5, watched], early[-1, watched])
     # The running level over the run, against the same sigma.
     mean_variance = np.mean(running[500:, watched] ** 2, axis=0)  # an unbiased mean of d^2 / 20
     np.testing.assert_allclose(np.sqrt(mean_variance), sigma[watched], rtol=0.05)
+    for output in watched:  # step by step as the numpy reference (a large signal cancels to 1e-10)
+        expected_running, expected_early = reference_levels(samples[:, output])
+        np.testing.assert_allclose(running[1:, output], expected_running[1:], rtol=1e-8)
+        np.testing.assert_allclose(early[1:, output], expected_early[1:], rtol=1e-8)
     unwatched = [k for k in range(len(OUTPUT_NAMES)) if k not in watched]
     assert np.isnan(running[:, unwatched]).all()  # no level where none is watched
 
@@ -84,14 +89,40 @@ def test_a_frozen_reading_loses_its_level_as_the_exponential_mean_decays() -> No
     assert running[start + 200, 0] < 0.15 * early[-1, 0]  # 2 s after: below 15 % of the level
 
 
-def test_a_non_finite_reading_is_skipped() -> None:
-    sigma = np.full(len(OUTPUT_NAMES), 0.01)
+def reference_levels(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The module docstring's levels of one channel's samples ``x`` ``(T,)`` (``x[0]`` the
+    reading at rest), written out with numpy: third differences of four finite samples in a
+    row, their expanding-then-exponential mean, and the plain mean over the first second."""
+    running, early = np.zeros(len(x)), np.zeros(len(x))
+    level, taken, early_sum, early_count = 0.0, 0, 0.0, 0
+    for k in range(1, len(x)):
+        window = x[k - 3 : k + 1] if k >= 3 else np.array([np.nan])
+        if np.isfinite(window).all():
+            variance = float(np.dot(window, [-1.0, 3.0, -3.0, 1.0]) ** 2) / 20.0
+            taken += 1
+            level += max(DT / NOISE_TIME_CONSTANT, 1.0 / taken) * (variance - level)
+            if k <= REFERENCE_STEPS:  # the reading at 1.00 s still counts
+                early_sum, early_count = early_sum + variance, early_count + 1
+        running[k] = math.sqrt(level)
+        early[k] = math.sqrt(early_sum / early_count) if early_count else 0.0
+    return running, early
+
+
+def test_a_non_finite_reading_is_skipped_and_no_difference_spans_the_gap() -> None:
+    """Across a missing sample the signal moves several sigma a step, which a difference
+    spanning the gap would read as noise: the kernel takes none, as the reference says."""
+    sigma = np.full(len(OUTPUT_NAMES), 1e-3)
     samples = smooth_signal_with_noise(sigma, 800, seed=2)
     samples[400] = np.nan
+    samples[50] = np.inf  # one within the early stretch too
     running, early = run_levels(samples)
-    watched = [OUTPUT_NAMES.index(c) for c in NOISE_CHANNELS]
-    assert np.isfinite(running[1:, watched]).all() and np.isfinite(early[1:, watched]).all()
-    np.testing.assert_allclose(running[-1, watched], sigma[watched], rtol=0.5)
+    for channel in NOISE_CHANNELS:
+        output = OUTPUT_NAMES.index(channel)
+        expected_running, expected_early = reference_levels(samples[:, output])
+        np.testing.assert_allclose(running[1:, output], expected_running[1:], rtol=1e-8)
+        np.testing.assert_allclose(early[1:, output], expected_early[1:], rtol=1e-8)
+    spanning = samples[401] - 3 * samples[399] + 3 * samples[398] - samples[397]
+    assert np.median(np.abs(spanning)) > 5 * sigma[0]  # what the skipped differences would read
 
 
 @pytest.fixture(scope="module")
@@ -140,3 +171,19 @@ def test_only_the_noisy_suite_watches_noise_and_its_other_residuals_keep_their_p
     early = (healthy.time > 1.5) & (healthy.time < 4.0)
     assert (healthy.residual("output.encoder_1:measured-forward")[early] == 0.0).all()
     assert (healthy.residual("noise.accel_x:measured-early")[early] != 0.0).all()
+
+
+def test_recorded_levels_are_what_the_residual_subtracts(stuck_and_healthy) -> None:
+    """With ``record_estimates`` the two levels are rows of the record, and each noise residual
+    is the running level minus the early one (the grammar's estimate minus reference)."""
+    run = simulate(noise=REALISTIC, suite_config=ROBUST, seed=4, record_estimates=True)
+    running = run.estimator_names.index("measured_noise_level")
+    early = run.estimator_names.index("early_noise_level")
+    for channel in NOISE_CHANNELS:
+        variable = OUTPUT_NAMES.index(channel)
+        np.testing.assert_array_equal(
+            run.residual(f"noise.{channel}:measured-early"),
+            run.estimates[:, running, variable] - run.estimates[:, early, variable],
+        )
+    _, healthy = stuck_and_healthy  # the same episode without recording
+    np.testing.assert_array_equal(run.residuals, healthy.residuals)

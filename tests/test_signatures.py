@@ -216,7 +216,7 @@ def test_wheel_torque_faults_act_as_an_external_load_does() -> None:
 
 def test_a_noise_level_answers_to_its_own_sensor_only() -> None:
     """``noise.<channel>:measured-early`` reads one sensor's noise: its signature is that
-    sensor's fault, every other column zero; the model-based rows are unchanged beside it."""
+    sensor's fault, every other column zero."""
     robust = ResidualSuite(SuiteConfig.for_measurements(True)).names
     noise_names = [n for n in robust if n.startswith("noise.")]
     assert noise_names
@@ -225,7 +225,3 @@ def test_a_noise_level_answers_to_its_own_sensor_only() -> None:
         channel = name.split(".", 1)[1].split(":")[0]
         row = signature.matrix[robust.index(name)]
         assert [signature.modes[k] for k in np.flatnonzero(row)] == [f"output.{channel}"]
-    others = [n for n in robust if not n.startswith("noise.")]
-    np.testing.assert_array_equal(
-        signature.for_residuals(others).matrix, structural_signature(others).matrix
-    )

@@ -145,7 +145,7 @@ def test_row_resets_match_fresh_batches() -> None:
         seed=99,
         waypoints=((1.0, 0.0),) * 8,
     )
-    config = SuiteConfig(derivatives="filter")
+    config = SuiteConfig.for_measurements(True)  # the noise levels and the nominal fit restart too
 
     def start(batch_scenarios: list[Scenario]) -> tuple[RoverBatch, ResidualSuite]:
         rovers = RoverBatch(batch_scenarios)

@@ -682,7 +682,10 @@ def manifest_config(folder: str | os.PathLike[str], manifest: dict) -> DatasetCo
         raise ValueError(f"{path}: its config does not match its fingerprint (edited by hand?)")
     names = suite_names(config)
     if tuple(manifest["residual_names"]) != names:
-        raise ValueError(f"{path}: residual_names are not those of the dataset's suite")
+        raise ValueError(
+            f"{path}: residual_names are not those of the dataset's suite (written by another "
+            "version of rover-fdir's residual suite: generate the dataset again)"
+        )
     if tuple(manifest["class_names"]) != CLASSES_WITH_NO_FAULT:
         raise ValueError(f"{path}: class_names are not rover-fdir's classes")
     return config
