@@ -124,13 +124,15 @@ def variable_unit(variable: str) -> str:
 
 
 def residual_unit(name: str) -> str:
-    """SI unit of a residual, from its name ``group.variable:estimate-reference``."""
-    return variable_unit(parse_residual_name(name)[1])
+    """SI unit of a residual, from its name ``group.variable:estimate-reference`` (``"1"`` for a
+    noise level, which is relative to the sensor's own)."""
+    group, variable, _, _ = parse_residual_name(name)
+    return "1" if group == "noise" else variable_unit(variable)
 
 
 DERIVATIVE_SOURCES = ("exact", "filter")
 FILTERED_MEASUREMENTS = ("measured_derivative_filtered", "measured_redundancy_filtered")
-NOISE_LEVELS = ("measured_noise_level", "early_noise_level")
+NOISE_LEVELS = ("measured_noise_level", "early_noise_level")  # relative: the early one is 1
 N_FILTERED = N_OUTPUTS + len(INPUT_NAMES)  # derivative filter: every output and both voltages
 
 

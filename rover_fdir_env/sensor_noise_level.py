@@ -21,17 +21,21 @@ at every sample.  Two averages of it are kept:
   then frozen: the stretch every sampled episode keeps fault-free
   (``scenarios.MIN_FAULT_FREE_START``).
 
-The residual ``noise.<channel>:measured-early`` is the square root of the first minus the square
-root of the second, in the channel's unit: about 0 on a healthy sensor, ``-sigma`` on a frozen
-one (within a time constant), ``+g sigma`` on a gain change ``g`` (the noise is scaled too), and a
-short positive spike at a jump.  It uses no model parameter, so mismatch and loads do not move it.
+The residual ``noise.<channel>:measured-early`` is the ratio of the two levels' square roots,
+minus 1: about 0 on a healthy sensor, ``-1`` on a frozen one (within a time constant), ``+g`` on a
+gain change ``g`` (the noise is scaled too), and a short positive spike at a jump.  Relative, so
+it reads the same whatever the sensor's noise: a sensor twice as noisy as the training's (the
+benchmark's ``double_noise``) does not look faulty to an isolator that never saw it (in the
+channel's unit it did: a DQN policy raised 155 false alarms per hour there, from 4).  It uses no
+model parameter, so mismatch and loads do not move it either.
 
 Channels.  Those the sampler freezes (``scenarios.VALUE_FAULT_EXCLUSIONS`` lists the others) and
 whose realistic noise is continuous.  The encoders are left out: their only noise is the 0.052
 rad/s quantum, so at a steady speed a healthy encoder can read the same count for many samples
 and look frozen; their twin makes a stuck encoder plain anyway (``redundancy``).
 
-Until the first difference (three steps) the levels read 0, so the residual does too, not NaN.
+Until the first difference (three steps), and wherever the early level is 0 (an exact sensor),
+the ratio reads 1, so the residual reads 0, not NaN.
 A non-finite sample is skipped, and so are the three differences after it, which would span
 the gap (each new difference needs four finite samples in a row).  The yaw is read as the model
 gives it, unwrapped; a sensor that wraps it to +-pi would need its 2 pi jumps taken out first.
@@ -65,8 +69,8 @@ def noise_levels_row(states, measured, steps, decay, reference_steps, running, e
     """Advance one rover's noise levels by the sample ``measured`` (its ``steps``-th, from 0).
 
     ``decay`` is ``dt / NOISE_TIME_CONSTANT`` and ``reference_steps`` the number of steps in
-    ``REFERENCE_TIME``.  ``running`` and ``early`` get each channel's two levels (standard
-    deviations, in the channel's unit) at the channel's output index.  The reset put the
+    ``REFERENCE_TIME``.  ``running`` gets each channel's running level relative to its early one
+    (1 until there is an early level), ``early`` 1, both at the channel's output index.  The reset put the
     reading at rest in the history, so the first third difference is the one of sample 2.
     """
     for row in range(states.shape[0]):
@@ -91,9 +95,11 @@ def noise_levels_row(states, measured, steps, decay, reference_steps, running, e
             state[BEFORE_LAST] = state[LAST]
             state[LAST] = sample
             state[IN_A_ROW] = min(state[IN_A_ROW] + 1.0, 3.0)
-        running[output] = math.sqrt(state[RUNNING])
         counted = state[EARLY_COUNT]
-        early[output] = math.sqrt(state[EARLY_SUM] / counted) if counted > 0.0 else 0.0
+        early_variance = state[EARLY_SUM] / counted if counted > 0.0 else 0.0
+        ratio = state[RUNNING] / early_variance if early_variance > 0.0 else 1.0
+        running[output] = math.sqrt(ratio)
+        early[output] = 1.0
 
 
 def reset_noise_levels(states: np.ndarray, initial_outputs: np.ndarray) -> None:
