@@ -173,8 +173,9 @@ class SuiteConfig:
       Needs ``derivatives="filter"``.
 
     Defaults for noisy runs (:meth:`for_measurements`): the filter, like with like, motor
-    identification, no open-loop pose, InvSim bounded to the supply, the nominal fit and the
-    noise levels.
+    identification, no open-loop pose, InvSim bounded to the supply and the nominal fit; the
+    noise levels are an option: ``replace(SuiteConfig.for_measurements(True),
+    noise_levels=True)``.
     """
 
     modules: tuple[InvSimModule, ...] = (IMU_MODULE, ENCODER_MODULE)
@@ -224,9 +225,11 @@ class SuiteConfig:
 
         Exact sensors: exact derivatives, the paper's suite unchanged.  Noisy sensors: the
         derivative filter, like-with-like comparisons, motor identification, no open-loop pose
-        comparisons, InvSim bounded to the supply limit, the nominal fit and the noise levels,
-        the settings the robust-residuals measurements (``benchmarks/residual_robustness.py``)
-        were made with.
+        comparisons, InvSim bounded to the supply limit and the nominal fit, the settings the
+        robust-residuals measurements (``benchmarks/residual_robustness.py``) were made with.
+        The sensor noise levels (``noise_levels``) are not on by default yet: they bury fewer
+        faults, but the benchmark's isolators raised more false alarms at twice the noise with
+        them (:mod:`~rover_fdir_env.sensor_noise_level` has the figures).
         """
         parameters = parameters or RoverParameters()
         if not noisy:
@@ -238,7 +241,6 @@ class SuiteConfig:
             identify_motors=True,
             open_loop_pose=False,
             newton=replace(NewtonSettings(), input_bound=parameters.voltage_limit),
-            noise_levels=True,
             fit_nominal=True,
         )
 

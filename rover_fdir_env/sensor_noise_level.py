@@ -25,9 +25,17 @@ The residual ``noise.<channel>:measured-early`` is the ratio of the two levels' 
 minus 1: about 0 on a healthy sensor, ``-1`` on a frozen one (within a time constant), ``+g`` on a
 gain change ``g`` (the noise is scaled too), and a short positive spike at a jump.  Relative, so
 it reads the same whatever the sensor's noise: a sensor twice as noisy as the training's (the
-benchmark's ``double_noise``) does not look faulty to an isolator that never saw it (in the
-channel's unit it did: a DQN policy raised 155 false alarms per hour there, from 4).  It uses no
+benchmark's ``double_noise``) does not look faulty to an isolator that never saw it.  It uses no
 model parameter, so mismatch and loads do not move it either.
+
+An option of the suite (``SuiteConfig.noise_levels``), not yet on by default.  Measured on the
+default benchmark run, false alarms per hour on ``double_noise`` (without the levels: analytic
+2.2, ``features`` 4.4, the DQN policy 4.0): levels in the channel's unit gave 1.8, 0.9 and 155
+(the DQN has no noise adaptation, and such a level doubles with the noise); relative ones gave
+24.8, 23.0 and 1.8 (why the analytic and ``features`` alarm there is not understood yet:
+leaving the levels out of their noise ratio did not help).  With the levels the training
+conditions' buried share falls from 0.075 to 0.068 (1,024 faults) and no stuck fault is
+buried.
 
 Channels.  Those the sampler freezes (``scenarios.VALUE_FAULT_EXCLUSIONS`` lists the others) and
 whose realistic noise is continuous.  The encoders are left out: their only noise is the 0.052
@@ -69,9 +77,9 @@ def noise_levels_row(states, measured, steps, decay, reference_steps, running, e
     """Advance one rover's noise levels by the sample ``measured`` (its ``steps``-th, from 0).
 
     ``decay`` is ``dt / NOISE_TIME_CONSTANT`` and ``reference_steps`` the number of steps in
-    ``REFERENCE_TIME``.  ``running`` gets each channel's running level relative to its early one
-    (1 until there is an early level), ``early`` 1, both at the channel's output index.  The reset put the
-    reading at rest in the history, so the first third difference is the one of sample 2.
+    ``REFERENCE_TIME``.  ``running`` gets each channel's running level relative to its early
+    one (1 until there is an early level), ``early`` 1, both at the channel's output index.  The
+    reset put the reading at rest in the history, so the first third difference is sample 2's.
     """
     for row in range(states.shape[0]):
         output = NOISE_OUTPUTS[row]

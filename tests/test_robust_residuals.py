@@ -20,7 +20,6 @@ from rover_fdir_env.parameters import RoverParameters
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
 from rover_fdir_env.rover import RoverBatch
 from rover_fdir_env.scenarios import Scenario
-from rover_fdir_env.sensor_noise_level import NOISE_CHANNELS
 
 MISMATCH = {
     "resistance": 0.05,
@@ -160,10 +159,10 @@ def test_like_with_like_removes_the_turn_spike():
     assert np.abs(like.residual(name)[late]).max() < 0.1 * np.abs(raw.residual(name)[late]).max()
 
 
-def test_robust_suite_drops_only_the_open_loop_pose_and_adds_the_noise_levels():
+def test_robust_suite_drops_only_the_open_loop_pose():
     paper, robust = ResidualSuite(SuiteConfig()).names, ResidualSuite(ROBUST).names
     dropped = set(paper) - set(robust)
-    assert set(robust) - set(paper) == {f"noise.{c}:measured-early" for c in NOISE_CHANNELS}
+    assert set(robust) <= set(paper)  # the noise levels are an option, off by default
     assert dropped == {
         f"output.{c}:{e}"
         for c in ("position_x", "position_y", "yaw")
