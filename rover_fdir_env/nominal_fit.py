@@ -21,8 +21,9 @@ heading terms take a steady pull fixed in the world (a slope) as the body sees i
 a steady drag or yaw moment fixed to the body goes into the constant.  The fit is least
 squares over 0.5 s block means of ``(phi, r)`` from ``fit_start`` on, using only blocks older
 than ``delay``; the suite reports ``r - phi . theta``.  Blocks wait their turn in a ring of
-``ceil(delay / block)`` block means; ridge regularisation (``RIDGE`` times the number of blocks,
-on every coefficient but the constant) keeps a short or poorly excited fit near a constant.
+``ceil(delay / block)`` block means; ridge regularisation on every coefficient but the constant
+(``PRIOR_RIDGE`` plus ``RIDGE`` times the number of blocks) keeps a short or poorly excited fit
+near a constant.
 
 The delay is what keeps faults visible: a fault enters the fit only ``delay`` seconds after its
 onset (2.5 s, the window in which the robust-residuals measurement looks for a fault's response),
@@ -73,6 +74,15 @@ YAW_RATE_SCALE = 0.3  # rad/s
 YAW_ACCELERATION_SCALE = 1.0  # rad/s^2
 RIDGE = 1e-2
 """Ridge weight per block on the normalised coefficients other than the constant."""
+PRIOR_RIDGE = 0.5
+"""Ridge weight the fit starts with, whatever its length: half a block of unit regressors.  A
+weight in proportion to the blocks alone left the first few blocks' fit free to learn their
+noise on 7 coefficients, and it then extrapolated that noise: pure-noise residuals (roll,
+pitch, gyro x/y, accel z against the plane-locked models) had 2-s windows 8-17 spreads off in
+1,000 fault-free runs where Gaussian windows reach about 4, and spreads 20-30 % wider.  With
+this prior (``benchmarks/residual_robustness.py``, training conditions) their worst windows are
+5-6 spreads, and 31 of 84 residuals stay within 10 spreads (12 without); 0.25 gave 28, 1.0 left
+4 more residuals beyond 3x their noise-only spread."""
 MIN_FIT_BLOCKS = 2
 """Blocks the fit must hold before the regressed residuals are reported (1 s of 0.5 s blocks)."""
 MIN_SCORED_BLOCKS = 8
@@ -140,7 +150,7 @@ def _learn_block_row(block, gram, cross, factor) -> None:
             gram[i, j] += block[i] * block[j]
         for row in range(cross.shape[1]):
             cross[i, row] += block[i] * block[n + row]
-    ridge = RIDGE * gram[0, 0]
+    ridge = PRIOR_RIDGE + RIDGE * gram[0, 0]
     for i in range(n):  # Cholesky of gram + ridge (not on the constant), lower triangle
         for j in range(i + 1):
             total = gram[i, j] + (ridge if i == j and i > 0 else 0.0)

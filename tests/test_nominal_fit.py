@@ -67,7 +67,9 @@ def _batch_fit(raw: np.ndarray, phi: np.ndarray, config: SuiteConfig) -> np.ndar
         if learnt < nominal_fit.MIN_FIT_BLOCKS:
             continue
         x, y = means[:learnt, : phi.shape[1]], means[:learnt, phi.shape[1] :]
-        ridge = nominal_fit.RIDGE * learnt * np.diag([0.0] + [1.0] * (phi.shape[1] - 1))
+        ridge = (nominal_fit.PRIOR_RIDGE + nominal_fit.RIDGE * learnt) * np.diag(
+            [0.0] + [1.0] * (phi.shape[1] - 1)
+        )
         theta = np.linalg.solve(x.T @ x + ridge, x.T @ y)
         out[step - 1] = raw[step - 1] - phi[step - 1] @ theta
     return out
