@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.stats import chi2
 from torch import nn
+
+from rover_fdir_env.noise_adaptation import median_gaussian_rms
 
 from .noise_level import nominal_noise_level, run_noise_level
 
@@ -78,7 +79,7 @@ class ResidualScaler(nn.Module):
         squares = torch.zeros_like(z)
         squares[:, start + 1 : stop] = torch.diff(z[:, start:stop], dim=1) ** 2
         changes = np.clip(np.arange(n_samples) - start, 1, stop - start - 1)
-        median_rms = np.sqrt(chi2.median(changes) / changes)
+        median_rms = median_gaussian_rms(changes)
         divisor = torch.as_tensor(np.sqrt(changes) * median_rms, dtype=z.dtype, device=z.device)
         levels = torch.sqrt(torch.cumsum(squares, dim=1)) / divisor[:, None]
         ordered = torch.sort(levels[:, start + 1 :] / self.nominal_noise[moving], dim=-1).values

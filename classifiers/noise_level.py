@@ -27,7 +27,8 @@ from the start would raise the ratio and be scaled down with the noise.
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2
+
+from rover_fdir_env.noise_adaptation import median_gaussian_rms
 
 
 def run_noise_level(z: np.ndarray, start: int, stop: int) -> np.ndarray:
@@ -41,7 +42,7 @@ def run_noise_level(z: np.ndarray, start: int, stop: int) -> np.ndarray:
     if stop - start > 1:
         squares[:, start + 1 : stop] = np.diff(z[:, start:stop], axis=1) ** 2
     changes = np.clip(np.arange(n_samples) - start, 0, max(stop - start - 1, 0))
-    median_rms = np.sqrt(chi2.median(np.maximum(changes, 1)) / np.maximum(changes, 1))
+    median_rms = median_gaussian_rms(changes)
     with np.errstate(invalid="ignore", divide="ignore"):
         rms = np.sqrt(np.cumsum(squares, axis=1) / changes[None, :, None])
     return rms / median_rms[None, :, None]

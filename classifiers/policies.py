@@ -20,6 +20,7 @@ from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 
+from rover_fdir_env.noise_adaptation import NominalNoise, RunNoiseRatio
 from rover_fdir_env.observations import OBSERVATIONS, bounded, sanitise
 from rover_fdir_env.plumbing import require_extra
 from rover_fdir_env.residual_features import episode_features
@@ -85,14 +86,21 @@ def policy_observations(
     window: int = 1,
     observation: str = OBSERVATIONS[0],
     decision_period: float = 0.1,
+    nominal_noise: NominalNoise | None = None,
 ) -> np.ndarray:
     """Residual episodes ``(E, T, R)`` (one row per decision step) as the env observes them
-    with ``window`` and ``observation``: sanitised, then stacked (:func:`stack_window`) or
-    turned into their causal features
+    with ``window``, ``observation`` and ``nominal_noise``: sanitised, scaled by each run's noise
+    ratio (with ``nominal_noise``: :mod:`rover_fdir_env.noise_adaptation`), then stacked
+    (:func:`stack_window`) or turned into their causal features
     (:func:`~rover_fdir_env.residual_features.episode_features`, clipped to the bound); float32."""
     episodes, steps, width = residuals.shape
     values, _, _ = sanitise(residuals.reshape(-1, width).astype(np.float64))
     values = values.reshape(episodes, steps, width)
+    if nominal_noise is not None:  # step by step, as the env scales them
+        ratio = RunNoiseRatio(episodes, nominal_noise)
+        values = np.stack(
+            [bounded(ratio.update(values[:, step]))[0] for step in range(steps)], axis=1
+        )
     if observation == "features":
         features = episode_features(values, decision_period)
         return bounded(features.reshape(episodes * steps, -1))[0].reshape(episodes, steps, -1)
@@ -101,8 +109,8 @@ def policy_observations(
 
 class PolicyIsolator:
     """Replays an SB3 policy over residual episodes ``(E, T, R)`` (one row per decision step),
-    each observed as the env observes it with the policy's ``window``, ``observation`` and
-    ``decision_period`` [s] (:func:`policy_observations`)."""
+    each observed as the env observes it with the policy's ``window``, ``observation``,
+    ``decision_period`` [s] and ``nominal_noise`` (:func:`policy_observations`)."""
 
     def __init__(
         self,
@@ -111,17 +119,21 @@ class PolicyIsolator:
         window: int = 1,
         observation: str = OBSERVATIONS[0],
         decision_period: float = 0.1,
+        nominal_noise: NominalNoise | None = None,
     ) -> None:
         self.model = model
         self.normaliser = normaliser
         self.window = window
         self.observation = observation
         self.decision_period = decision_period
+        self.nominal_noise = nominal_noise
 
     @torch.no_grad()
     def action_probabilities(self, residuals: np.ndarray) -> np.ndarray:
         """Probabilities ``(E, T, 1 + classes)`` of each action (0 = keep watching)."""
-        rows = policy_observations(residuals, self.window, self.observation, self.decision_period)
+        rows = policy_observations(
+            residuals, self.window, self.observation, self.decision_period, self.nominal_noise
+        )
         episodes, steps, width = rows.shape
         flat = rows.reshape(-1, width)
         if self.normaliser is not None:

@@ -11,6 +11,7 @@ from .guidance import ControllerConfig
 from .invsim import ENCODER_MODULE, IMU_MODULE, InvSimModule, NewtonSettings
 from .jit import get_num_threads, num_threads, set_num_threads
 from .noise import SensorNoise
+from .noise_adaptation import NominalNoise
 from .parameters import RoverParameters
 from .residuals import ResidualSuite, SuiteConfig
 from .scenarios import SamplerConfig, Scenario, ScenarioSampler
@@ -26,6 +27,7 @@ __all__ = [
     "Fault",
     "InvSimModule",
     "NewtonSettings",
+    "NominalNoise",
     "ResidualSuite",
     "RoverParameters",
     "Run",

@@ -363,3 +363,38 @@ def test_recurrent_ppo_without_sb3_contrib_says_how_to_install_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "sb3_contrib", None)  # import fails as if not installed
     with pytest.raises(MissingExtraError, match=r"pip install 'rover-fdir\[recurrent\]'"):
         algorithm_class("recurrent-ppo")
+
+
+def test_a_noise_adaptive_policy_keeps_its_reference(tmp_path, observations):
+    """A policy trained with nominal_noise writes it in policy.json (NaN levels as null), loads
+    it back, and replays with it: its scores differ from the same network's without it."""
+    from rover_fdir_env import NominalNoise
+
+    residual_names = RoverFDIRSB3VecEnv(num_envs=1, sampler=SAMPLER).env.step_names
+    nominal = NominalNoise.from_runs(observations, residual_names, 0.1)
+    config = RLConfig(
+        algorithm="dqn",
+        total_timesteps=128,
+        num_envs=4,
+        batch_size=32,
+        net_arch=(16,),
+        buffer_size=1024,
+        observation="features",
+    )
+    policy = train_policy(SAMPLER, config, tmp_path, progress=False, nominal_noise=nominal)
+    description = json.loads((tmp_path / "policy" / "policy.json").read_text())
+    assert description["nominal_noise"]["residual_names"] == list(residual_names)
+    assert None in description["nominal_noise"]["levels"]  # the silent encoder residuals
+    loaded = load_policy(tmp_path / "policy")
+    assert loaded.isolator.nominal_noise.residual_names == nominal.residual_names
+    np.testing.assert_array_equal(
+        np.nan_to_num(loaded.isolator.nominal_noise.levels, nan=-1.0),
+        np.nan_to_num(nominal.levels, nan=-1.0),
+    )
+    doubled = observations * 2.0  # every residual's noise (and offset) doubled
+    expected = policy.isolator.action_probabilities(doubled)
+    np.testing.assert_array_equal(loaded.isolator.action_probabilities(doubled), expected)
+    plain = PolicyIsolator(
+        policy.isolator.model, policy.isolator.normaliser, observation="features"
+    )
+    assert not np.array_equal(plain.action_probabilities(doubled), expected)

@@ -30,6 +30,7 @@ from classifiers.features import FeatureConfig, FeatureIsolator
 from classifiers.magnitude import MagnitudeEstimator
 from classifiers.protocol import Episodes, Isolator, IsolatorOutput, load_isolator
 from rover_fdir_env.envs.tasks import DeclareReward, DiagnoseReward
+from rover_fdir_env.noise_adaptation import REFERENCE_S, NominalNoise, reference_window
 from rover_fdir_env.scenarios import SamplerConfig
 from training.reinforcement import RLConfig, TrainedPolicy, train_policy
 from training.supervised import SupervisedConfig, TrainedClassifier, train_classifier
@@ -82,6 +83,9 @@ class ReinforcementIsolator:
     ``fit`` clones the policy from (at most ``demonstrations``) training episodes, then PPO
     trains it on the env with ``sampler`` and ``reward``; with ``demonstrations = 0`` it learns
     from the reward alone.  A ``declare`` policy declares once (its first declaration stands).
+    Like the other built-in methods it adapts to each run's sensor noise: the env observes every
+    run scaled by its noise ratio against the training episodes' fault-free runs
+    (:class:`~rover_fdir_env.noise_adaptation.NominalNoise`).
     """
 
     def __init__(
@@ -112,6 +116,7 @@ class ReinforcementIsolator:
             progress=self.progress,
             demonstrations=shown,
             reward=self.reward,
+            nominal_noise=nominal_noise(train),
         )
 
     def output(self, arrays: Episodes) -> IsolatorOutput:
@@ -119,6 +124,15 @@ class ReinforcementIsolator:
             raise RuntimeError("ReinforcementIsolator.output before fit")
         score, classes = self.policy.isolator.scores(arrays.residuals)
         return IsolatorOutput(score, classes, self.magnitudes.estimate(arrays, classes))
+
+
+def nominal_noise(train: Episodes) -> NominalNoise:
+    """The noise reference of the training episodes fault-free through the reference window
+    (a fault acting there would count as noise)."""
+    period_s = float(train.time[1] - train.time[0])
+    stop = reference_window(REFERENCE_S, period_s)[1]
+    clean = ~(train.labels[:, :stop] != 0).any(axis=1)
+    return NominalNoise.from_runs(train.residuals[clean], train.residual_names, period_s)
 
 
 class MethodSettings(Protocol):

@@ -69,6 +69,7 @@ from rover_fdir_env.envs.tasks import (
     check_task,
 )
 from rover_fdir_env.jit import num_threads
+from rover_fdir_env.noise_adaptation import NominalNoise
 from rover_fdir_env.observations import OBSERVATIONS
 from rover_fdir_env.plumbing import atomic_path, json_ready, reason, replace_checked, write_text
 from rover_fdir_env.scenarios import SamplerConfig
@@ -184,10 +185,15 @@ class RLConfig:
             return float(self.wait_logit)
         return 8.0 if self.task == "declare" else 0.0
 
-    def isolator(self, model, normaliser: ObservationNormaliser) -> PolicyIsolator:
+    def isolator(
+        self,
+        model,
+        normaliser: ObservationNormaliser,
+        nominal_noise: NominalNoise | None = None,
+    ) -> PolicyIsolator:
         """The offline replay of a policy trained with these settings."""
         return PolicyIsolator(
-            model, normaliser, self.window, self.observation, self.decision_period
+            model, normaliser, self.window, self.observation, self.decision_period, nominal_noise
         )
 
     def reward(self, values: DiagnoseReward | DeclareReward | None = None):
@@ -291,9 +297,11 @@ def save_policy(
     sampler: SamplerConfig,
     residual_names: tuple[str, ...],
     reward: DiagnoseReward | DeclareReward | None = None,
+    nominal_noise: NominalNoise | None = None,
 ) -> None:
-    """Write ``policy.pt`` (tensors), ``policy.json`` (config, and the reward weights it was
-    trained with, for the record) and SB3's ``policy.zip`` (for SB3 users), each atomically."""
+    """Write ``policy.pt`` (tensors), ``policy.json`` (config, the reward weights it was
+    trained with, for the record, and its ``nominal_noise``, NaN levels as null) and SB3's
+    ``policy.zip`` (for SB3 users), each atomically."""
     path.mkdir(parents=True, exist_ok=True)
     tensors = {
         "policy": model.policy.state_dict(),
@@ -308,11 +316,33 @@ def save_policy(
         "reward": asdict(config.reward(reward)),
         "residual_names": list(residual_names),
         "observation_clip": normaliser.clip,
+        "nominal_noise": None if nominal_noise is None else _noise_record(nominal_noise),
     }
     write_text(path / "policy.json", json.dumps(description, indent=1) + "\n")
     with atomic_path(path / "policy.zip") as temporary:
         model.save(temporary.with_suffix(".zip"))  # SB3 appends .zip to a name without one
         temporary.with_suffix(".zip").replace(temporary)
+
+
+def _noise_record(nominal: NominalNoise) -> dict:
+    """``nominal`` as plain JSON values (a NaN level, of a residual that does not move, as
+    null)."""
+    record = asdict(nominal)
+    record["levels"] = [None if math.isnan(v) else v for v in nominal.levels]
+    return record
+
+
+def _noise_from_record(record: dict | None) -> NominalNoise | None:
+    """The inverse of :func:`_noise_record` (None: a policy that does not adapt)."""
+    if record is None:
+        return None
+    return NominalNoise(
+        tuple(record["residual_names"]),
+        tuple(math.nan if v is None else float(v) for v in record["levels"]),
+        tuple(float(c) for c in record["centres"]),
+        float(record["decision_period"]),
+        (float(record["reference_s"][0]), float(record["reference_s"][1])),
+    )
 
 
 def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
@@ -323,6 +353,7 @@ def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
         tensors = torch.load(path / "policy.pt", weights_only=True)
         config = replace_checked(RLConfig(), description["config"], f"{path}/policy.json config")
         sampler = SamplerConfig.from_mapping(description["sampler"])
+        nominal_noise = _noise_from_record(description.get("nominal_noise"))
         venv = RoverFDIRSB3VecEnv(
             num_envs=1,
             task=config.task,
@@ -330,6 +361,7 @@ def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
             decision_period=config.decision_period,
             window=config.window,
             observation=config.observation,
+            nominal_noise=nominal_noise,
         )
         model = _build(config, venv)
         model.policy.load_state_dict(tensors["policy"])
@@ -349,7 +381,7 @@ def load_policy(path: str | os.PathLike[str]) -> TrainedPolicy:
             f"{path} is not a rover-fdir policy checkpoint ({reason(error)})"
         ) from None
     return TrainedPolicy(
-        config.isolator(model, normaliser),
+        config.isolator(model, normaliser, nominal_noise),
         config,
         sampler,
         tuple(description["residual_names"]),
@@ -364,6 +396,7 @@ def _clone(
     names: tuple[str, ...],
     config: RLConfig,
     progress: bool,
+    nominal_noise: NominalNoise | None,
 ) -> None:
     """Behaviour cloning: fit the policy's action distribution to the demonstrations' labels."""
     if config.algorithm != "ppo" or config.task != "diagnose":
@@ -380,7 +413,11 @@ def _clone(
             f"{config.decision_period:g} s"
         )
     rows = policy_observations(
-        demonstrations.residuals, config.window, config.observation, config.decision_period
+        demonstrations.residuals,
+        config.window,
+        config.observation,
+        config.decision_period,
+        nominal_noise,
     )
     flat = rows.reshape(-1, rows.shape[-1]).astype(np.float64)
     venv.obs_rms.mean = flat.mean(axis=0)
@@ -413,6 +450,7 @@ def train_policy(
     demonstrations: EpisodeArrays | None = None,
     reward: DiagnoseReward | DeclareReward | None = None,
     callbacks: Sequence[BaseCallback] = (),
+    nominal_noise: NominalNoise | None = None,
 ) -> TrainedPolicy:
     """Train a policy on episodes from ``sampler``; checkpoints and logs go to ``out_dir``.
 
@@ -420,6 +458,8 @@ def train_policy(
     their labels before PPO fine-tunes it (module docstring).  ``reward`` weighs the env's
     outcomes (default: the task's reward with its defaults).  ``callbacks`` (SB3's) run beside
     the progress bar and checkpoints; their ``training_env`` is the ``VecNormalize`` wrapper.
+    With ``nominal_noise`` the env, the cloning and the replay scale each run by its noise ratio
+    (:mod:`rover_fdir_env.noise_adaptation`).
     """
     out = Path(out_dir) if out_dir is not None else None
     if out is not None and out.exists() and not out.is_dir():
@@ -434,6 +474,7 @@ def train_policy(
         decision_period=config.decision_period,
         window=config.window,
         observation=config.observation,
+        nominal_noise=nominal_noise,
     )
     base.seed(config.seed)
     venv = VecNormalize(
@@ -446,12 +487,14 @@ def train_policy(
         model.set_logger(Logger(folder=None, output_formats=[]))
     names = tuple(base.env.step_names)
     if demonstrations is not None:
-        _clone(model, venv, demonstrations, names, config, progress)
+        _clone(model, venv, demonstrations, names, config, progress, nominal_noise)
 
     def save() -> None:
         if out is not None:
             normaliser = ObservationNormaliser.from_running(venv.obs_rms, OBSERVATION_CLIP)
-            save_policy(out / "policy", model, normaliser, config, sampler, names, reward)
+            save_policy(
+                out / "policy", model, normaliser, config, sampler, names, reward, nominal_noise
+            )
 
     callback = _Progress(config.total_timesteps, config.checkpoint_every, save, progress)
     # One env step is ~0.1 ms of kernel work for the whole batch: spread over threads it costs
@@ -469,7 +512,7 @@ def train_policy(
     normaliser = ObservationNormaliser.from_running(venv.obs_rms, OBSERVATION_CLIP)
     venv.close()
     return TrainedPolicy(
-        config.isolator(model, normaliser),
+        config.isolator(model, normaliser, nominal_noise),
         config,
         sampler,
         names,

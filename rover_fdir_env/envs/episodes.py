@@ -21,6 +21,7 @@ import numpy as np
 
 from ..diagnosis import CORRECT, FALSE_ALARM, WRONG_CLASS, step_outcomes
 from ..fault_classes import FAULT_CLASSES, NO_FAULT, fault_class
+from ..noise_adaptation import NominalNoise, RunNoiseRatio
 from ..observations import OBSERVATIONS, bounded, check_observation, sanitise
 from ..residual_features import ResidualFeatures, feature_names
 from ..residuals import ResidualSuite, SuiteConfig
@@ -66,7 +67,8 @@ def resolve_configs(
     if unknown:
         raise ValueError(
             f"unknown RoverFDIR options {unknown} for task={task!r}; allowed: task, sampler, "
-            "reward, decision_period, window, observation, suite_config, render_mode, "
+            "reward, decision_period, window, observation, nominal_noise, suite_config, "
+            "render_mode, "
             "autoreset_mode (vector "
             f"env), and the fields of SamplerConfig ({', '.join(SAMPLER_FIELDS)}) and "
             f"{reward_type.__name__} ({', '.join(reward_fields)})"
@@ -96,6 +98,29 @@ def _as_config(cls: type, value: Any, name: str) -> Any:
             raise ValueError(f"unknown {cls.__name__} keys {unknown}; allowed: {allowed}")
         return cls(**value)
     raise ValueError(f"{name} must be a {cls.__name__}, a mapping of its fields or None")
+
+
+def _check_nominal_noise(
+    nominal: NominalNoise | None, step_names: tuple[str, ...], decision_period: float
+) -> NominalNoise | None:
+    """``nominal_noise`` if it was measured on this env's residuals at its decision period."""
+    if nominal is None:
+        return None
+    if not isinstance(nominal, NominalNoise):
+        raise ValueError(
+            f"nominal_noise must be a rover_fdir_env.NominalNoise or None, got {nominal!r}"
+        )
+    if tuple(nominal.residual_names) != tuple(step_names):
+        raise ValueError(
+            "nominal_noise was measured on other residuals than this env's suite observes "
+            f"({len(nominal.residual_names)} against {len(step_names)})"
+        )
+    if abs(nominal.decision_period - decision_period) > 1e-9:
+        raise ValueError(
+            f"nominal_noise was measured every {nominal.decision_period} s; this env decides "
+            f"every {decision_period} s"
+        )
+    return nominal
 
 
 def steps_per_decision(decision_period: float) -> int:
@@ -141,6 +166,7 @@ class EpisodeBatch:
         record_history: bool = False,
         task: str = TASKS[0],
         observation: str = OBSERVATIONS[0],
+        nominal_noise: NominalNoise | None = None,
     ) -> None:
         if isinstance(n_envs, bool) or not isinstance(n_envs, int | np.integer) or n_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {n_envs!r}")
@@ -181,6 +207,8 @@ class EpisodeBatch:
         self._rover: DiagnosedRover | None = None  # built on the first start (see `rover`)
         self.step_names = ResidualSuite(suite_config, n_envs=1).names
         n, r = self.n_envs, len(self.step_names)
+        self.nominal_noise = _check_nominal_noise(nominal_noise, self.step_names, decision_period)
+        self.noise = None if nominal_noise is None else RunNoiseRatio(n, nominal_noise)
         self.features = (
             ResidualFeatures(n, r, self.decision_period) if self.observation == "features" else None
         )
@@ -246,6 +274,8 @@ class EpisodeBatch:
         self.windows[envs] = 0.0
         if self.features is not None:
             self.features.reset(envs)
+        if self.noise is not None:
+            self.noise.reset(envs)
         self.decisions[envs] = 0
         self.horizons[envs] = horizons
         n_faults = max(len(s.faults) for s in scenarios)
@@ -300,8 +330,10 @@ class EpisodeBatch:
         measured, result = self.rover.advance(steps, mean_block=steps, every_state=False)
         values, bad, big = sanitise(result.residuals[:, 0])
         entries = values
+        if self.noise is not None:  # between the values and the centres
+            entries = bounded(self.noise.update(values, rows))[0]
         if self.features is not None:  # features of bounded residuals: finite, maybe > bound
-            entries, big_features = bounded(self.features.update(values, rows))
+            entries, big_features = bounded(self.features.update(entries, rows))
             big = big + big_features
         non_finite[rows] = bad[rows]
         clipped[rows] = big[rows]

@@ -80,7 +80,7 @@ were sanitised).
 ```python
 gymnasium.make("RoverFDIR-v0", task="diagnose", sampler=SamplerConfig(...),
                decision_period=0.1, window=1, reward=DiagnoseReward(...), suite_config=None,
-               render_mode=None, observation="residuals", **fields)
+               render_mode=None, observation="residuals", nominal_noise=None, **fields)
 ```
 
 ``sampler`` is a ``SamplerConfig`` or a mapping of its fields, ``reward`` the task's reward
@@ -88,7 +88,10 @@ gymnasium.make("RoverFDIR-v0", task="diagnose", sampler=SamplerConfig(...),
 also be given by name (``noise_level=0.0``, ``false_alarm_cost=0.3``).
 ``decision_period`` [s] must be a multiple of the 0.01 s kernel step.  ``suite_config`` defaults
 to the suite with exact derivatives when ``noise_level == 0``, the derivative filter otherwise.
-``render_mode="rgb_array"`` draws the path and the residuals so far.
+``render_mode="rgb_array"`` draws the path and the residuals so far.  ``nominal_noise`` (a
+:class:`~rover_fdir_env.noise_adaptation.NominalNoise` measured on fault-free training runs)
+scales each episode's residuals by its sensor-noise ratio before they are observed, so noisier
+sensors than the training's do not read as faults (:mod:`rover_fdir_env.noise_adaptation`).
 """
 
 from __future__ import annotations
@@ -101,6 +104,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ..fault_classes import FAULT_CLASSES
+from ..noise_adaptation import NominalNoise
 from ..observations import OBSERVATION_BOUND, OBSERVATIONS
 from ..residuals import SuiteConfig
 from ..scenarios import SamplerConfig, Scenario
@@ -134,6 +138,7 @@ class EpisodeBatchView:
         render_mode: str | None,
         fields: Mapping[str, Any],
         observation: str = OBSERVATIONS[0],
+        nominal_noise: NominalNoise | None = None,
     ) -> None:
         check_render_mode(render_mode)
         self.sampler_config, self.reward_config = resolve_configs(task, sampler, reward, fields)
@@ -147,6 +152,7 @@ class EpisodeBatchView:
             record_history=render_mode is not None,
             task=task,
             observation=observation,
+            nominal_noise=nominal_noise,
         )
         self.residual_names: tuple[str, ...] = self._batch.observation_names
         self.render_mode = render_mode
@@ -213,6 +219,7 @@ class RoverFDIREnv(EpisodeBatchView, gym.Env[np.ndarray, np.int64]):
         suite_config: SuiteConfig | None = None,
         render_mode: str | None = None,
         observation: str = OBSERVATIONS[0],
+        nominal_noise: NominalNoise | None = None,
         **fields: Any,
     ) -> None:
         self._build_batch(
@@ -226,6 +233,7 @@ class RoverFDIREnv(EpisodeBatchView, gym.Env[np.ndarray, np.int64]):
             render_mode,
             fields,
             observation,
+            nominal_noise,
         )
         self.observation_space = self._observation_space()
         self.action_space = spaces.Discrete(1 + len(FAULT_CLASSES))

@@ -35,6 +35,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..fault_classes import FAULT_CLASSES
+from ..noise_adaptation import NominalNoise
 from ..observations import OBSERVATIONS
 from ..residuals import SuiteConfig
 from ..scenarios import SamplerConfig, Scenario
@@ -63,6 +64,7 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
         render_mode: str | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         observation: str = OBSERVATIONS[0],
+        nominal_noise: NominalNoise | None = None,
         **fields: Any,
     ) -> None:
         modes = (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP)
@@ -83,6 +85,7 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
             render_mode,
             fields,
             observation,
+            nominal_noise,
         )
         self.metadata["autoreset_mode"] = self.autoreset_mode
         self._pending_reset = np.zeros(self._batch.n_envs, dtype=bool)  # NEXT_STEP
