@@ -1,10 +1,10 @@
 """Observations that do not read noisier sensors as faults: each run scaled by its noise ratio.
 
 A policy trained at one sensor-noise level sees every noise-dominated residual larger at twice
-the noise, and an MLP cannot know that is not a fault: the DQN of ``rl_from_reward`` raised 4
-to 64 false alarms per hour on the benchmark's ``double_noise`` condition, where the isolators
-that adapt to the run's noise (``classifiers.noise_level``) raised about 2.  With
-``nominal_noise=`` the env adapts the same way, step by step:
+the noise, and an MLP cannot know that is not a fault: the DQN of ``rl_from_reward`` raised 64
+false alarms per hour on the quick benchmark's ``double_noise`` condition, where the isolators
+that adapt to the run's noise (``classifiers.noise_level``) raised 0-4; with this adaptation 0
+(0.9 on the default run).  With ``nominal_noise=`` the env adapts the same way, step by step:
 
 * **level**: per residual, the RMS of the changes between consecutive decision steps from the
   reference window's first step up to the current one, frozen at the window's end
