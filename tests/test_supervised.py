@@ -190,6 +190,20 @@ def test_training_on_windows_learns_and_is_deterministic():
     assert first.history[-1]["train_loss"] < 0.8 * first.history[0]["train_loss"]
 
 
+def test_cosine_schedule_lowers_the_rate_along_half_a_cosine():
+    """Each epoch's learning rate (in the history) against the closed form
+    lr (1 + cos(pi e / E)) / 2; the constant schedule keeps lr."""
+    config = dataclasses.replace(CONFIG, epochs=5, patience=5, schedule="cosine")
+    cosine = train_classifier(TRAIN, VALIDATION, config, progress=False)
+    expected = [CONFIG.learning_rate * (1 + math.cos(math.pi * e / 5)) / 2 for e in range(5)]
+    np.testing.assert_allclose([h["learning_rate"] for h in cosine.history], expected, rtol=1e-9)
+    constant = train_classifier(
+        TRAIN, VALIDATION, dataclasses.replace(config, schedule="constant"), progress=False
+    )
+    assert [h["learning_rate"] for h in constant.history] == [CONFIG.learning_rate] * 5
+    assert constant.history[-1]["train_loss"] != cosine.history[-1]["train_loss"]
+
+
 def test_training_writes_tensorboard_logs(tmp_path):
     config = dataclasses.replace(CONFIG, epochs=1)
     train_classifier(TRAIN, VALIDATION, config, log_dir=tmp_path / "tb", progress=False)
@@ -304,6 +318,7 @@ def test_checkpoint_of_another_shape_is_refused(trained, tmp_path):
         ("window", 2.5),
         ("window_stride", 0),
         ("noise_adaptive", 1),
+        ("schedule", "linear"),
     ],
 )
 def test_bad_supervised_config_names_the_field(field, value):

@@ -29,6 +29,8 @@ from training.datasets import EpisodeArrays, ResidualWindows
 NOISE_BUFFERS = frozenset({"scaler.nominal_noise", "scaler.reference"})
 """The scaler's noise-adaptation state; a checkpoint written before it had none and loads with
 ``noise_adaptive=False`` (a ratio of 1)."""
+SCHEDULES = ("constant", "cosine")
+"""How the learning rate moves over the epochs (``SupervisedConfig.schedule``)."""
 NOISE_REFERENCE_S = (1.0, 3.0)
 """The window [s] whose sample-to-sample changes measure a run's noise (``noise_adaptive``): after
 the estimators' first second, before the benchmark's earliest onset, as the ``features`` and
@@ -44,6 +46,9 @@ class SupervisedConfig:
     epochs: int = 40
     batch_size: int = 16
     learning_rate: float = 3e-3
+    # "constant", or "cosine": each epoch's rate follows half a cosine from learning_rate down
+    # towards 0 at the end of the last epoch (torch's CosineAnnealingLR, stepped per epoch).
+    schedule: str = "constant"
     weight_decay: float = 1e-4
     patience: int = 6  # epochs without validation improvement before stopping
     seed: int = 0
@@ -70,6 +75,11 @@ class SupervisedConfig:
         ):
             raise ValueError(
                 f"SupervisedConfig.window must be an integer >= 1 or None, got {self.window!r}"
+            )
+        if self.schedule not in SCHEDULES:
+            raise ValueError(
+                f"SupervisedConfig.schedule must be one of {', '.join(SCHEDULES)}; "
+                f"got {self.schedule!r}"
             )
         for name in ("learning_rate", "weight_decay"):
             value = getattr(self, name)
@@ -197,6 +207,11 @@ def train_classifier(
     optimiser = torch.optim.AdamW(
         model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
     )
+    scheduler = (
+        torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=config.epochs)
+        if config.schedule == "cosine"
+        else None
+    )
     loss_function = nn.CrossEntropyLoss(weight=_class_weights(train.labels, n_classes))
     batches = _training_batches(train, config)
     x_val = torch.as_tensor(validation.residuals, dtype=torch.float32)
@@ -219,6 +234,9 @@ def train_classifier(
             optimiser.step()
             total += loss.item() * len(inputs)
             count += len(inputs)
+        learning_rate = optimiser.param_groups[0]["lr"]
+        if scheduler is not None:
+            scheduler.step()
         model.eval()
         with torch.no_grad():
             val_logits = model(x_val)
@@ -229,6 +247,7 @@ def train_classifier(
             "train_loss": total / count,
             "validation_loss": val_loss,
             "validation_step_accuracy": val_accuracy,
+            "learning_rate": learning_rate,
         }
         history.append(record)
         if writer is not None:
