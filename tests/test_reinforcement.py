@@ -38,6 +38,14 @@ TINY = RLConfig(
     net_arch=(32, 32),
     checkpoint_every=128,
 )
+TINY_DQN = RLConfig(
+    algorithm="dqn",
+    total_timesteps=128,
+    num_envs=4,
+    batch_size=32,
+    net_arch=(16,),
+    buffer_size=1024,
+)
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -107,15 +115,7 @@ def test_loaded_policy_acts_like_the_trained_one(ppo, observations):
 def test_dqn_checkpoint_round_trips(tmp_path, observations, extra, width):
     """A DQN policy that observes a window of 3 decision steps, or the residuals' features,
     saved and loaded."""
-    config = RLConfig(
-        algorithm="dqn",
-        total_timesteps=128,
-        num_envs=4,
-        batch_size=32,
-        net_arch=(16,),
-        buffer_size=1024,
-        **extra,
-    )
+    config = dataclasses.replace(TINY_DQN, **extra)
     policy = train_policy(SAMPLER, config, tmp_path, progress=False)
     assert policy.isolator.model.observation_space.shape == (width * observations.shape[-1],)
     loaded = load_policy(tmp_path / "policy")
@@ -372,15 +372,7 @@ def test_a_noise_adaptive_policy_keeps_its_reference(tmp_path, observations):
 
     residual_names = RoverFDIRSB3VecEnv(num_envs=1, sampler=SAMPLER).env.step_names
     nominal = NominalNoise.from_runs(observations, residual_names, 0.1)
-    config = RLConfig(
-        algorithm="dqn",
-        total_timesteps=128,
-        num_envs=4,
-        batch_size=32,
-        net_arch=(16,),
-        buffer_size=1024,
-        observation="features",
-    )
+    config = dataclasses.replace(TINY_DQN, observation="features")
     policy = train_policy(SAMPLER, config, tmp_path, progress=False, nominal_noise=nominal)
     description = json.loads((tmp_path / "policy" / "policy.json").read_text())
     assert description["nominal_noise"]["residual_names"] == list(residual_names)
