@@ -362,6 +362,7 @@ def test_train_supervised_takes_a_sweeps_best_config(capsys, tmp_path, tiny_data
         "window": None,
         "window_stride": 1,
         "noise_adaptive": True,
+        "schedule": "constant",
     }  # flag wins; the rest defaults
     assert dataclasses.asdict(trained.config) == expected
     assert len(trained.history) == 1

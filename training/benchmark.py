@@ -83,9 +83,15 @@ from training.visibility import (
     visible,
 )
 
-SUPERVISED = SupervisedConfig(model="gru", width=128, epochs=10, patience=3, batch_size=32)
+SUPERVISED = SupervisedConfig(
+    model="gru", width=128, epochs=10, patience=3, batch_size=32, schedule="cosine"
+)
 """The benchmark's classifier: a GRU of 128 units over the 0.1 s block means (a measured choice:
-on 4,096 training episodes it isolated 0.78 with 64 units and 8 epochs, 0.87 with 128 and 14)."""
+on 4,096 training episodes it isolated 0.78 with 64 units and 8 epochs, 0.87 with 128 and 14).
+Its learning rate falls along half a cosine over the 10 epochs: at a constant 3e-3 the
+validation loss jumped between 0.256 and 0.303 over epochs 3-9 and the best stood at 0.256;
+with the cosine it fell to 0.241 (chosen on that validation loss; on the default split the
+GRU then isolated 0.894 [0.882, 0.905], from 0.856)."""
 
 
 @dataclass(frozen=True)
