@@ -23,6 +23,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from classifiers.networks import MODEL_KINDS, build_model
+from rover_fdir_env.noise_adaptation import REFERENCE_S
 from rover_fdir_env.plumbing import atomic_path, reason
 from training.datasets import EpisodeArrays, ResidualWindows
 
@@ -31,10 +32,10 @@ NOISE_BUFFERS = frozenset({"scaler.nominal_noise", "scaler.reference"})
 ``noise_adaptive=False`` (a ratio of 1)."""
 SCHEDULES = ("constant", "cosine")
 """How the learning rate moves over the epochs (``SupervisedConfig.schedule``)."""
-NOISE_REFERENCE_S = (1.0, 3.0)
+NOISE_REFERENCE_S = REFERENCE_S
 """The window [s] whose sample-to-sample changes measure a run's noise (``noise_adaptive``): after
 the estimators' first second, before the benchmark's earliest onset, as the ``features`` and
-``analytic`` isolators' defaults."""
+``analytic`` isolators' defaults and the env's noise adaptation."""
 
 
 @dataclass(frozen=True)

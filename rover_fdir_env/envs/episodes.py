@@ -102,10 +102,10 @@ def _as_config(cls: type, value: Any, name: str) -> Any:
 
 def _check_nominal_noise(
     nominal: NominalNoise | None, step_names: tuple[str, ...], decision_period: float
-) -> NominalNoise | None:
-    """``nominal_noise`` if it was measured on this env's residuals at its decision period."""
+) -> None:
+    """Refuse a ``nominal_noise`` not measured on this env's residuals at its decision period."""
     if nominal is None:
-        return None
+        return
     if not isinstance(nominal, NominalNoise):
         raise ValueError(
             f"nominal_noise must be a rover_fdir_env.NominalNoise or None, got {nominal!r}"
@@ -120,7 +120,6 @@ def _check_nominal_noise(
             f"nominal_noise was measured every {nominal.decision_period} s; this env decides "
             f"every {decision_period} s"
         )
-    return nominal
 
 
 def steps_per_decision(decision_period: float) -> int:
@@ -207,7 +206,7 @@ class EpisodeBatch:
         self._rover: DiagnosedRover | None = None  # built on the first start (see `rover`)
         self.step_names = ResidualSuite(suite_config, n_envs=1).names
         n, r = self.n_envs, len(self.step_names)
-        self.nominal_noise = _check_nominal_noise(nominal_noise, self.step_names, decision_period)
+        _check_nominal_noise(nominal_noise, self.step_names, decision_period)
         self.noise = None if nominal_noise is None else RunNoiseRatio(n, nominal_noise)
         self.features = (
             ResidualFeatures(n, r, self.decision_period) if self.observation == "features" else None
