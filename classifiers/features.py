@@ -596,13 +596,19 @@ class FeatureIsolator:
         fault, _ = self.probabilities(arrays, with_classes=False)
         return self.score(fault, self._period_s(arrays))
 
+    @property
+    def fitted(self) -> bool:
+        """Whether :meth:`fit` has run."""
+        return self.detector is not None
+
+    def class_probabilities(self, arrays: Episodes) -> tuple[np.ndarray, np.ndarray]:
+        """Per sample, the detection :meth:`score` and the isolator's ``p(class | fault)``."""
+        fault, probabilities = self.probabilities(arrays)
+        return self.score(fault, self._period_s(arrays)), probabilities
+
     def output(self, arrays: Episodes) -> IsolatorOutput:
         """Per sample, the detection :meth:`score`, the isolator's most likely class and, for an
         input or process class, its magnitude."""
-        fault, probabilities = self.probabilities(arrays)
+        score, probabilities = self.class_probabilities(arrays)
         classes = probabilities.argmax(axis=-1)
-        return IsolatorOutput(
-            self.score(fault, self._period_s(arrays)),
-            classes,
-            self.magnitudes.estimate(arrays, classes),
-        )
+        return IsolatorOutput(score, classes, self.magnitudes.estimate(arrays, classes))

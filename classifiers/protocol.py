@@ -101,6 +101,22 @@ class Isolator(Protocol):
         ...
 
 
+@runtime_checkable
+class ProbabilisticIsolator(Isolator, Protocol):
+    """An isolator whose output is read off class probabilities: what
+    :class:`classifiers.ensemble.EnsembleIsolator` averages."""
+
+    @property
+    def fitted(self) -> bool:
+        """Whether :meth:`fit` has run (an ensemble reuses a member fitted already)."""
+        ...
+
+    def class_probabilities(self, arrays: Episodes) -> tuple[np.ndarray, np.ndarray]:
+        """``(score, p_class)``: the detection score of :meth:`output` ``(E, T)``, in [0, 1],
+        and ``p(class | fault)`` ``(E, T, len(FAULT_CLASSES))``, whose argmax is its class."""
+        ...
+
+
 def detection_score(isolator: Isolator, arrays: Episodes) -> np.ndarray:
     """``(E, T)`` float64 the isolator's detection score of some episodes: its
     ``detection_score(arrays)`` where it has one, else ``output(arrays).score``; checked as

@@ -56,9 +56,10 @@ METHODS = (
     "supervised",
     "rl",
     "rl_from_reward",
+    "ensemble",
     "examples.centroid_isolator:Centroid",
 )
-NAMES = ("analytic", "features", "supervised", "rl", "rl_from_reward", "centroid")
+NAMES = ("analytic", "features", "supervised", "rl", "rl_from_reward", "ensemble", "centroid")
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -364,7 +365,7 @@ def test_bad_user_methods_are_refused_by_name(spec, message):
 
 
 def test_every_built_in_method_estimates_input_and_process_magnitudes(benchmark):
-    """The five built-in methods give a size wherever they name an input or process class and
+    """The built-in methods give a size wherever they name an input or process class and
     none for a sensor class; the user's centroid method gives none at all."""
     assert len(OUTPUTS) == len(NAMES) * len(CONDITIONS)
     for k, output in enumerate(OUTPUTS):
@@ -374,6 +375,23 @@ def test_every_built_in_method_estimates_input_and_process_magnitudes(benchmark)
         sized = np.array([c.startswith(("input.", "process.")) for c in FAULT_CLASSES])
         assert np.isfinite(output.magnitude[sized[output.fault_class]]).all()
         assert np.isnan(output.magnitude[~sized[output.fault_class]]).all()
+
+
+def test_the_ensemble_averages_the_features_and_supervised_models_of_the_run(benchmark):
+    """On every condition the ensemble's odds are the geometric mean of the two members' odds
+    (scores clipped to [1e-9, 1 - 1e-9]): it read the models those methods fitted."""
+    n = len(CONDITIONS)
+    at = {name: NAMES.index(name) * n for name in ("features", "supervised", "ensemble")}
+
+    def odds(score: np.ndarray) -> np.ndarray:
+        clipped = np.clip(score, 1e-9, 1 - 1e-9)
+        return clipped / (1 - clipped)
+
+    for c in range(n):
+        features, supervised, ensemble = (OUTPUTS[at[name] + c] for name in at)
+        np.testing.assert_allclose(
+            odds(ensemble.score) ** 2, odds(features.score) * odds(supervised.score), rtol=1e-9
+        )
 
 
 def test_magnitude_errors_compare_a_side_torque_fault_with_its_two_wheels():

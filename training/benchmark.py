@@ -287,9 +287,11 @@ def score_method(
     tests: Mapping[str, EpisodeArrays],
     config: BenchmarkConfig,
 ) -> MethodResult:
-    """Fit one isolator, match its threshold on the validation sets, decide on every test set."""
+    """Fit one isolator (unless its ``fitted`` says it is: an ensemble's member scored before, or
+    one a caller fitted), match its threshold on the validation sets, decide on every test set."""
     started = time.perf_counter()
-    isolator.fit(train, validation[0])
+    if not getattr(isolator, "fitted", False):
+        isolator.fit(train, validation[0])
     fit_s = time.perf_counter() - started
     held = [persistent(detection_score(isolator, v), config.persistence) for v in validation]
     point = match_alarm_rate(held, validation, config.false_alarms_per_hour)
@@ -421,10 +423,12 @@ def run_benchmark(
     }
     timings["visibility"] = round(time.perf_counter() - clock, 1)
 
-    given = dict(isolators or {})
+    built = dict(isolators or {})
     results: dict[str, MethodResult] = {}
     for method in tqdm(config.methods, desc="methods", unit="method", disable=not progress):
-        isolator = given.get(method) or build_isolator(method, config, out / method, progress)
+        if method not in built:
+            built[method] = build_isolator(method, config, out / method, progress, built)
+        isolator = built[method]
         results[isolator.name] = score_method(isolator, train, validation, tests, config)
         timings[f"{isolator.name}_fit"] = round(results[isolator.name].fit_s, 1)
         timings[f"{isolator.name}_outputs"] = round(results[isolator.name].output_s, 1)

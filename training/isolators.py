@@ -6,6 +6,9 @@
 * ``rl``: an SB3 policy cloned from the training episodes, then fine-tuned by PPO on
   ``RoverFDIR-v0`` (:class:`ReinforcementIsolator`).
 * ``rl_from_reward``: an SB3 policy that learns from the env's reward alone, no cloning.
+* ``ensemble``: the mean of the ``features`` and ``supervised`` probabilities
+  (``classifiers.ensemble.EnsembleIsolator``); in a run that scores those two as well, it
+  reuses their fitted models.
 
 Both RL methods solve the env's default task, ``diagnose``: their per-step diagnosis is scored
 like a classifier's (``1 - P(no fault)`` and the most probable class).  Every method gives the
@@ -20,12 +23,14 @@ else ``benchmark --method`` names is loaded as ``module:Class``
 
 from __future__ import annotations
 
+from collections.abc import MutableMapping
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
 from classifiers.analytic import AnalyticBaseline, AnalyticConfig
+from classifiers.ensemble import EnsembleIsolator
 from classifiers.features import FeatureConfig, FeatureIsolator
 from classifiers.magnitude import MagnitudeEstimator
 from classifiers.protocol import Episodes, Isolator, IsolatorOutput, load_isolator
@@ -35,8 +40,10 @@ from rover_fdir_env.scenarios import SamplerConfig
 from training.reinforcement import RLConfig, TrainedPolicy, train_policy
 from training.supervised import SupervisedConfig, TrainedClassifier, train_classifier
 
-BUILT_IN = ("analytic", "features", "supervised", "rl", "rl_from_reward")
+BUILT_IN = ("analytic", "features", "supervised", "rl", "rl_from_reward", "ensemble")
 """The methods ``rover-fdir benchmark`` runs unless told otherwise."""
+ENSEMBLE_MEMBERS = ("features", "supervised")
+"""The built-in methods whose probabilities ``ensemble`` averages."""
 OUTPUT_BATCH = 256
 """Episodes per forward pass when a torch model reads a test set (bounds memory)."""
 
@@ -61,7 +68,14 @@ class SupervisedIsolator:
         if self.out is not None:
             self.classifier.save(self.out / f"classifier-{self.config.model}.pt")
 
-    def output(self, arrays: Episodes) -> IsolatorOutput:
+    @property
+    def fitted(self) -> bool:
+        """Whether :meth:`fit` has run."""
+        return self.classifier is not None
+
+    def class_probabilities(self, arrays: Episodes) -> tuple[np.ndarray, np.ndarray]:
+        """Per sample, ``1 - p(no_fault)`` and ``p(class | fault)``: the fault classes'
+        probabilities over their sum."""
         if self.classifier is None:
             raise RuntimeError("SupervisedIsolator.output before fit")
         probabilities = np.concatenate(
@@ -70,10 +84,14 @@ class SupervisedIsolator:
                 for start in range(0, len(arrays.residuals), OUTPUT_BATCH)
             ]
         )
-        classes = probabilities[..., 1:].argmax(-1)
-        return IsolatorOutput(
-            1.0 - probabilities[..., 0], classes, self.magnitudes.estimate(arrays, classes)
-        )
+        faults = probabilities[..., 1:]
+        total = faults.sum(-1, keepdims=True)
+        return 1.0 - probabilities[..., 0], faults / np.maximum(total, np.finfo(total.dtype).tiny)
+
+    def output(self, arrays: Episodes) -> IsolatorOutput:
+        score, probabilities = self.class_probabilities(arrays)
+        classes = probabilities.argmax(-1)
+        return IsolatorOutput(score, classes, self.magnitudes.estimate(arrays, classes))
 
 
 class ReinforcementIsolator:
@@ -150,9 +168,22 @@ class MethodSettings(Protocol):
 
 
 def build_isolator(
-    method: str, config: MethodSettings, out: Path | None, progress: bool
+    method: str,
+    config: MethodSettings,
+    out: Path | None,
+    progress: bool,
+    built: MutableMapping[str, Isolator] | None = None,
 ) -> Isolator:
-    """A built-in isolator by name, or a user's ``module:Class``."""
+    """A built-in isolator by name, or a user's ``module:Class``.  ``built``: isolators this
+    run has made already, by method name; ``ensemble`` takes its members from there and puts
+    there those it makes (in ``out``'s parent, as the benchmark places each method)."""
+    if method == "ensemble":
+        built = {} if built is None else built
+        for name in ENSEMBLE_MEMBERS:
+            if name not in built:
+                folder = None if out is None else out.parent / name
+                built[name] = build_isolator(name, config, folder, progress)
+        return EnsembleIsolator([built[name] for name in ENSEMBLE_MEMBERS])
     if method == "analytic":
         return AnalyticBaseline(config.analytic)
     if method == "features":
