@@ -536,3 +536,31 @@ def test_train_rl_picks_the_learner_that_works_for_the_task(
     description = json.loads((tmp_path / "b" / "policy" / "policy.json").read_text())
     assert description["config"]["algorithm"] == "ppo"
     assert description["config"]["observation"] == observation
+
+
+def test_train_rl_adapts_to_noise_against_a_reference_dataset(capsys, tmp_path):
+    """``--noise-reference`` measures the noise of a dataset's fault-free runs; the policy's
+    checkpoint keeps it: a positive level for each residual that moves in the 1-3 s reference
+    window (in 4 s runs, before the nominal fit's first output, the model-free ones)."""
+    config = DatasetConfig(
+        sampler=SamplerConfig(duration=4.0, onset=(1.0, 3.0), no_fault_probability=1.0),
+        n_episodes=4,
+        shard_size=4,
+        stride=10,
+    )
+    generate_dataset(tmp_path / "reference", config, progress=False)
+    argv = ["train-rl", "--timesteps", "64", "--num-envs", "2"]
+    code, _, err = run_main(
+        capsys, [*argv, "--noise-reference", tmp_path / "reference", "--out", tmp_path / "run"]
+    )
+    assert code == 0, err
+    description = json.loads((tmp_path / "run" / "policy" / "policy.json").read_text())
+    reference = description["nominal_noise"]
+    assert reference is not None
+    levels = [level for level in reference["levels"] if level is not None]
+    assert levels and all(level > 0 for level in levels)
+    assert reference["decision_period"] == pytest.approx(0.1)
+    code, _, err = run_main(capsys, [*argv, "--out", tmp_path / "plain"])
+    assert code == 0, err
+    plain = json.loads((tmp_path / "plain" / "policy" / "policy.json").read_text())
+    assert plain.get("nominal_noise") is None

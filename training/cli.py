@@ -235,6 +235,11 @@ def _train_rl(args: argparse.Namespace) -> None:
     demonstrations = args.demonstrations
     if demonstrations is None and best is not None:
         demonstrations = best.train_dataset
+    reference = None
+    if args.noise_reference is not None:
+        from training.isolators import nominal_noise
+
+        reference = nominal_noise(load_dataset(args.noise_reference))
     policy = train_policy(
         sampler,
         config,
@@ -242,6 +247,7 @@ def _train_rl(args: argparse.Namespace) -> None:
         demonstrations=None if demonstrations is None else load_dataset(demonstrations),
         reward=None if best is None else best.reward,
         progress=args.progress,
+        nominal_noise=reference,
     )
     rewards = policy.episode_rewards[-200:]
     mean = sum(rewards) / len(rewards) if rewards else float("nan")
@@ -496,6 +502,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="dataset folder to clone the policy from before PPO (default: learn from the "
         "reward alone)",
     )
+    rl.add_argument(
+        "--noise-reference",
+        type=Path,
+        help="dataset folder at the decision period whose fault-free runs set the noise "
+        "reference: the env then divides each run's residuals by its noise ratio "
+        "(rover_fdir_env.noise_adaptation; default: no adaptation)",
+    )
     _add_out(rl, "folder for checkpoints and logs")
 
     benchmark = commands.add_parser("benchmark", help=COMMANDS["benchmark"][0], parents=[output])
@@ -516,8 +529,8 @@ def build_parser() -> argparse.ArgumentParser:
         dest="methods",
         metavar="NAME",
         help="a method to score (repeat for several): analytic, features, supervised, rl, "
-        "rl_from_reward, or module:Class for your own isolator (default: every built-in "
-        "one)",
+        "rl_from_reward, ensemble, or module:Class for your own isolator (default: every "
+        "built-in one)",
     )
     benchmark.add_argument(
         "--false-alarms-per-hour",
