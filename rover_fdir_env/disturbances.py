@@ -70,10 +70,20 @@ class Disturbance:
 
 @inline_kernel
 def disturbance_row(spec, yaw: float, time: float, body_load_out) -> None:
-    """Body-frame force (3) and moment (3) of the disturbance at ``time`` for heading ``yaw``."""
-    scale = 1.0 + spec[VARIATION] * math.sin(2.0 * math.pi * time / spec[VARIATION_PERIOD])
-    cos_yaw, sin_yaw = math.cos(yaw), math.sin(yaw)
+    """Body-frame force (3) and moment (3) of the disturbance at ``time`` for heading ``yaw``.
+
+    Most runs have none: then no trigonometry (a tenth of a rover step's time), and zeros, as the
+    formula gives them.
+    """
     fx, fy = spec[WORLD_FORCE_X], spec[WORLD_FORCE_Y]
+    if fx == 0.0 and fy == 0.0 and spec[BODY_FORCE_X] == 0.0 and spec[YAW_MOMENT] == 0.0:
+        for axis in range(6):
+            body_load_out[axis] = 0.0
+        return
+    scale = 1.0
+    if spec[VARIATION] != 0.0:
+        scale += spec[VARIATION] * math.sin(2.0 * math.pi * time / spec[VARIATION_PERIOD])
+    cos_yaw, sin_yaw = math.cos(yaw), math.sin(yaw)
     body_load_out[0] = scale * (cos_yaw * fx + sin_yaw * fy + spec[BODY_FORCE_X])
     body_load_out[1] = scale * (-sin_yaw * fx + cos_yaw * fy)
     body_load_out[2] = 0.0

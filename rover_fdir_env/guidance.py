@@ -125,8 +125,15 @@ WAYPOINT_INDEX, HEADING_REF, HEADING_REF_RATE, HEADING_INTEGRAL, SPEED_REF, SPEE
 
 @inline_kernel
 def wrap_angle(angle: float) -> float:
-    """Angle wrapped to [-pi, pi)."""
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+    """Angle wrapped to [-pi, pi).
+
+    An angle already in range skips the float modulo (a library call, the controller's costliest
+    operation) and comes out bit for bit as through it: ``x % y == x`` for ``0 <= x < y``.
+    """
+    shifted = angle + math.pi
+    if 0.0 <= shifted < 2.0 * math.pi:
+        return shifted - math.pi
+    return shifted % (2.0 * math.pi) - math.pi
 
 
 @inline_kernel

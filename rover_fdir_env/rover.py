@@ -192,7 +192,10 @@ def advance_rover_env(
     env_quantum = quantum[env]
     scratch = workspace[:RK4_SCRATCH_ROWS]
     next_state = workspace[NEXT_STATE]
-    derivative = workspace[DERIVATIVE]
+    # The state's rate at t_{k+1}, for the readings' exact rates, is the next step's first RK4
+    # slope: its body entries do not depend on the voltages, so that step computes only the
+    # motors' (rk4_step_row's ``body_slope_known``; bit for bit the same).
+    derivative = scratch[0]
     rates = workspace[RATES, :N_OUTPUTS]
     draw = workspace[DRAW, : N_OUTPUTS if noisy else 0]
     command = workspace[SMALL_VECTORS, 0:2]
@@ -220,7 +223,7 @@ def advance_rover_env(
             dt,
             scratch,
             next_state,
-            0.0,
+            0.0 if step == 0 else 1.0,
         )
         for index in range(N_STATES):
             state[index] = next_state[index]
@@ -253,8 +256,7 @@ def advance_rover_env(
 
 # Rows of a rover's workspace, each N_STATES wide.
 NEXT_STATE = RK4_SCRATCH_ROWS
-DERIVATIVE = NEXT_STATE + 1
-RATES = DERIVATIVE + 1
+RATES = NEXT_STATE + 1
 DRAW = RATES + 1
 SMALL_VECTORS = DRAW + 1  # command, applied voltages, torque faults, load
 ROVER_WORK_ROWS = SMALL_VECTORS + 1

@@ -123,6 +123,16 @@ def test_wrap_angle(angle):
     assert math.isclose(math.sin(wrapped), math.sin(angle), abs_tol=1e-12)
 
 
+def test_wrap_angle_is_the_modulo_formula_bit_for_bit():
+    """The in-range shortcut gives exactly ``(a + pi) % (2 pi) - pi`` (Python's float modulo),
+    at the range's edges and on either side of them as well."""
+    rng = np.random.default_rng(0)
+    edges = [math.pi, -math.pi, math.nextafter(math.pi, 0.0), math.nextafter(-math.pi, -4.0)]
+    for angle in [*rng.uniform(-20.0, 20.0, 2000), *rng.uniform(-3.2, 3.2, 2000), *edges]:
+        reference = (angle + math.pi) % (2.0 * math.pi) - math.pi
+        assert guidance.wrap_angle(angle) == reference, angle
+
+
 @pytest.mark.parametrize(
     ("field", "value"),
     [

@@ -320,3 +320,29 @@ def test_a_pull_below_the_traction_limit_slows_the_rover_without_reversing_it():
     slower = free.true_states[cruise, 6].mean() - pulled.true_states[cruise, 6].mean()
     assert pulled.true_states[cruise, 6].min() > 0.0
     assert slower == pytest.approx(expected, rel=0.1)
+
+
+@pytest.mark.parametrize(
+    "load",
+    [
+        Disturbance(),
+        Disturbance(variation=0.5),
+        Disturbance(world_force=(0.3, -0.2), variation=0.5, variation_period=7.0),
+        Disturbance(body_force_x=-0.2, yaw_moment=0.01),
+    ],
+)
+def test_disturbance_row_rotates_the_load_into_the_body_frame(load):
+    """The body-frame load against the rotation of the world force by the heading, written out
+    here in numpy; a run without a load (whatever its variation) gets exact zeros."""
+    from rover_fdir_env.disturbances import disturbance_row
+
+    yaw, time = 0.7, 3.3
+    out = np.full(6, np.nan)
+    disturbance_row(load.to_vector(), yaw, time, out)
+    scale = 1.0 + load.variation * np.sin(2.0 * np.pi * time / load.variation_period)
+    world_to_body = np.array([[np.cos(yaw), np.sin(yaw)], [-np.sin(yaw), np.cos(yaw)]])
+    force = world_to_body @ np.asarray(load.world_force) + [load.body_force_x, 0.0]
+    expected = scale * np.array([force[0], force[1], 0.0, 0.0, 0.0, load.yaw_moment])
+    np.testing.assert_allclose(out, expected, rtol=1e-13, atol=1e-15)
+    if load.is_none:
+        assert (out == 0.0).all()
