@@ -403,7 +403,10 @@ def advance_suite_env(
     """Run env ``env``'s suite over ``K = inputs.shape[1]`` steps, updating its states in place.
 
     ``workspace`` ``(SUITE_WORK_ROWS, 20)`` and ``values`` ``(records, 42)`` are scratch
-    (:func:`advance_suite` gives one of each to every env of a block).  ``estimates_out`` is
+    (:func:`advance_suite` gives one of each to every env of a block).  ``inputs`` and
+    ``outputs`` may hold a single env, read as this env's (the rover's scratch, see
+    :func:`~rover_fdir_env.simulation.advance_diagnosed`); ``diagnostics_out`` may hold the last
+    step only (step ``k`` goes to row ``k`` modulo its length).  ``estimates_out`` is
     ``(N, K, records, 42)`` to record every estimator's variables, the filtered measurements and
     the noise levels (:attr:`SuiteConfig.record_names`), or ``(N, 0, ...)`` not to.
     ``identification_steps`` is the number of steps from the episode's start that identify the
@@ -415,6 +418,7 @@ def advance_suite_env(
     ``noise_level_states`` ``(N, 0, ...)`` turns them off.
     """
     n_steps = inputs.shape[1]
+    signal_row = env % inputs.shape[0]
     n_modules = modules.shape[0]
     redundant = 2 + n_modules
     derivative_filtered = redundant + 1
@@ -462,10 +466,10 @@ def advance_suite_env(
     fit_weights = workspace[FIT_ROW, nominal_fit.N_REGRESSORS : 2 * nominal_fit.N_REGRESSORS]
     values[:, :] = np.nan
     for step in range(n_steps):
-        side_voltage[0] = inputs[env, step, 0]
-        side_voltage[1] = inputs[env, step, 1]
+        side_voltage[0] = inputs[signal_row, step, 0]
+        side_voltage[1] = inputs[signal_row, step, 1]
         for channel in range(N_OUTPUTS):
-            measured[channel] = outputs[env, step, channel]
+            measured[channel] = outputs[signal_row, step, channel]
             values[MEASURED, channel] = measured[channel]
             if not use_filter:  # the filter estimates rates: then ``rates`` may be one row
                 measured_rate[channel] = rates[env, step, channel]
@@ -573,9 +577,10 @@ def advance_suite_env(
             voltage_step[1] = voltage[1] - previous[1]
             for index in range(N_STATES):
                 states[module, index] = next_state[index]
-            diagnostics_out[env, step, module, 0] = iterations
-            diagnostics_out[env, step, module, 1] = 1.0 if converged else 0.0
-            diagnostics_out[env, step, module, 2] = mismatch
+            diagnostic_row = step % diagnostics_out.shape[1]
+            diagnostics_out[env, diagnostic_row, module, 0] = iterations
+            diagnostics_out[env, diagnostic_row, module, 1] = 1.0 if converged else 0.0
+            diagnostics_out[env, diagnostic_row, module, 2] = mismatch
             _fill_model_variables(
                 next_state, voltage, env_parameters, zeros4, zeros6, values[2 + module]
             )
@@ -851,18 +856,22 @@ class ResidualSuite:
         rates: np.ndarray | None,
         record_estimates: bool,
         out: SuiteOutput | None,
+        signals_through_scratch: bool = False,
     ) -> tuple[SuiteOutput, tuple]:
         """The output arrays, and the arrays :func:`advance_suite_env` takes after its scratch
-        (:meth:`advance` checks and assembles them here)."""
+        (:meth:`advance` checks and assembles them here).  ``signals_through_scratch``:
+        ``inputs`` and ``outputs`` hold no env (zero rows), because the kernel that calls the
+        suite hands each env's from its rover through scratch
+        (:func:`~rover_fdir_env.simulation.advance_diagnosed`)."""
         if not self._is_reset:
             raise RuntimeError("call ResidualSuite.reset() before stepping it")
         inputs = np.ascontiguousarray(inputs, dtype=np.float64)
         outputs = np.ascontiguousarray(outputs, dtype=np.float64)
-        n, k = inputs.shape[:2]
-        if inputs.shape != (self.n_envs, k, 2) or outputs.shape != (self.n_envs, k, N_OUTPUTS):
+        n, k = self.n_envs, inputs.shape[1]
+        rows = 0 if signals_through_scratch else n
+        if inputs.shape != (rows, k, 2) or outputs.shape != (rows, k, N_OUTPUTS):
             raise ValueError(
-                f"inputs must be ({self.n_envs}, K, 2) and outputs "
-                f"({self.n_envs}, K, {N_OUTPUTS}); "
+                f"inputs must be ({rows}, K, 2) and outputs ({rows}, K, {N_OUTPUTS}); "
                 f"got {inputs.shape} and {outputs.shape}"
             )
         use_filter = self.config.derivatives == "filter"
@@ -871,14 +880,15 @@ class ResidualSuite:
                 raise ValueError(
                     "derivatives='exact' needs measured rates; pass rates= or use 'filter'"
                 )
-            rates = np.zeros_like(outputs)
+            rates = np.zeros((n, 1, N_OUTPUTS))  # not read: the filter estimates them
         rates = np.ascontiguousarray(rates, dtype=np.float64)
-        if not use_filter and rates.shape != outputs.shape:
-            raise ValueError(f"rates must be shaped as outputs, {outputs.shape}; got {rates.shape}")
+        if not use_filter and rates.shape != (n, k, N_OUTPUTS):
+            raise ValueError(f"rates must be shaped ({n}, {k}, {N_OUTPUTS}); got {rates.shape}")
         if out is None:
             out = self.output_buffers(k, record_estimates)
         elif (
-            out.diagnostics.shape[:2] != (n, k)
+            out.diagnostics.shape[0] != n
+            or out.diagnostics.shape[1] not in (1, k)
             or out.residuals.shape[0] != n
             or k % max(out.residuals.shape[1], 1) != 0
             or (out.estimates is not None) != record_estimates
@@ -933,20 +943,27 @@ class ResidualSuite:
             self.last_diagnostics[:] = out.diagnostics[:, -1]
 
     def output_buffers(
-        self, n_steps: int, record_estimates: bool = False, mean_block: int = 1
+        self,
+        n_steps: int,
+        record_estimates: bool = False,
+        mean_block: int = 1,
+        every_diagnostic: bool = True,
     ) -> SuiteOutput:
         """Fresh arrays for what :meth:`advance` returns for ``n_steps`` steps.
 
         ``mean_block``: the residuals come as means of that many consecutive steps, ``(N,
         n_steps // mean_block, R)`` (what the env observes; every 10 ms row of a 100,000-env
-        batch took 0.6 GiB).
+        batch took 0.6 GiB).  ``every_diagnostic=False``: the Newton diagnostics of the last
+        step only, ``(N, 1, modules, 3)``.
         """
         if mean_block < 1 or n_steps % mean_block:
             raise ValueError(f"mean_block must divide n_steps ({n_steps}), got {mean_block!r}")
         n = self.n_envs
         return SuiteOutput(
             residuals=np.empty((n, n_steps // mean_block, self.n_residuals)),
-            diagnostics=np.empty((n, n_steps, len(self.module_names), N_DIAGNOSTICS)),
+            diagnostics=np.empty(
+                (n, n_steps if every_diagnostic else 1, len(self.module_names), N_DIAGNOSTICS)
+            ),
             estimates=np.empty((n, n_steps, len(self.record_names), N_VARIABLES))
             if record_estimates
             else None,

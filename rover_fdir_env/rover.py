@@ -172,11 +172,15 @@ def advance_rover_env(
     ``noise_blocks[env, noise_first[env] + k]`` (``NormalStreams.reserve``); ``noise_blocks`` is
     ``(N, 0, 0)`` for exact sensors.  ``rates_out`` and ``true_states_out``
     may hold fewer rows than steps: step ``k`` goes to row ``k`` modulo their length, so one row
-    keeps the last step's (:meth:`RoverBatch.measurement_buffers`).  ``step_index``, ``states``,
+    keeps the last step's (:meth:`RoverBatch.measurement_buffers`).  ``inputs_out`` and
+    ``outputs_out`` may hold a single env: then this env's go to that row (the scratch through
+    which :func:`~rover_fdir_env.simulation.advance_diagnosed` hands them to the suite).
+    ``step_index``, ``states``,
     ``measured_outputs``, ``controller_states`` and ``held`` are updated in place so the next
     call carries on.
     """
     n_steps = inputs_out.shape[1]
+    signal_row = env % inputs_out.shape[0]
     noisy = noise_blocks.shape[2] > 0
     state = states[env]
     measured = measured_outputs[env]
@@ -243,12 +247,12 @@ def advance_rover_env(
             source = OUTPUT_STATE[channel]
             rates[channel] = derivative[source] if source >= 0 else np.nan
         apply_fault_rates_row(env_faults, time, rates, 0)
-        inputs_out[env, step, 0] = command[0]
-        inputs_out[env, step, 1] = command[1]
+        inputs_out[signal_row, step, 0] = command[0]
+        inputs_out[signal_row, step, 1] = command[1]
         rate_row = step % rates_out.shape[1]
         state_row = step % true_states_out.shape[1]
         for channel in range(N_OUTPUTS):
-            outputs_out[env, step, channel] = measured[channel]
+            outputs_out[signal_row, step, channel] = measured[channel]
             rates_out[env, rate_row, channel] = rates[channel]
         for index in range(N_STATES):
             true_states_out[env, state_row, index] = state[index]
@@ -415,18 +419,26 @@ class RoverBatch:
         self.noisy = not all(s.noise.is_silent for s in self.scenarios)
 
     def measurement_buffers(
-        self, n_steps: int, every_rate: bool = True, every_state: bool = True
+        self,
+        n_steps: int,
+        every_rate: bool = True,
+        every_state: bool = True,
+        keep_signals: bool = True,
     ) -> Measurements:
         """Fresh arrays for what ``n_steps`` steps of this batch emit.
 
         ``every_rate=False`` or ``every_state=False``: that array holds the last step only.  A
         vector env reads only the last true position, and a suite on the derivative filter no
         rate; at 10 steps a call the two arrays would be 2.9 kB of the batch's memory per env.
+        ``keep_signals=False``: ``inputs`` and ``outputs`` hold no env (zero rows); only
+        :class:`~rover_fdir_env.simulation.DiagnosedRover`, whose kernel hands them from each
+        rover to its suite through scratch, steps with such buffers.
         """
         n = self.n_envs
+        rows = n if keep_signals else 0
         return Measurements(
-            inputs=np.empty((n, n_steps, 2)),
-            outputs=np.empty((n, n_steps, N_OUTPUTS)),
+            inputs=np.empty((rows, n_steps, 2)),
+            outputs=np.empty((rows, n_steps, N_OUTPUTS)),
             rates=np.empty((n, n_steps if every_rate else 1, N_OUTPUTS)),
             true_states=np.empty((n, n_steps if every_state else 1, N_STATES)),
         )
@@ -454,11 +466,20 @@ class RoverBatch:
         for_each_env(advance_rovers, self.n_envs, *self.kernel_arguments(n_steps, out))
         return out
 
-    def kernel_arguments(self, n_steps: int, out: Measurements) -> tuple:
+    def kernel_arguments(
+        self, n_steps: int, out: Measurements, signals_through_scratch: bool = False
+    ) -> tuple:
         """The arrays :func:`advance_rover_env` takes after its workspace, for ``n_steps``
-        steps written into ``out``."""
+        steps written into ``out``.  ``signals_through_scratch``: ``out`` keeps no inputs or
+        outputs (``measurement_buffers(keep_signals=False)``), for a kernel that substitutes
+        scratch of its own (:func:`~rover_fdir_env.simulation.advance_diagnosed`)."""
         n = self.n_envs
-        if out.inputs.shape != (n, n_steps, 2) or out.outputs.shape != (n, n_steps, N_OUTPUTS):
+        rows = 0 if signals_through_scratch else n
+        if out.inputs.shape != (rows, n_steps, 2) or out.outputs.shape != (
+            rows,
+            n_steps,
+            N_OUTPUTS,
+        ):
             raise ValueError(f"out must hold {n_steps} steps of {n} rovers")
         for name, width in (("rates", N_OUTPUTS), ("true_states", N_STATES)):
             shape = getattr(out, name).shape

@@ -107,12 +107,21 @@ def advance_diagnosed(first_env, stop_env, n_records, *arrays):
     One env's measurements go from the rover to its suite while they are still in the core's
     cache; stepping every rover first and every suite after would write and read back the whole
     batch's (about 4 MB for 1024 envs a decision period).  ``arrays`` are
-    ``RoverBatch.kernel_arguments`` then ``ResidualSuite.kernel_arguments``.
+    ``RoverBatch.kernel_arguments`` then ``ResidualSuite.kernel_arguments``.  Where their inputs
+    and outputs hold no env (``signals_through_scratch``), one env's go through this block's
+    scratch instead, which the next env overwrites (1.4 kB per env of a 0.1 s call kept out of
+    the batch's memory).
     """
     rover_workspace = rover_scratch()
     suite_workspace, values = suite_scratch(n_records)
     rover_arrays = arrays[:N_ROVER_ARGUMENTS]
     suite_arrays = arrays[N_ROVER_ARGUMENTS:]
+    inputs, outputs = suite_arrays[0], suite_arrays[1]  # the rover's inputs_out, outputs_out
+    if inputs.shape[0] == 0:
+        inputs = np.empty((1, inputs.shape[1], inputs.shape[2]))
+        outputs = np.empty((1, outputs.shape[1], outputs.shape[2]))
+    rover_arrays = rover_arrays[:-4] + (inputs, outputs) + rover_arrays[-2:]
+    suite_arrays = (inputs, outputs) + suite_arrays[2:]
     for env in range(first_env, stop_env):
         advance_rover_env(env, rover_workspace, *rover_arrays)
         advance_suite_env(env, suite_workspace, values, *suite_arrays)
@@ -158,8 +167,10 @@ class DiagnosedRover:
     ) -> tuple[Measurements, SuiteOutput]:
         """``n_steps`` kernel steps of every rover, and the suite's residuals for them (means of
         ``mean_block`` steps, see ``ResidualSuite.output_buffers``).  ``every_state=False``: the
-        true states of the last step only (``measured.true_states`` ``(N, 1, 20)``), as a vector
-        env needs; the rates are then kept only where the suite reads them (exact derivatives).
+        true states and Newton diagnostics of the last step only (``(N, 1, ...)``) and no
+        measured inputs or outputs (``(0, K, ...)``: they go from each rover to its suite through
+        scratch), as a vector env needs; the rates are then kept only where the suite reads them
+        (exact derivatives).
 
         The arrays returned are this object's buffers, written again by the next call of the
         same length: a vector env steps a thousand rovers every decision, and fresh arrays cost
@@ -170,14 +181,20 @@ class DiagnosedRover:
         if self._buffers_key != key:
             every_rate = every_state or self.suite.config.derivatives != "filter"
             self._buffers = (
-                self.rovers.measurement_buffers(n_steps, every_rate, every_state),
-                self.suite.output_buffers(n_steps, record_estimates, mean_block),
+                self.rovers.measurement_buffers(n_steps, every_rate, every_state, every_state),
+                self.suite.output_buffers(n_steps, record_estimates, mean_block, every_state),
             )
             self._buffers_key = key
         measured, result = self._buffers
-        rover_arguments = self.rovers.kernel_arguments(n_steps, measured)
+        through_scratch = not every_state
+        rover_arguments = self.rovers.kernel_arguments(n_steps, measured, through_scratch)
         result, suite_arguments = self.suite.kernel_arguments(
-            measured.inputs, measured.outputs, measured.rates, record_estimates, result
+            measured.inputs,
+            measured.outputs,
+            measured.rates,
+            record_estimates,
+            result,
+            through_scratch,
         )
         for_each_env(
             advance_diagnosed,

@@ -219,21 +219,34 @@ def test_kernel_block_means_equal_the_means_of_every_step() -> None:
         averaged.advance(10, mean_block=3)
 
 
-@pytest.mark.parametrize("noisy", [True, False])
-def test_keeping_the_last_state_only_changes_no_result(noisy: bool) -> None:
-    """``every_state=False`` (the vector env's buffers) gives the same residuals and the same
-    last true state as every step's arrays, with the derivative filter and with exact rates."""
+@pytest.mark.parametrize(("noisy", "threads"), [(True, 1), (False, 1), (True, 2)])
+def test_keeping_the_last_state_only_changes_no_result(noisy: bool, threads: int) -> None:
+    """``every_state=False`` (the vector env's buffers) gives the same residuals, the same last
+    true state and the same last Newton diagnostics as every step's arrays, with the derivative
+    filter and with exact rates, while the measured signals pass through each thread's scratch
+    (none kept)."""
     scenarios = (
         sampled(3) if noisy else [dataclasses.replace(s, noise=SensorNoise()) for s in sampled(3)]
     )
     config = SuiteConfig.for_measurements(noisy)
     full, trimmed = DiagnosedRover(scenarios, config), DiagnosedRover(scenarios, config)
-    for _ in range(15):
-        every, rows = full.advance(10, mean_block=10)
-        last, means = trimmed.advance(10, mean_block=10, every_state=False)
-        assert np.array_equal(rows.residuals, means.residuals, equal_nan=True)
-        assert last.true_states.shape == (3, 1, N_STATES)
-        assert np.array_equal(every.true_states[:, -1:], last.true_states)
-        assert np.array_equal(every.rates[:, -last.rates.shape[1] :], last.rates, equal_nan=True)
-        assert last.rates.shape[1] == (1 if noisy else 10)
+    previous = get_num_threads()
+    set_num_threads(threads)  # two: uneven blocks, each with its own scratch
+    try:
+        for _ in range(15):
+            every, rows = full.advance(10, mean_block=10)
+            last, means = trimmed.advance(10, mean_block=10, every_state=False)
+            assert np.array_equal(rows.residuals, means.residuals, equal_nan=True)
+            assert last.true_states.shape == (3, 1, N_STATES)
+            assert np.array_equal(every.true_states[:, -1:], last.true_states)
+            assert np.array_equal(
+                every.rates[:, -last.rates.shape[1] :], last.rates, equal_nan=True
+            )
+            assert last.rates.shape[1] == (1 if noisy else 10)
+            assert last.inputs.shape == (0, 10, 2) and last.outputs.shape == (0, 10, 16)
+            assert means.diagnostics.shape[:2] == (3, 1)
+            assert np.array_equal(rows.diagnostics[:, -1:], means.diagnostics)
+    finally:
+        set_num_threads(previous)
     assert np.abs(means.residuals).max() > 0.0
+    assert np.array_equal(full.suite.last_diagnostics, trimmed.suite.last_diagnostics)
