@@ -73,7 +73,7 @@ def disturbance_row(spec, yaw: float, time: float, body_load_out) -> None:
     """Body-frame force (3) and moment (3) of the disturbance at ``time`` for heading ``yaw``.
 
     Most runs have none: then no trigonometry (a tenth of a rover step's time), and zeros, as the
-    formula gives them.
+    formula gives them up to the sign of a zero (which no sum with a non-zero term keeps).
     """
     fx, fy = spec[WORLD_FORCE_X], spec[WORLD_FORCE_Y]
     if fx == 0.0 and fy == 0.0 and spec[BODY_FORCE_X] == 0.0 and spec[YAW_MOMENT] == 0.0:

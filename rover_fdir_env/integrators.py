@@ -43,11 +43,14 @@ def rk4_step_row(
     ``state_out`` may not alias ``state``.  The stages loop over one call of the (inlined)
     right-hand side, so it is compiled once rather than four times.
 
-    ``body_slope_known`` (1.0 or 0.0): ``scratch[0]`` already holds the first slope's body
-    entries from a step of this same ``state`` (under any voltages: the body's rates do not
-    depend on them), so only the motors' are computed; Genisa steps one state under several
-    voltages.  A float, not a bool: numba compiles a version of a kernel for each bool literal
-    it is called with, and every caller passes it (one compiled version in all).
+    ``body_slope_known`` (1.0 or 0.0): ``scratch[0]`` already holds the body entries of the
+    rate at this same ``state`` under the same ``torque_gain``, ``torque_offset`` and
+    ``disturbance`` (under any voltages: the body's rates do not depend on them), so only the
+    motors' are computed.  Genisa steps one state under several voltages; the rover's step
+    starts where its readings' rate was computed
+    (:func:`~rover_fdir_env.rover.advance_rover_env`).  A float, not a bool: numba compiles a
+    version of a kernel for each bool literal it is called with, and every caller passes it (one
+    compiled version in all).
     """
     stage = scratch[4]
     for i in range(N_STATES):

@@ -547,6 +547,7 @@ def advance_suite_env(
                 filtered_value[channel] = filter_state[channel, 0]
                 filtered_rate[channel] = filter_state[channel, 1]
         # Each InvSim module: Genisa from its own accepted state.
+        diagnostic_row = step % diagnostics_out.shape[1]
         for module in range(n_modules):
             row = modules[module]
             if use_filter:
@@ -577,7 +578,6 @@ def advance_suite_env(
             voltage_step[1] = voltage[1] - previous[1]
             for index in range(N_STATES):
                 states[module, index] = next_state[index]
-            diagnostic_row = step % diagnostics_out.shape[1]
             diagnostics_out[env, diagnostic_row, module, 0] = iterations
             diagnostics_out[env, diagnostic_row, module, 1] = 1.0 if converged else 0.0
             diagnostics_out[env, diagnostic_row, module, 2] = mismatch
@@ -668,10 +668,12 @@ def advance_suite(first_env, stop_env, n_records, *arrays):
 
 @dataclass
 class SuiteOutput:
-    """What :meth:`ResidualSuite.advance` returns; arrays are ``(N, K, ...)``."""
+    """What :meth:`ResidualSuite.advance` returns; arrays are ``(N, K, ...)``, except the
+    residuals' means of blocks of steps and the last step's diagnostics where
+    :meth:`ResidualSuite.output_buffers` was asked for them."""
 
-    residuals: np.ndarray  # (N, K, R)
-    diagnostics: np.ndarray  # (N, K, modules, 3): iterations, converged, mismatch
+    residuals: np.ndarray  # (N, K / mean_block, R)
+    diagnostics: np.ndarray  # (N, K or 1, modules, 3): iterations, converged, mismatch
     estimates: np.ndarray | None  # (N, K, estimators, 42) when recorded
 
 
@@ -856,18 +858,20 @@ class ResidualSuite:
         rates: np.ndarray | None,
         record_estimates: bool,
         out: SuiteOutput | None,
+        *,
         signals_through_scratch: bool = False,
     ) -> tuple[SuiteOutput, tuple]:
         """The output arrays, and the arrays :func:`advance_suite_env` takes after its scratch
         (:meth:`advance` checks and assembles them here).  ``signals_through_scratch``:
         ``inputs`` and ``outputs`` hold no env (zero rows), because the kernel that calls the
         suite hands each env's from its rover through scratch
-        (:func:`~rover_fdir_env.simulation.advance_diagnosed`)."""
+        (:func:`~rover_fdir_env.simulation.advance_diagnosed`; any other kernel would read
+        past their zero rows)."""
         if not self._is_reset:
             raise RuntimeError("call ResidualSuite.reset() before stepping it")
         inputs = np.ascontiguousarray(inputs, dtype=np.float64)
         outputs = np.ascontiguousarray(outputs, dtype=np.float64)
-        n, k = self.n_envs, inputs.shape[1]
+        n, k = self.n_envs, inputs.shape[1] if inputs.ndim == 3 else -1
         rows = 0 if signals_through_scratch else n
         if inputs.shape != (rows, k, 2) or outputs.shape != (rows, k, N_OUTPUTS):
             raise ValueError(

@@ -284,8 +284,9 @@ def advance_rovers(first_env, stop_env, *arrays):
 @dataclass
 class Measurements:
     """What ``K`` steps of ``N`` rovers emitted; arrays are ``(N, K, ...)``, except that
-    ``rates`` and ``true_states`` hold only the last step (``(N, 1, ...)``) where the buffers were
-    asked for so (:meth:`RoverBatch.measurement_buffers`)."""
+    ``rates`` and ``true_states`` hold only the last step (``(N, 1, ...)``), and ``inputs`` and
+    ``outputs`` no env (``(0, K, ...)``), where the buffers were asked for so
+    (:meth:`RoverBatch.measurement_buffers`)."""
 
     inputs: np.ndarray  # commanded (measured) side voltages u_k [V]
     outputs: np.ndarray  # sensor readings y_{k+1}
@@ -467,12 +468,13 @@ class RoverBatch:
         return out
 
     def kernel_arguments(
-        self, n_steps: int, out: Measurements, signals_through_scratch: bool = False
+        self, n_steps: int, out: Measurements, *, signals_through_scratch: bool = False
     ) -> tuple:
         """The arrays :func:`advance_rover_env` takes after its workspace, for ``n_steps``
         steps written into ``out``.  ``signals_through_scratch``: ``out`` keeps no inputs or
-        outputs (``measurement_buffers(keep_signals=False)``), for a kernel that substitutes
-        scratch of its own (:func:`~rover_fdir_env.simulation.advance_diagnosed`)."""
+        outputs (``measurement_buffers(keep_signals=False)``); only for
+        :func:`~rover_fdir_env.simulation.advance_diagnosed`, which substitutes scratch of its
+        own (any other kernel would write past their zero rows)."""
         n = self.n_envs
         rows = 0 if signals_through_scratch else n
         if out.inputs.shape != (rows, n_steps, 2) or out.outputs.shape != (
@@ -480,7 +482,8 @@ class RoverBatch:
             n_steps,
             N_OUTPUTS,
         ):
-            raise ValueError(f"out must hold {n_steps} steps of {n} rovers")
+            kept = "no inputs or outputs" if signals_through_scratch else f"{n} rovers"
+            raise ValueError(f"out must hold {n_steps} steps of {kept}")
         for name, width in (("rates", N_OUTPUTS), ("true_states", N_STATES)):
             shape = getattr(out, name).shape
             if shape[::2] != (n, width) or shape[1] not in (1, n_steps):

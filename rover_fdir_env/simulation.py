@@ -107,10 +107,11 @@ def advance_diagnosed(first_env, stop_env, n_records, *arrays):
     One env's measurements go from the rover to its suite while they are still in the core's
     cache; stepping every rover first and every suite after would write and read back the whole
     batch's (about 4 MB for 1024 envs a decision period).  ``arrays`` are
-    ``RoverBatch.kernel_arguments`` then ``ResidualSuite.kernel_arguments``.  Where their inputs
-    and outputs hold no env (``signals_through_scratch``), one env's go through this block's
-    scratch instead, which the next env overwrites (1.4 kB per env of a 0.1 s call kept out of
-    the batch's memory).
+    ``RoverBatch.kernel_arguments`` then ``ResidualSuite.kernel_arguments``, whose inputs and
+    outputs are the same arrays: the rover writes, and its suite reads, the suite's.  Where they
+    hold no env (``signals_through_scratch``), one env's go through this block's scratch
+    instead, which the next env overwrites (1.4 kB per env of a 0.1 s call kept out of the
+    batch's memory).
     """
     rover_workspace = rover_scratch()
     suite_workspace, values = suite_scratch(n_records)
@@ -187,14 +188,16 @@ class DiagnosedRover:
             self._buffers_key = key
         measured, result = self._buffers
         through_scratch = not every_state
-        rover_arguments = self.rovers.kernel_arguments(n_steps, measured, through_scratch)
+        rover_arguments = self.rovers.kernel_arguments(
+            n_steps, measured, signals_through_scratch=through_scratch
+        )
         result, suite_arguments = self.suite.kernel_arguments(
             measured.inputs,
             measured.outputs,
             measured.rates,
             record_estimates,
             result,
-            through_scratch,
+            signals_through_scratch=through_scratch,
         )
         for_each_env(
             advance_diagnosed,

@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 
 from rover_fdir_env import (
+    Disturbance,
+    Fault,
     SamplerConfig,
     ScenarioSampler,
     SensorNoise,
@@ -219,7 +221,41 @@ def test_kernel_block_means_equal_the_means_of_every_step() -> None:
         averaged.advance(10, mean_block=3)
 
 
-@pytest.mark.parametrize(("noisy", "threads"), [(True, 1), (False, 1), (True, 2)])
+def test_a_rover_stepped_in_one_call_or_step_by_step_reads_alike() -> None:
+    """Within one call each step starts from the rate its readings were computed with (the
+    body's first RK4 slope); a call of one step computes it afresh.  The two give the same
+    states, readings and rates bit for bit, under sensor noise, a ramped sensor fault, an
+    intermittent torque fault and a varying world-frame load."""
+    faults = (
+        Fault("process", "torque_left", 0.03, onset=0.3, profile="intermittent", period=0.4),
+        Fault("output", "gyro_z", 0.02, onset=0.5, profile="ramp", ramp_time=0.6),
+    )
+    scenario = dataclasses.replace(
+        sampled(1)[0],
+        faults=faults,
+        disturbance=Disturbance(world_force=(0.3, -0.2), variation=0.5, variation_period=0.7),
+    )
+    whole, stepwise = RoverBatch([scenario]), RoverBatch([scenario])
+    at_once = whole.advance(150)
+    steps = [stepwise.advance(1) for _ in range(150)]
+    for name in ("inputs", "outputs", "rates", "true_states"):
+        one_by_one = np.concatenate([getattr(step, name) for step in steps], axis=1)
+        assert np.array_equal(getattr(at_once, name), one_by_one, equal_nan=True), name
+    assert np.ptp(at_once.true_states[0, :, 5]) > 0.01  # the rover turned: the check is live
+
+
+def test_public_steps_refuse_buffers_without_signals() -> None:
+    """Buffers whose inputs and outputs hold no env are for the fused kernel alone: the rover's
+    and the suite's own steps refuse them instead of writing past them."""
+    rover = DiagnosedRover(sampled(2), SuiteConfig.for_measurements(True))
+    empty = rover.rovers.measurement_buffers(10, keep_signals=False)
+    with pytest.raises(ValueError, match="out must hold 10 steps of 2 rovers"):
+        rover.rovers.advance(10, out=empty)
+    with pytest.raises(ValueError, match=r"inputs must be \(2, K, 2\)"):
+        rover.suite.advance(empty.inputs, empty.outputs, empty.rates)
+
+
+@pytest.mark.parametrize(("noisy", "threads"), [(True, 1), (False, 1), (True, 2), (False, 2)])
 def test_keeping_the_last_state_only_changes_no_result(noisy: bool, threads: int) -> None:
     """``every_state=False`` (the vector env's buffers) gives the same residuals, the same last
     true state and the same last Newton diagnostics as every step's arrays, with the derivative
