@@ -27,8 +27,10 @@ two GRUs (seeds 0 and 1), mean log-odds                  0.857     2.3
 So the gain is in detection (more faults caught at the same validation alarm rate), not in the
 classes.  The third member would cost a second GRU's training (13-16 minutes of the default
 run) for no accuracy.  The test alarms come from the loads-on-every-run condition (15 an hour;
-0.0 in distribution).  A member the caller has fitted already (``fitted``) is reused, so in the
-benchmark the ensemble costs only the reading of its members' outputs.
+0.0 in distribution).  A member the caller has fitted already (``fitted``) is reused, and the
+benchmark has its members remember what they read (:func:`classifiers.protocol.remembered`), so
+there the ensemble costs almost nothing: 0.2 s of the quick run against 42 s when it read its
+members' outputs again, for about 0.2 GB of kept probabilities (0.6 GB in the default run).
 """
 
 from __future__ import annotations

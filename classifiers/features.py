@@ -86,7 +86,7 @@ from rover_fdir_env.fault_classes import FAULT_CLASSES
 
 from .magnitude import MagnitudeEstimator
 from .noise_level import noise_ratio, nominal_noise_level, run_noise_level
-from .protocol import Episodes, IsolatorOutput
+from .protocol import Episodes, IsolatorOutput, remembered
 from .signatures import robust_scale
 
 FEATURE_NAMES: tuple[str, ...] = (
@@ -590,6 +590,7 @@ class FeatureIsolator:
             score[:, warm:] = fault[:, warm:]
         return score
 
+    @remembered
     def detection_score(self, arrays: Episodes) -> np.ndarray:
         """``(E, T)`` the score of :meth:`output` alone, without the isolator's trees (what the
         benchmark's operating point reads on the validation driving)."""
@@ -601,6 +602,7 @@ class FeatureIsolator:
         """Whether :meth:`fit` has run."""
         return self.detector is not None
 
+    @remembered
     def class_probabilities(self, arrays: Episodes) -> tuple[np.ndarray, np.ndarray]:
         """Per sample, the detection :meth:`score` and the isolator's ``p(class | fault)``."""
         fault, probabilities = self.probabilities(arrays)

@@ -17,11 +17,13 @@ whose classes cost more than its score may also give ``detection_score(arrays)``
 
 from __future__ import annotations
 
+import functools
 import importlib
 import os
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -115,6 +117,36 @@ class ProbabilisticIsolator(Isolator, Protocol):
         """``(score, p_class)``: the detection score of :meth:`output` ``(E, T)``, in [0, 1],
         and ``p(class | fault)`` ``(E, T, len(FAULT_CLASSES))``, whose argmax is its class."""
         ...
+
+
+Reader = TypeVar("Reader", bound=Callable[..., Any])
+
+
+def remembered(method: Reader) -> Reader:
+    """Make a method of one ``arrays`` argument return what it returned before for the same
+    episodes object, once :func:`remember_outputs` has been called on the instance.
+
+    The benchmark reads an ensemble member's probabilities twice on every set, for the member
+    and for the ensemble; remembering them spares the second pass (a model's forward pass over
+    thousands of episodes).  The result is shared: callers must not write into it."""
+
+    @functools.wraps(method)
+    def read(self, arrays):
+        memo = self.__dict__.get("_remembered")
+        if memo is None:
+            return method(self, arrays)
+        key = (method.__name__, id(arrays))
+        if key not in memo or memo[key][0] is not arrays:  # the object itself, not its old id
+            memo[key] = (arrays, method(self, arrays))
+        return memo[key][1]
+
+    return read  # type: ignore[return-value]
+
+
+def remember_outputs(isolator: object) -> None:
+    """From now on, the isolator's :func:`remembered` methods keep what they read, by episodes
+    object, for as long as the isolator lives."""
+    isolator.__dict__.setdefault("_remembered", {})
 
 
 def detection_score(isolator: Isolator, arrays: Episodes) -> np.ndarray:

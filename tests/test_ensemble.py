@@ -3,11 +3,13 @@ probabilities, members fitted once, and the benchmark's reuse of the members it 
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
 from classifiers.ensemble import EnsembleIsolator
-from classifiers.protocol import Isolator, ProbabilisticIsolator
+from classifiers.protocol import Isolator, ProbabilisticIsolator, remember_outputs, remembered
 from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from training.benchmark import BenchmarkConfig
 from training.datasets import EpisodeArrays
@@ -114,3 +116,30 @@ def test_the_benchmark_builds_it_from_the_members_it_already_has(tmp_path) -> No
     assert set(built) == set(ENSEMBLE_MEMBERS)
     assert ensemble.members == tuple(built[name] for name in ENSEMBLE_MEMBERS)
     assert built["supervised"].out == tmp_path / "supervised"
+
+
+def test_remembered_reads_are_kept_per_episodes_object_once_asked_for():
+    """Before ``remember_outputs`` every read computes afresh; after it, a second read of the
+    same episodes object returns the first result itself, and another object (even an equal
+    one) is read again."""
+
+    class Counting:
+        def __init__(self) -> None:
+            self.reads = 0
+
+        @remembered
+        def class_probabilities(self, arrays):
+            self.reads += 1
+            return np.array([self.reads, len(arrays.residuals)])
+
+    isolator = Counting()
+    first = SimpleNamespace(residuals=[1, 2])
+    isolator.class_probabilities(first)
+    isolator.class_probabilities(first)
+    assert isolator.reads == 2  # not asked to remember
+    remember_outputs(isolator)
+    kept = isolator.class_probabilities(first)
+    assert isolator.class_probabilities(first) is kept and isolator.reads == 3
+    other = SimpleNamespace(residuals=[1, 2])
+    assert isolator.class_probabilities(other)[0] == 4
+    assert isolator.class_probabilities(first) is kept

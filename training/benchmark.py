@@ -42,7 +42,7 @@ from tqdm import tqdm
 from classifiers.analytic import AnalyticConfig
 from classifiers.features import FeatureConfig
 from classifiers.magnitude import class_magnitude
-from classifiers.protocol import Isolator, IsolatorOutput, detection_score
+from classifiers.protocol import Isolator, IsolatorOutput, detection_score, remember_outputs
 from rover_fdir_env.envs.tasks import DiagnoseReward
 from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from rover_fdir_env.plumbing import json_ready, read_toml, write_json
@@ -55,7 +55,7 @@ from training.datasets import (
     generate_dataset,
     load_dataset,
 )
-from training.isolators import BUILT_IN, build_isolator
+from training.isolators import BUILT_IN, ENSEMBLE_MEMBERS, build_isolator
 from training.metrics import evaluate, score_episode, share_with_interval, tradeoff_curve
 from training.operating_point import (
     OperatingPoint,
@@ -428,6 +428,8 @@ def run_benchmark(
     for method in tqdm(config.methods, desc="methods", unit="method", disable=not progress):
         if method not in built:
             built[method] = build_isolator(method, config, out / method, progress, built)
+            if method in ENSEMBLE_MEMBERS and "ensemble" in config.methods:
+                remember_outputs(built[method])  # the ensemble reads the same sets again
         isolator = built[method]
         results[isolator.name] = score_method(isolator, train, validation, tests, config)
         timings[f"{isolator.name}_fit"] = round(results[isolator.name].fit_s, 1)

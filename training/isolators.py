@@ -33,7 +33,13 @@ from classifiers.analytic import AnalyticBaseline, AnalyticConfig
 from classifiers.ensemble import EnsembleIsolator
 from classifiers.features import FeatureConfig, FeatureIsolator
 from classifiers.magnitude import MagnitudeEstimator
-from classifiers.protocol import Episodes, Isolator, IsolatorOutput, load_isolator
+from classifiers.protocol import (
+    Episodes,
+    Isolator,
+    IsolatorOutput,
+    load_isolator,
+    remembered,
+)
 from rover_fdir_env.envs.tasks import DeclareReward, DiagnoseReward
 from rover_fdir_env.noise_adaptation import REFERENCE_S, NominalNoise, reference_window
 from rover_fdir_env.scenarios import SamplerConfig
@@ -73,6 +79,7 @@ class SupervisedIsolator:
         """Whether :meth:`fit` has run."""
         return self.classifier is not None
 
+    @remembered
     def class_probabilities(self, arrays: Episodes) -> tuple[np.ndarray, np.ndarray]:
         """Per sample, ``1 - p(no_fault)`` and ``p(class | fault)``: the fault classes'
         probabilities over their sum."""
