@@ -30,7 +30,8 @@ run) for no accuracy.  The test alarms come from the loads-on-every-run conditio
 0.0 in distribution).  A member the caller has fitted already (``fitted``) is reused, and the
 benchmark has its members remember what they read (:func:`classifiers.protocol.remembered`), so
 there the ensemble costs almost nothing: 0.2 s of the quick run against 42 s when it read its
-members' outputs again, for about 0.2 GB of kept probabilities (0.6 GB in the default run).
+members' outputs again, for about 0.2 GB of kept probabilities (0.6 GB in the default run, by
+the arrays' shapes).
 """
 
 from __future__ import annotations
