@@ -42,7 +42,7 @@ import numpy as np
 from scipy.special import expit, logit
 
 from classifiers.features import PROBABILITY_FLOOR
-from classifiers.magnitude import MagnitudeEstimator
+from classifiers.magnitude import MagnitudeEstimator, probability_output
 from classifiers.protocol import Episodes, IsolatorOutput, ProbabilisticIsolator, detection_score
 
 
@@ -97,9 +97,7 @@ class EnsembleIsolator:
 
     def output(self, arrays: Episodes) -> IsolatorOutput:
         """Per sample, the mean score, the most probable class and its magnitude."""
-        score, probabilities = self.class_probabilities(arrays)
-        classes = probabilities.argmax(-1)
-        return IsolatorOutput(score, classes, self.magnitudes.estimate(arrays, classes))
+        return probability_output(self, arrays)
 
 
 def _mean_in_log_odds(scores: Iterable[np.ndarray]) -> np.ndarray:

@@ -84,7 +84,7 @@ from sklearn.ensemble import HistGradientBoostingClassifier
 
 from rover_fdir_env.fault_classes import FAULT_CLASSES
 
-from .magnitude import MagnitudeEstimator
+from .magnitude import MagnitudeEstimator, probability_output
 from .noise_level import noise_ratio, nominal_noise_level, run_noise_level
 from .protocol import Episodes, IsolatorOutput, remembered
 from .signatures import robust_scale
@@ -611,6 +611,4 @@ class FeatureIsolator:
     def output(self, arrays: Episodes) -> IsolatorOutput:
         """Per sample, the detection :meth:`score`, the isolator's most likely class and, for an
         input or process class, its magnitude."""
-        score, probabilities = self.class_probabilities(arrays)
-        classes = probabilities.argmax(axis=-1)
-        return IsolatorOutput(score, classes, self.magnitudes.estimate(arrays, classes))
+        return probability_output(self, arrays)

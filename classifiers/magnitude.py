@@ -31,7 +31,7 @@ import numpy as np
 from rover_fdir_env.fault_classes import FAULT_CLASSES, MERGED_MODES
 from rover_fdir_env.faults import PAIRED_TORQUES
 
-from .protocol import Episodes
+from .protocol import Episodes, IsolatorOutput, ProbabilisticIsolator
 from .run_level import CHUNK, RunLevel, sample_period, window_mean, window_sum
 
 VOLTAGE_ESTIMATE = "invsim_encoder-measured"
@@ -153,3 +153,13 @@ class MagnitudeEstimator:
                 sums = means[..., rows].sum(axis=-1)
                 size[part] = np.where(classes[part] == c, sums, size[part])
         return size
+
+
+def probability_output(isolator: ProbabilisticIsolator, arrays: Episodes) -> IsolatorOutput:
+    """The output of an isolator read off class probabilities: its detection score, the most
+    probable class at each sample and that class's size from the isolator's fitted
+    ``magnitudes`` (:class:`MagnitudeEstimator`).  One home for ``features``, ``supervised`` and
+    ``ensemble``."""
+    score, probabilities = isolator.class_probabilities(arrays)
+    classes = probabilities.argmax(axis=-1)
+    return IsolatorOutput(score, classes, isolator.magnitudes.estimate(arrays, classes))

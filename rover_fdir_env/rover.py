@@ -175,9 +175,8 @@ def advance_rover_env(
     keeps the last step's (:meth:`RoverBatch.measurement_buffers`).  ``inputs_out`` and
     ``outputs_out`` may hold a single env: then this env's go to that row (the scratch through
     which :func:`~rover_fdir_env.simulation.advance_diagnosed` hands them to the suite).
-    ``step_index``, ``states``,
-    ``measured_outputs``, ``controller_states`` and ``held`` are updated in place so the next
-    call carries on.
+    ``step_index``, ``states``, ``measured_outputs``, ``controller_states`` and ``held`` are
+    updated in place so the next call carries on.
     """
     n_steps = inputs_out.shape[1]
     signal_row = env % inputs_out.shape[0]

@@ -32,7 +32,7 @@ import numpy as np
 from classifiers.analytic import AnalyticBaseline, AnalyticConfig
 from classifiers.ensemble import EnsembleIsolator
 from classifiers.features import FeatureConfig, FeatureIsolator
-from classifiers.magnitude import MagnitudeEstimator
+from classifiers.magnitude import MagnitudeEstimator, probability_output
 from classifiers.protocol import (
     Episodes,
     Isolator,
@@ -96,9 +96,8 @@ class SupervisedIsolator:
         return 1.0 - probabilities[..., 0], faults / np.maximum(total, np.finfo(total.dtype).tiny)
 
     def output(self, arrays: Episodes) -> IsolatorOutput:
-        score, probabilities = self.class_probabilities(arrays)
-        classes = probabilities.argmax(-1)
-        return IsolatorOutput(score, classes, self.magnitudes.estimate(arrays, classes))
+        """Per sample, ``1 - p(no_fault)``, the most probable fault class and its size."""
+        return probability_output(self, arrays)
 
 
 class ReinforcementIsolator:
