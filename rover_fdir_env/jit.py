@@ -52,6 +52,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numba
+import numpy as np
 
 
 def _source_hash() -> str:
@@ -117,6 +118,16 @@ def _thread_pool() -> ThreadPoolExecutor:
             _pool = ThreadPoolExecutor(_threads, thread_name_prefix="rover-fdir-kernel")
             _pool_size = _threads
         return _pool
+
+
+GATHER_CHUNK = 8192
+"""Envs per piece where a batch operation gathers copies of some envs' rows (a reset): those of a
+whole 100,000-env batch at once took 0.2 GB beside the batch itself."""
+
+
+def env_chunks(envs: np.ndarray) -> list[np.ndarray]:
+    """``envs`` in consecutive pieces of at most :data:`GATHER_CHUNK`."""
+    return [envs[start : start + GATHER_CHUNK] for start in range(0, len(envs), GATHER_CHUNK)]
 
 
 def for_each_env(batch_kernel: Callable[..., None], n_envs: int, *arrays) -> None:

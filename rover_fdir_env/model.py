@@ -129,6 +129,20 @@ ENCODER = 12
 OUTPUT_STATE = np.array([0, 1, 2, 3, 4, 5, -1, -1, -1, 9, 10, 11, 16, 17, 18, 19])
 # Side of each motor for the yaw moment: +1 left (pushes the nose right), -1 right.
 MOTOR_SIDE = np.array([1.0, 1.0, -1.0, -1.0])
+SIDE_TWIN = (1, 0, 3, 2)
+"""The other motor of each motor's side (0-based): the model drives both with the side's voltage
+and the same parameters, so from one state they move alike."""
+PLANE_LOCKED_OUTPUTS: tuple[str, ...] = (
+    "position_z",
+    "roll",
+    "pitch",
+    "accel_z",
+    "gyro_x",
+    "gyro_y",
+)
+"""Outputs the ground contact holds constant in the model (:func:`rigid_body_derivative_row`):
+no heave, roll or pitch motion, so they keep their start values and the accelerometer's z reads
+``-g`` whatever drives the model."""
 # Below this speed [m/s] the slip angle (eq 15) is undefined and taken as zero.
 SLIP_SPEED_THRESHOLD = 1e-6
 MAX_SLIP_ANGLE = 0.35

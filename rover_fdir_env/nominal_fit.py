@@ -40,6 +40,13 @@ normal behaviour.  Until the fit holds ``MIN_FIT_BLOCKS`` blocks (``fit_start + 
 4.5 s by default) the regressed residuals read 0: there is no nominal behaviour to compare with
 yet.
 
+Storage.  Per env the fit keeps the ring, the cross products ``Phi^T R`` (one column per
+residual the models do not make equal to another, ``residuals.fit_columns``), the per-residual
+deviation record, and the normal equations in one ``(p, p + 1)`` array ``normal``: the lower
+triangle of the Gram matrix ``Phi^T Phi`` above the diagonal (``G[i, j] = normal[j, i + 1]``,
+``j <= i``) and its regularised Cholesky factor in the lower triangle (``L[i, j] = normal[i,
+j]``), 0.4 kB per env less than two square matrices (a 100,000-env batch must fit in 2 GB).
+
 A block holding a non-finite value is not learnt (an InvSim blow-up must not poison the rest of
 the run); the residual of that step is non-finite as before.
 
@@ -50,6 +57,8 @@ residuals table.
 from __future__ import annotations
 
 import math
+
+import numpy as np
 
 from .jit import inline_kernel, kernel
 from .model import OUTPUT_NAMES
@@ -124,10 +133,24 @@ def operating_point_row(filtered_value, filtered_rate, out) -> None:
     out[7] = math.sin(filtered_value[_YAW])
 
 
+def gram_matrix(normal: np.ndarray) -> np.ndarray:
+    """The symmetric Gram matrix ``Phi^T Phi`` ``(p, p)`` held in ``normal`` ``(p, p + 1)``."""
+    n = normal.shape[0]
+    lower = np.array([[normal[j, i + 1] if j <= i else 0.0 for j in range(n)] for i in range(n)])
+    return lower + np.tril(lower, -1).T
+
+
+@inline_kernel
+def blocks_learnt(normal) -> float:
+    """Blocks the fit has learnt: the Gram matrix's first entry (the constant regressor's)."""
+    return normal[0, 1]
+
+
 @inline_kernel
 def fit_weights_row(factor, regressor, weights) -> None:
     """``weights = A^-1 phi`` from the Cholesky factor ``L`` of the regularised normal matrix
-    ``A = L L^T``: the fitted value of every residual is then ``weights . cross[:, row]``."""
+    ``A = L L^T`` (the lower triangle of ``factor``, e.g. ``normal``): the fitted value of every
+    residual is then ``weights . cross[:, row]``."""
     n = N_REGRESSORS
     for i in range(n):
         total = regressor[i]
@@ -142,24 +165,24 @@ def fit_weights_row(factor, regressor, weights) -> None:
 
 
 @inline_kernel
-def _learn_block_row(block, gram, cross, factor) -> None:
+def _learn_block_row(block, normal, cross) -> None:
     """Add one block mean ``(phi, r)`` to the normal equations and refactor them."""
     n = N_REGRESSORS
     for i in range(n):
-        for j in range(n):
-            gram[i, j] += block[i] * block[j]
+        for j in range(i + 1):
+            normal[j, i + 1] += block[i] * block[j]  # G[i, j]
         for row in range(cross.shape[1]):
             cross[i, row] += block[i] * block[n + row]
-    ridge = PRIOR_RIDGE + RIDGE * gram[0, 0]
-    for i in range(n):  # Cholesky of gram + ridge (not on the constant), lower triangle
+    ridge = PRIOR_RIDGE + RIDGE * blocks_learnt(normal)
+    for i in range(n):  # Cholesky of G + ridge (not on the constant) into the lower triangle
         for j in range(i + 1):
-            total = gram[i, j] + (ridge if i == j and i > 0 else 0.0)
+            total = normal[j, i + 1] + (ridge if i == j and i > 0 else 0.0)
             for k in range(j):
-                total -= factor[i, k] * factor[j, k]
+                total -= normal[i, k] * normal[j, k]
             if i == j:
-                factor[i, i] = math.sqrt(max(total, 1e-12 * gram[0, 0]))
+                normal[i, i] = math.sqrt(max(total, 1e-12 * blocks_learnt(normal)))
             else:
-                factor[i, j] = total / factor[j, j]
+                normal[i, j] = total / normal[j, j]
 
 
 @inline_kernel
@@ -186,7 +209,7 @@ def _block_deviations_row(block, cross, factor, weights, record, learn) -> float
 
 
 @kernel
-def close_block_row(pending, gram, cross, factor, record, weights, closed, block_steps) -> None:
+def close_block_row(pending, normal, cross, record, weights, closed, block_steps) -> None:
     """Block ``closed`` (0-based) of the run has ended: learn the block that is now older than
     the delay, unless it shows a change, and put the new block's mean in its place in the ring.
 
@@ -203,14 +226,14 @@ def close_block_row(pending, gram, cross, factor, record, weights, closed, block
         for k in range(oldest.shape[0]):
             total += oldest[k]
         if math.isfinite(total):
-            if gram[0, 0] >= MIN_FIT_BLOCKS:
-                worst = _block_deviations_row(oldest, cross, factor, weights, record, False)
+            if blocks_learnt(normal) >= MIN_FIT_BLOCKS:
+                worst = _block_deviations_row(oldest, cross, normal, weights, record, False)
                 if worst > FREEZE_SIGMAS * FREEZE_SIGMAS:
                     record[0] = 1.0  # a change: hold the fit for the rest of the run
                 else:
-                    _block_deviations_row(oldest, cross, factor, weights, record, True)
+                    _block_deviations_row(oldest, cross, normal, weights, record, True)
             if record[0] == 0.0:
-                _learn_block_row(oldest, gram, cross, factor)
+                _learn_block_row(oldest, normal, cross)
     current = pending[ring]
     for k in range(pending.shape[1]):
         pending[slot, k] = current[k] / block_steps

@@ -63,14 +63,18 @@ from .invsim import (
     genisa_step_row,
     measured_quantities_row,
 )
-from .jit import allocating_kernel, for_each_env, inline_kernel, kernel
+from .jit import allocating_kernel, env_chunks, for_each_env, inline_kernel, kernel
 from .model import (
+    CURRENT,
     INPUT_NAMES,
     N_MOTORS,
     N_OUTPUTS,
     N_STATES,
     OUTPUT_NAMES,
+    PLANE_LOCKED_OUTPUTS,
     PROCESS_NAMES,
+    SIDE_TWIN,
+    SPEED,
     STATE_NAMES,
     process_torques_row,
     sensor_outputs_row,
@@ -318,6 +322,52 @@ def residual_table(config: SuiteConfig) -> tuple[tuple[str, ...], np.ndarray]:
     return names, table
 
 
+def fit_columns(table: np.ndarray, n_modules: int, fit_rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """The nominal fit's column of each of the first ``fit_rows`` rows of ``table``, and which
+    rows gather their column's data: ``(columns, gathers)``, both ``(fit_rows,)``.
+
+    Rows the models make equal by construction share a column, so the fit gathers, learns and
+    scores each such residual once and the twins read the same fit (in the noisy default suite
+    18 of the 78 regressed rows, 2.2 kB of fit state per env):
+
+    * a motor's variable between two models (the forward model, the InvSim modules) equals its
+      side twin's (:data:`~rover_fdir_env.model.SIDE_TWIN`): each model drives a side's motors with
+      one voltage and the same parameters, from the same state (:meth:`ResidualSuite.reset_envs`
+      refuses a start that gives them different ones);
+    * a plane-locked output (:data:`~rover_fdir_env.model.PLANE_LOCKED_OUTPUTS`) of any InvSim
+      module against one reference equals the first module's: every module starts from the same
+      state and keeps it.
+
+    The raw residuals of such rows are bit-identical (``tests/test_nominal_fit.py`` checks it on
+    noisy, loaded and faulty runs with the fit off), so sharing changes no fitted value.
+    """
+    models = range(FORWARD, 2 + n_modules)
+    columns = np.empty(fit_rows, dtype=np.int64)
+    gathers = np.zeros(fit_rows, dtype=np.bool_)
+    keys: dict[tuple[int, int, int], int] = {}
+    for row in range(fit_rows):
+        estimate, reference, variable = (int(i) for i in table[row])
+        name = VARIABLE_NAMES[variable]
+        motor = _motor_of(name)
+        if estimate in models and reference in models and motor is not None:
+            variable = VARIABLE_NAMES.index(name[:-1] + str(min(motor, SIDE_TWIN[motor]) + 1))
+        elif estimate > FORWARD and reference not in models and name in PLANE_LOCKED_OUTPUTS:
+            estimate = FORWARD + 1  # the first module
+        key = (estimate, reference, variable)
+        if key not in keys:
+            keys[key] = len(keys)
+            gathers[row] = True
+        columns[row] = keys[key]
+    return columns, gathers
+
+
+def _motor_of(variable: str) -> int | None:
+    """The 0-based motor of a per-motor variable (``torque_2`` -> 1), None for the others."""
+    head, _, number = variable.rpartition("_")
+    per_motor = head in ("torque", "motor_current", "motor_speed", "encoder")
+    return int(number) - 1 if per_motor and number.isdigit() else None
+
+
 @functools.lru_cache(maxsize=16)
 def _cached_residual_table(config: SuiteConfig) -> tuple[tuple[str, ...], np.ndarray]:
     """:func:`residual_table` once per config: a suite is built for every batch and episode."""
@@ -374,9 +424,8 @@ def advance_suite_env(
     identification_covariances,
     identification_filters,
     fit_pending,
-    fit_gram,
+    fit_normal,
     fit_cross,
-    fit_factor,
     fit_records,
     steps_taken,
     parameters,
@@ -394,6 +443,8 @@ def advance_suite_env(
     fit_start_steps,
     fit_block_steps,
     fit_rows,
+    fit_columns,
+    fit_gathers,
     dt,
     table,
     residuals_out,
@@ -412,7 +463,9 @@ def advance_suite_env(
     ``identification_steps`` is the number of steps from the episode's start that identify the
     motors (0: none); ``parameters`` rows get the identified values.  The first ``fit_rows``
     residuals are regressed on the operating point (0: none; :mod:`~rover_fdir_env.nominal_fit`),
-    in blocks of ``fit_block_steps`` from step ``fit_start_steps`` on.  The noise levels
+    in blocks of ``fit_block_steps`` from step ``fit_start_steps`` on, row ``i`` in column
+    ``fit_columns[i]`` of the fit, whose data the rows with ``fit_gathers`` gather
+    (:func:`fit_columns`).  The noise levels
     (:mod:`~rover_fdir_env.sensor_noise_level`) forget with ``noise_decay`` (``dt`` over their
     time constant) and learn their early level over ``noise_reference_steps``;
     ``noise_level_states`` ``(N, 0, ...)`` turns them off.
@@ -440,9 +493,8 @@ def advance_suite_env(
     covariance = identification_covariances[env]
     identification_filter = identification_filters[env]
     pending = fit_pending[env]
-    gram = fit_gram[env]
+    normal = fit_normal[env]
     cross = fit_cross[env]
-    factor = fit_factor[env]
     fit_record = fit_records[env]
     in_progress = pending.shape[0] - 1  # the running sum of the block in progress
     steps = steps_taken[env]
@@ -589,14 +641,14 @@ def advance_suite_env(
         # A frozen fit (``fit_record[0]``) learns no more: its blocks are not gathered.
         fitting = fit_rows > 0 and steps > fit_start_steps
         learning = fitting and fit_record[0] == 0.0
-        fit_ready = fitting and gram[0, 0] >= nominal_fit.MIN_FIT_BLOCKS
+        fit_ready = fitting and nominal_fit.blocks_learnt(normal) >= nominal_fit.MIN_FIT_BLOCKS
         if fitting:
             nominal_fit.operating_point_row(filtered_value, filtered_rate, regressor)
         if learning:
             for k in range(nominal_fit.N_REGRESSORS):
                 pending[in_progress, k] += regressor[k]
         if fit_ready:
-            nominal_fit.fit_weights_row(factor, regressor, fit_weights)
+            nominal_fit.fit_weights_row(normal, regressor, fit_weights)
         # Each output row is the mean of ``block`` steps (1: every step), summed in step order
         # and divided once, as numpy's mean over the steps would.
         out_row = step // block
@@ -610,11 +662,12 @@ def advance_suite_env(
             )
             value = values[estimate, variable] - values[reference, variable]
             if row < fit_rows:
-                if learning:
-                    pending[in_progress, nominal_fit.N_REGRESSORS + row] += value
+                column = fit_columns[row]
+                if learning and fit_gathers[row]:
+                    pending[in_progress, nominal_fit.N_REGRESSORS + column] += value
                 if fit_ready:
                     for k in range(nominal_fit.N_REGRESSORS):
-                        value -= fit_weights[k] * cross[k, row]
+                        value -= fit_weights[k] * cross[k, column]
                 else:
                     value = 0.0  # no nominal behaviour to compare with yet
             if first:
@@ -626,7 +679,7 @@ def advance_suite_env(
         if learning and (steps - fit_start_steps) % fit_block_steps == 0:
             closed = (steps - fit_start_steps) // fit_block_steps - 1
             nominal_fit.close_block_row(
-                pending, gram, cross, factor, fit_record, fit_weights, closed, fit_block_steps
+                pending, normal, cross, fit_record, fit_weights, closed, fit_block_steps
             )
         if record:
             for estimator in range(values.shape[0]):
@@ -742,16 +795,17 @@ class ResidualSuite:
         if is_model_based[np.argmin(is_model_based) :].any():
             raise AssertionError("residual_table must list the model-based residuals first")
         self._fit_rows = int(is_model_based.sum()) if self.config.fit_nominal else 0
+        self._fit_columns, self._fit_gathers = fit_columns(table, m, self._fit_rows)
+        columns = int(self._fit_gathers.sum())
         self._fit_start_steps = steps_in(self.config.identification_time, self.config.dt)
         self._fit_block_steps = max(1, steps_in(self.config.fit_block, self.config.dt))
         ring = nominal_fit.ring_length(self.config.fit_delay, self.config.fit_block)
         p = nominal_fit.N_REGRESSORS
-        fit_shape = (ring + 1, p + self._fit_rows) if self._fit_rows else (1, 1)
+        fit_shape = (ring + 1, p + columns) if columns else (1, 1)
         self.fit_pending = np.zeros((n, *fit_shape))
-        self.fit_gram = np.zeros((n, p, p) if self._fit_rows else (n, 1, 1))
-        self.fit_cross = np.zeros((n, p, self._fit_rows) if self._fit_rows else (n, 1, 1))
-        self.fit_factor = np.zeros_like(self.fit_gram)
-        self.fit_records = np.zeros((n, 2 + self._fit_rows))  # frozen, blocks scored, deviations
+        self.fit_normal = np.zeros((n, p, p + 1) if columns else (n, 1, 2))
+        self.fit_cross = np.zeros((n, p, columns) if columns else (n, 1, 1))
+        self.fit_records = np.zeros((n, 2 + columns))  # frozen, blocks scored, deviations
         self.steps_taken = np.zeros(n, dtype=np.int64)
         self.last_diagnostics = np.zeros((n, m, N_DIAGNOSTICS))
         self._is_reset = False
@@ -796,11 +850,18 @@ class ResidualSuite:
         n = len(envs)
         initial_states = np.broadcast_to(np.asarray(initial_states, np.float64), (n, N_STATES))
         initial_outputs = np.broadcast_to(np.asarray(initial_outputs, np.float64), (n, N_OUTPUTS))
+        motors = initial_states[:, CURRENT:], initial_states[:, SPEED:]
+        twins_apart = any((m[:, :N_MOTORS] != m[:, SIDE_TWIN]).any() for m in motors)
+        if twins_apart and not self._fit_gathers.all():
+            raise ValueError(
+                "ResidualSuite.reset: initial_states must give both motors of a side the same "
+                "current and speed when the nominal fit is on (the models drive them alike, "
+                "and the fit holds one column for the pair; see fit_columns)"
+            )
         if parameters is not None:
             self.nominal_parameters[envs] = np.broadcast_to(
                 parameters, (n, self.parameters.shape[1])
             )
-        self.parameters[envs] = self.nominal_parameters[envs]
         self.forward_states[envs] = initial_states
         self.module_states[envs] = initial_states[:, None, :]
         self.module_voltages[envs] = 0.0
@@ -808,12 +869,17 @@ class ResidualSuite:
         self.module_jacobians[envs] = np.nan
         self.filter_states[envs] = 0.0  # the rover starts at rest: zero rates, zero voltage
         self.filter_states[envs, :N_OUTPUTS, 0] = initial_outputs
-        redundant_states = self.redundancy_states[envs]
-        redundancy.reset_redundancy(redundant_states, initial_outputs)
-        self.redundancy_states[envs] = redundant_states
-        noise_states = self.noise_level_states[envs]
-        sensor_noise_level.reset_noise_levels(noise_states, initial_outputs)
-        self.noise_level_states[envs] = noise_states
+        start = 0
+        for chunk in env_chunks(envs):  # gathered copies of a bounded number of envs' rows
+            outputs = initial_outputs[start : start + len(chunk)]
+            start += len(chunk)
+            self.parameters[chunk] = self.nominal_parameters[chunk]
+            redundant_states = self.redundancy_states[chunk]
+            redundancy.reset_redundancy(redundant_states, outputs)
+            self.redundancy_states[chunk] = redundant_states
+            noise_states = self.noise_level_states[chunk]
+            sensor_noise_level.reset_noise_levels(noise_states, outputs)
+            self.noise_level_states[chunk] = noise_states
         for env in envs:
             identification.reset_identification_row(
                 self.parameters[env],
@@ -823,9 +889,8 @@ class ResidualSuite:
         self.identification_filters[envs] = 0.0  # at rest: no voltage
         for fit_state in (
             self.fit_pending,
-            self.fit_gram,
+            self.fit_normal,
             self.fit_cross,
-            self.fit_factor,
             self.fit_records,
         ):
             fit_state[envs] = 0.0
@@ -918,9 +983,8 @@ class ResidualSuite:
             self.identification_covariances,
             self.identification_filters,
             self.fit_pending,
-            self.fit_gram,
+            self.fit_normal,
             self.fit_cross,
-            self.fit_factor,
             self.fit_records,
             self.steps_taken,
             self.parameters,
@@ -934,6 +998,8 @@ class ResidualSuite:
             self._fit_start_steps,
             self._fit_block_steps,
             self._fit_rows,
+            self._fit_columns,
+            self._fit_gathers,
             self.config.dt,
             self.table,
             out.residuals,

@@ -34,7 +34,7 @@ from .guidance import (
     reset_controller_row,
 )
 from .integrators import RK4_SCRATCH_ROWS, rk4_step_row
-from .jit import allocating_kernel, for_each_env, inline_kernel, kernel
+from .jit import allocating_kernel, env_chunks, for_each_env, inline_kernel, kernel
 from .model import (
     ATTITUDE,
     N_MOTORS,
@@ -368,30 +368,31 @@ class RoverBatch:
             )
             self.noise_streams.restart(env, np.random.default_rng(noise_seed))
         self.step_index[envs] = 0
-        held = self.held[envs]
-        states = self.states[envs]
-        controller_states = self.controller_states[envs]
-        measured_outputs = self.measured_outputs[envs]
-        for_each_env(
-            reset_rovers,
-            len(envs),
-            self.start_poses[envs],
-            self.faults[envs],
-            held,
-            self.parameters[envs],
-            self.disturbances[envs],
-            self.noise_std[envs],
-            self.noise_bias[envs],
-            self.quantum[envs],
-            self._draw_noise(1, envs)[:, 0],
-            states,
-            controller_states,
-            measured_outputs,
-        )
-        self.held[envs] = held
-        self.states[envs] = states
-        self.controller_states[envs] = controller_states
-        self.measured_outputs[envs] = measured_outputs
+        for chunk in env_chunks(envs):
+            held = self.held[chunk]
+            states = self.states[chunk]
+            controller_states = self.controller_states[chunk]
+            measured_outputs = self.measured_outputs[chunk]
+            for_each_env(
+                reset_rovers,
+                len(chunk),
+                self.start_poses[chunk],
+                self.faults[chunk],
+                held,
+                self.parameters[chunk],
+                self.disturbances[chunk],
+                self.noise_std[chunk],
+                self.noise_bias[chunk],
+                self.quantum[chunk],
+                self._draw_noise(1, chunk)[:, 0],
+                states,
+                controller_states,
+                measured_outputs,
+            )
+            self.held[chunk] = held
+            self.states[chunk] = states
+            self.controller_states[chunk] = controller_states
+            self.measured_outputs[chunk] = measured_outputs
 
     def _load_scenarios(self, envs: np.ndarray, scenarios: list[Scenario]) -> None:
         """Write the scenarios' tables into rows ``envs``, growing the padded tables if needed."""

@@ -33,18 +33,21 @@ class Scenario:
     *true* rover against the nominal model the estimators use (``{"mass": 0.1}``: 10 % heavier).
     ``start_pose`` is (x [m], y [m], yaw [rad]).  ``seed`` drives every random draw of the
     episode (noise, biases) through ``numpy.random.SeedSequence``.
+
+    The frozen defaults are one shared instance each, not one per scenario: a vector env of
+    100,000 envs keeps its scenarios, and the copies took 0.4 kB of each one's 2.5 kB.
     """
 
     faults: tuple[Fault, ...] = ()
     duration: float = 30.0
     seed: int = 0
-    noise: SensorNoise = field(default_factory=SensorNoise)
+    noise: SensorNoise = SensorNoise()
     parameter_mismatch: dict[str, float] = field(default_factory=dict)
-    disturbance: Disturbance = field(default_factory=Disturbance)
+    disturbance: Disturbance = Disturbance()
     waypoints: tuple[tuple[float, float], ...] = DEFAULT_PATH
     start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    parameters: RoverParameters = field(default_factory=RoverParameters)
-    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    parameters: RoverParameters = RoverParameters()
+    controller: ControllerConfig = ControllerConfig()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "faults", tuple(self.faults))

@@ -4,7 +4,8 @@
   same measurements (block means, delay, ridge, the zeros until the fit is ready);
 * a mismatched rover's residuals against the same rover with exact parameters, and unfitted;
 * a fault within the delay, and long after it, against its own size;
-* a block with a non-finite value against the fit without it.
+* a block with a non-finite value against the fit without it;
+* the rows that share a fit column (``fit_columns``) against each other with the fit off.
 """
 
 from __future__ import annotations
@@ -14,12 +15,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from rover_fdir_env import Fault, SensorNoise, nominal_fit, simulate
+from rover_fdir_env import Disturbance, Fault, SensorNoise, nominal_fit, simulate
 from rover_fdir_env.filters import state_variable_filter
 from rover_fdir_env.model import OUTPUT_NAMES
-from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
+from rover_fdir_env.residuals import ResidualSuite, SuiteConfig, fit_columns
 from rover_fdir_env.rover import RoverBatch
 from rover_fdir_env.scenarios import Scenario
+from rover_fdir_env.simulation import simulate_batch
 from rover_fdir_env.timing import steps_in
 
 FITTED = SuiteConfig.for_measurements(True)
@@ -174,14 +176,13 @@ def test_a_non_finite_block_is_not_learnt():
     def learn(rows):
         ring = 2
         pending = np.zeros((ring + 1, width))
-        gram = np.zeros((nominal_fit.N_REGRESSORS,) * 2)
+        normal = np.zeros((nominal_fit.N_REGRESSORS, nominal_fit.N_REGRESSORS + 1))
         cross = np.zeros((nominal_fit.N_REGRESSORS, 2))
-        factor, record = np.zeros_like(gram), np.zeros(4)
-        weights = np.zeros(nominal_fit.N_REGRESSORS)
+        record, weights = np.zeros(4), np.zeros(nominal_fit.N_REGRESSORS)
         for closed, row in enumerate(rows):
             pending[ring] = row  # a block of one step
-            nominal_fit.close_block_row(pending, gram, cross, factor, record, weights, closed, 1)
-        return gram, cross
+            nominal_fit.close_block_row(pending, normal, cross, record, weights, closed, 1)
+        return nominal_fit.gram_matrix(normal), cross
 
     gram, cross = learn(blocks)  # blocks 0..3 learnt, 3 holds the NaN
     kept = blocks[[0, 1, 2]]
@@ -195,3 +196,45 @@ def test_fit_needs_the_derivative_filter():
         SuiteConfig(fit_nominal=True)
     with pytest.raises(ValueError, match="fit_delay must be positive"):
         dataclasses.replace(FITTED, fit_delay=0.0)
+
+
+@pytest.mark.parametrize(
+    "fault",
+    [
+        Fault("process", "torque_1", 0.04, onset=8.0),  # one motor of the left pair
+        Fault("output", "encoder_2", 0.5, onset=8.0, profile="ramp", ramp_time=4.0),
+        Fault("input", "voltage_right", -1.0, onset=8.0),
+        Fault("output", "gyro_z", 0.02, onset=8.0),
+    ],
+)
+def test_rows_sharing_a_fit_column_are_equal_with_the_fit_off(fault):
+    """The claim ``fit_columns`` rests on, checked on the raw residuals: rows it puts in one
+    column are bit-identical under noise, mismatch, a varying load and a fault, so the shared fit
+    changes no fitted value."""
+    scenario = Scenario(
+        faults=(fault,),
+        noise=SensorNoise.realistic(),
+        parameter_mismatch=BODY_MISMATCH,
+        disturbance=Disturbance(world_force=(0.3, -0.2), yaw_moment=0.02, variation=0.5),
+        seed=7,
+        duration=15.0,
+    )
+    (run,) = simulate_batch([scenario], UNFITTED)
+    suite = ResidualSuite(FITTED)
+    columns, gathers = fit_columns(suite.table, len(FITTED.modules), suite._fit_rows)
+    assert (~gathers).sum() == 18  # torque and current twins, plane-locked InvSim outputs
+    first_of = {column: row for row, column in reversed(list(enumerate(columns)))}
+    for row, column in enumerate(columns):
+        twin = first_of[column]
+        assert suite.names[row] == run.names[row]
+        np.testing.assert_array_equal(
+            run.residuals[:, row], run.residuals[:, twin], err_msg=suite.names[row]
+        )
+
+
+def test_reset_refuses_motors_of_a_side_apart_when_fitting():
+    state = np.zeros((1, 20))
+    state[0, 16 + 1] = 0.5  # motor 2 turning, motor 1 not
+    with pytest.raises(ValueError, match="both motors of a side the same current and speed"):
+        ResidualSuite(FITTED).reset(state, np.zeros((1, 16)))
+    ResidualSuite(UNFITTED).reset(state, np.zeros((1, 16)))  # no shared columns: allowed
