@@ -121,8 +121,8 @@ def _thread_pool() -> ThreadPoolExecutor:
 
 
 GATHER_CHUNK = 8192
-"""Envs per piece where a batch operation gathers copies of some envs' rows (a reset): those of a
-whole 100,000-env batch at once took 0.2 GB beside the batch itself."""
+"""Envs per piece where a batch operation gathers copies of some envs' rows (a reset): gathering
+those of a whole 100,000-env batch at once raised the peak of building it by 0.04 GiB."""
 
 
 def env_chunks(envs: np.ndarray) -> list[np.ndarray]:
