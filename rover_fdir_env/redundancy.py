@@ -32,6 +32,7 @@ its residuals; only the sensors' own noise does.  What it estimates, and from wh
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -125,8 +126,14 @@ def redundancy_constants(bandwidth: float, dt: float) -> tuple[np.ndarray, np.nd
 
     Observer gains: the yaw observer's settled bandwidth, the tracker's three gains and the
     innovation variance's forgetting factor (indices ``YAW_BANDWIDTH``, ``TRACKER_GAINS``,
-    ``FORGETTING``).
+    ``FORGETTING``).  Fresh arrays each call, computed once per setting (the tracker's gains
+    took 0.1 ms of every suite built, a simulate() builds one).
     """
+    return tuple(a.copy() for a in _redundancy_constants(float(bandwidth), float(dt)))
+
+
+@functools.lru_cache(maxsize=16)
+def _redundancy_constants(bandwidth: float, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     transition, input_gain = state_variable_filter(3, bandwidth, dt)
     gains = np.concatenate(
         [

@@ -374,6 +374,25 @@ def _cached_residual_table(config: SuiteConfig) -> tuple[tuple[str, ...], np.nda
     return residual_table(config)
 
 
+@functools.lru_cache(maxsize=16)
+def _cached_fit_layout(config: SuiteConfig) -> tuple[int, np.ndarray, np.ndarray]:
+    """``(fit_rows, columns, gathers)`` of a config's nominal fit (:func:`fit_columns`), once per
+    config: the model-based residuals come first in :func:`residual_table`, the model-free ones
+    (the redundant estimator's and the noise levels) after them."""
+    _, table = _cached_residual_table(config)
+    record_names = config.record_names
+    model_free = [
+        record_names.index(name)
+        for name in ("redundant", *NOISE_LEVELS[1:])
+        if name in record_names
+    ]  # the references of model-free residuals
+    is_model_based = ~np.isin(table[:, 1], model_free)
+    if is_model_based[np.argmin(is_model_based) :].any():
+        raise AssertionError("residual_table must list the model-based residuals first")
+    fit_rows = int(is_model_based.sum()) if config.fit_nominal else 0
+    return (fit_rows, *fit_columns(table, len(config.modules), fit_rows))
+
+
 def parse_residual_name(name: str) -> tuple[str, str, str, str]:
     """``group.variable:estimate-reference`` -> ``(group, variable, estimate, reference)``."""
     try:
@@ -784,18 +803,9 @@ class ResidualSuite:
         self.identification_covariances = np.zeros(shape + (identification.N_COEFFICIENTS,))
         self.identification_filters = np.zeros((n, identification.N_FILTER_ROWS, 3))
         # The nominal fit (a single unused slot when off): the first ``fit_rows`` residuals, the
-        # model-based ones, are regressed; the model-free ones (the redundant estimator's and the
-        # noise levels) come after them (residual_table).
-        model_free = [
-            self.record_names.index(name)
-            for name in ("redundant", *NOISE_LEVELS[1:])
-            if name in self.record_names
-        ]  # the references of model-free residuals
-        is_model_based = ~np.isin(table[:, 1], model_free)
-        if is_model_based[np.argmin(is_model_based) :].any():
-            raise AssertionError("residual_table must list the model-based residuals first")
-        self._fit_rows = int(is_model_based.sum()) if self.config.fit_nominal else 0
-        self._fit_columns, self._fit_gathers = fit_columns(table, m, self._fit_rows)
+        # model-based ones, are regressed, in the columns of fit_columns.
+        self._fit_rows, columns, gathers = _cached_fit_layout(self.config)
+        self._fit_columns, self._fit_gathers = columns.copy(), gathers.copy()
         columns = int(self._fit_gathers.sum())
         self._fit_start_steps = steps_in(self.config.identification_time, self.config.dt)
         self._fit_block_steps = max(1, steps_in(self.config.fit_block, self.config.dt))
