@@ -140,9 +140,13 @@ PLANE_LOCKED_OUTPUTS: tuple[str, ...] = (
     "gyro_x",
     "gyro_y",
 )
-"""Outputs the ground contact holds constant in the model (:func:`rigid_body_derivative_row`):
-no heave, roll or pitch motion, so they keep their start values and the accelerometer's z reads
-``-g`` whatever drives the model."""
+"""Outputs the ground contact holds in the model (:func:`rigid_body_derivative_row`: no heave,
+roll or pitch acceleration).  From a level start (:data:`LEVEL_STATES` zero) roll and pitch stay
+zero, so these outputs follow only the start state, whatever drives the model: two models that
+start from one state give them alike.  Tilted, the pitch rate and the height take up the yaw rate
+and the speed, and they do not."""
+LEVEL_STATES: tuple[int, ...] = (ATTITUDE, ATTITUDE + 1, RATE, RATE + 1)
+"""Roll, pitch and their rates: zero in a level start."""
 # Below this speed [m/s] the slip angle (eq 15) is undefined and taken as zero.
 SLIP_SPEED_THRESHOLD = 1e-6
 MAX_SLIP_ANGLE = 0.35

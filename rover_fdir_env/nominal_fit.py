@@ -42,10 +42,11 @@ yet.
 
 Storage.  Per env the fit keeps the ring, the cross products ``Phi^T R`` (one column per
 residual the models do not make equal to another, ``residuals.fit_columns``), the per-residual
-deviation record, and the normal equations in one ``(p, p + 1)`` array ``normal``: the lower
-triangle of the Gram matrix ``Phi^T Phi`` above the diagonal (``G[i, j] = normal[j, i + 1]``,
-``j <= i``) and its regularised Cholesky factor in the lower triangle (``L[i, j] = normal[i,
-j]``), 0.4 kB per env less than two square matrices (a 100,000-env batch must fit in 2 GB).
+deviation record, and the normal equations in one ``(p, p + 1)`` array ``normal``: the
+regularised Cholesky factor in its lower triangle (``L[i, j] = normal[i, j]``, ``j <= i``) and
+the symmetric Gram matrix ``Phi^T Phi`` in the part above it (``G[i, j] = G[j, i] = normal[j, i +
+1]``, ``j <= i``), 0.45 kB per env less than two square matrices (a 100,000-env batch must fit
+in 2 GB).
 
 A block holding a non-finite value is not learnt (an InvSim blow-up must not poison the rest of
 the run); the residual of that step is non-finite as before.

@@ -67,6 +67,7 @@ from .jit import allocating_kernel, env_chunks, for_each_env, inline_kernel, ker
 from .model import (
     CURRENT,
     INPUT_NAMES,
+    LEVEL_STATES,
     N_MOTORS,
     N_OUTPUTS,
     N_STATES,
@@ -336,7 +337,8 @@ def fit_columns(table: np.ndarray, n_modules: int, fit_rows: int) -> tuple[np.nd
       refuses a start that gives them different ones);
     * a plane-locked output (:data:`~rover_fdir_env.model.PLANE_LOCKED_OUTPUTS`) of any InvSim
       module against one reference equals the first module's: every module starts from the same
-      state and keeps it.
+      level state (:meth:`ResidualSuite.reset_envs` refuses a tilted one), from which the model
+      holds those outputs whatever drives it.
 
     The raw residuals of such rows are bit-identical (``tests/test_nominal_fit.py`` checks it on
     noisy, loaded and faulty runs with the fit off), so sharing changes no fitted value.
@@ -854,7 +856,11 @@ class ResidualSuite:
     ) -> None:
         """Restart the estimators of ``envs`` only (as :meth:`reset`, arrays ``(len(envs), ...)``).
 
-        The other envs carry on; a vector env uses this to autoreset one episode.
+        The other envs carry on; a vector env uses this to autoreset one episode.  With the
+        nominal fit on, a start that is not level or whose motors of a side differ is refused
+        (``ValueError``): :func:`fit_columns` shares the fit of rows that such a start would
+        make differ.  The rover's start (:class:`~rover_fdir_env.rover.RoverBatch`) is level
+        and at rest.
         """
         envs = np.asarray(envs, dtype=np.int64).reshape(-1)
         n = len(envs)
@@ -862,11 +868,13 @@ class ResidualSuite:
         initial_outputs = np.broadcast_to(np.asarray(initial_outputs, np.float64), (n, N_OUTPUTS))
         motors = initial_states[:, CURRENT:], initial_states[:, SPEED:]
         twins_apart = any((m[:, :N_MOTORS] != m[:, SIDE_TWIN]).any() for m in motors)
-        if twins_apart and not self._fit_gathers.all():
+        tilted = (initial_states[:, LEVEL_STATES] != 0.0).any()
+        if (twins_apart or tilted) and not self._fit_gathers.all():
             raise ValueError(
-                "ResidualSuite.reset: initial_states must give both motors of a side the same "
-                "current and speed when the nominal fit is on (the models drive them alike, "
-                "and the fit holds one column for the pair; see fit_columns)"
+                "ResidualSuite.reset_envs: with the nominal fit on, initial_states must be level "
+                "(roll, pitch and their rates 0) and give both motors of a side the same current "
+                "and speed: the fit holds one column for rows the models then make equal "
+                "(fit_columns)"
             )
         if parameters is not None:
             self.nominal_parameters[envs] = np.broadcast_to(

@@ -357,6 +357,8 @@ class RoverBatch:
         biases of its scenario's seed, exactly as a batch built from that scenario would.
         """
         envs = np.asarray(envs, dtype=np.int64).reshape(-1)
+        if len(np.unique(envs)) != len(envs):
+            raise ValueError(f"envs must name each env once, got {envs.tolist()[:20]}")
         if scenarios is not None:
             self._load_scenarios(envs, list(scenarios))
         for env in envs:

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from rover_fdir_env import Disturbance, Fault, SensorNoise, nominal_fit, simulate
+from rover_fdir_env import residuals as residuals_module
 from rover_fdir_env.filters import state_variable_filter
 from rover_fdir_env.model import OUTPUT_NAMES
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig, fit_columns
@@ -232,9 +233,54 @@ def test_rows_sharing_a_fit_column_are_equal_with_the_fit_off(fault):
         )
 
 
-def test_reset_refuses_motors_of_a_side_apart_when_fitting():
+def test_shared_fit_columns_change_no_fitted_value(monkeypatch):
+    """The fitted residuals with the shared columns against a fit that holds one column per
+    row, bit for bit, on noisy runs whose fits freeze at a fault (the torque fault on one motor
+    of a twin pair)."""
+    scenarios = [
+        Scenario(
+            faults=faults,
+            noise=SensorNoise.realistic(),
+            parameter_mismatch=BODY_MISMATCH,
+            disturbance=Disturbance(world_force=(0.3, -0.2), variation=0.5),
+            seed=seed,
+            duration=20.0,
+        )
+        for seed, faults in enumerate(
+            [
+                (),
+                (Fault("process", "torque_2", 0.04, onset=9.0),),
+                (Fault("input", "voltage_left", 1.0, onset=9.0),),
+            ]
+        )
+    ]
+    shared = simulate_batch(scenarios, FITTED)
+
+    def one_column_per_row(table, n_modules, fit_rows):
+        return np.arange(fit_rows), np.ones(fit_rows, dtype=np.bool_)
+
+    monkeypatch.setattr(residuals_module, "fit_columns", one_column_per_row)
+    residuals_module._cached_fit_layout.cache_clear()
+    try:
+        assert ResidualSuite(FITTED).fit_cross.shape[2] == 78  # the unshared layout
+        unshared = simulate_batch(scenarios, FITTED)
+    finally:
+        monkeypatch.undo()
+        residuals_module._cached_fit_layout.cache_clear()
+    assert ResidualSuite(FITTED).fit_cross.shape[2] == 60
+    for a, b in zip(shared, unshared, strict=True):
+        np.testing.assert_array_equal(a.residuals, b.residuals)
+
+
+@pytest.mark.parametrize(
+    ("index", "value", "what"),
+    [(16 + 1, 0.5, "motor 2 turning, motor 1 not"), (3, 0.05, "rolled"), (10, 0.1, "pitching")],
+)
+def test_reset_refuses_a_start_the_shared_columns_cannot_hold(index, value, what):
+    """A start that would make shared rows differ (fit_columns): twin motors apart, or a body
+    off the level, whose pitch rate and height then take up each model's own yaw rate."""
     state = np.zeros((1, 20))
-    state[0, 16 + 1] = 0.5  # motor 2 turning, motor 1 not
-    with pytest.raises(ValueError, match="both motors of a side the same current and speed"):
+    state[0, index] = value
+    with pytest.raises(ValueError, match="must be level .* same current and speed"):
         ResidualSuite(FITTED).reset(state, np.zeros((1, 16)))
     ResidualSuite(UNFITTED).reset(state, np.zeros((1, 16)))  # no shared columns: allowed

@@ -17,11 +17,12 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecNormalize
 
 import rover_fdir_env  # noqa: F401  (registers RoverFDIR-v0)
-from rover_fdir_env import Fault, ResidualSuite, Scenario, SensorNoise, SuiteConfig
+from rover_fdir_env import Fault, ResidualSuite, Scenario, SensorNoise, SuiteConfig, jit
 from rover_fdir_env.envs import OBSERVATION_BOUND, RoverFDIREnv, RoverFDIRVectorEnv
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.rover import RoverBatch
 from rover_fdir_env.scenarios import ScenarioSampler
+from rover_fdir_env.simulation import DiagnosedRover
 
 from support import EASY_FAULTS, N_NOISY
 
@@ -168,6 +169,27 @@ def test_row_resets_match_fresh_batches() -> None:
     untouched_rovers, untouched_suite = start(scenarios)
     expected = advance(untouched_rovers, untouched_suite, 97)[:, 37:]
     np.testing.assert_array_equal(residuals[[0, 2]], expected[[0, 2]])
+
+
+def test_resets_in_pieces_match_one_piece(monkeypatch) -> None:
+    """Resets gather rows a piece of envs at a time (jit.env_chunks): with pieces of 2 envs and
+    the envs out of order, the batch restarts bit for bit as in one piece; a repeated env is
+    refused (its noise stream would be read twice)."""
+    sampler = ScenarioSampler()
+    scenarios = [sampler.sample(seed) for seed in range(5)]
+    config = SuiteConfig.for_measurements(True)
+
+    def run(chunk: int) -> np.ndarray:
+        monkeypatch.setattr(jit, "GATHER_CHUNK", chunk)
+        rover = DiagnosedRover(scenarios, config)
+        rover.advance(20)
+        order = np.array([4, 0, 3, 1, 2])
+        rover.reset_envs(order, [scenarios[k] for k in order[::-1]])
+        return rover.advance(30)[1].residuals
+
+    np.testing.assert_array_equal(run(2), run(8192))
+    with pytest.raises(ValueError, match="envs must name each env once"):
+        RoverBatch(scenarios).reset_envs([1, 1])
 
 
 def test_ten_thousand_random_steps_stay_finite() -> None:
