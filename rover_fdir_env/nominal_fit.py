@@ -214,9 +214,11 @@ def close_block_row(pending, normal, cross, record, weights, closed, block_steps
     """Block ``closed`` (0-based) of the run has ended: learn the block that is now older than
     the delay, unless it shows a change, and put the new block's mean in its place in the ring.
 
-    ``pending`` is ``(ring + 1, N_REGRESSORS + R)``: the ring of block means, then the running
-    sum of the block in progress, which is cleared.  ``record`` is ``(2 + R,)``: frozen (1.0)
-    or not, the blocks scored, and each residual's sum of squared deviations from the fit.
+    ``pending`` is ``(ring + 1, N_REGRESSORS + R)`` for the fit's ``R`` columns: the ring of
+    block means, then the running sum of the block in progress, which is cleared.  ``normal``
+    ``(N_REGRESSORS, N_REGRESSORS + 1)`` holds the normal equations and their factor (module
+    docstring), ``cross`` ``(N_REGRESSORS, R)``.  ``record`` is ``(2 + R,)``: frozen (1.0) or
+    not, the blocks scored, and each column's sum of squared deviations from the fit.
     ``weights`` is scratch of ``N_REGRESSORS``.
     """
     ring = pending.shape[0] - 1
