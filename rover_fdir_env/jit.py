@@ -52,7 +52,6 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numba
-import numpy as np
 
 
 def _source_hash() -> str:
@@ -125,9 +124,9 @@ GATHER_CHUNK = 8192
 those of a whole 100,000-env batch at once raised the peak of building it by 0.04 GiB."""
 
 
-def env_chunks(envs: np.ndarray) -> list[np.ndarray]:
-    """``envs`` in consecutive pieces of at most :data:`GATHER_CHUNK`."""
-    return [envs[start : start + GATHER_CHUNK] for start in range(0, len(envs), GATHER_CHUNK)]
+def gather_pieces(n: int) -> list[slice]:
+    """Positions ``0..n`` in consecutive pieces of at most :data:`GATHER_CHUNK`."""
+    return [slice(start, start + GATHER_CHUNK) for start in range(0, n, GATHER_CHUNK)]
 
 
 def for_each_env(batch_kernel: Callable[..., None], n_envs: int, *arrays) -> None:

@@ -63,7 +63,7 @@ from .invsim import (
     genisa_step_row,
     measured_quantities_row,
 )
-from .jit import allocating_kernel, env_chunks, for_each_env, inline_kernel, kernel
+from .jit import allocating_kernel, for_each_env, gather_pieces, inline_kernel, kernel
 from .model import (
     CURRENT,
     INPUT_NAMES,
@@ -808,16 +808,16 @@ class ResidualSuite:
         # model-based ones, are regressed, in the columns of fit_columns.
         self._fit_rows, columns, gathers = _cached_fit_layout(self.config)
         self._fit_columns, self._fit_gathers = columns.copy(), gathers.copy()
-        columns = int(self._fit_gathers.sum())
+        n_columns = int(gathers.sum())
         self._fit_start_steps = steps_in(self.config.identification_time, self.config.dt)
         self._fit_block_steps = max(1, steps_in(self.config.fit_block, self.config.dt))
         ring = nominal_fit.ring_length(self.config.fit_delay, self.config.fit_block)
         p = nominal_fit.N_REGRESSORS
-        fit_shape = (ring + 1, p + columns) if columns else (1, 1)
+        fit_shape = (ring + 1, p + n_columns) if n_columns else (1, 1)
         self.fit_pending = np.zeros((n, *fit_shape))
-        self.fit_normal = np.zeros((n, p, p + 1) if columns else (n, 1, 2))
-        self.fit_cross = np.zeros((n, p, columns) if columns else (n, 1, 1))
-        self.fit_records = np.zeros((n, 2 + columns))  # frozen, blocks scored, deviations
+        self.fit_normal = np.zeros((n, p, p + 1) if n_columns else (n, 1, 2))
+        self.fit_cross = np.zeros((n, p, n_columns) if n_columns else (n, 1, 1))
+        self.fit_records = np.zeros((n, 2 + n_columns))  # frozen, blocks scored, deviations
         self.steps_taken = np.zeros(n, dtype=np.int64)
         self.last_diagnostics = np.zeros((n, m, N_DIAGNOSTICS))
         self._is_reset = False
@@ -887,10 +887,8 @@ class ResidualSuite:
         self.module_jacobians[envs] = np.nan
         self.filter_states[envs] = 0.0  # the rover starts at rest: zero rates, zero voltage
         self.filter_states[envs, :N_OUTPUTS, 0] = initial_outputs
-        start = 0
-        for chunk in env_chunks(envs):  # gathered copies of a bounded number of envs' rows
-            outputs = initial_outputs[start : start + len(chunk)]
-            start += len(chunk)
+        for piece in gather_pieces(n):  # gathered copies of a bounded number of envs' rows
+            chunk, outputs = envs[piece], initial_outputs[piece]
             self.parameters[chunk] = self.nominal_parameters[chunk]
             redundant_states = self.redundancy_states[chunk]
             redundancy.reset_redundancy(redundant_states, outputs)

@@ -34,7 +34,7 @@ from .guidance import (
     reset_controller_row,
 )
 from .integrators import RK4_SCRATCH_ROWS, rk4_step_row
-from .jit import allocating_kernel, env_chunks, for_each_env, inline_kernel, kernel
+from .jit import allocating_kernel, for_each_env, gather_pieces, inline_kernel, kernel
 from .model import (
     ATTITUDE,
     N_MOTORS,
@@ -370,7 +370,8 @@ class RoverBatch:
             )
             self.noise_streams.restart(env, np.random.default_rng(noise_seed))
         self.step_index[envs] = 0
-        for chunk in env_chunks(envs):
+        for piece in gather_pieces(len(envs)):
+            chunk = envs[piece]
             held = self.held[chunk]
             states = self.states[chunk]
             controller_states = self.controller_states[chunk]

@@ -172,7 +172,7 @@ def test_row_resets_match_fresh_batches() -> None:
 
 
 def test_resets_in_pieces_match_one_piece(monkeypatch) -> None:
-    """Resets gather rows a piece of envs at a time (jit.env_chunks): with pieces of 2 envs and
+    """Resets gather rows a piece of envs at a time (jit.gather_pieces): with pieces of 2 envs and
     the envs out of order, the batch restarts bit for bit as in one piece; a repeated env is
     refused (its noise stream would be read twice)."""
     sampler = ScenarioSampler()
