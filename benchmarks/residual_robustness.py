@@ -8,7 +8,10 @@ episodes:
 * per residual, the nominal spread of its 2-s window means under noise only and under the full
   training conditions (noise, +-5 % mismatch, loads on 20 % of runs, random paths), their ratio,
   and the worst fault-free excursion in units of the full-condition spread;
-* the share of faults *buried* in nominal behaviour, overall, by class and by profile.
+* the share of faults *buried* in nominal behaviour, overall, by class and by profile;
+* for suites with the nominal fit, how often its change test stopped the fit of a fault-free
+  run under the training conditions, when, and which residuals fired it (``Run.fit_change``):
+  a stopped fit learns no more, so what it fires on in fault-free runs widens the spreads.
 
 The method is ``../shared/tools/buried_faults.py``'s: a residual's spread is the robust standard
 deviation (1.4826 x MAD) of its 2-s window means minus the run's own 1.0-2.5 s level over
@@ -33,6 +36,7 @@ import numpy as np
 from tqdm import tqdm
 
 from rover_fdir_env.fault_classes import fault_class
+from rover_fdir_env.nominal_fit import FitChange
 from rover_fdir_env.residuals import SuiteConfig
 from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
 from rover_fdir_env.simulation import simulate_batch
@@ -64,8 +68,11 @@ def block_means(residuals: np.ndarray) -> np.ndarray:
     return x.reshape(x.shape[0], n // 10, 10, -1).mean(2)
 
 
-def simulate_blocks(scenarios: Sequence[Scenario], suite: SuiteFor) -> tuple[tuple, np.ndarray]:
-    """Residual names and 0.1 s block means of a batch of scenarios under one suite."""
+def simulate_blocks(
+    scenarios: Sequence[Scenario], suite: SuiteFor
+) -> tuple[tuple, np.ndarray, list[FitChange | None]]:
+    """Residual names, 0.1 s block means of a batch of scenarios under one suite, and where
+    each run's nominal fit was stopped."""
     runs = simulate_batch(list(scenarios), suite(scenarios[0]))
     names = runs[0].names
     if suite is SUITES["old"]:
@@ -73,7 +80,8 @@ def simulate_blocks(scenarios: Sequence[Scenario], suite: SuiteFor) -> tuple[tup
     else:
         keep = list(range(len(names)))
     residuals = np.stack([run.residuals[:, keep] for run in runs])
-    return tuple(names[i] for i in keep), block_means(residuals)
+    changes = [run.fit_change for run in runs]
+    return tuple(names[i] for i in keep), block_means(residuals), changes
 
 
 def nominal_windows(blocks: np.ndarray) -> np.ndarray:
@@ -90,12 +98,13 @@ def robust_spread(windows: np.ndarray) -> np.ndarray:
 
 def run_nominal(conditions: SamplerConfig, n_runs: int, batch: int, suite: SuiteFor, label: str):
     sampler = ScenarioSampler(dataclasses.replace(conditions, no_fault_probability=1.0))
-    windows = []
+    windows, changes = [], []
     for start in tqdm(range(0, n_runs, batch), desc=label, leave=False, file=sys.stderr):
         scenarios = [sampler.sample(9000 + k) for k in range(start, min(start + batch, n_runs))]
-        names, blocks = simulate_blocks(scenarios, suite)
+        names, blocks, stopped = simulate_blocks(scenarios, suite)
         windows.append(nominal_windows(blocks))
-    return names, np.concatenate(windows)
+        changes += stopped
+    return names, np.concatenate(windows), changes
 
 
 def run_faults(n_faults: int, batch: int, suite: SuiteFor, spread: np.ndarray, label: str):
@@ -106,8 +115,8 @@ def run_faults(n_faults: int, batch: int, suite: SuiteFor, spread: np.ndarray, l
     for start in tqdm(range(0, n_faults, batch), desc=label, leave=False, file=sys.stderr):
         scenarios = [sampler.sample(5000 + k) for k in range(start, min(start + batch, n_faults))]
         clean = [dataclasses.replace(s, faults=()) for s in scenarios]
-        _, with_fault = simulate_blocks(scenarios, suite)
-        _, without = simulate_blocks(clean, suite)
+        _, with_fault, _ = simulate_blocks(scenarios, suite)
+        _, without, _ = simulate_blocks(clean, suite)
         for k, scenario in enumerate(scenarios):
             fault = scenario.faults[0]
             a = int(np.ceil((fault.onset + 0.5) * 10))
@@ -145,18 +154,18 @@ def main() -> None:
     results = {}
     for suite_name in args.suites:
         suite = SUITES[suite_name]
-        names, quiet = run_nominal(NOISE_ONLY, args.nominal, args.batch, suite, "noise only")
-        _, full = run_nominal(TRAINING, args.nominal, args.batch, suite, "training")
+        names, quiet, _ = run_nominal(NOISE_ONLY, args.nominal, args.batch, suite, "noise only")
+        _, full, changes = run_nominal(TRAINING, args.nominal, args.batch, suite, "training")
         spread_quiet, spread_full = robust_spread(quiet), robust_spread(full)
         excursion = np.abs(full).max(axis=(0, 1)) / np.maximum(spread_full, SILENT_SPREAD)
         outcomes = run_faults(args.faulty, args.batch, suite, spread_full, "faults")
-        results[suite_name] = (names, spread_quiet, spread_full, excursion, outcomes)
+        results[suite_name] = (names, spread_quiet, spread_full, excursion, changes, outcomes)
 
     print(
         f"# Residual robustness: {args.nominal} fault-free runs per condition, "
         f"{args.faulty} faults, training conditions {TRAINING}\n"
     )
-    for suite_name, (names, quiet, full, excursion, _) in results.items():
+    for suite_name, (names, quiet, full, excursion, *_) in results.items():
         silent = full <= SILENT_SPREAD
         ratio = np.where(silent, np.nan, full / np.maximum(quiet, SILENT_SPREAD))
         print(f"## {suite_name} suite: {len(names)} residuals")
@@ -174,6 +183,18 @@ def main() -> None:
             f"worst excursion within 10x spread: {(excursion[~silent] <= 10).sum()} of "
             f"{finite.size}; identically zero: {int(silent.sum())}\n"
         )
+    for suite_name, (*_, changes, _) in results.items():
+        stopped = [change for change in changes if change is not None]
+        if stopped:
+            print(
+                f"## {suite_name} suite: the change test stopped the nominal fit of "
+                f"{len(stopped)} of {len(changes)} fault-free training-condition runs, at a "
+                f"median {np.median([c.time for c in stopped]):.1f} s; fired by"
+            )
+            fired_by = collections.Counter(change.residual for change in stopped)
+            for residual, count in fired_by.most_common(10):
+                print(f"  {residual:55s} {count}")
+            print()
     for suite_name, (*_, outcomes) in results.items():
         share, by_class, by_profile = buried_table(outcomes)
         print(f"## {suite_name} suite: buried {share:.3f} of {len(outcomes)} faults")
@@ -183,7 +204,7 @@ def main() -> None:
                 print(f"  {key:28s} {value:.2f} of {count}")
         print()
     if {"old", "new"} <= results.keys():
-        old, new = (buried_table(results[k][4])[0] for k in ("old", "new"))
+        old, new = (buried_table(results[k][-1])[0] for k in ("old", "new"))
         print(f"buried share: old {old:.3f}, new {new:.3f} (ratio {new / max(old, 1e-9):.2f})")
 
 

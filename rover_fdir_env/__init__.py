@@ -12,6 +12,7 @@ from .invsim import ENCODER_MODULE, IMU_MODULE, InvSimModule, NewtonSettings
 from .jit import get_num_threads, num_threads, set_num_threads
 from .noise import SensorNoise
 from .noise_adaptation import NominalNoise
+from .nominal_fit import FitChange
 from .parameters import RoverParameters
 from .residuals import ResidualSuite, SuiteConfig
 from .scenarios import SamplerConfig, Scenario, ScenarioSampler
@@ -25,6 +26,7 @@ __all__ = [
     "ControllerConfig",
     "Disturbance",
     "Fault",
+    "FitChange",
     "InvSimModule",
     "NewtonSettings",
     "NominalNoise",

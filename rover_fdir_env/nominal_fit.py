@@ -58,6 +58,7 @@ residuals table.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -102,6 +103,22 @@ FREEZE_SIGMAS = 10.0
 change (a fault, a new load): the fit stops learning for the rest of the run.  Measured on the
 training sampler's fault-free runs: 6 sigmas after 4 scored blocks froze every one of them after
 a median 3.5 s of scoring; 10 after 8 freezes 74 %, after a median 8 s."""
+
+# Layout of a fit's record: whether its change test fired, the blocks scored, the block and
+# column that fired it, then each column's sum of squared deviations.
+FROZEN, SCORED, CHANGE_BLOCK, CHANGE_COLUMN = range(4)
+N_RECORD_FIELDS = 4
+
+
+@dataclass(frozen=True)
+class FitChange:
+    """Where a run's change test stopped its nominal fit: the 0.5 s block that deviated (its
+    start, ``time`` s into the run) and the residual that deviated most in it.  A fault's first
+    clear sign, and, in a fault-free run, the manoeuvre the fit could not explain."""
+
+    time: float
+    residual: str
+
 
 _GYRO_Z = OUTPUT_NAMES.index("gyro_z")
 _YAW = OUTPUT_NAMES.index("yaw")
@@ -187,26 +204,32 @@ def _learn_block_row(block, normal, cross) -> None:
 
 
 @inline_kernel
-def _block_deviations_row(block, cross, factor, weights, record, learn) -> float:
-    """Score one block against the fit so far: the largest squared deviation of a residual in
-    units of that residual's mean square deviation over the blocks scored before (0 while fewer
-    than ``MIN_SCORED_BLOCKS``), and, when ``learn``, add its deviations to ``record``."""
+def _block_deviations_row(block, cross, factor, weights, record, learn):
+    """Score one block against the fit so far: ``(worst, column)``, the largest squared
+    deviation of a residual in units of that residual's mean square deviation over the blocks
+    scored before, and its column (0 and -1 while fewer than ``MIN_SCORED_BLOCKS``); when
+    ``learn``, add its deviations to ``record`` instead."""
     n = N_REGRESSORS
     fit_weights_row(factor, block[:n], weights)
-    scored = record[1]
+    scored = record[SCORED]
     worst = 0.0
+    worst_column = -1
     for row in range(cross.shape[1]):
         deviation = block[n + row]
         for k in range(n):
             deviation -= weights[k] * cross[k, row]
         squared = deviation * deviation
+        deviations = N_RECORD_FIELDS + row
         if learn:
-            record[2 + row] += squared
-        elif scored >= MIN_SCORED_BLOCKS and record[2 + row] > 0.0:
-            worst = max(worst, squared * scored / record[2 + row])
+            record[deviations] += squared
+        elif scored >= MIN_SCORED_BLOCKS and record[deviations] > 0.0:
+            ratio = squared * scored / record[deviations]
+            if ratio > worst:
+                worst = ratio
+                worst_column = row
     if learn:
-        record[1] = scored + 1.0
-    return worst
+        record[SCORED] = scored + 1.0
+    return worst, worst_column
 
 
 @kernel
@@ -217,25 +240,28 @@ def close_block_row(pending, normal, cross, record, weights, closed, block_steps
     ``pending`` is ``(ring + 1, N_REGRESSORS + R)`` for the fit's ``R`` columns: the ring of
     block means, then the running sum of the block in progress, which is cleared.  ``normal``
     ``(N_REGRESSORS, N_REGRESSORS + 1)`` holds the normal equations and their factor (module
-    docstring), ``cross`` ``(N_REGRESSORS, R)``.  ``record`` is ``(2 + R,)``: frozen (1.0) or
-    not, the blocks scored, and each column's sum of squared deviations from the fit.
+    docstring), ``cross`` ``(N_REGRESSORS, R)``.  ``record`` is ``(N_RECORD_FIELDS + R,)``:
+    frozen (1.0) or not, the blocks scored, the block (0-based from ``fit_start``) and column
+    of the change that froze it, and each column's sum of squared deviations from the fit.
     ``weights`` is scratch of ``N_REGRESSORS``.
     """
     ring = pending.shape[0] - 1
     slot = closed % ring
-    if closed >= ring and record[0] == 0.0:
+    if closed >= ring and record[FROZEN] == 0.0:
         oldest = pending[slot]
         total = 0.0
         for k in range(oldest.shape[0]):
             total += oldest[k]
         if math.isfinite(total):
             if blocks_learnt(normal) >= MIN_FIT_BLOCKS:
-                worst = _block_deviations_row(oldest, cross, normal, weights, record, False)
+                worst, column = _block_deviations_row(oldest, cross, normal, weights, record, False)
                 if worst > FREEZE_SIGMAS * FREEZE_SIGMAS:
-                    record[0] = 1.0  # a change: hold the fit for the rest of the run
+                    record[FROZEN] = 1.0  # a change: hold the fit for the rest of the run
+                    record[CHANGE_BLOCK] = closed - ring
+                    record[CHANGE_COLUMN] = column
                 else:
                     _block_deviations_row(oldest, cross, normal, weights, record, True)
-            if record[0] == 0.0:
+            if record[FROZEN] == 0.0:
                 _learn_block_row(oldest, normal, cross)
     current = pending[ring]
     for k in range(pending.shape[1]):

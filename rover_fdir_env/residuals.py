@@ -659,9 +659,9 @@ def advance_suite_env(
             )
         # The nominal fit: this step's operating point joins the block in progress, and the fit
         # learnt so far (blocks older than the delay) gives each regressed residual's nominal value.
-        # A frozen fit (``fit_record[0]``) learns no more: its blocks are not gathered.
+        # A frozen fit (``fit_record[FROZEN]``) learns no more: its blocks are not gathered.
         fitting = fit_rows > 0 and steps > fit_start_steps
-        learning = fitting and fit_record[0] == 0.0
+        learning = fitting and fit_record[nominal_fit.FROZEN] == 0.0
         fit_ready = fitting and nominal_fit.blocks_learnt(normal) >= nominal_fit.MIN_FIT_BLOCKS
         if fitting:
             nominal_fit.operating_point_row(filtered_value, filtered_rate, regressor)
@@ -817,7 +817,7 @@ class ResidualSuite:
         self.fit_pending = np.zeros((n, *fit_shape))
         self.fit_normal = np.zeros((n, p, p + 1) if n_columns else (n, 1, 2))
         self.fit_cross = np.zeros((n, p, n_columns) if n_columns else (n, 1, 1))
-        self.fit_records = np.zeros((n, 2 + n_columns))  # frozen, blocks scored, deviations
+        self.fit_records = np.zeros((n, nominal_fit.N_RECORD_FIELDS + n_columns))
         self.steps_taken = np.zeros(n, dtype=np.int64)
         self.last_diagnostics = np.zeros((n, m, N_DIAGNOSTICS))
         self._is_reset = False
@@ -833,6 +833,28 @@ class ResidualSuite:
             return self.names.index(name)
         except ValueError:
             raise ValueError(f"no residual named {name!r}; see ResidualSuite.names") from None
+
+    def fit_changes(self) -> list[nominal_fit.FitChange | None]:
+        """Per env, where the nominal fit's change test stopped its learning so far
+        (:class:`~rover_fdir_env.nominal_fit.FitChange`), None while it learns (or has no fit)."""
+        if not self._fit_rows:
+            return [None] * len(self.steps_taken)
+        first_row_of = {}
+        for row, column in enumerate(self._fit_columns.tolist()):
+            first_row_of.setdefault(column, row)
+        changes: list[nominal_fit.FitChange | None] = []
+        for record in self.fit_records:
+            if record[nominal_fit.FROZEN] == 0.0:
+                changes.append(None)
+                continue
+            block_start = self._fit_start_steps + record[nominal_fit.CHANGE_BLOCK] * (
+                self._fit_block_steps
+            )
+            row = first_row_of[int(record[nominal_fit.CHANGE_COLUMN])]
+            changes.append(
+                nominal_fit.FitChange(float(block_start * self.config.dt), self.names[row])
+            )
+        return changes
 
     def reset(
         self,

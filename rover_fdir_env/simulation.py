@@ -16,6 +16,7 @@ from .invsim import DIAGNOSTIC_NAMES
 from .jit import allocating_kernel, for_each_env
 from .model import N_OUTPUTS, N_STATES
 from .noise import SensorNoise
+from .nominal_fit import FitChange
 from .plumbing import check_count
 from .residuals import (
     VARIABLE_NAMES,
@@ -51,6 +52,7 @@ class Run:
     true_states: np.ndarray  # (T, 20)
     estimator_names: tuple[str, ...]  # the recorded rows: SuiteConfig.record_names
     estimates: np.ndarray | None  # (T, estimators, 42) when recorded
+    fit_change: FitChange | None = None  # where the nominal fit's change test stopped it
 
     @property
     def divergence_time(self) -> float | None:
@@ -282,8 +284,11 @@ def simulate_batch(
             true_states=true_states[env],
             estimator_names=suite.record_names,
             estimates=None if estimates is None else estimates[env],
+            fit_change=fit_change,
         )
-        for env, scenario in enumerate(scenarios)
+        for env, (scenario, fit_change) in enumerate(
+            zip(scenarios, suite.fit_changes(), strict=True)
+        )
     ]
 
 

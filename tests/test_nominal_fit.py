@@ -167,6 +167,19 @@ def test_a_fault_older_than_the_delay_stays_at_its_size():
         assert residual[window].mean() - before == pytest.approx(1.0, abs=0.05), start
 
 
+def _close_blocks(blocks: np.ndarray, n_columns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Feed blocks of one step ``(phi, r)`` through the change test and the fit, ring 2:
+    ``(record, normal, cross)``."""
+    p, ring = nominal_fit.N_REGRESSORS, 2
+    pending = np.zeros((ring + 1, p + n_columns))
+    normal, cross = np.zeros((p, p + 1)), np.zeros((p, n_columns))
+    record, weights = np.zeros(nominal_fit.N_RECORD_FIELDS + n_columns), np.zeros(p)
+    for closed, block in enumerate(blocks):
+        pending[ring] = block
+        nominal_fit.close_block_row(pending, normal, cross, record, weights, closed, 1)
+    return record, normal, cross
+
+
 def test_a_non_finite_block_is_not_learnt():
     width = nominal_fit.N_REGRESSORS + 2
     rng = np.random.default_rng(0)
@@ -174,18 +187,8 @@ def test_a_non_finite_block_is_not_learnt():
     blocks[:, 0] = 1.0
     blocks[3, -1] = np.nan
 
-    def learn(rows):
-        ring = 2
-        pending = np.zeros((ring + 1, width))
-        normal = np.zeros((nominal_fit.N_REGRESSORS, nominal_fit.N_REGRESSORS + 1))
-        cross = np.zeros((nominal_fit.N_REGRESSORS, 2))
-        record, weights = np.zeros(4), np.zeros(nominal_fit.N_REGRESSORS)
-        for closed, row in enumerate(rows):
-            pending[ring] = row  # a block of one step
-            nominal_fit.close_block_row(pending, normal, cross, record, weights, closed, 1)
-        return nominal_fit.gram_matrix(normal), cross
-
-    gram, cross = learn(blocks)  # blocks 0..3 learnt, 3 holds the NaN
+    _, normal, cross = _close_blocks(blocks, 2)  # blocks 0..3 learnt, 3 holds the NaN
+    gram = nominal_fit.gram_matrix(normal)
     kept = blocks[[0, 1, 2]]
     p = nominal_fit.N_REGRESSORS
     np.testing.assert_allclose(gram, kept[:, :p].T @ kept[:, :p])
@@ -284,3 +287,42 @@ def test_reset_refuses_a_start_the_shared_columns_cannot_hold(index, value, what
     with pytest.raises(ValueError, match="must be level .* same current and speed"):
         ResidualSuite(FITTED).reset(state, np.zeros((1, 16)))
     ResidualSuite(UNFITTED).reset(state, np.zeros((1, 16)))  # no shared columns: allowed
+
+
+def test_the_change_test_names_the_block_and_the_residual_that_moved():
+    """Two residuals that follow the operating point exactly plus noise; a jump in the second
+    at block 40, 20 times the typical deviation of the blocks before it from the fit (early
+    blocks, fitted on few, deviate by about 0.7), stops the fit there, and the record says
+    so."""
+    rng = np.random.default_rng(3)
+    n_blocks, p = 50, nominal_fit.N_REGRESSORS
+    phi = np.column_stack([np.ones(n_blocks), rng.normal(size=(n_blocks, p - 1))])
+    residuals = phi @ rng.normal(size=(p, 2)) + 0.01 * rng.normal(size=(n_blocks, 2))
+    steady, _, _ = _close_blocks(np.column_stack([phi, residuals]), 2)
+    assert steady[nominal_fit.FROZEN] == 0.0
+    scale = np.sqrt(steady[nominal_fit.N_RECORD_FIELDS + 1] / steady[nominal_fit.SCORED])
+    assert 0.1 < scale < 2.0
+    residuals[40:, 1] += 20.0 * scale
+    record, _, _ = _close_blocks(np.column_stack([phi, residuals]), 2)
+    assert record[nominal_fit.FROZEN] == 1.0
+    assert record[nominal_fit.CHANGE_BLOCK] == 40
+    assert record[nominal_fit.CHANGE_COLUMN] == 1
+
+
+def test_a_run_reports_where_its_fault_stopped_the_fit():
+    """A 1 V input fault at 12 s stops the fit at the block that starts at its onset, in a
+    residual the fault structurally moves; the paper's suite has no fit to stop."""
+    from classifiers.signatures import structural_signature
+
+    run = simulate(
+        [Fault("input", "voltage_left", 1.0, onset=12.0)],
+        noise=SensorNoise.realistic(),
+        seed=9,
+        parameter_mismatch=BODY_MISMATCH,
+        suite_config=FITTED,
+    )
+    assert run.fit_change is not None
+    assert run.fit_change.time == pytest.approx(12.0)
+    signature = structural_signature([run.fit_change.residual], FITTED.modules)
+    assert signature.column("input.voltage_left")[0] == 1
+    assert simulate(duration=5.0).fit_change is None
