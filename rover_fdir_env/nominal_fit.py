@@ -53,6 +53,30 @@ the run); the residual of that step is non-finite as before.
 
 Measured (``benchmarks/residual_robustness.py``, training conditions): see the README's robust
 residuals table.
+
+Tried and not kept (2026-12-23; quick benchmark figures against analytic 0.820, features 0.869,
+GRU 0.815, ensemble 0.887 with the fit as it is):
+
+* *Yaw-moment regressors* for the yaw rate's rows only: the left-minus-right wheel acceleration
+  and ``W W'`` difference, the torque error ``dJm W' + dB W`` (and the efficiency's ``W W'``
+  term) that motor identification cannot see, passed to the yaw moment.  A numpy study without
+  the change test took ``gyro_z:measured-forward`` from 7.7x to 2.7x its noise-only spread and
+  ``gyro_z:invsim_encoder-measured`` from 3.5x to 2.95x.  In the kernel the change test leaves
+  too few blocks for two more coefficients: 7.4x -> 4.5x and 4.1x -> 4.9x (the training spreads
+  fell 23 % and 30 %, the noise-only one of the second more), the worst excursions doubled
+  (0.13 -> 0.29 rad/s), and the quick benchmark fell (analytic 0.809, features 0.849, GRU 0.810,
+  ensemble 0.874).
+* *No change test* (never stop learning): with the yaw-moment regressors every residual's
+  spread is within 3x (the worst excursions still beyond 10 spreads for 53 of 84), but faults
+  are learnt as normal behaviour; without them, the quick benchmark gave analytic 0.775,
+  features 0.861, GRU 0.787, ensemble 0.882.
+* *A gentler change test*, measured by how many fault-free training-condition runs it stops
+  (``FitChange``; 73 % of 512 as it is) against how many faulty runs it stops late (after onset +
+  6 s) or never (19 %): two consecutive deviating blocks, 68 -> 62 % (with the yaw-moment
+  regressors); two residuals beyond ``FREEZE_SIGMAS``, 65 % and 25 %; leaving the InvSim
+  modules against the forward model out of the test (74 % of the fault-free stops), 56 % and
+  26 %, and ``gyro_z:measured-forward`` then stops most of them.  Each lets more faults be
+  learnt than it saves fault-free fits.
 """
 
 from __future__ import annotations
