@@ -137,7 +137,9 @@ N_RECORD_FIELDS = 4
 @dataclass(frozen=True)
 class FitChange:
     """Where a run's change test stopped its nominal fit: the 0.5 s block that deviated (its
-    start, ``time`` s into the run) and the residual that deviated most in it.  A fault's first
+    start, ``time`` s into the run; the fit stops learning when the block comes out of the delay,
+    ``fit_delay + fit_block`` later) and the residual that deviated most in it, in units of its
+    own RMS deviation (the first of the residuals that share its fit column).  A fault's first
     clear sign, and, in a fault-free run, the manoeuvre the fit could not explain."""
 
     time: float
@@ -232,7 +234,7 @@ def _block_deviations_row(block, cross, factor, weights, record, learn):
     """Score one block against the fit so far: ``(worst, column)``, the largest squared
     deviation of a residual in units of that residual's mean square deviation over the blocks
     scored before, and its column (0 and -1 while fewer than ``MIN_SCORED_BLOCKS``); when
-    ``learn``, add its deviations to ``record`` instead."""
+    ``learn``, add its deviations to ``record`` instead (and return 0 and -1)."""
     n = N_REGRESSORS
     fit_weights_row(factor, block[:n], weights)
     scored = record[SCORED]
