@@ -77,6 +77,10 @@ GRU 0.815, ensemble 0.887 with the fit as it is):
   modules against the forward model out of the test (74 % of the fault-free stops), 56 % and
   26 %, and ``gyro_z:measured-forward`` then stops most of them.  Each lets more faults be
   learnt than it saves fault-free fits.
+* *Both*: the yaw-moment regressors with the InvSim-against-forward residuals and the yaw
+  rate's own left out of the change test: 51 % of fault-free runs stopped, 29 % of faulty runs
+  late or never, ``gyro_z`` 3.8x and 4.3x, and the quick benchmark lower for every method
+  (analytic 0.807, features 0.851, GRU 0.800, ensemble 0.869).
 """
 
 from __future__ import annotations
