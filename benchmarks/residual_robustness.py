@@ -11,7 +11,10 @@ episodes:
 * the share of faults *buried* in nominal behaviour, overall, by class and by profile;
 * for suites with the nominal fit, how often its change test stopped the fit of a fault-free
   run under the training conditions, when, and which residuals fired it (``Run.fit_change``):
-  a stopped fit learns no more, so what it fires on in fault-free runs widens the spreads.
+  a stopped fit learns no more, so what it fires on in fault-free runs widens the spreads;
+* and, for the faults, whether the fit had stopped before the onset, stopped at the fault's
+  first 0.5 s blocks, later (the fault partly learnt as normal behaviour) or never (learnt),
+  overall, by class and by profile.
 
 The method is ``../shared/tools/buried_faults.py``'s: a residual's spread is the robust standard
 deviation (1.4826 x MAD) of its 2-s window means minus the run's own 1.0-2.5 s level over
@@ -35,6 +38,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from tqdm import tqdm
 
+from rover_fdir_env import nominal_fit
 from rover_fdir_env.fault_classes import fault_class
 from rover_fdir_env.nominal_fit import FitChange
 from rover_fdir_env.residuals import SuiteConfig
@@ -107,15 +111,40 @@ def run_nominal(conditions: SamplerConfig, n_runs: int, batch: int, suite: Suite
     return names, np.concatenate(windows), changes
 
 
+FIT_OUTCOMES = ("before the onset", "at the onset", "later", "never")
+
+
+def change_test_ready(config: SuiteConfig) -> float:
+    """When the first block the change test can fire on starts [s]: the fit starts after the
+    identification, learns ``MIN_FIT_BLOCKS`` blocks and scores ``MIN_SCORED_BLOCKS`` more."""
+    blocks = nominal_fit.MIN_FIT_BLOCKS + nominal_fit.MIN_SCORED_BLOCKS
+    return config.identification_time + blocks * config.fit_block
+
+
+"""Where a faulty run's nominal fit stopped (:func:`fit_outcome`)."""
+
+
+def fit_outcome(change: FitChange | None, onset: float, block: float) -> str:
+    """Where a faulty run's fit stopped, by the start of the block that stopped it: before the
+    fault's first block, at one of its first two blocks, later, or never."""
+    if change is None:
+        return "never"
+    if change.time + block <= onset:
+        return "before the onset"
+    return "at the onset" if change.time <= onset + block else "later"
+
+
 def run_faults(n_faults: int, batch: int, suite: SuiteFor, spread: np.ndarray, label: str):
-    """Per fault: its class, profile and best response/spread over the residuals."""
+    """Per fault: its class, profile, best response/spread over the residuals and where the
+    nominal fit stopped (:func:`fit_outcome`)."""
     sampler = ScenarioSampler(dataclasses.replace(TRAINING, no_fault_probability=0.0))
     usable = spread > SILENT_SPREAD
     outcomes = []
     for start in tqdm(range(0, n_faults, batch), desc=label, leave=False, file=sys.stderr):
         scenarios = [sampler.sample(5000 + k) for k in range(start, min(start + batch, n_faults))]
         clean = [dataclasses.replace(s, faults=()) for s in scenarios]
-        _, with_fault, _ = simulate_blocks(scenarios, suite)
+        _, with_fault, changes = simulate_blocks(scenarios, suite)
+        block = suite(scenarios[0]).fit_block
         _, without, _ = simulate_blocks(clean, suite)
         for k, scenario in enumerate(scenarios):
             fault = scenario.faults[0]
@@ -124,20 +153,27 @@ def run_faults(n_faults: int, batch: int, suite: SuiteFor, spread: np.ndarray, l
             response = np.abs((with_fault[k, a:e] - without[k, a:e]).mean(0))
             # A residual that never moves nominally shows any change: use the floor as spread.
             ratio = response / np.where(usable, spread, SILENT_SPREAD)
-            outcomes.append((fault_class(fault), fault.profile, float(ratio.max())))
+            stopped = fit_outcome(changes[k], fault.onset, block)
+            outcomes.append(
+                (fault_class(fault), fault.profile, float(ratio.max()), stopped, fault.onset)
+            )
     return outcomes
 
 
-def buried_table(outcomes) -> tuple[float, dict, dict]:
-    buried = [ratio < BURIED_BELOW for _, _, ratio in outcomes]
+def share_table(outcomes, flags) -> tuple[float, dict, dict]:
+    """The share of faults with ``flags`` set: overall, by class and by profile (with counts)."""
     shares = {}
     for key in (0, 1):
         hits, counts = collections.Counter(), collections.Counter()
-        for outcome, hidden in zip(outcomes, buried, strict=True):
-            hits[outcome[key]] += hidden
+        for outcome, flag in zip(outcomes, flags, strict=True):
+            hits[outcome[key]] += flag
             counts[outcome[key]] += 1
         shares[key] = {k: (hits[k] / counts[k], counts[k]) for k in sorted(counts)}
-    return float(np.mean(buried)), shares[0], shares[1]
+    return float(np.mean(flags)), shares[0], shares[1]
+
+
+def buried_table(outcomes) -> tuple[float, dict, dict]:
+    return share_table(outcomes, [ratio < BURIED_BELOW for _, _, ratio, *_ in outcomes])
 
 
 def main() -> None:
@@ -195,6 +231,29 @@ def main() -> None:
             for residual, count in fired_by.most_common(10):
                 print(f"  {residual:55s} {count}")
             print()
+    for suite_name, (*_, outcomes) in results.items():
+        if not SUITES[suite_name](Scenario()).fit_nominal:
+            continue
+        counts = collections.Counter(stopped for *_, stopped, _ in outcomes)
+        print(
+            f"## {suite_name} suite: where the nominal fit of the {len(outcomes)} faulty runs "
+            "stopped: " + ", ".join(f"{where} {counts[where]}" for where in FIT_OUTCOMES)
+        )
+        learnt = [stopped in ("later", "never") for *_, stopped, _ in outcomes]
+        share, by_class, by_profile = share_table(outcomes, learnt)
+        ready_s = change_test_ready(SUITES[suite_name](Scenario()))
+        ready = [onset >= ready_s for *_, onset in outcomes]
+        late = np.mean([hit for hit, r in zip(learnt, ready, strict=True) if r])
+        print(
+            f"faults partly or wholly learnt as normal (stopped later or never): {share:.3f}; "
+            f"{late:.3f} of the {sum(ready)} with their onset after the change test can first "
+            f"fire ({ready_s:.1f} s)"
+        )
+        for title, table in (("class", by_class), ("profile", by_profile)):
+            print(f"by {title}:")
+            for key, (value, count) in table.items():
+                print(f"  {key:28s} {value:.2f} of {count}")
+        print()
     for suite_name, (*_, outcomes) in results.items():
         share, by_class, by_profile = buried_table(outcomes)
         print(f"## {suite_name} suite: buried {share:.3f} of {len(outcomes)} faults")
