@@ -112,6 +112,7 @@ def run_nominal(conditions: SamplerConfig, n_runs: int, batch: int, suite: Suite
 
 
 FIT_OUTCOMES = ("before the onset", "at the onset", "later", "never")
+"""Where a faulty run's nominal fit stopped (:func:`fit_outcome`)."""
 
 
 def change_test_ready(config: SuiteConfig) -> float:
@@ -119,9 +120,6 @@ def change_test_ready(config: SuiteConfig) -> float:
     identification, learns ``MIN_FIT_BLOCKS`` blocks and scores ``MIN_SCORED_BLOCKS`` more."""
     blocks = nominal_fit.MIN_FIT_BLOCKS + nominal_fit.MIN_SCORED_BLOCKS
     return config.identification_time + blocks * config.fit_block
-
-
-"""Where a faulty run's nominal fit stopped (:func:`fit_outcome`)."""
 
 
 def fit_outcome(change: FitChange | None, onset: float, block: float) -> str:
@@ -219,9 +217,11 @@ def main() -> None:
             f"worst excursion within 10x spread: {(excursion[~silent] <= 10).sum()} of "
             f"{finite.size}; identically zero: {int(silent.sum())}\n"
         )
+    fitted = {name: SUITES[name](Scenario()) for name in results}
+    fitted = {name: config for name, config in fitted.items() if config.fit_nominal}
     for suite_name, (*_, changes, _) in results.items():
         stopped = [change for change in changes if change is not None]
-        if stopped:
+        if suite_name in fitted and stopped:
             print(
                 f"## {suite_name} suite: the change test stopped the nominal fit of "
                 f"{len(stopped)} of {len(changes)} fault-free training-condition runs, at a "
@@ -232,7 +232,7 @@ def main() -> None:
                 print(f"  {residual:55s} {count}")
             print()
     for suite_name, (*_, outcomes) in results.items():
-        if not SUITES[suite_name](Scenario()).fit_nominal:
+        if suite_name not in fitted:
             continue
         counts = collections.Counter(stopped for *_, stopped, _ in outcomes)
         print(
@@ -241,7 +241,7 @@ def main() -> None:
         )
         learnt = [stopped in ("later", "never") for *_, stopped, _ in outcomes]
         share, by_class, by_profile = share_table(outcomes, learnt)
-        ready_s = change_test_ready(SUITES[suite_name](Scenario()))
+        ready_s = change_test_ready(fitted[suite_name])
         ready = [onset >= ready_s for *_, onset in outcomes]
         late = np.mean([hit for hit, r in zip(learnt, ready, strict=True) if r])
         print(
