@@ -25,6 +25,8 @@ from rover_fdir_env.observations import OBSERVATIONS, bounded, sanitise
 from rover_fdir_env.plumbing import require_extra
 from rover_fdir_env.residual_features import episode_features
 
+from .run_level import CHUNK
+
 ALGORITHMS = ("ppo", "dqn", "recurrent-ppo")
 """SB3's PPO and DQN, and sb3-contrib's ``RecurrentPPO`` (an LSTM policy: memory of the whole
 episode; the optional extra ``rover-fdir[recurrent]``)."""
@@ -128,9 +130,22 @@ class PolicyIsolator:
         self.decision_period = decision_period
         self.nominal_noise = nominal_noise
 
-    @torch.no_grad()
     def action_probabilities(self, residuals: np.ndarray) -> np.ndarray:
-        """Probabilities ``(E, T, 1 + classes)`` of each action (0 = keep watching)."""
+        """Probabilities ``(E, T, 1 + classes)`` of each action (0 = keep watching).
+
+        Episodes go through in chunks of :data:`~classifiers.run_level.CHUNK`: each is
+        observed and scored on its own, so the result is the same, and the feature arrays (a
+        few kB per step and episode) stay small enough to reuse their memory (a 1,200-episode
+        validation set took 16 s at once, 7.5 s in chunks, for a features-observing DQN)."""
+        return np.concatenate(
+            [
+                self._chunk_probabilities(residuals[start : start + CHUNK])
+                for start in range(0, max(len(residuals), 1), CHUNK)  # an empty set: once
+            ]
+        )
+
+    @torch.no_grad()
+    def _chunk_probabilities(self, residuals: np.ndarray) -> np.ndarray:
         rows = policy_observations(
             residuals, self.window, self.observation, self.decision_period, self.nominal_noise
         )

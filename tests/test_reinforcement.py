@@ -16,6 +16,7 @@ import pytest
 import torch
 from stable_baselines3 import PPO
 
+from classifiers import policies
 from classifiers.policies import ObservationNormaliser, PolicyIsolator, stack_window
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.fault_classes import FAULT_CLASSES
@@ -112,18 +113,20 @@ def test_loaded_policy_acts_like_the_trained_one(ppo, observations):
 @pytest.mark.parametrize(
     ("extra", "width"), [({"window": 3}, 3), ({"observation": "features"}, len(FEATURES))]
 )
-def test_dqn_checkpoint_round_trips(tmp_path, observations, extra, width):
+def test_dqn_checkpoint_round_trips(tmp_path, observations, extra, width, monkeypatch):
     """A DQN policy that observes a window of 3 decision steps, or the residuals' features,
-    saved and loaded."""
+    saved and loaded; replayed in chunks of episodes, each episode as if replayed alone."""
     config = dataclasses.replace(TINY_DQN, **extra)
     policy = train_policy(SAMPLER, config, tmp_path, progress=False)
     assert policy.isolator.model.observation_space.shape == (width * observations.shape[-1],)
     loaded = load_policy(tmp_path / "policy")
     assert loaded.config == policy.config
-    np.testing.assert_array_equal(
-        loaded.isolator.action_probabilities(observations),
-        policy.isolator.action_probabilities(observations),
-    )
+    expected = policy.isolator.action_probabilities(observations)
+    np.testing.assert_array_equal(loaded.isolator.action_probabilities(observations), expected)
+    monkeypatch.setattr(policies, "CHUNK", 4)  # the 6 episodes in two chunks
+    alone = [policy.isolator.action_probabilities(episode[None]) for episode in observations]
+    np.testing.assert_allclose(np.concatenate(alone), expected, rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(policy.isolator.action_probabilities(observations), expected)
 
 
 def test_stacked_windows_are_what_the_env_observes():
