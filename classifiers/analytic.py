@@ -67,7 +67,7 @@ from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from .magnitude import MagnitudeConfig, MagnitudeEstimator
 from .noise_level import noise_ratio, nominal_noise_level, run_noise_level
 from .protocol import Episodes, IsolatorOutput
-from .run_level import CHUNK, RunLevel, sample_period, window_mean, window_sum
+from .run_level import CHUNK, RunLevel, cusum, sample_period, window_mean, window_sum
 from .signatures import structural_signature
 
 STATISTICS = ("cusum", "window")
@@ -159,24 +159,6 @@ class AnalyticConfig:
             raise ValueError(
                 f"AnalyticConfig.noise_adaptive must be True or False, got {self.noise_adaptive!r}"
             )
-
-
-def cusum(z: np.ndarray, drift: float) -> np.ndarray:
-    """Two-sided CUSUM along axis 1 of ``z`` ``(E, T, R)``: ``max(g+, g-)`` with
-    ``g+ = max(0, g+ + z - drift)``, ``g- = max(0, g- - z - drift)``, both starting at 0."""
-    steps = np.ascontiguousarray(np.moveaxis(z, 1, 0))  # (T, E, R): one row per sample
-    up = np.zeros(steps.shape[1:], dtype=steps.dtype)
-    down = np.zeros_like(up)
-    out = np.empty_like(steps)
-    for t, row in enumerate(steps):
-        up += row
-        up -= drift
-        np.maximum(up, 0.0, out=up)
-        down -= row
-        down -= drift
-        np.maximum(down, 0.0, out=down)
-        np.maximum(up, down, out=out[t])
-    return np.moveaxis(out, 0, 1)
 
 
 def window_glr(z: np.ndarray, n: int) -> np.ndarray:

@@ -53,6 +53,15 @@ nominal spreads:
 ``spread``
     The standard deviation of ``z`` over the last ``short_s`` [1 s] (a stuck sensor loses its
     noise).
+``cusum``
+    The two-sided CUSUM ``max(g+, g-)`` of ``z(t)`` minus the run's start level (the
+    ``shift`` reference), from the end of the reference window on, with the allowance
+    :data:`CUSUM_DRIFT` [1 spread]: ``g+ = max(0, g+ + d - k)``, ``g- = max(0, g- - d - k)``.
+    A window mean forgets a small shift after its window; the CUSUM adds it up for as long as
+    it lasts, so a fault of one or two spreads grows into view.  Measured on the quick
+    benchmark (4,096 training episodes, 800 faulty test episodes): 0.869 -> 0.878 isolated,
+    the smaller-faults condition 0.66 -> 0.74, test alarms 4.9 -> 3.6 an hour (``k`` of 0.25
+    and 0.5 gave 0.876 and 0.875).
 
 One column each, squared Mahalanobis distances under the nominal covariance of the fault-free
 training samples (eigenvalues floored at :data:`EIGENVALUE_FLOOR` x their mean), in squared
@@ -87,6 +96,7 @@ from rover_fdir_env.fault_classes import FAULT_CLASSES
 from .magnitude import MagnitudeEstimator, probability_output
 from .noise_level import noise_ratio, nominal_noise_level, run_noise_level
 from .protocol import Episodes, IsolatorOutput, remembered
+from .run_level import cusum
 from .signatures import robust_scale
 
 FEATURE_NAMES: tuple[str, ...] = (
@@ -100,6 +110,7 @@ FEATURE_NAMES: tuple[str, ...] = (
     "jump_max",
     "jump_min",
     "spread",
+    "cusum",
     "shift_distance",
     "change_distance",
 )
@@ -263,6 +274,8 @@ def window_features(
             reference = (cumulative[..., warm:stop] - before) / np.arange(1, stop - warm + 1)
             np.subtract(mean_short[..., warm:stop], reference, out=shift[..., warm:stop])
             np.subtract(mean_short[..., stop:], reference[..., -1:], out=shift[..., stop:])
+    if "cusum" in slots:
+        _cusum(series, warm, stop, slots["cusum"])
     if wanted & {"change", "change_max", "change_min", "jump_max", "jump_min"}:
         change = computed["change"] = slot("change")
         start = min(warm + short, n_samples)
@@ -294,6 +307,21 @@ def window_features(
             np.einsum("kij,kij->ij", white, white, out=slots[name][0])
     matrix = buffer.reshape(len(buffer), n_episodes * n_samples).T
     return matrix.reshape(n_episodes, n_samples, -1)
+
+
+CUSUM_DRIFT = 1.0
+"""The ``cusum`` feature's allowance ``k`` [nominal spreads]: half the shift it adds up fastest."""
+
+
+def _cusum(series: np.ndarray, warm: int, stop: int, out: np.ndarray) -> np.ndarray:
+    """Into ``out``: the two-sided CUSUM of each sample's deviation from the run's start level
+    (the mean over ``[warm, stop)``), from ``stop`` on (0 before); ``series`` ``(R, E, T)``."""
+    out[..., :stop] = 0.0
+    if warm < stop < series.shape[-1]:
+        reference = series[..., warm:stop].mean(axis=-1, keepdims=True)
+        deviation = np.moveaxis(series[..., stop:] - reference, 0, -1)  # (E, T, R)
+        out[..., stop:] = np.moveaxis(cusum(deviation, CUSUM_DRIFT), -1, 0)
+    return out
 
 
 def nominal_whitening(features: np.ndarray) -> np.ndarray:

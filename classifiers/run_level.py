@@ -119,3 +119,21 @@ class RunLevel:
         level = np.cumsum(np.where(reference[None, :, None], residuals, 0.0), axis=1)
         level /= np.maximum(np.cumsum(reference), 1)[None, :, None]
         return (residuals - self.weight * level - self.location).astype(np.float32)
+
+
+def cusum(z: np.ndarray, drift: float) -> np.ndarray:
+    """Two-sided CUSUM along axis 1 of ``z`` ``(E, T, R)``: ``max(g+, g-)`` with
+    ``g+ = max(0, g+ + z - drift)``, ``g- = max(0, g- - z - drift)``, both starting at 0."""
+    steps = np.ascontiguousarray(np.moveaxis(z, 1, 0))  # (T, E, R): one row per sample
+    up = np.zeros(steps.shape[1:], dtype=steps.dtype)
+    down = np.zeros_like(up)
+    out = np.empty_like(steps)
+    for t, row in enumerate(steps):
+        up += row
+        up -= drift
+        np.maximum(up, 0.0, out=up)
+        down -= row
+        down -= drift
+        np.maximum(down, 0.0, out=down)
+        np.maximum(up, down, out=out[t])
+    return np.moveaxis(out, 0, 1)

@@ -12,10 +12,10 @@ import pytest
 from scipy.optimize import brentq
 from scipy.stats import binom, norm
 
-from classifiers.analytic import AnalyticBaseline, AnalyticConfig, cusum, window_glr
+from classifiers.analytic import AnalyticBaseline, AnalyticConfig, window_glr
 from classifiers.magnitude import TORQUE_ESTIMATE, VOLTAGE_ESTIMATE
 from classifiers.protocol import Isolator, detection_score
-from classifiers.run_level import window_mean
+from classifiers.run_level import cusum, window_mean
 from classifiers.signatures import structural_signature
 from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig

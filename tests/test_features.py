@@ -12,6 +12,7 @@ import pytest
 from threadpoolctl import threadpool_limits
 
 from classifiers.features import (
+    CUSUM_DRIFT,
     FEATURE_NAMES,
     FeatureConfig,
     FeatureIsolator,
@@ -183,16 +184,28 @@ def test_window_features_follow_their_definitions() -> None:
         for base in ("shift", "change")
     }
     features = window_features(z, PERIOD_S, config, whitening)
-    assert features.shape == (3, 70, 10 * 4 + 2)
+    assert features.shape == (3, 70, 11 * 4 + 2)
     assert features.reshape(-1, features.shape[-1]).flags.f_contiguous
     columns = {
-        name: features[..., k * 4 : (k + 1) * 4] for k, name in enumerate(FEATURE_NAMES[:10])
+        name: features[..., k * 4 : (k + 1) * 4] for k, name in enumerate(FEATURE_NAMES[:11])
     }
     warm, short, long, stop = 10, 10, 30, 30  # samples: 1 s, 1 s, 3 s, warm-up + 2 s
 
     def mean(t: int, window: int) -> np.ndarray:
         return z[:, max(0, t - window + 1) : t + 1].mean(axis=1)
 
+    # the CUSUM by hand, one episode and residual at a time, from the end of the reference
+    cusum = np.zeros_like(z)
+    for episode in range(3):
+        for residual in range(4):
+            start_level = z[episode, warm:stop, residual].mean()
+            up = down = 0.0
+            for t in range(stop, 70):
+                deviation = z[episode, t, residual] - start_level
+                up = max(0.0, up + deviation - CUSUM_DRIFT)
+                down = max(0.0, down - deviation - CUSUM_DRIFT)
+                cusum[episode, t, residual] = max(up, down)
+    assert cusum[:, -1, 1].min() > 20 * (5.0 - CUSUM_DRIFT)  # the 5-spread shift adds up
     change = np.zeros_like(z)
     for t in range(warm + short, 70):
         change[:, t] = mean(t, short) - mean(t - short, short)
@@ -209,12 +222,13 @@ def test_window_features_follow_their_definitions() -> None:
             "jump_max": change[:, : t + 1].max(axis=1),
             "jump_min": change[:, : t + 1].min(axis=1),
             "spread": z[:, max(0, t - short + 1) : t + 1].std(axis=1),
+            "cusum": cusum[:, t],
         }
         for name, value in expected.items():
             np.testing.assert_allclose(columns[name][:, t], value, atol=1e-9, err_msg=name)
         for k, base in enumerate(("shift", "change")):
             white = expected[base] @ whitening[base]
-            np.testing.assert_allclose(features[:, t, 40 + k], (white**2).sum(-1), rtol=1e-9)
+            np.testing.assert_allclose(features[:, t, 44 + k], (white**2).sum(-1), rtol=1e-9)
 
 
 def test_nominal_whitening_gives_unit_covariance() -> None:
