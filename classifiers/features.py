@@ -58,10 +58,11 @@ nominal spreads:
     ``shift`` reference), from the end of the reference window on, with the allowance
     :data:`CUSUM_DRIFT` [1 spread]: ``g+ = max(0, g+ + d - k)``, ``g- = max(0, g- - d - k)``.
     A window mean forgets a small shift after its window; the CUSUM adds it up for as long as
-    it lasts, so a fault of one or two spreads grows into view.  Measured on the quick
-    benchmark (4,096 training episodes, 800 faulty test episodes): 0.869 -> 0.878 isolated,
-    the smaller-faults condition 0.66 -> 0.74, test alarms 4.9 -> 3.6 an hour (``k`` of 0.25
-    and 0.5 gave 0.876 and 0.875).
+    it lasts, so a fault of one or two spreads grows into view.  Isolated with it, against
+    without: default benchmark 0.907 against 0.884 (2,800 faulty test episodes; the
+    smaller-faults condition 0.769); quick benchmark 0.877 against 0.869 (800; smaller faults
+    0.74 against 0.66), where ``k`` of 0.25 and 0.5 gave 0.876 and 0.875.  ``k`` was not
+    tuned further: those runs score the test split.
 
 One column each, squared Mahalanobis distances under the nominal covariance of the fault-free
 training samples (eigenvalues floored at :data:`EIGENVALUE_FLOOR` x their mean), in squared

@@ -7,6 +7,12 @@
    the rate a rover operator lives with, not a share of episodes.
 3. **Decisions** (:func:`decisions`): ``no_fault`` until the first alarm, then the class the
    method names at each sample (or, with ``declares_once``, the class at the alarm, latched).
+
+One threshold per method, not one per class named: most false alarms on the validation driving
+name a torque class (9 of the ensemble's 12 on the quick run), so thresholds per class, matched
+jointly to the same alarm budget by coordinate search on the validation episodes, were tried.
+They moved the quick run's ensemble from 0.8875 to 0.8888: the faults a method misses peak a
+median 2.8 log-odds below its threshold (11 of 71 within one), so no allocation reaches them.
 """
 
 from __future__ import annotations
