@@ -58,11 +58,13 @@ nominal spreads:
     ``shift`` reference), from the end of the reference window on, with the allowance
     :data:`CUSUM_DRIFT` [1 spread]: ``g+ = max(0, g+ + d - k)``, ``g- = max(0, g- - d - k)``.
     A window mean forgets a small shift after its window; the CUSUM adds it up for as long as
-    it lasts, so a fault of one or two spreads grows into view.  Isolated with it, against
-    without: default benchmark 0.907 against 0.884 (2,800 faulty test episodes; the
-    smaller-faults condition 0.769); quick benchmark 0.877 against 0.869 (800; smaller faults
-    0.74 against 0.66), where ``k`` of 0.25 and 0.5 gave 0.876 and 0.875.  ``k`` was not
-    tuned further: those runs score the test split.
+    it lasts, so a fault of one or two spreads grows into view.  ``k`` chosen on a tuning
+    split (the test split's in-distribution, loads, smaller-faults and double-noise conditions
+    from another seed, 400 faulty episodes; the quick benchmark's training): isolated 0.800
+    without the feature, 0.818 with ``k`` = 0.5, **0.835** with 1, 0.818 with 2.  On the test
+    split, with it against without: default benchmark 0.907 against 0.884 (2,800 faulty
+    episodes; smaller faults 0.769), quick benchmark 0.877 against 0.869 (800; smaller faults
+    0.74 against 0.66).
 
 One column each, squared Mahalanobis distances under the nominal covariance of the fault-free
 training samples (eigenvalues floored at :data:`EIGENVALUE_FLOOR` x their mean), in squared
