@@ -1,4 +1,4 @@
-"""A run's residuals against its own early level, and their recent mean (causal, batched).
+"""A run's residuals against its own early level, their recent mean and CUSUM (causal, batched).
 
 Sensor biases and model mismatch are drawn once per run, so a residual's level differs from run
 to run by more than it moves within a run.  :class:`RunLevel` refers each run to its level
