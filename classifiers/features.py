@@ -76,7 +76,12 @@ of near-copies, which no single residual's feature shows.
 the detector (of a faulty one, ``post_onset_share`` [1/2] after the onset, the rest before),
 and per faulty episode ``isolation_rows`` [4] for the isolator: its last sample (where the
 benchmark reads the final decision) and random ones after the onset; drawn with ``seed``.
-Each model stops early on its loss over the same kind of rows of the validation episodes.
+Each model stops early on its loss over the same kind of rows of the validation episodes (on
+the default training, after 105 of its 150 iterations for the detector and 63 of 80 for the
+isolator).  Checked on the tuning split of ``k`` at 350 faulty episodes a condition (1,400),
+with the default training: these settings isolate 0.871; twice the rows (16 and 8) 0.869 at
+1.5x the fit; a score smoothed over 1 s or 2 s 0.872 and 0.874; twice the training episodes
+(32,768) 0.874.
 
 Every feature at sample ``t`` depends on samples ``0..t`` only, so the outputs are causal.
 During the warm-up [1 s] the score is 0 (the estimators settle and no decision is due).
