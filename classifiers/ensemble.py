@@ -32,11 +32,12 @@ run) for no accuracy.  The test alarms come from the loads-on-every-run conditio
 Re-checked on the same tuning split once the gradient boosting had its CUSUM feature and was the
 stronger member (``41b9fd4``; the default run's GRU checkpoint, the default training): gradient
 boosting 0.871, GRU 0.844, **equal weights 0.879** (kept), 0.6 of the log-odds to the gradient
-boosting 0.879, 0.7 0.872; class probabilities 0.7 / 0.3 0.874; a second gradient boosting
-(seed 1) as a third member 0.881, or halving its share 0.879; the gradient boosting fitted on
-twice the episodes (32,768) 0.881.  Each is within 2 of the 1,400 episodes of the kept rule: the
-members miss what the residuals do not show (the default run's misses are final ``no_fault``
-decisions on faults that peak far below the threshold, ``training.operating_point``).
+boosting 0.879, 0.7 0.872; class probabilities 0.7 / 0.3 0.874; a second gradient boosting (seed
+1) as a third member 0.881, or halving its share 0.879; the gradient boosting fitted on twice
+the episodes (32,768) 0.881.  None gains more than 2 of the 1,400 episodes over the kept rule
+(the others lose up to 10): the members miss what the residuals do not show (the default run's
+misses are final ``no_fault`` decisions on faults that peak far below the threshold,
+``training.operating_point``).
 
 A member the caller has fitted already (``fitted``) is reused, and the
 benchmark has its members remember what they read (:func:`classifiers.protocol.remembered`), so

@@ -56,12 +56,14 @@ nominal spreads:
 ``cusum``
     The two-sided CUSUM ``max(g+, g-)`` of ``z(t)`` minus the run's start level (the
     ``shift`` reference), from the end of the reference window on, with the allowance
-    :data:`CUSUM_DRIFT` [1 spread]: ``g+ = max(0, g+ + d - k)``, ``g- = max(0, g- - d - k)``.
+    ``cusum_drift`` [1 spread]: ``g+ = max(0, g+ + d - k)``, ``g- = max(0, g- - d - k)``.
     A window mean forgets a small shift after its window; the CUSUM adds it up for as long as
     it lasts, so a fault of one or two spreads grows into view.  ``k`` chosen on a tuning
     split (the test split's in-distribution, loads, smaller-faults and double-noise conditions
-    from another seed, 400 faulty episodes; the quick benchmark's training): isolated 0.800
-    without the feature, 0.818 with ``k`` = 0.5, **0.835** with 1, 0.818 with 2.  On the test
+    from another seed, 100 faulty episodes each, 400 in all; the quick benchmark's training):
+    isolated 0.800 without the feature, 0.818 with ``k`` = 0.5, **0.835** with 1, 0.818 with 2
+    (so 1 against 0.5 or 2 is 7 episodes, within the 95 % interval of about +-0.037; the feature
+    itself 14).  On the test
     split, with it against without: default benchmark 0.907 against 0.884 (2,800 faulty
     episodes; smaller faults 0.769), quick benchmark 0.877 against 0.869 (800; smaller faults
     0.74 against 0.66).
@@ -73,15 +75,15 @@ vector.  They see a fault that moves many residuals a little, or breaks the nomi
 of near-copies, which no single residual's feature shows.
 
 **Training rows.**  Per training episode ``rows_per_episode`` [8] samples after the warm-up for
-the detector (of a faulty one, ``post_onset_share`` [1/2] after the onset, the rest before),
-and per faulty episode ``isolation_rows`` [4] for the isolator: its last sample (where the
-benchmark reads the final decision) and random ones after the onset; drawn with ``seed``.
-Each model stops early on its loss over the same kind of rows of the validation episodes (on
-the default training, after 105 of its 150 iterations for the detector and 63 of 80 for the
-isolator).  Checked on the tuning split of ``k`` at 350 faulty episodes a condition (1,400),
-with the default training: these settings isolate 0.871; twice the rows (16 and 8) 0.869 at
-1.5x the fit; a score smoothed over 1 s or 2 s 0.872 and 0.874; twice the training episodes
-(32,768) 0.874.
+the detector (of a faulty one, ``post_onset_share`` [1/2] after the onset, the rest before), and
+per faulty episode ``isolation_rows`` [4] for the isolator: its last sample (where the benchmark
+reads the final decision) and random ones after the onset; drawn with ``seed``. Each model stops
+early on its loss over the same kind of rows of the validation episodes (on the default
+training, after 105 of its 150 iterations for the detector and 63 of 80 for the isolator).
+Checked on the ensemble's tuning split (the same conditions at 350 faulty episodes each, 1,400
+in all; :mod:`classifiers.ensemble`) with the default training: these settings isolate 0.871;
+twice the rows (16 and 8) 0.869 at 1.5x the fit; a score smoothed over 1 s or 2 s 0.872 and
+0.874; twice the training episodes (32,768) 0.874.
 
 Every feature at sample ``t`` depends on samples ``0..t`` only, so the outputs are causal.
 During the warm-up [1 s] the score is 0 (the estimators settle and no decision is due).
@@ -148,7 +150,7 @@ class FeatureConfig:
     The fit's cost grows with ``rows_per_episode`` (detector rows per training episode),
     ``isolation_rows`` (isolator rows per faulty training episode), the number of columns
     (about ``len(features)`` x kept residuals) and the iterations; the defaults fit 16,384
-    training episodes in about 5 min on 2 cores.
+    training episodes in about 3-4 min on 2 cores (181-207 s measured).
     """
 
     features: tuple[str, ...] = DEFAULT_FEATURES
@@ -156,6 +158,7 @@ class FeatureConfig:
     reference_s: float = 2.0  # window after the warm-up whose mean is the run's start level
     short_s: float = 1.0
     long_s: float = 3.0
+    cusum_drift: float = 1.0  # the ``cusum`` feature's allowance k, nominal spreads
     score_smoothing_s: float = 0.5  # causal mean of the detector's log-odds (0: none)
     rows_per_episode: int = 8  # detector rows per training episode
     post_onset_share: float = 0.5  # share of a faulty episode's detector rows after its onset
@@ -180,6 +183,11 @@ class FeatureConfig:
             raise ValueError(
                 f"FeatureConfig.features must be a tuple of distinct names from {FEATURE_NAMES}, "
                 f"got {features!r}"
+            )
+        if not math.isfinite(self.cusum_drift) or self.cusum_drift < 0.0:
+            raise ValueError(
+                "FeatureConfig.cusum_drift must be finite and >= 0 spreads, "
+                f"got {self.cusum_drift!r}"
             )
         for name in ("warmup_s", "reference_s", "short_s", "long_s", "score_smoothing_s"):
             value = getattr(self, name)
@@ -283,7 +291,7 @@ def window_features(
             np.subtract(mean_short[..., warm:stop], reference, out=shift[..., warm:stop])
             np.subtract(mean_short[..., stop:], reference[..., -1:], out=shift[..., stop:])
     if "cusum" in slots:
-        _cusum(series, warm, stop, slots["cusum"])
+        _cusum(series, warm, stop, config.cusum_drift, slots["cusum"])
     if wanted & {"change", "change_max", "change_min", "jump_max", "jump_min"}:
         change = computed["change"] = slot("change")
         start = min(warm + short, n_samples)
@@ -317,18 +325,15 @@ def window_features(
     return matrix.reshape(n_episodes, n_samples, -1)
 
 
-CUSUM_DRIFT = 1.0
-"""The ``cusum`` feature's allowance ``k`` [nominal spreads]: half the shift it adds up fastest."""
-
-
-def _cusum(series: np.ndarray, warm: int, stop: int, out: np.ndarray) -> np.ndarray:
-    """Into ``out``: the two-sided CUSUM of each sample's deviation from the run's start level
-    (the mean over ``[warm, stop)``), from ``stop`` on (0 before); ``series`` ``(R, E, T)``."""
+def _cusum(series: np.ndarray, warm: int, stop: int, drift: float, out: np.ndarray) -> np.ndarray:
+    """Into ``out``: the two-sided CUSUM, allowance ``drift``, of each sample's deviation from the
+    run's start level (the mean over ``[warm, stop)``), from ``stop`` on (0 before); ``series``
+    ``(R, E, T)``."""
     out[..., :stop] = 0.0
     if warm < stop < series.shape[-1]:
         reference = series[..., warm:stop].mean(axis=-1, keepdims=True)
         deviation = np.moveaxis(series[..., stop:] - reference, 0, -1)  # (E, T, R)
-        out[..., stop:] = np.moveaxis(cusum(deviation, CUSUM_DRIFT), -1, 0)
+        out[..., stop:] = np.moveaxis(cusum(deviation, drift), -1, 0)
     return out
 
 

@@ -134,9 +134,11 @@ class PolicyIsolator:
         """Probabilities ``(E, T, 1 + classes)`` of each action (0 = keep watching).
 
         Episodes go through in chunks of :data:`~classifiers.run_level.CHUNK`: each is
-        observed and scored on its own, so the result is the same, and the feature arrays (a
-        few kB per step and episode) stay small enough to reuse their memory (a 1,200-episode
-        validation set took 16 s at once, 7.5 s in chunks, for a features-observing DQN)."""
+        observed and scored on its own, so the result is the same up to the rounding of the
+        network's batched products (bit for bit on the development machine, chunk or none), and
+        the feature arrays (a few kB per step and episode) stay small enough to reuse their
+        memory (a 1,200-episode validation set took 16 s at once, 7.5 s in chunks, for a
+        features-observing DQN)."""
         return np.concatenate(
             [
                 self._chunk_probabilities(residuals[start : start + CHUNK])

@@ -24,12 +24,12 @@ there are near the start):
 ``spread``
     The standard deviation of ``x`` over the last 1 s: a stuck sensor loses its noise.
 
-These are the definitions (and the default windows) of the ``features`` isolator's
-:func:`classifiers.features.window_features`, which computes them offline over whole episodes;
-the tests check the two against each other.  Here they are kept as a running state per episode
-(:class:`ResidualFeatures`), so the env and the offline replay of a policy
-(:func:`episode_features`) compute them the same way, one step at a time, in the order the
-steps arrive.
+These are the definitions (and the default windows) of the same-named features of the
+``features`` isolator's :func:`classifiers.features.window_features` (which has a few more, e.g.
+``cusum``), which computes them offline over whole episodes; the tests check the two against
+each other.  Here they are kept as a running state per episode (:class:`ResidualFeatures`), so
+the env and the offline replay of a policy (:func:`episode_features`) compute them the same way,
+one step at a time, in the order the steps arrive.
 """
 
 from __future__ import annotations

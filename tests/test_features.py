@@ -12,7 +12,7 @@ import pytest
 from threadpoolctl import threadpool_limits
 
 from classifiers.features import (
-    CUSUM_DRIFT,
+    DISTANCES,
     FEATURE_NAMES,
     FeatureConfig,
     FeatureIsolator,
@@ -175,7 +175,8 @@ def test_noisier_sensors_do_not_read_as_faults(
 
 
 def test_window_features_follow_their_definitions() -> None:
-    config = FeatureConfig(features=FEATURE_NAMES)
+    config = FeatureConfig(features=FEATURE_NAMES, cusum_drift=0.5)  # not the default 1
+    per_residual = [name for name in FEATURE_NAMES if name not in DISTANCES]
     rng = np.random.default_rng(0)
     z = rng.normal(size=(3, 70, 4))
     z[:, 40:, 1] += 5.0
@@ -184,11 +185,9 @@ def test_window_features_follow_their_definitions() -> None:
         for base in ("shift", "change")
     }
     features = window_features(z, PERIOD_S, config, whitening)
-    assert features.shape == (3, 70, 11 * 4 + 2)
+    assert features.shape == (3, 70, len(per_residual) * 4 + len(DISTANCES))
     assert features.reshape(-1, features.shape[-1]).flags.f_contiguous
-    columns = {
-        name: features[..., k * 4 : (k + 1) * 4] for k, name in enumerate(FEATURE_NAMES[:11])
-    }
+    columns = {name: features[..., k * 4 : (k + 1) * 4] for k, name in enumerate(per_residual)}
     warm, short, long, stop = 10, 10, 30, 30  # samples: 1 s, 1 s, 3 s, warm-up + 2 s
 
     def mean(t: int, window: int) -> np.ndarray:
@@ -202,10 +201,11 @@ def test_window_features_follow_their_definitions() -> None:
             up = down = 0.0
             for t in range(stop, 70):
                 deviation = z[episode, t, residual] - start_level
-                up = max(0.0, up + deviation - CUSUM_DRIFT)
-                down = max(0.0, down - deviation - CUSUM_DRIFT)
+                up = max(0.0, up + deviation - config.cusum_drift)
+                down = max(0.0, down - deviation - config.cusum_drift)
                 cusum[episode, t, residual] = max(up, down)
-    assert cusum[:, -1, 1].min() > 20 * (5.0 - CUSUM_DRIFT)  # the 5-spread shift adds up
+    # a check on the test's own data: the 5-spread shift from sample 40 on adds up
+    assert cusum[:, -1, 1].min() > 20 * (5.0 - config.cusum_drift)
     change = np.zeros_like(z)
     for t in range(warm + short, 70):
         change[:, t] = mean(t, short) - mean(t - short, short)
@@ -228,7 +228,8 @@ def test_window_features_follow_their_definitions() -> None:
             np.testing.assert_allclose(columns[name][:, t], value, atol=1e-9, err_msg=name)
         for k, base in enumerate(("shift", "change")):
             white = expected[base] @ whitening[base]
-            np.testing.assert_allclose(features[:, t, 44 + k], (white**2).sum(-1), rtol=1e-9)
+            column = len(per_residual) * 4 + k
+            np.testing.assert_allclose(features[:, t, column], (white**2).sum(-1), rtol=1e-9)
 
 
 def test_nominal_whitening_gives_unit_covariance() -> None:
@@ -260,6 +261,8 @@ def test_distinct_columns_drop_copies_and_negatives() -> None:
         ({"detector_max_iter": True}, "detector_max_iter"),
         ({"max_leaf_nodes": 1}, "max_leaf_nodes"),
         ({"seed": -1}, "seed"),
+        ({"cusum_drift": -1.0}, "cusum_drift"),
+        ({"cusum_drift": float("nan")}, "cusum_drift"),
         ({"post_onset_share": 1.5}, "post_onset_share"),
         ({"learning_rate": 0.0}, "learning_rate"),
         ({"early_stopping": "yes"}, "early_stopping"),

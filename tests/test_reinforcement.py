@@ -113,9 +113,12 @@ def test_loaded_policy_acts_like_the_trained_one(ppo, observations):
 @pytest.mark.parametrize(
     ("extra", "width"), [({"window": 3}, 3), ({"observation": "features"}, len(FEATURES))]
 )
-def test_dqn_checkpoint_round_trips(tmp_path, observations, extra, width, monkeypatch):
+def test_dqn_checkpoint_round_trips_and_replays_in_chunks(
+    tmp_path, observations, extra, width, monkeypatch
+):
     """A DQN policy that observes a window of 3 decision steps, or the residuals' features,
-    saved and loaded; replayed in chunks of episodes, each episode as if replayed alone."""
+    saved and loaded; replayed in chunks of episodes, each episode as if replayed alone (up to
+    the rounding of batched matrix products, which torch does not promise bit for bit)."""
     config = dataclasses.replace(TINY_DQN, **extra)
     policy = train_policy(SAMPLER, config, tmp_path, progress=False)
     assert policy.isolator.model.observation_space.shape == (width * observations.shape[-1],)
@@ -126,7 +129,8 @@ def test_dqn_checkpoint_round_trips(tmp_path, observations, extra, width, monkey
     monkeypatch.setattr(policies, "CHUNK", 4)  # the 6 episodes in two chunks
     alone = [policy.isolator.action_probabilities(episode[None]) for episode in observations]
     np.testing.assert_allclose(np.concatenate(alone), expected, rtol=1e-6, atol=1e-7)
-    np.testing.assert_array_equal(policy.isolator.action_probabilities(observations), expected)
+    chunked = policy.isolator.action_probabilities(observations)
+    np.testing.assert_allclose(chunked, expected, rtol=1e-6, atol=1e-7)
 
 
 def test_stacked_windows_are_what_the_env_observes():

@@ -11,12 +11,12 @@
 One threshold per method, not one per class named: most false alarms on the validation driving
 name a torque class (9 of the ensemble's 12 on the quick run), so thresholds per class, matched
 jointly to the same alarm budget by coordinate search on the validation episodes, were tried.
-They moved the quick run's ensemble from 0.8875 to 0.8888: the faults a method misses peak a
-median 2.8 log-odds below its threshold (11 of 71 within one), so no allocation reaches them.
-Nor does a sequential test on the score: on the tuning split (``classifiers.ensemble``; 1,400
-faulty episodes, default training) the ensemble isolates 0.879 as it stands, 0.879 with its
-log-odds averaged over a further 0.3-1 s, and 0.859-0.876 with a CUSUM of its log-odds (drift
--4 to 0) in place of the held score.
+They moved the quick run's ensemble (before the CUSUM feature of ``41b9fd4``) from 0.8875 to
+0.8888: the faults a method misses peak a median 2.8 log-odds below its threshold (11 of 71
+within one), so no allocation reaches them.  Nor does a sequential test on the score: on the
+tuning split (``classifiers.ensemble``; 1,400 faulty episodes, default training) the ensemble
+isolates 0.879 as it stands, 0.879 with its log-odds averaged over a further 0.3-1 s, and
+0.859-0.876 with a CUSUM of its log-odds (drift -4 to 0) in place of the held score.
 """
 
 from __future__ import annotations
