@@ -91,7 +91,11 @@ on 4,096 training episodes it isolated 0.78 with 64 units and 8 epochs, 0.87 wit
 Its learning rate falls along half a cosine over the 10 epochs: at a constant 3e-3 the
 validation loss jumped between 0.256 and 0.303 over epochs 3-9 and the best stood at 0.256;
 with the cosine it fell to 0.241 (chosen on that validation loss; on the default split the
-GRU then isolated 0.894 [0.882, 0.905], from 0.856)."""
+GRU then isolated 0.894 [0.882, 0.905], from 0.856).  Given each residual's shift from its run's
+start level (the mean over 1-3 s) as a second input beside it, as the gradient boosting has it,
+the same GRU isolated 0.842 on the ensemble's tuning split against 0.844 without (1,400 faulty
+episodes, :mod:`classifiers.ensemble`): it learns the start level itself, so that input is not
+kept."""
 
 
 @dataclass(frozen=True)
