@@ -54,17 +54,16 @@ nominal spreads:
     The standard deviation of ``z`` over the last ``short_s`` [1 s] (a stuck sensor loses its
     noise).
 ``cusum``
-    The two-sided CUSUM ``max(g+, g-)`` of ``z(t)`` minus the run's start level (the
-    ``shift`` reference), from the end of the reference window on, with the allowance
-    ``cusum_drift`` [1 spread]: ``g+ = max(0, g+ + d - k)``, ``g- = max(0, g- - d - k)``.
-    A window mean forgets a small shift after its window; the CUSUM adds it up for as long as
-    it lasts, so a fault of one or two spreads grows into view.  ``k`` chosen on a tuning
-    split (the test split's in-distribution, loads, smaller-faults and double-noise conditions
-    from another seed, 100 faulty episodes each, 400 in all; the quick benchmark's training):
-    isolated 0.800 without the feature, 0.818 with ``k`` = 0.5, **0.835** with 1, 0.818 with 2
-    (so 1 against 0.5 or 2 is 7 episodes, within the 95 % interval of about +-0.037; the feature
-    itself 14).  On the test
-    split, with it against without: default benchmark 0.907 against 0.884 (2,800 faulty
+    The two-sided CUSUM ``max(g+, g-)`` of ``z(t)`` minus the run's start level (the ``shift``
+    reference), from the end of the reference window on, with the allowance ``cusum_drift`` [1
+    spread]: ``g+ = max(0, g+ + d - k)``, ``g- = max(0, g- - d - k)``. A window mean forgets a
+    small shift after its window; the CUSUM adds it up for as long as it lasts, so a fault of
+    one or two spreads grows into view.  ``k`` chosen on a tuning split (the test split's
+    in-distribution, loads, smaller-faults and double-noise conditions from another seed, 100
+    faulty episodes each, 400 in all; the quick benchmark's training): isolated 0.800 without
+    the feature, 0.818 with ``k`` = 0.5, **0.835** with 1, 0.818 with 2 (so 1 against 0.5 or 2
+    is 7 episodes, within the 95 % interval of about +-0.037; the feature itself 14).  On the
+    test split, with it against without: default benchmark 0.907 against 0.884 (2,800 faulty
     episodes; smaller faults 0.769), quick benchmark 0.877 against 0.869 (800; smaller faults
     0.74 against 0.66).
 
