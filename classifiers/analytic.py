@@ -67,7 +67,7 @@ from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from .magnitude import MagnitudeConfig, MagnitudeEstimator
 from .noise_level import noise_ratio, nominal_noise_level, run_noise_level
 from .protocol import Episodes, IsolatorOutput
-from .run_level import CHUNK, RunLevel, cusum, sample_period, window_mean, window_sum
+from .run_level import RunLevel, chunks, cusum, sample_period, window_mean, window_sum
 from .signatures import structural_signature
 
 STATISTICS = ("cusum", "window")
@@ -168,11 +168,6 @@ def window_glr(z: np.ndarray, n: int) -> np.ndarray:
     return (np.abs(total) / np.sqrt(count)[None, :, None]).astype(z.dtype)
 
 
-def _chunks(n: int) -> list[slice]:
-    """Slices of ``CHUNK`` episodes covering ``n``."""
-    return [slice(start, min(start + CHUNK, n)) for start in range(0, n, CHUNK)]
-
-
 def _onsets(episodes: list[dict]) -> np.ndarray:
     """``(E,)`` fault onsets [s], inf for a fault-free episode."""
     return np.array([e["onset"] if e["fault_class"] != NO_FAULT else np.inf for e in episodes])
@@ -258,7 +253,7 @@ class AnalyticBaseline:
         start, stop = self.level.reference_bounds(time)
         rows = np.flatnonzero(usable)
         levels = [np.empty((0, residuals.shape[2]))]
-        for part in _chunks(len(rows)):
+        for part in chunks(len(rows)):
             z = self.level.deviation(residuals[rows[part]], time) / self.scale.astype(np.float32)
             levels.append(run_noise_level(_noise_input(z), start, stop)[:, stop - 1])
         self.nominal_noise = nominal_noise_level(np.concatenate(levels))
@@ -286,7 +281,7 @@ class AnalyticBaseline:
         """``max_i statistic_i / trip_i`` ``(E, T)``."""
         trips = (self.trips if trips is None else trips).astype(np.float32)
         score = np.empty(statistic.shape[:2])
-        for part in _chunks(len(statistic)):
+        for part in chunks(len(statistic)):
             score[part] = (statistic[part] / trips).max(axis=2)
         return score
 
@@ -300,7 +295,7 @@ class AnalyticBaseline:
         response = []
         deviation_end = np.empty((residuals.shape[0], residuals.shape[2]))
         n_response = self._steps(self.config.response_window_s)
-        for part in _chunks(len(residuals)):
+        for part in chunks(len(residuals)):
             deviation = self.level.deviation(residuals[part], time)
             z = self._normalised(deviation, time)
             statistic[part] = self._statistic(z)
@@ -468,7 +463,7 @@ class AnalyticBaseline:
 
     def _parts(self, residuals: np.ndarray, time: np.ndarray) -> Iterator[tuple[slice, np.ndarray]]:
         """Per chunk of episodes: its slice and the normalised ``z``."""
-        for part in _chunks(len(residuals)):
+        for part in chunks(len(residuals)):
             yield part, self._normalised(self.level.deviation(residuals[part], time), time)
 
     def detection_score(self, arrays: Episodes) -> np.ndarray:

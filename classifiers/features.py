@@ -105,7 +105,7 @@ from rover_fdir_env.fault_classes import FAULT_CLASSES
 from .magnitude import MagnitudeEstimator, probability_output
 from .noise_level import noise_ratio, nominal_noise_level, run_noise_level
 from .protocol import Episodes, IsolatorOutput, remembered
-from .run_level import cusum
+from .run_level import chunks, cusum
 from .signatures import robust_scale
 
 FEATURE_NAMES: tuple[str, ...] = (
@@ -422,11 +422,6 @@ class FeatureIsolator:
         warm = self._warm(period_s, n_samples)
         return warm, min(warm + _steps(self.config.reference_s, period_s), n_samples)
 
-    def _chunks(self, n_episodes: int) -> list[slice]:
-        """Consecutive slices of at most ``chunk_episodes`` episodes."""
-        step = self.config.chunk_episodes
-        return [slice(lo, min(lo + step, n_episodes)) for lo in range(0, n_episodes, step)]
-
     # -- fitting ----------------------------------------------------------------------------
 
     def _normalise(self, residuals: np.ndarray, quiet: np.ndarray) -> None:
@@ -521,7 +516,7 @@ class FeatureIsolator:
         labels = np.asarray(arrays.labels, dtype=np.int64)
         detection, isolation = self._rows(labels, self._warm(period_s, labels.shape[1]), rng)
         x_detect, x_isolate = [], []
-        for chunk in self._chunks(len(labels)):
+        for chunk in chunks(len(labels), self.config.chunk_episodes):
             features = self._features(arrays, chunk, period_s, self.config)
             local = np.arange(len(features))[:, None]
             x_detect.append(features[local, detection[chunk]].reshape(-1, features.shape[-1]))
@@ -608,7 +603,7 @@ class FeatureIsolator:
         classes = np.zeros((n_episodes, n_samples, len(FAULT_CLASSES))) if with_classes else None
         fault_column = list(self.detector.classes_).index(True)
         known = self.isolator.classes_ - 1  # labels 1..20 are FAULT_CLASSES[0..19]
-        for chunk in self._chunks(n_episodes):
+        for chunk in chunks(n_episodes, self.config.chunk_episodes):
             features = self._features(arrays, chunk, period_s, self.config)
             rows = features.reshape(-1, features.shape[-1])
             shape = features.shape[:2]

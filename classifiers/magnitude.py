@@ -32,7 +32,7 @@ from rover_fdir_env.fault_classes import FAULT_CLASSES, MERGED_MODES
 from rover_fdir_env.faults import PAIRED_TORQUES
 
 from .protocol import Episodes, IsolatorOutput, ProbabilisticIsolator
-from .run_level import CHUNK, RunLevel, sample_period, window_mean, window_sum
+from .run_level import RunLevel, chunks, sample_period, window_mean, window_sum
 
 VOLTAGE_ESTIMATE = "invsim_encoder-measured"
 TORQUE_ESTIMATE = "invsim_imu-forward"
@@ -143,8 +143,7 @@ class MagnitudeEstimator:
         size = np.full(classes.shape, np.nan)
         if not self.columns.size:
             return size
-        for start in range(0, len(residuals), CHUNK):
-            part = slice(start, start + CHUNK)
+        for part in chunks(len(residuals)):
             deviation = self.level.deviation(residuals[part][..., self.columns], time)
             finite = np.isfinite(deviation)
             means = window_mean(np.where(finite, deviation, 0.0).astype(np.float32), n_response)

@@ -25,7 +25,7 @@ from rover_fdir_env.observations import OBSERVATIONS, bounded, sanitise
 from rover_fdir_env.plumbing import require_extra
 from rover_fdir_env.residual_features import episode_features
 
-from .run_level import CHUNK
+from .run_level import CHUNK, chunks
 
 ALGORITHMS = ("ppo", "dqn", "recurrent-ppo")
 """SB3's PPO and DQN, and sb3-contrib's ``RecurrentPPO`` (an LSTM policy: memory of the whole
@@ -141,8 +141,8 @@ class PolicyIsolator:
         features-observing DQN)."""
         return np.concatenate(
             [
-                self._chunk_probabilities(residuals[start : start + CHUNK])
-                for start in range(0, max(len(residuals), 1), CHUNK)  # an empty set: once
+                self._chunk_probabilities(residuals[part])
+                for part in chunks(len(residuals), CHUNK) or [slice(0, 0)]  # an empty set: once
             ]
         )
 

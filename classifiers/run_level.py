@@ -24,6 +24,11 @@ CHUNK = 256
 """Episodes evaluated at once by the isolators that use these (bounds their memory)."""
 
 
+def chunks(n_episodes: int, size: int = CHUNK) -> list[slice]:
+    """Slices of ``size`` episodes covering ``n_episodes`` (none for none)."""
+    return [slice(start, min(start + size, n_episodes)) for start in range(0, n_episodes, size)]
+
+
 def sample_period(time: np.ndarray) -> float:
     """The grid's sample period [s] (``time`` an increasing ``(T,)`` grid)."""
     if time.ndim != 1 or len(time) < 2 or not np.all(np.diff(time) > 0):
