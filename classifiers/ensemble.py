@@ -37,7 +37,9 @@ boosting 0.879, 0.7 0.872; class probabilities 0.7 / 0.3 0.874; a second gradien
 the episodes (32,768) 0.881.  None gains more than 2 of the 1,400 episodes over the kept rule
 (the others lose up to 10): the members miss what the residuals do not show (the default run's
 misses are final ``no_fault`` decisions on faults that peak far below the threshold,
-``training.operating_point``).
+``training.operating_point``).  The GRU trained on new episodes every epoch
+(``SupervisedConfig.fresh_episodes``, the benchmark's since it was measured here) isolates 0.857
+alone and 0.881 in the ensemble.
 
 A member the caller has fitted already (``fitted``) is reused, and the
 benchmark has its members remember what they read (:func:`classifiers.protocol.remembered`), so

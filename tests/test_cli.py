@@ -363,9 +363,21 @@ def test_train_supervised_takes_a_sweeps_best_config(capsys, tmp_path, tiny_data
         "window_stride": 1,
         "noise_adaptive": True,
         "schedule": "constant",
+        "fresh_episodes": False,
     }  # flag wins; the rest defaults
     assert dataclasses.asdict(trained.config) == expected
     assert len(trained.history) == 1
+
+
+def test_train_supervised_on_fresh_episodes(capsys, tmp_path, tiny_datasets):
+    argv = ["train-supervised", "--train", tiny_datasets / "train", "--validation",
+            tiny_datasets / "val", "--model", "gru", "--epochs", "2", "--fresh-episodes",
+            "--out", tmp_path / "run"]  # fmt: skip
+    code, out, err = run_main(capsys, argv)
+    assert code == 0, err
+    trained = TrainedClassifier.load(tmp_path / "run" / "classifier-gru.pt")
+    assert trained.config.fresh_episodes
+    assert [record["train_episodes"] for record in trained.history] == [4, 4]
 
 
 def test_train_rl_repeats_a_sweeps_winner(capsys, tmp_path, tiny_datasets, monkeypatch):

@@ -40,6 +40,7 @@ from training.datasets import (
     make_shard,
     read_manifest,
     sample_rows,
+    simulate_arrays,
     store_shard,
     suite_config,
 )
@@ -442,6 +443,20 @@ def test_scenarios_only_dataset_regenerates_the_stored_arrays(arrays, tmp_path):
     batched = list(torch.utils.data.DataLoader(RegeneratedEpisodes(folder), batch_size=5))
     assert len(batched) == 1 and batched[0][0].shape == (5, 40, N_NOISY)
     assert np.array_equal(batched[0][0].numpy(), arrays.residuals)
+
+
+def test_episodes_past_a_dataset_are_those_a_larger_one_stores(arrays, tmp_path):
+    """``simulate_arrays`` past ``n_episodes`` draws further episodes of the same sampler and
+    seed: episodes 5 and 6 of CONFIG are what a 7-episode dataset of it holds there."""
+    larger = dataclasses.replace(CONFIG, n_episodes=7)
+    stored = load_dataset(generate_dataset(tmp_path / "larger", larger, workers=1, progress=False))
+    fresh = simulate_arrays(CONFIG, range(5, 7))
+    assert np.array_equal(fresh.residuals, stored.residuals[5:])
+    assert np.array_equal(fresh.labels, stored.labels[5:])
+    assert [record["episode"] for record in fresh.episodes] == [5, 6]
+    assert fresh.residual_names == arrays.residual_names and fresh.class_names == arrays.class_names
+    # a loaded set knows its dataset, and so do its subsets
+    assert arrays.source == CONFIG and arrays.subset([1, 2]).source == CONFIG
 
 
 def test_a_worker_returning_the_wrong_shard_is_refused(tmp_path):

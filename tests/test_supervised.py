@@ -12,9 +12,11 @@ import pytest
 import torch
 from torch import nn
 
+import training.supervised
 from classifiers.networks import MODEL_KINDS, ResidualScaler, build_model
 from classifiers.noise_level import noise_ratio
-from training.datasets import EpisodeArrays
+from rover_fdir_env.scenarios import SamplerConfig
+from training.datasets import DatasetConfig, EpisodeArrays, simulate_arrays
 from training.supervised import (
     SupervisedConfig,
     TrainedClassifier,
@@ -204,6 +206,39 @@ def test_cosine_schedule_lowers_the_rate_along_half_a_cosine():
     assert constant.history[-1]["train_loss"] != cosine.history[-1]["train_loss"]
 
 
+def test_fresh_episodes_train_each_epoch_on_new_episodes_of_the_dataset(monkeypatch):
+    """With ``fresh_episodes`` epoch e trains on episodes ``n + (e - 1) m`` onwards of the
+    training set's dataset (n episodes in it, m in the set), and what it learns changes."""
+    source = DatasetConfig(
+        sampler=SamplerConfig(duration=4.0, onset=(1.0, 3.0)), n_episodes=6, seed=0, stride=10
+    )
+    train = simulate_arrays(source, range(6)).subset([0, 1, 2, 3])
+    drawn = []
+
+    def recording(config, episodes, *arguments):
+        drawn.append(episodes)
+        return simulate_arrays(config, episodes, *arguments)
+
+    monkeypatch.setattr(training.supervised, "simulate_arrays", recording)
+    config = SupervisedConfig(model="gru", width=8, epochs=3, batch_size=2, patience=3)
+    fresh = train_classifier(
+        train, train, dataclasses.replace(config, fresh_episodes=True), progress=False
+    )
+    assert drawn == [range(6, 10), range(10, 14)]
+    assert [record["train_episodes"] for record in fresh.history] == [4, 4, 4]
+    same = train_classifier(train, train, config, progress=False)
+    assert drawn == [range(6, 10), range(10, 14)]  # not asked for: none drawn
+    assert fresh.history[0] == same.history[0]  # the first epoch is the set itself
+    assert fresh.history[1]["train_loss"] != same.history[1]["train_loss"]
+
+
+def test_fresh_episodes_need_a_set_that_knows_its_dataset():
+    with pytest.raises(ValueError, match="SupervisedConfig.fresh_episodes needs"):
+        train_classifier(
+            TRAIN, VALIDATION, dataclasses.replace(CONFIG, fresh_episodes=True), progress=False
+        )
+
+
 def test_training_writes_tensorboard_logs(tmp_path):
     config = dataclasses.replace(CONFIG, epochs=1)
     train_classifier(TRAIN, VALIDATION, config, log_dir=tmp_path / "tb", progress=False)
@@ -318,6 +353,7 @@ def test_checkpoint_of_another_shape_is_refused(trained, tmp_path):
         ("window", 2.5),
         ("window_stride", 0),
         ("noise_adaptive", 1),
+        ("fresh_episodes", "yes"),
         ("schedule", "linear"),
     ],
 )

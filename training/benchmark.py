@@ -84,7 +84,13 @@ from training.visibility import (
 )
 
 SUPERVISED = SupervisedConfig(
-    model="gru", width=128, epochs=10, patience=3, batch_size=32, schedule="cosine"
+    model="gru",
+    width=128,
+    epochs=10,
+    patience=3,
+    batch_size=32,
+    schedule="cosine",
+    fresh_episodes=True,
 )
 """The benchmark's classifier: a GRU of 128 units over the 0.1 s block means (a measured choice:
 on 4,096 training episodes it isolated 0.78 with 64 units and 8 epochs, 0.87 with 128 and 14).
@@ -95,7 +101,12 @@ GRU then isolated 0.894 [0.882, 0.905], from 0.856).  Given each residual's shif
 start level (the mean over 1-3 s) as a second input beside it, as the gradient boosting has it,
 the same GRU isolated 0.842 on the ensemble's tuning split against 0.844 without (1,400 faulty
 episodes, :mod:`classifiers.ensemble`): it learns the start level itself, so that input is not
-kept."""
+kept.  On the same 16,384 episodes every epoch its training loss fell to 0.198 while the
+validation loss stayed at 0.240: it learnt those episodes.  With ``fresh_episodes`` (each epoch
+after the first on 16,384 new ones, 163,840 in all) the validation loss fell to 0.221, the
+training loss staying above it (0.259), and the GRU isolated 0.857 on the tuning split against
+0.844, the ensemble 0.881 against 0.879; simulating the new episodes takes about 150 s an
+epoch.  ``--quick`` keeps one set: its 10-minute budget has no room for the simulation."""
 
 
 @dataclass(frozen=True)
@@ -173,7 +184,7 @@ class BenchmarkConfig:
         base = dict(
             train_episodes=4096,
             faulty_per_condition=100,
-            supervised=dataclasses.replace(SUPERVISED, epochs=4),
+            supervised=dataclasses.replace(SUPERVISED, epochs=4, fresh_episodes=False),
             rl=dataclasses.replace(FINE_TUNING, total_timesteps=50_000),
             rl_demonstrations=1024,
             rl_from_reward=dataclasses.replace(FROM_REWARD, total_timesteps=500_000),

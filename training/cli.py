@@ -187,7 +187,12 @@ def _train_supervised(args: argparse.Namespace) -> None:
         SupervisedConfig() if args.config is None else read_best(args.config, "supervised").config
     )
     config = _with_flags(
-        config, model=args.model, epochs=args.epochs, seed=args.seed, window=args.window
+        config,
+        model=args.model,
+        epochs=args.epochs,
+        seed=args.seed,
+        window=args.window,
+        fresh_episodes=args.fresh_episodes,
     )
     train, validation = load_dataset(args.train), load_dataset(args.validation)
     classifier = train_classifier(
@@ -461,6 +466,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="train on causal windows of this many samples, labelled at their last step "
         "(default: whole episodes)",
+    )
+    supervised.add_argument(
+        "--fresh-episodes",
+        action=argparse.BooleanOptionalAction,
+        help="train each epoch after the first on as many new episodes of the training "
+        "dataset's sampler and seed, simulated as the epoch starts (default: the config's, else "
+        "off)",
     )
     _add_out(supervised, "folder for checkpoint and logs")
 

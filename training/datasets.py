@@ -701,6 +701,9 @@ class EpisodeArrays:
     residual_names: tuple[str, ...]
     class_names: tuple[str, ...]
     episodes: list[dict]  # per-episode labels (episode_record)
+    # The dataset these episodes come from, where they were loaded from one: more of its
+    # episodes can then be simulated (:func:`simulate_arrays`), as fresh training data.
+    source: DatasetConfig | None = None
 
     def subset(self, indices: Sequence[int] | np.ndarray) -> EpisodeArrays:
         """Some episodes (by position)."""
@@ -712,6 +715,7 @@ class EpisodeArrays:
             self.residual_names,
             self.class_names,
             [self.episodes[i] for i in indices],
+            self.source,
         )
 
 
@@ -754,6 +758,7 @@ def load_dataset(folder: str | os.PathLike[str], progress: bool = False) -> Epis
         names,
         tuple(manifest["class_names"]),
         episodes,
+        config,
     )
 
 
@@ -846,23 +851,31 @@ def _simulated_batches(
 def regenerate_arrays(folder: str | os.PathLike[str], progress: bool = False) -> EpisodeArrays:
     """All episodes of a dataset, simulated from its manifest, as arrays (the same as
     :class:`RegeneratedEpisodes` yields, batch by batch into one array)."""
-    manifest = read_manifest(folder)
-    config = manifest_config(folder, manifest)
-    names = tuple(manifest["residual_names"])
-    times = sample_times(config)
-    residuals = np.empty((config.n_episodes, len(times), len(names)), dtype=np.float32)
-    labels = np.empty((config.n_episodes, len(times)), dtype=np.int64)
-    episodes = []
-    batches = _simulated_batches(config, range(config.n_episodes), REGENERATION_BATCH)
+    config = manifest_config(folder, read_manifest(folder))
+    return simulate_arrays(
+        config, range(config.n_episodes), progress, f"simulate {Path(folder).name}"
+    )
+
+
+def simulate_arrays(
+    config: DatasetConfig, episodes: range, progress: bool = False, description: str = "simulate"
+) -> EpisodeArrays:
+    """Episodes ``episodes`` of ``config`` simulated into memory.
+
+    Any index is an episode: those from ``config.n_episodes`` on are further draws of the same
+    sampler and seed, which no stored copy of the dataset holds (fresh training data).
+    """
+    names, times = suite_names(config), sample_times(config)
+    residuals = np.empty((len(episodes), len(times), len(names)), dtype=np.float32)
+    labels = np.empty((len(episodes), len(times)), dtype=np.int64)
+    records = []
+    batches = _simulated_batches(config, episodes, REGENERATION_BATCH)
     with tqdm(
-        total=config.n_episodes,
-        desc=f"simulate {Path(folder).name}",
-        unit="episode",
-        disable=not progress,
+        total=len(episodes), desc=description, unit="episode", disable=not progress, leave=False
     ) as bar:
         for chunk, scenarios, samples, steps in batches:  # filled in place: no second copy
-            rows = slice(chunk[0], chunk[-1] + 1)
+            rows = slice(chunk[0] - episodes.start, chunk[-1] - episodes.start + 1)
             residuals[rows], labels[rows] = samples, steps
-            episodes += [episode_record(s, k) for s, k in zip(scenarios, chunk, strict=True)]
+            records += [episode_record(s, k) for s, k in zip(scenarios, chunk, strict=True)]
             bar.update(len(chunk))
-    return EpisodeArrays(residuals, labels, times, names, tuple(manifest["class_names"]), episodes)
+    return EpisodeArrays(residuals, labels, times, names, CLASSES_WITH_NO_FAULT, records, config)

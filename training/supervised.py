@@ -3,7 +3,8 @@
 Training minimises the per-step cross-entropy between the model's logits and the step labels
 (class 0 before onset and on fault-free episodes), on whole episodes by default or, with
 ``window``, on causal windows of ``window`` samples labelled at their last step
-(:class:`~training.datasets.ResidualWindows`, shuffled by a seeded ``DataLoader``).  The
+(:class:`~training.datasets.ResidualWindows`, shuffled by a seeded ``DataLoader``); with
+``fresh_episodes`` each epoch after the first trains on new episodes of the same dataset.  The
 validation split is made of whole episodes, never of steps of a training episode; the epoch with
 the lowest validation loss is kept.  Checkpoints hold only tensors and plain values and load
 with ``weights_only=True``.
@@ -14,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 import pickle
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
@@ -25,7 +27,7 @@ from tqdm import tqdm
 from classifiers.networks import MODEL_KINDS, build_model
 from rover_fdir_env.noise_adaptation import REFERENCE_S
 from rover_fdir_env.plumbing import atomic_path, reason
-from training.datasets import EpisodeArrays, ResidualWindows
+from training.datasets import EpisodeArrays, ResidualWindows, simulate_arrays
 
 NOISE_BUFFERS = frozenset({"scaler.nominal_noise", "scaler.reference"})
 """The scaler's noise-adaptation state; a checkpoint written before it had none and loads with
@@ -58,6 +60,10 @@ class SupervisedConfig:
     # Divide each run by its own noise ratio (networks.ResidualScaler).  Whole episodes only: a
     # training window does not start at its run's start, where the reference window is.
     noise_adaptive: bool = True
+    # Each epoch after the first trains on as many new episodes of the training set's own
+    # sampler and seed (episodes past those the set holds, simulated as the epoch starts), so no
+    # episode is seen twice; the training set must come from a dataset (EpisodeArrays.source).
+    fresh_episodes: bool = False
 
     def __post_init__(self) -> None:
         if self.model not in MODEL_KINDS:
@@ -86,11 +92,11 @@ class SupervisedConfig:
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0:
                 raise ValueError(f"SupervisedConfig.{name} must be finite and >= 0, got {value!r}")
-        if not isinstance(self.noise_adaptive, bool):
-            raise ValueError(
-                "SupervisedConfig.noise_adaptive must be True or False, "
-                f"got {self.noise_adaptive!r}"
-            )
+        for name in ("noise_adaptive", "fresh_episodes"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(
+                    f"SupervisedConfig.{name} must be True or False, got {getattr(self, name)!r}"
+                )
 
 
 @dataclass
@@ -150,32 +156,42 @@ def _class_weights(labels: np.ndarray, n_classes: int) -> torch.Tensor:
     return torch.as_tensor(weights / weights[counts > 0].mean(), dtype=torch.float32)
 
 
-def _training_batches(train: EpisodeArrays, config: SupervisedConfig):
-    """A function of the epoch's generator yielding ``(inputs, targets)`` batches."""
+def _training_batches(
+    train: EpisodeArrays, config: SupervisedConfig, generator: np.random.Generator
+) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """One epoch's ``(inputs, targets)`` batches, shuffled by ``generator``."""
     if config.window is None:
         x_train = torch.as_tensor(train.residuals, dtype=torch.float32)
         y_train = torch.as_tensor(train.labels, dtype=torch.long)
+        order = generator.permutation(len(x_train))
+        for start in range(0, len(order), config.batch_size):
+            batch = torch.as_tensor(order[start : start + config.batch_size])
+            yield x_train[batch], y_train[batch]
+        return
+    yield from torch.utils.data.DataLoader(
+        ResidualWindows(train, config.window, config.window_stride),
+        batch_size=config.batch_size,
+        shuffle=True,
+        generator=torch.Generator().manual_seed(int(generator.integers(2**63))),
+    )
 
-        def episodes(generator: np.random.Generator):
-            order = generator.permutation(len(x_train))
-            for start in range(0, len(order), config.batch_size):
-                batch = torch.as_tensor(order[start : start + config.batch_size])
-                yield x_train[batch], y_train[batch]
 
-        return episodes
-    windows = ResidualWindows(train, config.window, config.window_stride)
+def _epoch_set(train: EpisodeArrays, epoch: int, progress: bool) -> EpisodeArrays:
+    """The set epoch ``epoch`` trains on with ``fresh_episodes``: ``train`` first, then as many
+    episodes of its dataset each epoch, past its own and those of the epochs before, simulated
+    as the epoch starts; any that are not finite (a diverged run) are left out.
 
-    def shuffled_windows(generator: np.random.Generator):
-        seed = int(generator.integers(2**63))
-        loader = torch.utils.data.DataLoader(
-            windows,
-            batch_size=config.batch_size,
-            shuffle=True,
-            generator=torch.Generator().manual_seed(seed),
-        )
-        yield from loader
-
-    return shuffled_windows
+    Simulating them while the epoch before trains was measured slower on 2 cores (302 s an
+    epoch of 16,384 against 237 s one after the other): the simulation uses every core, and
+    torch's threads wait on the cores it takes.
+    """
+    if epoch == 0:
+        return train
+    first = train.source.n_episodes + (epoch - 1) * len(train.residuals)
+    episodes = range(first, first + len(train.residuals))
+    fresh = simulate_arrays(train.source, episodes, progress, f"epoch {epoch} episodes")
+    finite = np.isfinite(fresh.residuals).all(axis=(1, 2))
+    return fresh if finite.all() else fresh.subset(np.flatnonzero(finite))
 
 
 def train_classifier(
@@ -188,6 +204,11 @@ def train_classifier(
     """Train one classifier; the best validation epoch is returned (early stopping)."""
     if train.residual_names != validation.residual_names:
         raise ValueError("train and validation sets have different residual names")
+    if config.fresh_episodes and train.source is None:
+        raise ValueError(
+            "SupervisedConfig.fresh_episodes needs a training set loaded from a dataset "
+            "(EpisodeArrays.source), whose further episodes it simulates; got arrays without one"
+        )
     for split, arrays in (("training", train), ("validation", validation)):
         finite = np.isfinite(arrays.residuals).all(axis=(1, 2))
         if not finite.all():  # refused before anything is written
@@ -214,7 +235,6 @@ def train_classifier(
         else None
     )
     loss_function = nn.CrossEntropyLoss(weight=_class_weights(train.labels, n_classes))
-    batches = _training_batches(train, config)
     x_val = torch.as_tensor(validation.residuals, dtype=torch.float32)
     y_val = torch.as_tensor(validation.labels, dtype=torch.long)
     writer = SummaryWriter(str(log_dir)) if log_dir is not None else None
@@ -223,9 +243,10 @@ def train_classifier(
         range(config.epochs), desc=f"train {config.model}", unit="epoch", disable=not progress
     )
     for epoch in epochs:
+        episodes = _epoch_set(train, epoch, progress) if config.fresh_episodes else train
         model.train()
         total = count = 0.0
-        for inputs, targets in batches(generator):
+        for inputs, targets in _training_batches(episodes, config, generator):
             logits = model(inputs)
             if config.window is not None:  # a window is judged at its last step
                 logits = logits[:, -1]
@@ -249,6 +270,7 @@ def train_classifier(
             "validation_loss": val_loss,
             "validation_step_accuracy": val_accuracy,
             "learning_rate": learning_rate,
+            "train_episodes": len(episodes.residuals),
         }
         history.append(record)
         if writer is not None:
