@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format benchmark clean
+.PHONY: demo test compile lint format benchmark clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -13,10 +13,15 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev,ray]'
 	touch $(STAMP)
 
-demo: $(STAMP)
+# The kernels are compiled once here, before the work that runs them: the two test workers then
+# load them instead of both compiling the same kernels at once.  A second run only loads them.
+compile: $(STAMP)
+	$(BIN)/rover-fdir compile
+
+demo: compile
 	$(BIN)/rover-fdir benchmark --quick --out out/benchmark
 
-test: $(STAMP)
+test: compile
 	$(BIN)/python -m pytest -n 2 --dist loadfile -q
 
 lint: $(STAMP)

@@ -81,6 +81,16 @@ GRU 0.815, ensemble 0.887 with the fit as it is):
   rate's own left out of the change test: 51 % of fault-free runs stopped, 29 % of faulty runs
   late or never, ``gyro_z`` 3.8x and 4.3x, and the quick benchmark lower for every method
   (analytic 0.807, features 0.851, GRU 0.800, ensemble 0.869).
+* *A change test weighed by leverage* (2026-12-24): each block's squared deviation divided by
+  ``1 + phi^T A^-1 phi``, least squares' prediction-error variance, so a block at an operating
+  point the fit has not seen is held to a looser bound and learnt.  Over the 1,000 fault-free
+  training-condition runs of ``residual_robustness.py`` it stopped 611 fits instead of 718, the
+  model-based spreads came out 3-10 % narrower and 0.340 of the faults were partly or wholly
+  learnt (0.348); buried 0.082 either way.  But no figure the robust-residuals issue asks for
+  moved (82 of 84 residuals within 3x, 31 of 84 within 10 spreads: the worst windows are the
+  loaded runs', which it leaves as they were), and the quick benchmark moved within its noise
+  (analytic 0.820 both, features 0.877 -> 0.890, GRU 0.815 -> 0.807, DQN 0.621 -> 0.586,
+  ensemble 0.896 -> 0.899), too little to change every dataset and the default run's figures.
 """
 
 from __future__ import annotations

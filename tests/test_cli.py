@@ -68,6 +68,17 @@ def test_version_and_module_entry_point():
     assert version.stdout.strip() == f"rover-fdir {rover_fdir_env.__version__}"
 
 
+def test_compile_on_a_warm_cache_says_it_only_loaded_the_kernels(capsys):
+    """This process has run the closed loop, so its kernels are in the cache (the cold path runs
+    in ``test_cold_start.py``, in a fresh process)."""
+    simulate(duration=0.1)
+    code, out, err = run_main(capsys, ["compile"])
+    assert code == 0 and err == ""
+    assert re.fullmatch(
+        r"the kernels were compiled already; loaded them in [0-9.]+ s \(cache .+\)\n", out
+    ), out
+
+
 def test_benchmark_help_names_every_built_in_method(capsys):
     from training.isolators import BUILT_IN
 

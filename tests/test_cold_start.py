@@ -21,13 +21,11 @@ COLD_RUN = """
 import json, sys
 import numpy as np
 from rover_fdir_env import simulate
-from rover_fdir_env.cold_start import compile_closed_loop, is_cold
+from rover_fdir_env.cold_start import compile_kernels
 from rover_fdir_env.residuals import advance_suite_env
 from rover_fdir_env.rover import advance_rover_env
-from rover_fdir_env.simulation import advance_diagnosed
 
-cold = is_cold(advance_diagnosed)
-compile_closed_loop(advance_diagnosed)
+cold = compile_kernels()
 run = simulate(duration=2.0)
 np.save(sys.argv[1], run.residuals)
 print(json.dumps({
@@ -36,15 +34,16 @@ print(json.dumps({
     "rover_cache_hits": sum(advance_rover_env.stats.cache_hits.values()),
     "misses": sum(advance_suite_env.stats.cache_misses.values())
     + sum(advance_rover_env.stats.cache_misses.values()),
-    "warm_after": not is_cold(advance_diagnosed),
+    "warm_after": not compile_kernels(),
 }))
 """
 
 
 def test_a_cold_start_loads_what_two_helpers_compiled(tmp_path) -> None:
-    """The suite's and the rover's kernels are cache hits in the fresh process (the helpers
-    wrote them; a miss would mean it compiled them itself), and its residuals are a warm
-    process's bit for bit."""
+    """``compile_kernels`` (``rover-fdir compile``) in a fresh process with an empty cache: the
+    suite's and the rover's kernels are cache hits there (the helpers wrote them; a miss would
+    mean it compiled them itself), a second call finds them compiled, and the residuals are a
+    warm process's bit for bit."""
     environment = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
     environment.pop("ROVER_FDIR_PARALLEL_COMPILE", None)
     out = tmp_path / "residuals.npy"

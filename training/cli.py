@@ -112,6 +112,18 @@ def _simulate(args: argparse.Namespace) -> None:
     log.info(f"wrote {args.out}: {len(run.time)} steps x {len(run.names)} residuals")
 
 
+def _compile(args: argparse.Namespace) -> None:
+    import numba
+
+    from rover_fdir_env.cold_start import compile_kernels
+
+    started = time.perf_counter()
+    cold = compile_kernels()
+    seconds = time.perf_counter() - started
+    what = "compiled the kernels" if cold else "the kernels were compiled already; loaded them"
+    log.info(f"{what} in {seconds:.1f} s (cache {numba.config.CACHE_DIR})")
+
+
 def _paper(args: argparse.Namespace) -> None:
     _folder(args.out, "paper")
     from rover_fdir_env.paper import run_paper_cases
@@ -333,6 +345,10 @@ def _signatures(args: argparse.Namespace) -> None:
 
 COMMANDS: dict[str, tuple[str, Callable[[argparse.Namespace], None]]] = {
     "simulate": ("simulate one episode and write its residuals (.npz)", _simulate),
+    "compile": (
+        "compile the kernels into the cache now (else the first simulation does)",
+        _compile,
+    ),
     "paper": ("redraw the paper's Figs 8-11 and print each case's figures of merit", _paper),
     "signatures": (
         "fault signature and isolability matrices, structural and simulated",
@@ -406,6 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_out(simulate, "output .npz file")
 
+    commands.add_parser("compile", help=COMMANDS["compile"][0], parents=[output])
     paper = commands.add_parser("paper", help=COMMANDS["paper"][0], parents=[output])
     _add_out(paper, "folder for the PNGs", default="out/paper")
 
