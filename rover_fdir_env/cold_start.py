@@ -77,23 +77,6 @@ def compile_suite_kernels() -> None:
     suite.advance(np.zeros((1, STEPS, 2)), zeros, zeros)
 
 
-def compile_kernels() -> bool:
-    """Compile the closed loop's kernels into the on-disk cache now, not at the first simulation
-    (``rover-fdir compile``, which ``make`` runs before the demo and the tests).
-
-    One short closed-loop run reaches every kernel that simulations, datasets and the envs run;
-    with an empty cache it compiles them in two helper processes, as a first ``simulate()``
-    would, and with a warm one it only loads them.  Returns whether the cache was cold.  The
-    test suite's workers then start warm instead of each compiling the same kernels on the
-    same two cores.
-    """
-    from .simulation import advance_diagnosed, simulate  # simulation imports this module
-
-    cold = is_cold(advance_diagnosed)
-    simulate(duration=0.1)
-    return cold
-
-
 def is_cold(shell: object) -> bool:
     """Whether the numba dispatcher ``shell`` is compiled neither in this process nor in the
     on-disk cache (False for anything else, e.g. with ``NUMBA_DISABLE_JIT``)."""

@@ -21,7 +21,7 @@ COLD_RUN = """
 import json, sys
 import numpy as np
 from rover_fdir_env import simulate
-from rover_fdir_env.cold_start import compile_kernels
+from rover_fdir_env.simulation import compile_kernels
 from rover_fdir_env.residuals import advance_suite_env
 from rover_fdir_env.rover import advance_rover_env
 

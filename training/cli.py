@@ -115,7 +115,7 @@ def _simulate(args: argparse.Namespace) -> None:
 def _compile(args: argparse.Namespace) -> None:
     import numba
 
-    from rover_fdir_env.cold_start import compile_kernels
+    from rover_fdir_env.simulation import compile_kernels
 
     started = time.perf_counter()
     cold = compile_kernels()
