@@ -8,7 +8,11 @@ episodes:
 * per residual, the nominal spread of its 2-s window means under noise only and under the full
   training conditions (noise, +-5 % mismatch, loads on 20 % of runs, random paths), their ratio,
   and the worst fault-free excursion in units of the full-condition spread;
-* the share of faults *buried* in nominal behaviour, overall, by class and by profile;
+* the share of faults *buried* in nominal behaviour, overall, by class and by profile, beside
+  the share of the same faults buried under noise only (exact parameters, no loads, against the
+  noise-only spreads): the suite's floor, which robustness to mismatch and loads cannot lower
+  (the paper's suite, whose open-loop pose is exact there, shows how far below it the sensors
+  reach with an exact model);
 * for suites with the nominal fit, how often its change test stopped the fit of a fault-free
   run under the training conditions, when, and which residuals fired it (``Run.fit_change``):
   a stopped fit learns no more, so what it fires on in fault-free runs widens the spreads;
@@ -132,10 +136,18 @@ def fit_outcome(change: FitChange | None, onset: float, block: float) -> str:
     return "at the onset" if change.time <= onset + block else "later"
 
 
-def run_faults(n_faults: int, batch: int, suite: SuiteFor, spread: np.ndarray, label: str):
+def run_faults(
+    n_faults: int,
+    batch: int,
+    suite: SuiteFor,
+    spread: np.ndarray,
+    label: str,
+    conditions: SamplerConfig = TRAINING,
+):
     """Per fault: its class, profile, best response/spread over the residuals and where the
-    nominal fit stopped (:func:`fit_outcome`)."""
-    sampler = ScenarioSampler(dataclasses.replace(TRAINING, no_fault_probability=0.0))
+    nominal fit stopped (:func:`fit_outcome`).  The faults and paths are the same under any
+    ``conditions`` (the sampler draws them from their own streams)."""
+    sampler = ScenarioSampler(dataclasses.replace(conditions, no_fault_probability=0.0))
     usable = spread > SILENT_SPREAD
     outcomes = []
     for start in tqdm(range(0, n_faults, batch), desc=label, leave=False, file=sys.stderr):
@@ -193,7 +205,18 @@ def main() -> None:
         spread_quiet, spread_full = robust_spread(quiet), robust_spread(full)
         excursion = np.abs(full).max(axis=(0, 1)) / np.maximum(spread_full, SILENT_SPREAD)
         outcomes = run_faults(args.faulty, args.batch, suite, spread_full, "faults")
-        results[suite_name] = (names, spread_quiet, spread_full, excursion, changes, outcomes)
+        quiet_outcomes = run_faults(
+            args.faulty, args.batch, suite, spread_quiet, "faults, noise only", NOISE_ONLY
+        )
+        results[suite_name] = (
+            names,
+            spread_quiet,
+            spread_full,
+            excursion,
+            changes,
+            quiet_outcomes,
+            outcomes,
+        )
 
     print(
         f"# Residual robustness: {args.nominal} fault-free runs per condition, "
@@ -219,7 +242,7 @@ def main() -> None:
         )
     fitted = {name: SUITES[name](Scenario()) for name in results}
     fitted = {name: config for name, config in fitted.items() if config.fit_nominal}
-    for suite_name, (*_, changes, _) in results.items():
+    for suite_name, (*_, changes, _, _) in results.items():
         stopped = [change for change in changes if change is not None]
         if suite_name in fitted and stopped:
             print(
@@ -254,13 +277,21 @@ def main() -> None:
             for key, (value, count) in table.items():
                 print(f"  {key:28s} {value:.2f} of {count}")
         print()
-    for suite_name, (*_, outcomes) in results.items():
+    for suite_name, (*_, quiet_outcomes, outcomes) in results.items():
         share, by_class, by_profile = buried_table(outcomes)
-        print(f"## {suite_name} suite: buried {share:.3f} of {len(outcomes)} faults")
-        for title, table in (("class", by_class), ("profile", by_profile)):
+        quiet_share, quiet_class, quiet_profile = buried_table(quiet_outcomes)
+        print(
+            f"## {suite_name} suite: buried {share:.3f} of {len(outcomes)} faults; the same "
+            f"faults under noise only (exact parameters, no loads, against the noise-only "
+            f"spreads), this suite's floor without mismatch or loads: {quiet_share:.3f}"
+        )
+        for title, table, quiet in (
+            ("class", by_class, quiet_class),
+            ("profile", by_profile, quiet_profile),
+        ):
             print(f"by {title}:")
             for key, (value, count) in table.items():
-                print(f"  {key:28s} {value:.2f} of {count}")
+                print(f"  {key:28s} {value:.2f} of {count}  (noise only {quiet[key][0]:.2f})")
         print()
     if {"old", "new"} <= results.keys():
         old, new = (buried_table(results[k][-1])[0] for k in ("old", "new"))
