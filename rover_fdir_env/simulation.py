@@ -366,8 +366,8 @@ def compile_kernels() -> bool:
     (:func:`~rover_fdir_env.cold_start.compile_closed_loop`), as a first ``simulate()`` would,
     and with a warm one it only loads them.  Returns whether the cache was cold.  The test
     suite's two workers then start warm instead of both compiling the same kernels on the same
-    two cores (a fresh clone's ``make test``: the suite 334 s after a 27 s compile, against 417 s
-    without it).
+    two cores (a fresh clone's ``make test`` on 2026-12-24: the suite 328 s after a 30 s compile,
+    against 417 s without it).
     """
     cold = is_cold(advance_diagnosed)
     simulate(duration=0.1)
