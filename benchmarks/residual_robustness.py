@@ -3,7 +3,8 @@
 For the old suite (the paper's, run on filtered derivatives, as the project ran noisy episodes
 before the robust-residuals work), the new default (:meth:`SuiteConfig.for_measurements`) and
 the new default without its nominal fit (``no fit``, what the fit buys), in one run on the same
-episodes:
+episodes (``--suites`` picks them; ``"no open-loop yaw rate"`` is the new default without its
+two open-loop ``gyro_z`` residuals):
 
 * per residual, the nominal spread of its 2-s window means under noise only and under the full
   training conditions (noise, +-5 % mismatch, loads on 20 % of runs, random paths), their ratio,
@@ -63,7 +64,13 @@ SUITES: dict[str, SuiteFor] = {
         SuiteConfig.for_measurements(True, s.parameters), fit_nominal=False
     ),
     "new": lambda s: SuiteConfig.for_measurements(True, s.parameters),
+    "no open-loop yaw rate": lambda s: dataclasses.replace(
+        SuiteConfig.for_measurements(True, s.parameters), open_loop_yaw_rate=False
+    ),
 }
+DEFAULT_SUITES = ("old", "no fit", "new")
+"""What a plain run measures; ``no open-loop yaw rate`` (the default without the two ``gyro_z``
+residuals its 3x criterion fails on, see :class:`SuiteConfig`) on request."""
 NEW_ESTIMATORS = ("redundant",)
 """Estimators the old suite did not have: its figures leave their residuals out."""
 
@@ -192,7 +199,7 @@ def main() -> None:
     parser.add_argument("--faulty", type=int, default=256, help="fault scenarios")
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--quick", action="store_true", help="128 nominal runs, 128 faults")
-    parser.add_argument("--suites", nargs="+", default=list(SUITES), choices=list(SUITES))
+    parser.add_argument("--suites", nargs="+", default=list(DEFAULT_SUITES), choices=list(SUITES))
     args = parser.parse_args()
     if args.quick:
         args.nominal, args.faulty = 128, 128

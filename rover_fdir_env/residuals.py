@@ -163,6 +163,18 @@ class SuiteConfig:
       the measurement.  Their nominal drift grows without bound under mismatch (metres over an
       episode) and buries every pose fault, so the robust suite leaves them out; the
       ``redundant`` estimator's pose residuals take their place.
+    * ``open_loop_yaw_rate``: compare ``gyro_z`` of the same open-loop estimators with the
+      measurement.  Their yaw rate follows the nominal yaw friction and inertia, which the
+      motor identification cannot see, so under +-5 % mismatch its 2-s window spread is 7.4x
+      (forward model) and 4.1x (encoder InvSim) its noise-only value even after the nominal
+      fit, the only two residuals of the robust suite beyond 3x; a ``gyro_z`` fault still shows
+      in the IMU module's voltages and torques and in the ``redundant`` estimator's yaw rate.
+      But they carry much of what isolates a torque fault, so the robust suite keeps them.
+      Measured (2026-12-24, without them): every residual within 3x, the same 0.082 buried
+      (``benchmarks/residual_robustness.py``), but on the quick benchmark the analytic scheme
+      isolated 4 of 76 torque faults instead of 17 and the GRU 26 instead of 36 (isolation
+      accuracy analytic 0.820 -> 0.800, features 0.877 -> 0.874, GRU 0.815 -> 0.784, ensemble
+      0.896 -> 0.887).
     * ``redundancy_bandwidth`` [rad/s]: the order-3 filter of the ``redundant`` estimator and of
       the identification.
     * ``noise_levels``: add the ``noise.<channel>:measured-early`` residuals, each sensor's noise
@@ -192,6 +204,7 @@ class SuiteConfig:
     identify_motors: bool = False
     identification_time: float = 1.0  # s
     open_loop_pose: bool = True
+    open_loop_yaw_rate: bool = True
     redundancy_bandwidth: float = 10.0  # rad/s
     noise_levels: bool = False
     fit_nominal: bool = False
@@ -288,10 +301,12 @@ def residual_table(config: SuiteConfig) -> tuple[tuple[str, ...], np.ndarray]:
         name = f"{group}.{variable}:{names[estimate]}-{names[reference]}"
         rows.append((name, estimate, reference, VARIABLE_NAMES.index(variable)))
 
-    pose = ("position_x", "position_y", "yaw")
-    kept = (
-        OUTPUT_NAMES if config.open_loop_pose else tuple(c for c in OUTPUT_NAMES if c not in pose)
-    )
+    open_loop_left_out = set()
+    if not config.open_loop_pose:
+        open_loop_left_out |= {"position_x", "position_y", "yaw"}
+    if not config.open_loop_yaw_rate:
+        open_loop_left_out.add("gyro_z")
+    kept = tuple(c for c in OUTPUT_NAMES if c not in open_loop_left_out)
     for channel in kept:
         add("output", channel, MEASURED, FORWARD)
     for module, spec in zip(modules, config.modules, strict=True):

@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import control
 import numpy as np
 import pytest
@@ -168,3 +170,15 @@ def test_robust_suite_drops_only_the_open_loop_pose():
         for c in ("position_x", "position_y", "yaw")
         for e in ("measured-forward", "invsim_encoder-measured")
     }
+
+
+def test_the_open_loop_yaw_rate_option_drops_only_its_two_residuals():
+    robust = ResidualSuite(ROBUST).names
+    without = ResidualSuite(replace(ROBUST, open_loop_yaw_rate=False)).names
+    assert set(robust) - set(without) == {
+        "output.gyro_z:measured-forward",
+        "output.gyro_z:invsim_encoder-measured",
+    }
+    assert set(without) < set(robust)
+    assert "output.gyro_z:invsim_imu-measured" in without  # a gyro_z fault still shows
+    assert "output.gyro_z:measured-redundant" in without
