@@ -21,9 +21,12 @@ and the suite ran 1.35-1.5x slower.  But numba copies and re-runs its untyped pa
 inlined body at every call site, nested ones included: a quarter of a cold start went there.
 So a helper with a large body called once per step (the nominal fit's block update, the
 redundancy filters, the motor identification) is a ``kernel``, compiled once; its call costs
-nothing measurable beside its work.  A kernel is also compiled once per distinct argument type,
-and numba gives every int constant a type of its own: a flag or offset that callers pass as a
-constant is a float (one version), not an int or bool (one version per value).
+nothing measurable beside its work.  LLVM's optimisation is not where a cold start goes: with
+``NUMBA_OPT=1`` instead of numba's 3 the first ``simulate()`` (one process) compiled in 30.0 s
+against 33.4 s (2026-12-24), so the optimisation level stays as numba sets it.  A kernel is also
+compiled once per distinct argument type, and numba gives every int constant a type of its own:
+a flag or offset that callers pass as a constant is a float (one version), not an int or bool
+(one version per value).
 
 numba's cache tracks only the file that defines each function, so a change in a callee in another
 file would reuse stale machine code.  The cache folder is therefore keyed by a hash of every
