@@ -186,11 +186,19 @@ def load_isolator(spec: str) -> Isolator:
     factory = getattr(module, class_name, None)
     if factory is None:
         raise ValueError(f"--method {spec!r}: {module_name} has no {class_name!r}")
-    isolator = factory()
+    if not callable(factory):
+        raise ValueError(f"--method {spec!r}: {module_name}.{class_name} is not a class")
+    try:
+        isolator = factory()
+    except Exception as error:  # the user's constructor: any failure is a bad --method
+        raise ValueError(
+            f"--method {spec!r}: {class_name}() failed ({type(error).__name__}: {error}); "
+            "the class must build without arguments"
+        ) from None
     missing = [n for n in ("name", "fit", "output") if not hasattr(isolator, n)]
     if missing:
         raise ValueError(
             f"--method {spec!r}: {class_name} lacks {', '.join(missing)}; an isolator needs "
-            "name, fit(train, validation) and output(arrays) (training.protocol.Isolator)"
+            "name, fit(train, validation) and output(arrays) (classifiers.protocol.Isolator)"
         )
     return isolator

@@ -106,27 +106,34 @@ def write_json(path: str | os.PathLike[str], value: Any) -> None:
     write_text(path, json.dumps(json_ready(value), indent=1, allow_nan=False) + "\n")
 
 
-def read_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """A TOML file as a dict; a file that is no TOML, not UTF-8 or nested too deeply to read is a
-    ValueError naming it (never a 3,000-line RecursionError)."""
+def read_toml(path: str | os.PathLike[str], what: str = "TOML file") -> dict[str, Any]:
+    """A TOML file as a dict; a file that is missing, a folder, no TOML, not UTF-8 or nested too
+    deeply to read is a ValueError naming ``what`` it is (e.g. the flag that gave it) and the
+    file (never a traceback or a 3,000-line RecursionError)."""
     try:
         with open(path, "rb") as file:
             return tomllib.load(file)
     except tomllib.TOMLDecodeError as error:
-        raise ValueError(f"{path} is not valid TOML: {error}") from None
+        raise ValueError(f"{what} {path} is not valid TOML: {error}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{what} {path} is not UTF-8 text") from None
     except RecursionError:
-        raise ValueError(f"{path} is nested too deeply to read") from None
+        raise ValueError(f"{what} {path} is nested too deeply to read") from None
+    except OSError as error:  # missing, a folder, unreadable
+        raise ValueError(f"{what} {path}: {error.strerror or error}") from None
 
 
 def read_json(path: str | os.PathLike[str], what: str = "JSON") -> Any:
-    """A JSON file's value; unreadable, not UTF-8 or nested too deeply is a ValueError naming
-    the file and ``what`` it should have been."""
+    """A JSON file's value; missing, unreadable, not UTF-8 or nested too deeply is a ValueError
+    naming the file and ``what`` it should have been."""
     try:
         return json.loads(Path(path).read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise ValueError(f"{path} is not {what} (unreadable JSON)") from None
     except RecursionError:
         raise ValueError(f"{path} is nested too deeply to read") from None
+    except OSError as error:
+        raise ValueError(f"{path} ({what}): {error.strerror or error}") from None
 
 
 def reason(error: BaseException) -> str:

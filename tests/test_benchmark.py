@@ -355,6 +355,8 @@ def test_bad_benchmark_configs_are_refused():
         ("no_such_module_here:X", "cannot import 'no_such_module_here'"),
         ("examples.centroid_isolator:Nope", "has no 'Nope'"),
         ("json:JSONDecoder", "lacks name, fit, output"),
+        ("os:path", "os.path is not a class"),
+        ("datetime:date", r"date\(\) failed \(TypeError"),
     ],
 )
 def test_bad_user_methods_are_refused_by_name(spec, message):

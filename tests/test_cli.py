@@ -324,6 +324,15 @@ def test_benchmark_with_a_missing_scenarios_file_is_one_line(capsys, tmp_path, n
     assert listing(tmp_path) == []
 
 
+@pytest.mark.parametrize("method", ["no_such_module_here:X", "os:path", "datetime:date"])
+def test_benchmark_with_a_bad_user_method_is_refused_before_any_work(capsys, tmp_path, method):
+    out = tmp_path / "bench"
+    code, stdout, err = run_main(capsys, ["benchmark", "--quick", "--method", method, "--out", out])
+    assert_one_line_refusal(code, stdout, err)
+    assert method in err
+    assert not out.exists()  # no dataset was generated
+
+
 def test_console_script_benchmark_bad_scenarios(tmp_path):
     scenarios = tmp_path / "scenarios.toml"
     scenarios.write_text("[test]\nnoise_level = 2.0\n")

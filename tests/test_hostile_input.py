@@ -217,6 +217,20 @@ def test_deeply_nested_toml_is_one_line(capsys, tmp_path):
     )
 
 
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [(None, ": No such file"), (b"\xff\xfe = 1\n", " is not UTF-8 text")],
+)
+def test_a_missing_or_binary_sampler_file_names_the_flag_and_the_file(
+    capsys, tmp_path, content, message
+):
+    sampler = tmp_path / "sampler.toml"
+    if content is not None:
+        sampler.write_bytes(content)
+    argv = ["generate", "--sampler", sampler, "--out", tmp_path / "d"]
+    one_line_refusal(capsys, argv, f"--sampler {sampler}{message}")
+
+
 def test_deeply_nested_json_is_one_line(capsys, tmp_path):
     best = tmp_path / "best.json"
     best.write_text("[" * 100_000 + "]" * 100_000)

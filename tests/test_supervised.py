@@ -251,6 +251,20 @@ def test_training_refuses_mismatched_residual_names():
         train_classifier(TRAIN, other, CONFIG, progress=False)
 
 
+def test_training_refuses_a_validation_set_of_another_sample_period(tmp_path):
+    other = dataclasses.replace(VALIDATION, time=VALIDATION.time / 10)
+    with pytest.raises(ValueError, match="validation set every"):
+        train_classifier(TRAIN, other, CONFIG, log_dir=tmp_path / "tb", progress=False)
+    assert not (tmp_path / "tb").exists()
+
+
+def test_a_window_longer_than_the_episodes_is_refused_before_any_log(tmp_path):
+    config = dataclasses.replace(CONFIG, window=TRAIN.labels.shape[1] + 1)
+    with pytest.raises(ValueError, match="SupervisedConfig.window is"):
+        train_classifier(TRAIN, VALIDATION, config, log_dir=tmp_path / "tb", progress=False)
+    assert not (tmp_path / "tb").exists()
+
+
 # --- checkpoints -----------------------------------------------------------------------------
 
 

@@ -42,7 +42,13 @@ from tqdm import tqdm
 from classifiers.analytic import AnalyticConfig
 from classifiers.features import FeatureConfig
 from classifiers.magnitude import class_magnitude
-from classifiers.protocol import Isolator, IsolatorOutput, detection_score, remember_outputs
+from classifiers.protocol import (
+    Isolator,
+    IsolatorOutput,
+    detection_score,
+    load_isolator,
+    remember_outputs,
+)
 from rover_fdir_env.envs.tasks import DiagnoseReward
 from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from rover_fdir_env.plumbing import json_ready, read_toml, write_json
@@ -213,7 +219,7 @@ class BenchmarkConfig:
 
 def read_scenarios_file(path: str | os.PathLike[str]) -> dict[str, Any]:
     """``BenchmarkConfig`` changes from a TOML file (``[train]`` and ``[test.NAME]`` tables)."""
-    document = read_toml(path)
+    document = read_toml(path, "scenarios file")
     unknown = sorted(set(document) - {"train", "test"})
     if unknown:
         raise ValueError(f"{path}: unknown tables {unknown}; allowed: train, test")
@@ -382,6 +388,9 @@ def run_benchmark(
             f"{out} is not empty and holds no benchmark run; choose an empty folder (a folder a "
             "benchmark wrote is reused: its datasets are kept)"
         )
+    for method in config.methods:
+        if method not in BUILT_IN and method not in (isolators or {}):
+            load_isolator(method)  # a bad module:Class is refused now, not after the datasets
     started = time.perf_counter()
     timings: dict[str, float] = {}
     split = config.split

@@ -151,7 +151,7 @@ def _sampler(path: Path | None):
         return SamplerConfig()
     from rover_fdir_env.plumbing import read_toml
 
-    return SamplerConfig.from_mapping(read_toml(path))
+    return SamplerConfig.from_mapping(read_toml(path, "--sampler"))
 
 
 def _generate(args: argparse.Namespace) -> None:

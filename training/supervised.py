@@ -204,6 +204,17 @@ def train_classifier(
     """Train one classifier; the best validation epoch is returned (early stopping)."""
     if train.residual_names != validation.residual_names:
         raise ValueError("train and validation sets have different residual names")
+    periods = [float(arrays.time[1] - arrays.time[0]) for arrays in (train, validation)]
+    if abs(periods[0] - periods[1]) > 1e-9:
+        raise ValueError(
+            f"the training set is sampled every {periods[0]:g} s and the validation set every "
+            f"{periods[1]:g} s; generate both with the same --stride"
+        )
+    n_samples = train.labels.shape[1]
+    if config.window is not None and config.window > n_samples:  # refused before any log
+        raise ValueError(
+            f"SupervisedConfig.window is {config.window} samples; the episodes hold {n_samples}"
+        )
     if config.fresh_episodes and train.source is None:
         raise ValueError(
             "SupervisedConfig.fresh_episodes needs a training set loaded from a dataset "

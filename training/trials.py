@@ -193,7 +193,7 @@ class SweepConfig:
 
 def read_sweep_file(path: str | os.PathLike[str]) -> SweepConfig:
     """Read and check a sweep file."""
-    return SweepConfig.from_mapping(read_toml(path))
+    return SweepConfig.from_mapping(read_toml(path, "sweep file"))
 
 
 def _table(name: str, value: Any) -> Mapping[str, Any]:
