@@ -214,6 +214,18 @@ class SuiteConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "modules", tuple(self.modules))
+        for name in (
+            "compare_filtered",
+            "identify_motors",
+            "open_loop_pose",
+            "open_loop_yaw_rate",
+            "noise_levels",
+            "fit_nominal",
+        ):
+            if not isinstance(getattr(self, name), bool | np.bool_):
+                raise ValueError(
+                    f"SuiteConfig.{name} must be True or False, got {getattr(self, name)!r}"
+                )
         names = [m.name for m in self.modules]
         if len(set(names)) != len(names):
             raise ValueError(f"SuiteConfig.modules must have distinct names, got {names}")
@@ -226,10 +238,8 @@ class SuiteConfig:
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0.0:
                 raise ValueError(f"SuiteConfig.{name} must be positive, got {value!r}")
-        if not math.isfinite(self.identification_time) or self.identification_time < 0.0:
-            raise ValueError(
-                f"SuiteConfig.identification_time must be >= 0 s, got {self.identification_time!r}"
-            )
+        for name in ("identification_time", "fit_block"):  # the suite counts them in steps
+            steps_in(getattr(self, name), self.dt, f"SuiteConfig.{name}")
         if self.compare_filtered and self.derivatives != "filter":
             raise ValueError("SuiteConfig.compare_filtered needs derivatives='filter'")
         if self.fit_nominal and self.derivatives != "filter":

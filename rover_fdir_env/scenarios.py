@@ -53,13 +53,24 @@ class Scenario:
         object.__setattr__(self, "faults", tuple(self.faults))
         if not all(isinstance(f, Fault) for f in self.faults):
             raise ValueError("Scenario.faults must be a sequence of Fault objects")
+        for name, kind, example in (
+            ("noise", SensorNoise, "SensorNoise.realistic()"),
+            ("disturbance", Disturbance, "Disturbance(body_force_x=-0.2)"),
+            ("parameters", RoverParameters, "RoverParameters()"),
+            ("controller", ControllerConfig, "ControllerConfig()"),
+        ):
+            if not isinstance(getattr(self, name), kind):
+                raise ValueError(
+                    f"Scenario.{name} must be a {kind.__name__} (e.g. {example}), got "
+                    f"{getattr(self, name)!r}"
+                )
         top = SAMPLER_LIMITS["duration"]
         if not _is_number(self.duration) or not 0.0 < self.duration <= top:
             raise ValueError(
                 f"Scenario.duration must be in (0, {top:g}] s (an episode of {top:g} s already "
                 f"takes about 0.3 GB of residuals), got {self.duration!r}"
             )
-        steps_in(self.duration)  # a whole number of kernel steps
+        steps_in(self.duration, what="Scenario.duration")  # a whole number of kernel steps
         for fault in self.faults:
             if fault.onset >= self.duration:
                 raise ValueError(

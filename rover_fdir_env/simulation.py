@@ -230,13 +230,20 @@ def _batch_settings(
 ) -> tuple[SuiteConfig, int]:
     """The suite settings and step count of a batch of scenarios, which must share a duration
     (and, without an explicit ``suite_config``, be all noisy or all exact)."""
+    if isinstance(scenarios, Scenario):
+        raise ValueError(f"{caller} needs a sequence of Scenario objects, e.g. [Scenario()]")
+    for scenario in scenarios:
+        if not isinstance(scenario, Scenario):
+            raise ValueError(f"{caller} needs a sequence of Scenario objects, got {scenario!r}")
+    if suite_config is not None and not isinstance(suite_config, SuiteConfig):
+        raise ValueError(f"{caller}: suite_config must be a SuiteConfig, got {suite_config!r}")
     durations = {s.duration for s in scenarios}
     if len(durations) != 1:
         raise ValueError(f"{caller} needs scenarios of one duration, got {sorted(durations)}")
     if suite_config is None and len({s.noise.is_silent for s in scenarios}) > 1:
         raise ValueError("mixing noisy and exact scenarios needs an explicit suite_config")
-    config = replace(suite_config_for(scenarios[0], suite_config), dt=dt)
-    return config, steps_in(durations.pop(), dt)  # refuses a duration off the step grid
+    n_steps = steps_in(durations.pop(), dt, f"{caller}: the duration")
+    return replace(suite_config_for(scenarios[0], suite_config), dt=dt), n_steps
 
 
 def simulate_batch(
@@ -345,13 +352,15 @@ def simulate(
 
     With no ``noise`` argument the run is the paper's: exact model, exact sensors.
     """
+    if isinstance(faults, Fault):
+        raise ValueError("simulate: faults must be a sequence of Fault objects, e.g. [Fault(...)]")
     scenario = Scenario(
         faults=tuple(faults),
         duration=duration,
         seed=seed,
-        noise=noise or SensorNoise(),
+        noise=SensorNoise() if noise is None else noise,
         parameter_mismatch=dict(parameter_mismatch or {}),
-        disturbance=disturbance or Disturbance(),
+        disturbance=Disturbance() if disturbance is None else disturbance,
         waypoints=tuple(map(tuple, waypoints)),
     )
     return simulate_batch([scenario], suite_config, record_estimates, dt)[0]

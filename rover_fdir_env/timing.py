@@ -8,14 +8,15 @@ KERNEL_STEP = 0.01
 """Seconds per kernel step: the rover's control period and the residual suite's sample time."""
 
 
-def steps_in(period: float, dt: float = KERNEL_STEP) -> int:
-    """Whole kernel steps in ``period`` [s]; a period that is not a whole multiple is refused."""
+def steps_in(period: float, dt: float = KERNEL_STEP, what: str = "a period") -> int:
+    """Whole kernel steps in ``period`` [s]; a period that is not a whole multiple is refused,
+    the error naming ``what`` the period is (``"Scenario.duration"``)."""
     if not math.isfinite(period) or period <= 0.0:
-        raise ValueError(f"a period must be a positive number of seconds, got {period!r}")
+        raise ValueError(f"{what} must be a positive number of seconds, got {period!r}")
     steps = round(period / dt)
     if steps < 1 or abs(steps * dt - period) > 1e-9 * max(1.0, abs(period)):
         raise ValueError(
-            f"{period!r} s is not a whole multiple of the {dt} s step (allowed: {dt:g}, "
+            f"{what} is {period!r} s, not a whole multiple of the {dt} s step (allowed: {dt:g}, "
             f"{2 * dt:g}, ... s)"
         )
     return int(steps)

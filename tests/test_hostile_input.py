@@ -14,9 +14,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from rover_fdir_env import Fault, SamplerConfig, Scenario, simulate
+from rover_fdir_env import Fault, SamplerConfig, Scenario, simulate, simulate_batch
 from rover_fdir_env.envs import RoverFDIREnv
 from rover_fdir_env.envs.vector import RoverFDIRVectorEnv
+from rover_fdir_env.residuals import SuiteConfig
 from training import cli
 from training.benchmark import BenchmarkConfig
 from training.datasets import DatasetConfig, generate_dataset, load_dataset
@@ -203,6 +204,34 @@ def test_a_number_where_a_list_belongs_names_the_field(field):
         SamplerConfig(**{field: 5})
 
 
+@pytest.mark.parametrize(
+    ("call", "message"),
+    [
+        (lambda: simulate([], noise=1.0), "Scenario.noise must be a SensorNoise"),
+        (lambda: simulate([], disturbance=0.2), "Scenario.disturbance must be a Disturbance"),
+        (
+            lambda: simulate(Fault("input", "voltage_left", 1.0, onset=0.5)),
+            "faults must be a sequence of Fault objects",
+        ),
+        (lambda: simulate_batch([1, 2]), "simulate_batch needs a sequence of Scenario objects"),
+        (lambda: simulate_batch(Scenario()), "simulate_batch needs a sequence of Scenario"),
+        (
+            lambda: gym.make("RoverFDIR-v0", suite_config={"noise_levels": True}),
+            "suite_config must be a SuiteConfig",
+        ),
+        (lambda: SuiteConfig(identify_motors="no"), "SuiteConfig.identify_motors must be True"),
+        (lambda: SuiteConfig(fit_nominal=1), "SuiteConfig.fit_nominal must be True or False"),
+        (
+            lambda: SuiteConfig(identify_motors=True, identification_time=0.0),
+            "SuiteConfig.identification_time must be a positive number of seconds",
+        ),
+    ],
+)
+def test_an_argument_of_the_wrong_kind_is_named(call, message):
+    with pytest.raises(ValueError, match=message):
+        call()
+
+
 def test_numpy_scalars_are_numbers():
     fault = Fault("input", "voltage_left", np.float32(1.0), onset=np.int64(2))
     assert fault.magnitude == 1.0 and isinstance(fault.magnitude, float)
@@ -268,7 +297,7 @@ def test_durations_off_the_step_grid_are_refused(capsys, tmp_path, duration):
     one_line_refusal(
         capsys,
         ["simulate", "--duration", duration, "--out", tmp_path / "r.npz"],
-        "not a whole multiple of the 0.01 s step",
+        f"Scenario.duration is {duration} s, not a whole multiple of the 0.01 s step",
     )
 
 

@@ -112,7 +112,7 @@ class DatasetConfig:
         check_count("DatasetConfig.stride", self.stride)
         check_count("DatasetConfig.shard_size", self.shard_size)
         check_seed("DatasetConfig.seed", self.seed)
-        steps = steps_in(self.sampler.duration, KERNEL_STEP)
+        steps = steps_in(self.sampler.duration, KERNEL_STEP, "SamplerConfig.duration")
         if self.stride > steps:
             raise ValueError(
                 f"DatasetConfig.stride {self.stride} leaves no sample in an episode of {steps} "

@@ -163,7 +163,7 @@ class RLConfig:
             raise ValueError(
                 f"RLConfig.decision_period must be > 0 s, got {self.decision_period!r}"
             )
-        steps_in(self.decision_period)  # a whole number of kernel steps
+        steps_in(self.decision_period, what="RLConfig.decision_period")  # whole kernel steps
         layers = self.net_arch
         if not isinstance(layers, tuple | list) or not all(
             isinstance(n, int | np.integer) and not isinstance(n, bool) and n >= 1 for n in layers

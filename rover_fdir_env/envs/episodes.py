@@ -127,10 +127,7 @@ def steps_per_decision(decision_period: float) -> int:
     error that names the field."""
     if not isinstance(decision_period, int | float) or isinstance(decision_period, bool):
         raise ValueError(f"decision_period must be a number of seconds, got {decision_period!r}")
-    try:
-        return steps_in(decision_period)
-    except ValueError as error:
-        raise ValueError(f"decision_period: {error}") from None
+    return steps_in(decision_period, what="decision_period")
 
 
 def episode_seed(rng: np.random.Generator) -> int:
@@ -197,6 +194,11 @@ class EpisodeBatch:
         self.horizon_steps(sampler_config.duration)  # refuses a duration off the decision grid
         if suite_config is None:
             suite_config = SuiteConfig.for_measurements(sampler_config.noise_level > 0.0)
+        if not isinstance(suite_config, SuiteConfig):
+            raise ValueError(
+                f"suite_config must be a SuiteConfig (e.g. SuiteConfig.for_measurements(True)), "
+                f"got {suite_config!r}"
+            )
         if abs(suite_config.dt - KERNEL_STEP) > 1e-12:
             raise ValueError(
                 f"suite_config.dt must be the kernel step {KERNEL_STEP} s, not {suite_config.dt}"
