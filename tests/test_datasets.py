@@ -496,3 +496,13 @@ def test_windows_are_causal_and_labelled_at_their_last_step(reference, arrays):
         ResidualWindows(arrays, window=41)
     batch = next(iter(torch.utils.data.DataLoader(windows, batch_size=4)))
     assert batch[0].shape == (4, 8, len(arrays.residual_names)) and batch[1].shape == (4,)
+
+
+def test_a_shard_too_large_to_simulate_at_once_is_refused_and_only_that():
+    """An hour-long episode holds about 0.58 GB of residuals and estimates while simulated: 32
+    of them at once are refused, one is not, and a scenarios-only dataset simulates none."""
+    hour = SamplerConfig(duration=3600.0)
+    with pytest.raises(ValueError, match=r"DatasetConfig.shard_size 32 .* about 18.4 GB"):
+        DatasetConfig(sampler=hour, n_episodes=64)
+    assert DatasetConfig(sampler=hour, n_episodes=1).n_shards == 1
+    assert DatasetConfig(sampler=hour, n_episodes=64, scenarios_only=True).n_shards == 2

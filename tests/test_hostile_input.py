@@ -292,6 +292,13 @@ def test_a_stride_that_leaves_no_sample_is_refused(capsys, tmp_path):
     assert not (tmp_path / "d").exists()
 
 
+@pytest.mark.parametrize("noise", ["-1", "1e9", "nan"])
+def test_simulate_noise_is_bounded_as_the_samplers(capsys, tmp_path, noise):
+    argv = ["simulate", "--noise", noise, "--duration", "1", "--out", tmp_path / "r.npz"]
+    one_line_refusal(capsys, argv, "--noise must be in [0, 10]")
+    assert not (tmp_path / "r.npz").exists()
+
+
 @pytest.mark.parametrize("duration", ["0.001", "0.015"])
 def test_durations_off_the_step_grid_are_refused(capsys, tmp_path, duration):
     one_line_refusal(

@@ -25,7 +25,7 @@ from rover_fdir_env.residual_features import FEATURES
 from rover_fdir_env.scenarios import SamplerConfig
 from training.datasets import DatasetConfig, simulate_samples
 from training.presets import FROM_REWARD
-from training.reinforcement import RLConfig, _build, load_policy, train_policy
+from training.reinforcement import RLConfig, _build, check_device, load_policy, train_policy
 
 from support import EASY_FAULTS, N_NOISY
 
@@ -397,3 +397,12 @@ def test_a_noise_adaptive_policy_keeps_its_reference(tmp_path, observations):
         policy.isolator.model, policy.isolator.normaliser, observation="features"
     )
     assert not np.array_equal(plain.action_probabilities(doubled), expected)
+
+
+def test_a_cuda_device_this_machine_lacks_is_refused_before_training(tmp_path):
+    missing = f"cuda:{torch.cuda.device_count()}"  # one past the last device torch sees
+    with pytest.raises(ValueError, match=f"RLConfig.device is '{missing}', but torch sees"):
+        train_policy(SAMPLER, dataclasses.replace(TINY, device=missing), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+    check_device("cpu")
+    check_device("auto")

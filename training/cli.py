@@ -84,11 +84,18 @@ def _simulate(args: argparse.Namespace) -> None:
     from rover_fdir_env.faults import parse_fault
     from rover_fdir_env.noise import SensorNoise
     from rover_fdir_env.plumbing import save_npz
+    from rover_fdir_env.scenarios import SAMPLER_LIMITS
     from rover_fdir_env.simulation import simulate
 
     if str(args.out) in ("", ".") or args.out.is_dir():
         raise UsageError(
             f"rover-fdir simulate: error: --out must name a file, got {str(args.out)!r}"
+        )
+    top = SAMPLER_LIMITS["noise_level"]  # the sampler's and the env's bound
+    if not 0.0 <= args.noise <= top:
+        raise UsageError(
+            f"rover-fdir simulate: error: --noise must be in [0, {top:g}] (a multiple of "
+            f"SensorNoise.realistic()), got {args.noise:g}"
         )
     faults = [parse_fault(text) for text in args.fault]
     noise = SensorNoise.realistic().scaled(args.noise) if args.noise != 0 else None
@@ -267,9 +274,12 @@ def _train_rl(args: argparse.Namespace) -> None:
         nominal_noise=reference,
     )
     rewards = policy.episode_rewards[-200:]
-    mean = sum(rewards) / len(rewards) if rewards else float("nan")
+    if not rewards:
+        log.info(f"wrote {policy.checkpoint}: no episode ended within the training steps")
+        return
     log.info(
-        f"wrote {policy.checkpoint}: mean return of the last {len(rewards)} episodes {mean:.3f}"
+        f"wrote {policy.checkpoint}: mean return of the last {len(rewards)} episodes "
+        f"{sum(rewards) / len(rewards):.3f}"
     )
 
 

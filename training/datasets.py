@@ -119,10 +119,11 @@ class DatasetConfig:
                 f"steps ({self.sampler.duration} s); allowed: 1 to {steps}"
             )
         n_residuals = 100  # about the suite's width
-        shard_bytes = self.shard_size * steps * n_residuals * 8 * 2  # residuals + estimates
-        if shard_bytes > MAX_SHARD_BYTES:
+        largest_shard = min(self.shard_size, self.n_episodes)
+        shard_bytes = largest_shard * steps * n_residuals * 8 * 2  # residuals + estimates
+        if shard_bytes > MAX_SHARD_BYTES and not self.scenarios_only:  # only what is simulated
             raise ValueError(
-                f"DatasetConfig.shard_size {self.shard_size} of {self.sampler.duration} s episodes "
+                f"DatasetConfig.shard_size {largest_shard} of {self.sampler.duration} s episodes "
                 f"would take about {shard_bytes / 1e9:.1f} GB to simulate at once; allowed: "
                 f"<= {MAX_SHARD_BYTES / 1e9:g} GB (fewer episodes per shard)"
             )

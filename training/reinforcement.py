@@ -252,6 +252,20 @@ class _Progress(BaseCallback):
         self.bar.close()
 
 
+def check_device(device: str) -> None:
+    """Refuse a CUDA device this machine does not have: stable-baselines3 would train on the
+    CPU without a word (``auto`` is the way to ask for a GPU only where there is one)."""
+    if not device.startswith("cuda"):
+        return
+    count = torch.cuda.device_count()
+    index = int(device.partition(":")[2] or 0)
+    if index >= count:
+        raise ValueError(
+            f"RLConfig.device is {device!r}, but torch sees {count} CUDA device(s) here; "
+            "use cpu, auto (a GPU where there is one) or cuda:N with N < the count"
+        )
+
+
 def _build(config: RLConfig, venv):
     algorithm = algorithm_class(config.algorithm)
     common = dict(
@@ -465,6 +479,7 @@ def train_policy(
     if out is not None and out.exists() and not out.is_dir():
         raise ValueError(f"{out} is a file; the policy and its logs need a folder")
     config.check_episodes(sampler)
+    check_device(config.device)
     reward = config.reward(reward)
     base = RoverFDIRSB3VecEnv(
         num_envs=config.num_envs,
