@@ -6,6 +6,7 @@ simulation (Ireland et al., ESA GNC 2017), wrapped for Gymnasium and for learned
 
 from . import envs  # registers RoverFDIR-v0 with gymnasium
 from .disturbances import Disturbance
+from .fault_classes import FAULT_CLASSES
 from .faults import Fault
 from .guidance import ControllerConfig
 from .invsim import ENCODER_MODULE, IMU_MODULE, InvSimModule, NewtonSettings
@@ -22,6 +23,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "ENCODER_MODULE",
+    "FAULT_CLASSES",
     "IMU_MODULE",
     "ControllerConfig",
     "Disturbance",
