@@ -124,16 +124,15 @@ def read_toml(path: str | os.PathLike[str], what: str = "TOML file") -> dict[str
 
 
 def read_json(path: str | os.PathLike[str], what: str = "JSON") -> Any:
-    """A JSON file's value; missing, unreadable, not UTF-8 or nested too deeply is a ValueError
-    naming the file and ``what`` it should have been."""
+    """A JSON file's value; unreadable, not UTF-8 or nested too deeply is a ValueError naming
+    the file and ``what`` it should have been (a missing file stays a FileNotFoundError, which
+    callers name)."""
     try:
         return json.loads(Path(path).read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise ValueError(f"{path} is not {what} (unreadable JSON)") from None
     except RecursionError:
         raise ValueError(f"{path} is nested too deeply to read") from None
-    except OSError as error:
-        raise ValueError(f"{path} ({what}): {error.strerror or error}") from None
 
 
 def reason(error: BaseException) -> str:

@@ -314,7 +314,7 @@ def test_sizes_are_bounded_with_their_limit():
     with pytest.raises(ValueError, match="DatasetConfig.n_episodes must be an integer <= "):
         DatasetConfig(n_episodes=10**12)
     with pytest.raises(ValueError, match=r"shard_size 1000000 .* GB"):
-        DatasetConfig(shard_size=10**6)
+        DatasetConfig(shard_size=10**6, n_episodes=10**6)
     with pytest.raises(ValueError, match="num_envs 1000000 is more than one batch holds"):
         RoverFDIRVectorEnv(num_envs=10**6)
     with pytest.raises(ValueError, match="Scenario.waypoints holds"):

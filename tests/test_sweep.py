@@ -12,6 +12,7 @@ import pytest
 from rover_fdir_env.envs.tasks import DiagnoseReward
 from training import cli
 from training.presets import FINE_TUNING, TRAIN_SAMPLER
+from training.sweep import read_best
 from training.trials import SweepConfig, read_sweep_file
 
 from support import ROOT
@@ -141,3 +142,8 @@ def test_the_example_sweep_files_are_valid_and_the_readme_shows_one():
     assert [p.name for p in examples] == ["sweep-rl.toml", "sweep-supervised.toml"]
     assert [read_sweep_file(p).method for p in examples] == ["rl", "supervised"]
     assert examples[1].read_text() in (ROOT / "README.md").read_text()
+
+
+def test_a_missing_best_json_is_named(tmp_path):
+    with pytest.raises(ValueError, match=r"best.json: no such file \(a sweep's best.json\)"):
+        read_best(tmp_path / "best.json", "supervised")

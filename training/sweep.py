@@ -174,7 +174,10 @@ def read_best(path: str | os.PathLike[str], method: str) -> BestConfig:
     """The ``method``'s winner in a sweep's ``best.json``, to train with it
     (``rover-fdir train-supervised --config best.json``)."""
     path = Path(path)
-    best = read_json(path, "a sweep's best.json")
+    try:
+        best = read_json(path, "a sweep's best.json")
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file (a sweep's best.json)") from None
     name = best.get("method") if isinstance(best, dict) else None
     if not isinstance(name, str) or name not in METHODS or not isinstance(best.get("config"), dict):
         raise ValueError(f"{path} is not a sweep's best.json (it names no method and config)")
