@@ -406,3 +406,10 @@ def test_a_cuda_device_this_machine_lacks_is_refused_before_training(tmp_path):
     assert not (tmp_path / "run").exists()
     check_device("cpu")
     check_device("auto")
+
+
+def test_the_same_seed_writes_the_same_policy_bytes(ppo, tmp_path):
+    policy, _ = ppo
+    again = train_policy(SAMPLER, TINY, tmp_path / "again", progress=False)
+    for name in ("policy.pt", "policy.json"):
+        assert (again.checkpoint / name).read_bytes() == (policy.checkpoint / name).read_bytes()

@@ -268,6 +268,13 @@ def test_a_window_longer_than_the_episodes_is_refused_before_any_log(tmp_path):
 # --- checkpoints -----------------------------------------------------------------------------
 
 
+def test_a_checkpoint_has_the_same_bytes_wherever_it_is_written(trained, tmp_path):
+    """Same weights, same file: the archive inside is not named after the temporary path."""
+    trained["gru"].save(tmp_path / "a.pt")
+    trained["gru"].save(tmp_path / "b" / "classifier.pt")
+    assert (tmp_path / "a.pt").read_bytes() == (tmp_path / "b" / "classifier.pt").read_bytes()
+
+
 @pytest.mark.parametrize("kind", MODEL_KINDS)
 def test_checkpoint_round_trips(trained, tmp_path, kind):
     classifier = trained[kind]

@@ -322,8 +322,8 @@ def save_policy(
         "obs_mean": torch.as_tensor(normaliser.mean),
         "obs_var": torch.as_tensor(normaliser.var),
     }
-    with atomic_path(path / "policy.pt") as temporary:
-        torch.save(tensors, temporary)
+    with atomic_path(path / "policy.pt") as temporary, open(temporary, "wb") as file:
+        torch.save(tensors, file)  # a file object: the archive is not named after the path
     description = {
         "config": asdict(config),
         "sampler": json_ready(asdict(sampler)),

@@ -125,8 +125,8 @@ class TrainedClassifier:
             "class_names": list(self.class_names),
             "history": self.history,
         }
-        with atomic_path(path) as temporary:
-            torch.save(payload, temporary)
+        with atomic_path(path) as temporary, open(temporary, "wb") as file:
+            torch.save(payload, file)  # a file object: the archive is not named after the path
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> TrainedClassifier:
