@@ -34,6 +34,7 @@ from classifiers.policies import ObservationNormaliser, PolicyIsolator
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
 from rover_fdir_env.observations import OBSERVATIONS
+from rover_fdir_env.plots import save_figure
 from training.datasets import DatasetConfig, generate_dataset, regenerate_arrays
 from training.metrics import evaluate
 from training.operating_point import episode_records
@@ -163,8 +164,7 @@ def main() -> None:
     axis.set_ylabel("isolation accuracy (greedy)")
     axis.set_title(f"{args.algorithm.upper()} from reward, diagnose task, {args.sampler} sampler")
     axis.grid(alpha=0.3)
-    args.plot.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(args.plot, dpi=120)
+    save_figure(figure, args.plot)
     print(f"wrote {args.plot}")
 
 
