@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 import rover_fdir_env
 from rover_fdir_env import Fault, SensorNoise, simulate
@@ -398,6 +399,11 @@ def test_train_supervised_on_fresh_episodes(capsys, tmp_path, tiny_datasets):
     trained = TrainedClassifier.load(tmp_path / "run" / "classifier-gru.pt")
     assert trained.config.fresh_episodes
     assert [record["train_episodes"] for record in trained.history] == [4, 4]
+    state = torch.load(tmp_path / "run" / "training-state.pt", weights_only=True)
+    assert state["epoch"] == 1 and state["history"] == trained.history  # what a rerun resumes
+    code, out, err = run_main(capsys, argv)  # finished: returned at once, the same file
+    assert code == 0, err
+    assert TrainedClassifier.load(tmp_path / "run" / "classifier-gru.pt").history == trained.history
 
 
 def test_train_rl_repeats_a_sweeps_winner(capsys, tmp_path, tiny_datasets, monkeypatch):

@@ -265,6 +265,47 @@ def test_a_window_longer_than_the_episodes_is_refused_before_any_log(tmp_path):
     assert not (tmp_path / "tb").exists()
 
 
+# --- resuming --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", MODEL_KINDS)
+def test_an_interrupted_training_resumes_to_the_same_result(tmp_path, monkeypatch, kind):
+    """Killed in its third epoch (after two were saved), then run again: the same weights and
+    history as a training never interrupted; a third run returns the finished one at once."""
+    config = dataclasses.replace(CONFIG, model=kind, epochs=6, patience=10, schedule="cosine")
+    whole = train_classifier(TRAIN, VALIDATION, config, progress=False)
+    state = tmp_path / "training-state.pt"
+    real_batches, calls = training.supervised._training_batches, []
+
+    def interrupted(*args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real_batches(*args)
+
+    monkeypatch.setattr(training.supervised, "_training_batches", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train_classifier(TRAIN, VALIDATION, config, progress=False, state_path=state)
+    assert torch.load(state, weights_only=True)["epoch"] == 1
+    resumed = train_classifier(TRAIN, VALIDATION, config, progress=False, state_path=state)
+    assert len(calls) == 3 + 4  # the last four epochs only
+    assert resumed.history == whole.history
+    for name, tensor in whole.model.state_dict().items():
+        assert torch.equal(resumed.model.state_dict()[name], tensor), name
+    again = train_classifier(TRAIN, VALIDATION, config, progress=False, state_path=state)
+    assert len(calls) == 7 and again.history == whole.history  # nothing trained again
+
+
+def test_the_state_of_another_training_is_not_resumed(tmp_path):
+    state = tmp_path / "training-state.pt"
+    config = dataclasses.replace(CONFIG, epochs=2)
+    train_classifier(TRAIN, VALIDATION, config, progress=False, state_path=state)
+    other = dataclasses.replace(config, learning_rate=config.learning_rate * 2)
+    fresh = train_classifier(TRAIN, VALIDATION, other, progress=False, state_path=state)
+    assert fresh.history == train_classifier(TRAIN, VALIDATION, other, progress=False).history
+    assert torch.load(state, weights_only=True)["history"] == fresh.history  # overwritten
+
+
 # --- checkpoints -----------------------------------------------------------------------------
 
 

@@ -215,7 +215,12 @@ def _train_supervised(args: argparse.Namespace) -> None:
     )
     train, validation = load_dataset(args.train), load_dataset(args.validation)
     classifier = train_classifier(
-        train, validation, config, log_dir=args.out / "tensorboard", progress=args.progress
+        train,
+        validation,
+        config,
+        log_dir=args.out / "tensorboard",
+        progress=args.progress,
+        state_path=args.out / "training-state.pt",  # an interrupted run resumes from it
     )
     path = args.out / f"classifier-{config.model}.pt"
     classifier.save(path)

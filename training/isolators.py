@@ -68,8 +68,14 @@ class SupervisedIsolator:
     def fit(self, train: Episodes, validation: Episodes) -> None:
         self.magnitudes.fit(train)  # first: it can refuse the set, before the costly part
         log_dir = None if self.out is None else self.out / "tensorboard"
+        state = None if self.out is None else self.out / "training-state.pt"
         self.classifier = train_classifier(
-            train, validation, self.config, log_dir=log_dir, progress=self.progress
+            train,
+            validation,
+            self.config,
+            log_dir=log_dir,
+            progress=self.progress,
+            state_path=state,  # an interrupted benchmark resumes its training
         )
         if self.out is not None:
             self.classifier.save(self.out / f"classifier-{self.config.model}.pt")

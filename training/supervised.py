@@ -8,10 +8,19 @@ Training minimises the per-step cross-entropy between the model's logits and the
 validation split is made of whole episodes, never of steps of a training episode; the epoch with
 the lowest validation loss is kept.  Checkpoints hold only tensors and plain values and load
 with ``weights_only=True``.
+
+Interrupted training resumes: with ``state_path``, :func:`train_classifier` writes its whole state
+(weights, optimiser, schedule, early-stopping record, history and both random generators)
+atomically after every epoch, and a later call with the same config and data goes on from the
+last finished epoch, to the same result bit for bit as a run never interrupted (a finished
+training is returned at once).  A state of another training (other config or data) is not
+resumed: training starts afresh and overwrites it.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import os
 import pickle
@@ -194,14 +203,43 @@ def _epoch_set(train: EpisodeArrays, epoch: int, progress: bool) -> EpisodeArray
     return fresh if finite.all() else fresh.subset(np.flatnonzero(finite))
 
 
+def training_fingerprint(
+    train: EpisodeArrays, validation: EpisodeArrays, config: SupervisedConfig
+) -> str:
+    """What makes two trainings the same: the config, and the names, residuals and labels of
+    both sets (a training state is resumed only by the training that wrote it)."""
+    digest = hashlib.sha256(json.dumps(asdict(config), sort_keys=True).encode())
+    for arrays in (train, validation):
+        shape = list(arrays.residuals.shape)
+        digest.update(json.dumps([arrays.residual_names, arrays.class_names, shape]).encode())
+        digest.update(np.ascontiguousarray(arrays.residuals).data)
+        digest.update(np.ascontiguousarray(arrays.labels).data)
+    return digest.hexdigest()
+
+
+def _read_state(path: str | os.PathLike[str] | None, fingerprint: str) -> dict | None:
+    """The training state at ``path`` if it is this training's (``fingerprint``), else None."""
+    if path is None or not os.path.exists(path):
+        return None
+    try:
+        state = torch.load(path, weights_only=True)
+    except (RuntimeError, pickle.UnpicklingError, EOFError):
+        return None  # unreadable: start afresh (it is overwritten after the first epoch)
+    return state if isinstance(state, dict) and state.get("fingerprint") == fingerprint else None
+
+
 def train_classifier(
     train: EpisodeArrays,
     validation: EpisodeArrays,
     config: SupervisedConfig,
     log_dir: str | os.PathLike[str] | None = None,
     progress: bool = True,
+    state_path: str | os.PathLike[str] | None = None,
 ) -> TrainedClassifier:
-    """Train one classifier; the best validation epoch is returned (early stopping)."""
+    """Train one classifier; the best validation epoch is returned (early stopping).
+
+    ``state_path``: where the training state is kept after each epoch, and resumed from (see
+    the module docstring)."""
     if train.residual_names != validation.residual_names:
         raise ValueError("train and validation sets have different residual names")
     periods = [float(arrays.time[1] - arrays.time[0]) for arrays in (train, validation)]
@@ -248,10 +286,29 @@ def train_classifier(
     loss_function = nn.CrossEntropyLoss(weight=_class_weights(train.labels, n_classes))
     x_val = torch.as_tensor(validation.residuals, dtype=torch.float32)
     y_val = torch.as_tensor(validation.labels, dtype=torch.long)
-    writer = SummaryWriter(str(log_dir)) if log_dir is not None else None
     best_loss, best_state, stale, history = math.inf, None, 0, []
+    fingerprint = training_fingerprint(train, validation, config) if state_path else ""
+    first_epoch = 0
+    saved = _read_state(state_path, fingerprint)
+    if saved is not None:
+        model.load_state_dict(saved["model"])
+        optimiser.load_state_dict(saved["optimiser"])
+        if scheduler is not None:
+            scheduler.load_state_dict(saved["scheduler"])
+        best_loss, best_state, stale = saved["best_loss"], saved["best_state"], saved["stale"]
+        history = saved["history"]
+        generator.bit_generator.state = saved["numpy_generator"]
+        torch.set_rng_state(saved["torch_generator"])
+        first_epoch = saved["epoch"] + 1 if stale < config.patience else config.epochs
+    to_run = range(first_epoch, config.epochs)
+    writer = SummaryWriter(str(log_dir)) if log_dir is not None and to_run else None
     epochs = tqdm(
-        range(config.epochs), desc=f"train {config.model}", unit="epoch", disable=not progress
+        to_run,
+        desc=f"train {config.model}",
+        unit="epoch",
+        initial=first_epoch,
+        total=config.epochs,
+        disable=not progress,
     )
     for epoch in epochs:
         episodes = _epoch_set(train, epoch, progress) if config.fresh_episodes else train
@@ -294,8 +351,24 @@ def train_classifier(
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         else:
             stale += 1
-            if stale >= config.patience:
-                break
+        if state_path is not None:
+            state = {
+                "fingerprint": fingerprint,
+                "epoch": epoch,
+                "model": model.state_dict(),
+                "optimiser": optimiser.state_dict(),
+                "scheduler": {} if scheduler is None else scheduler.state_dict(),
+                "best_loss": best_loss,
+                "best_state": best_state,
+                "stale": stale,
+                "history": history,
+                "numpy_generator": generator.bit_generator.state,
+                "torch_generator": torch.get_rng_state(),
+            }
+            with atomic_path(state_path) as temporary, open(temporary, "wb") as file:
+                torch.save(state, file)
+        if stale >= config.patience:
+            break
     if writer is not None:
         writer.close()
     model.load_state_dict(best_state)
