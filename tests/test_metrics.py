@@ -14,6 +14,7 @@ from training.metrics import (
     EpisodeRecord,
     evaluate,
     poisson_rate_interval,
+    score_episode,
     tradeoff_curve,
     wilson_interval,
 )
@@ -93,6 +94,16 @@ def test_confusion_matrix(metrics) -> None:
     assert matrix.sum() == 6
 
 
+def test_a_false_alarm_that_named_the_fault_is_isolated_without_a_delay() -> None:
+    """gyro_z at 5 s, decided from 3 s on: a false alarm, isolated by its final diagnosis, and
+    neither delay is zero: both are undefined."""
+    score = score_episode(_record([N, N, N, GZ, GZ, GZ, GZ, GZ, GZ, GZ], (GZ,), 5.0))
+    assert score.false_alarm and score.isolated
+    assert score.detection_delay_s is None and score.isolation_delay_s is None
+    switched = score_episode(_record([N, N, N, AX, AX, GZ, GZ, GZ, GZ, GZ], (GZ,), 5.0))
+    assert switched.isolated and switched.isolation_delay_s == 0.0  # decided at the onset
+
+
 def test_metrics_are_json_numbers_in_range(metrics) -> None:
     json.dumps(metrics, allow_nan=False)
     for key in (
@@ -151,7 +162,7 @@ def test_tradeoff_curve_equals_evaluate_on_the_latched_decisions() -> None:
         records.append(EpisodeRecord(time, np.array([N] * len(time)), truth, onset))
         score = np.cumsum(rng.normal(0.0, 0.1, len(time))).astype(np.float32)
         score[rng.random(len(time)) < 0.05] = np.nan
-        score[k % 7] = np.float32(0.1)  # a tie with a threshold: equal does not exceed
+        score[k % 7] = np.float32(0.1)  # a tie with a threshold: equal reaches it
         scores.append(score)
     thresholds = [-np.inf, -0.5, 0.0, float(np.float32(0.1)), 0.37, 1.0, np.inf]
     curve = tradeoff_curve(scores, records, thresholds)
@@ -159,7 +170,7 @@ def test_tradeoff_curve_equals_evaluate_on_the_latched_decisions() -> None:
         latched = [
             EpisodeRecord(
                 r.time,
-                np.where(np.logical_or.accumulate(s.astype(np.float64) > threshold), U, N),
+                np.where(np.logical_or.accumulate(s.astype(np.float64) >= threshold), U, N),
                 r.true_classes,
                 r.onset,
             )

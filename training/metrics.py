@@ -13,7 +13,10 @@ same way: for each episode an :class:`EpisodeRecord` holds the time grid, the pe
   alarm, not a zero delay); ``n_delay_undefined`` counts the others.
 * **isolation**: the diagnosed set (the decision's class, or ``diagnosed_sets`` where given) must
   equal the true set and stay equal to the end; the isolation time is the start of that final
-  stretch.  ``isolation_accuracy`` is the fraction of faulty episodes isolated that way;
+  stretch.  Its delay, like the detection's, is undefined where that set was already held
+  before the onset (a false alarm that named the fault is no zero delay); the episode still
+  counts as isolated, by its final diagnosis.  ``isolation_accuracy`` is the fraction of
+  faulty episodes isolated that way;
   ``classification_accuracy`` also counts fault-free episodes that end at ``no_fault``.
 * **classification error**: the Hamming distance between the final diagnosed and true sets.
 
@@ -177,7 +180,13 @@ def score_episode(record: EpisodeRecord) -> EpisodeScore:
         if isolated:
             wrong = np.flatnonzero(~right)
             start = wrong[-1] + 1 if wrong.size else 0
-            isolation_delay = max(0.0, float(time[start] - record.onset))
+            held_before_onset = (
+                start == first_after > 0
+                and alarm[first_after - 1]
+                and bool(np.array_equal(sets[first_after - 1], truth))
+            )
+            if not held_before_onset:
+                isolation_delay = max(0.0, float(time[start] - record.onset))
     return EpisodeScore(
         false_alarm=bool(np.any(false_alarms)),
         false_alarm_events=int(np.sum(rising & false_alarms)),
@@ -259,12 +268,13 @@ def tradeoff_curve(
 
     ``scores[k]`` ``(T,)`` is episode ``k``'s detection score (the analytic baseline's
     ``detection_score``, a classifier's ``1 - p(no_fault)``); at threshold ``h`` the episode's
-    decisions are "alarm" where the score exceeds ``h`` from then on (latched; compared in
-    float64, and a NaN score never exceeds).  Only detection is swept; ``records`` give the
+    decisions are "alarm" where the score reaches ``h`` (``>=``, the rule of the benchmark's own
+    decisions, :func:`training.operating_point.decisions`) and from then on (latched; compared
+    in float64, and a NaN score never reaches).  Only detection is swept; ``records`` give the
     time grids and the truth.
 
     The figures are :func:`evaluate`'s on those latched decisions, in closed form: a latched
-    alarm is fixed by its first step, the first where the running maximum of the score exceeds
+    alarm is fixed by its first step, the first where the running maximum of the score reaches
     ``h`` (one ``searchsorted`` per episode for all thresholds), so the sweep costs no
     per-threshold scoring of every episode.  Before the onset it is one false alarm; at or after
     it, a detection after ``time[first] - onset``.
@@ -289,7 +299,10 @@ def tradeoff_curve(
         if score.shape != record.time.shape:
             raise ValueError(f"tradeoff_curve: scores[{k}] must be (T,) like its record's time")
         peak = np.maximum.accumulate(np.where(np.isnan(score), -np.inf, score))
-        first[k] = np.searchsorted(peak, levels, side="right")
+        numbers = ~np.isnan(score)
+        first_number = int(np.argmax(numbers)) if numbers.any() else len(score)
+        # The first peak >= h, never at a NaN (a -inf threshold is reached at the first number).
+        first[k] = np.maximum(np.searchsorted(peak, levels, side="left"), first_number)
         quiet_steps[k] = int(np.sum(record.fault_free_mask()))
         lengths[k] = len(record.time)
     fault_free_hours = sum(record.fault_free_s() for record in records) / 3600.0
