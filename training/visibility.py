@@ -12,7 +12,7 @@ fault's **visibility** is the largest response over spread of all residuals; it 
 (the robust-residuals issue's) on the datasets' samples.
 
 Why the benchmark reports it: a buried fault is one no isolator can be expected to name (in
-the quick split none of the built-in methods isolates a quarter of them), so the share of
+the quick split the built-in methods isolate 3-24 of its 87, at most 0.28), so the share of
 buried faults bounds every method's accuracy, and the accuracy on visible faults is what a
 method makes of what the residuals show.  Buried faults come from the physics, not from a
 method: ramps of the motion-capture position (2-15 mm over 2-10 s, a drift of 0.2-7.5 mm/s,
