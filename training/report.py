@@ -14,6 +14,7 @@ from classifiers.signatures import isolability_classes, structural_signature
 from rover_fdir_env.fault_classes import NO_FAULT
 from rover_fdir_env.plots import new_figure, save_figure
 from rover_fdir_env.plumbing import write_text
+from rover_fdir_env.residuals import residual_unit
 from rover_fdir_env.scenarios import FAULT_SCALES
 from rover_fdir_env.structure import load_equivalent_classes
 from training.metrics import wilson_interval
@@ -50,11 +51,21 @@ def _with_interval(metrics: dict, key: str) -> str:
     return f"{_fmt(metrics[key])} [{interval[0]:.2f}, {interval[1]:.2f}]"
 
 
+CONFUSION_COLUMNS = 3
+"""Confusion matrices per row of the figure: readable at the report's page width."""
+
+
 def confusion_figure(results: dict) -> Figure:
-    """One confusion matrix per method with the episode count in every non-empty cell."""
+    """One confusion matrix per method with the episode count in every non-empty cell, three to
+    a row."""
     methods = list(results["methods"])
-    figure = new_figure(8.5 * len(methods), 10.0)
-    for axis, method in zip(np.atleast_1d(figure.subplots(1, len(methods))), methods, strict=True):
+    columns = min(CONFUSION_COLUMNS, len(methods))
+    rows = -(-len(methods) // columns)
+    figure = new_figure(8.5 * columns, 10.0 * rows)
+    axes = np.atleast_1d(figure.subplots(rows, columns)).ravel()
+    for axis in axes[len(methods) :]:
+        axis.set_visible(False)
+    for axis, method in zip(axes, methods, strict=False):
         metrics = results["methods"][method]
         counts = np.array(metrics["confusion_matrix"], dtype=int)
         labels = [label.split(".")[-1] for label in metrics["confusion_labels"]]
@@ -146,8 +157,11 @@ def accuracy_by_ratio_figure(results: dict) -> Figure:
                     color=bars.lines[0].get_color(),
                 )
     axis.set_xscale("log")
-    axis.set_xlabel("fault-to-noise ratio (additive faults)")
+    axis.set_xlabel(
+        "fault-to-noise ratio (additive faults; each point at its bin's geometric centre)"
+    )
     axis.set_ylabel("isolation accuracy (95 % Wilson interval)")
+    axis.set_title("Isolation accuracy by fault size over the channel's noise")
     axis.set_ylim(-0.02, 1.02)
     axis.grid(alpha=0.3, which="both")
     axis.legend(loc="lower right")
@@ -155,18 +169,18 @@ def accuracy_by_ratio_figure(results: dict) -> Figure:
 
 
 def example_figure(tests: dict, methods: dict) -> Figure:
-    """The largest additive fault of the first test condition: the residuals that respond most
-    to it, and each method's score, threshold and decision."""
+    """The largest step fault (in units of its channel's ``FAULT_SCALES``) of the first test
+    condition: the residuals that respond most to it, and each method's score, threshold and
+    decision."""
     condition = next(iter(tests))
     arrays = tests[condition]
     faulty = [k for k, e in enumerate(arrays.episodes) if e["fault_class"] != NO_FAULT]
-    sizes = [
+    steps = [k for k in faulty if arrays.episodes[k]["profile"] == "step"]
+    sizes = [  # a ramp's full size comes only at its end, and a slow one is buried (visibility)
         abs(arrays.episodes[k]["magnitude"]) / FAULT_SCALES[arrays.episodes[k]["fault_mode"]]
-        if arrays.episodes[k]["profile"] not in ("gain", "stuck")
-        else 0.0
-        for k in faulty
+        for k in steps
     ]
-    episode = faulty[int(np.argmax(sizes))] if faulty else 0  # the clearest additive fault
+    episode = steps[int(np.argmax(sizes))] if steps else (faulty[0] if faulty else 0)
     record = arrays.episodes[episode]
     figure = new_figure(9, 2.6 * (1 + len(methods)))
     axes = figure.subplots(1 + len(methods), 1, sharex=True)
@@ -227,10 +241,24 @@ def _sample_size_line(results: dict) -> str:
     """How coarse the per-condition figures are."""
     faulty = [next(iter(c.values()))["n_faulty"] for c in results["conditions"].values()]
     episodes = [next(iter(c.values()))["n_episodes"] for c in results["conditions"].values()]
+    hours = [
+        round(next(iter(c.values()))["fault_free_hours"], 2) for c in results["conditions"].values()
+    ]
+    low, high = f"{min(hours):.2f}", f"{max(hours):.2f}"
+    hours_text = low if low == high else f"{low}-{high}"
     return (
-        f"Each condition holds {_span(episodes)} episodes, {_span(faulty)} of them faulty; "
-        "brackets are 95 % Wilson intervals: read overlapping ones as ties."
+        f"Each condition holds {_span(episodes)} episodes, {_span(faulty)} of them faulty, and "
+        f"{hours_text} h of fault-free driving; brackets are 95 % intervals "
+        "(Wilson; exact Poisson for alarms per hour): read overlapping ones as ties."
     )
+
+
+def _delay_cell(metrics: dict) -> str:
+    """Median and 95th percentile of the detection delay and how many episodes have one (the
+    detected faulty episodes whose diagnoser was quiet at the onset)."""
+    n = metrics["n_faulty"] - metrics["n_missed_detections"] - metrics["n_delay_undefined"]
+    median, p95 = metrics["median_detection_delay_s"], metrics["p95_detection_delay_s"]
+    return f"{_fmt(median)}; {_fmt(p95)} (n={n})"
 
 
 def _span(counts: list[int]) -> str:
@@ -274,19 +302,31 @@ def _trip_lines(results: dict) -> list[str]:
     rows = results["methods"].get("analytic", {}).get("trip_levels")
     if not rows:
         return []
+    threshold = results["operating_point"]["methods"]["analytic"]["threshold"]
     lines = [
         "## Analytic trip levels against the faults they must catch",
         "",
-        "| residual | trip level | smallest fault of its column | ratio |",
-        "|---|---|---|---|",
+        "Each residual's trip level is the sustained step of its deviation (in the residual's "
+        "unit) that trips it within the test's window at score 1; the operating threshold on "
+        f"that score is {threshold:.3g}, which scales it.  Ratio = trip level / the smallest "
+        "training step fault of its column: below 1 the residual trips on that fault.",
+        "",
+        "| residual | unit | trip level | smallest fault of its column | ratio |",
+        "|---|---|---|---|---|",
     ]
     for row in rows:
         smallest = row.get("smallest_fault")
         ratio = None if not smallest else row["trip_level"] / smallest
         lines.append(
-            f"| {row['name']} | {_fmt(row['trip_level'])} | {_fmt(smallest)} | {_fmt(ratio)} |"
+            f"| {row['name']} | {residual_unit(row['name'])} | {_significant(row['trip_level'])} "
+            f"| {_significant(smallest)} | {_significant(ratio)} |"
         )
     return ["", *lines]
+
+
+def _significant(value: float | None) -> str:
+    """Three significant digits (a trip level may be 2e-9 beside one of 0.5)."""
+    return "–" if value is None or not math.isfinite(value) else f"{value:.3g}"
 
 
 def _visibility_lines(results: dict) -> list[str]:
@@ -425,6 +465,11 @@ def write_report(out: Path, results: dict, tests: dict, methods: dict) -> Path:
             + " |"
         )
     lines.append(
+        "| detection delay [s]: median; p95 (n episodes with a delay) | "
+        + " | ".join(_delay_cell(results["methods"][m]) for m in names)
+        + " |"
+    )
+    lines.append(
         "| isolation_accuracy, visible faults | "
         + " | ".join(
             f"{_with_interval(results['methods'][m], 'visible_isolation_accuracy')} "
@@ -445,6 +490,14 @@ def write_report(out: Path, results: dict, tests: dict, methods: dict) -> Path:
         )
         + " |"
     )
+    lines += [
+        "",
+        "`false_alarm_rate` is the share of *all* test episodes with an alarm while no fault "
+        "acts (a faulty episode before its onset counts); `false_alarms_per_hour` counts alarm "
+        "onsets per hour of that fault-free driving; the delays are from the onset, over the "
+        "episodes detected (or isolated) whose diagnoser was quiet at the onset "
+        "(`training/metrics.py`).",
+    ]
     lines += ["", "## Faults the residuals show", "", *_visibility_lines(results)]
     lines += ["", "## False alarms", "", *_false_alarm_lines(results)]
     lines += ["", "## Who wins where", "", *_winner_lines(results)]
@@ -460,7 +513,7 @@ def write_report(out: Path, results: dict, tests: dict, methods: dict) -> Path:
     for condition, by_method in results["conditions"].items():
         cells = [
             f"{_with_interval(by_method[m], 'isolation_accuracy')} / "
-            f"{_fmt(by_method[m]['false_alarms_per_hour'])}"
+            f"{_with_interval(by_method[m], 'false_alarms_per_hour')}"
             for m in names
         ]
         lines.append(f"| {condition} | " + " | ".join(cells) + " |")
