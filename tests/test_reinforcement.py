@@ -413,3 +413,9 @@ def test_the_same_seed_writes_the_same_policy_bytes(ppo, tmp_path):
     again = train_policy(SAMPLER, TINY, tmp_path / "again", progress=False)
     for name in ("policy.pt", "policy.json"):
         assert (again.checkpoint / name).read_bytes() == (policy.checkpoint / name).read_bytes()
+
+
+@pytest.mark.parametrize("device", ["gpu", "cuda:x", "cuda:", 0])
+def test_a_device_torch_cannot_name_is_refused(device):
+    with pytest.raises(ValueError, match="RLConfig.device must be cpu, cuda, cuda:N or auto"):
+        RLConfig(device=device)

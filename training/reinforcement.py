@@ -39,6 +39,7 @@ import json
 import math
 import os
 import pickle
+import re
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -154,7 +155,7 @@ class RLConfig:
         if self.gamma is not None and not 0.0 <= self.gamma <= 1.0:
             raise ValueError(f"RLConfig.gamma must be in [0, 1] or None, got {self.gamma!r}")
         if not isinstance(self.device, str) or not (
-            self.device in ("cpu", "cuda", "auto") or self.device.startswith("cuda:")
+            self.device in ("cpu", "cuda", "auto") or re.fullmatch(r"cuda:\d+", self.device)
         ):
             raise ValueError(
                 f"RLConfig.device must be cpu, cuda, cuda:N or auto, got {self.device!r}"
