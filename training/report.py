@@ -90,14 +90,18 @@ def confusion_figure(results: dict) -> Figure:
 
 
 def tradeoff_figure(results: dict) -> Figure:
-    """Mean detection delay against false alarms per hour, thresholds swept on the test set."""
+    """Mean detection delay against false alarms per hour, thresholds swept on the test set; the
+    legend gives each method's missed share at its operating point (a delay averages only the
+    detected faults, so a low-alarm point that misses many looks quicker than it is)."""
     figure = new_figure(7.5, 5)
     axis = figure.subplots()
     for method, curve in results["tradeoff_curves"].items():
         rate = np.array([np.nan if v is None else v for v in curve["false_alarms_per_hour"]])
         delay = np.array([np.nan if v is None else v for v in curve["mean_detection_delay_s"]])
-        (line,) = axis.plot(np.maximum(rate, 0.01), delay, ".-", label=method)
         point = results["methods"][method]
+        missed = point["missed_detection_rate"]
+        label = method if missed is None else f"{method} (o: {missed:.0%} missed)"
+        (line,) = axis.plot(np.maximum(rate, 0.01), delay, ".-", label=label)
         if None not in (point["mean_detection_delay_s"], point["false_alarms_per_hour"]):
             axis.plot(
                 max(point["false_alarms_per_hour"], 0.01),
