@@ -71,6 +71,23 @@ SUITES: dict[str, SuiteFor] = {
 DEFAULT_SUITES = ("old", "no fit", "new")
 """What a plain run measures; ``no open-loop yaw rate`` (the default without the two ``gyro_z``
 residuals its 3x criterion fails on, see :class:`SuiteConfig`) on request."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SuiteMeasurement:
+    """What one run measures of one suite: per residual its names, nominal spreads under noise
+    only and the training conditions and worst excursion; the fit's change-test stops of the
+    fault-free runs; and the faults' outcomes under noise only and the training conditions."""
+
+    names: tuple[str, ...]
+    spread_quiet: np.ndarray
+    spread_full: np.ndarray
+    excursion: np.ndarray
+    changes: list
+    quiet_outcomes: list
+    outcomes: list
+
+
 NEW_ESTIMATORS = ("redundant",)
 """Estimators the old suite did not have: its figures leave their residuals out."""
 
@@ -215,21 +232,21 @@ def main() -> None:
         quiet_outcomes = run_faults(
             args.faulty, args.batch, suite, spread_quiet, "faults, noise only", NOISE_ONLY
         )
-        results[suite_name] = (
-            names,
-            spread_quiet,
-            spread_full,
-            excursion,
-            changes,
-            quiet_outcomes,
-            outcomes,
+        results[suite_name] = SuiteMeasurement(
+            names, spread_quiet, spread_full, excursion, changes, quiet_outcomes, outcomes
         )
 
     print(
         f"# Residual robustness: {args.nominal} fault-free runs per condition, "
         f"{args.faulty} faults, training conditions {TRAINING}\n"
     )
-    for suite_name, (names, quiet, full, excursion, *_) in results.items():
+    for suite_name, measured in results.items():
+        names, quiet, full, excursion = (
+            measured.names,
+            measured.spread_quiet,
+            measured.spread_full,
+            measured.excursion,
+        )
         silent = full <= SILENT_SPREAD
         ratio = np.where(silent, np.nan, full / np.maximum(quiet, SILENT_SPREAD))
         print(f"## {suite_name} suite: {len(names)} residuals")
@@ -249,7 +266,8 @@ def main() -> None:
         )
     fitted = {name: SUITES[name](Scenario()) for name in results}
     fitted = {name: config for name, config in fitted.items() if config.fit_nominal}
-    for suite_name, (*_, changes, _, _) in results.items():
+    for suite_name, measured in results.items():
+        changes = measured.changes
         stopped = [change for change in changes if change is not None]
         if suite_name in fitted and stopped:
             print(
@@ -261,9 +279,10 @@ def main() -> None:
             for residual, count in fired_by.most_common(10):
                 print(f"  {residual:55s} {count}")
             print()
-    for suite_name, (*_, outcomes) in results.items():
+    for suite_name, measured in results.items():
         if suite_name not in fitted:
             continue
+        outcomes = measured.outcomes
         counts = collections.Counter(stopped for *_, stopped, _ in outcomes)
         print(
             f"## {suite_name} suite: where the nominal fit of the {len(outcomes)} faulty runs "
@@ -284,12 +303,12 @@ def main() -> None:
             for key, (value, count) in table.items():
                 print(f"  {key:28s} {value:.2f} of {count}")
         print()
-    for suite_name, (*_, quiet_outcomes, outcomes) in results.items():
-        share, by_class, by_profile = buried_table(outcomes)
-        quiet_share, quiet_class, quiet_profile = buried_table(quiet_outcomes)
+    for suite_name, measured in results.items():
+        share, by_class, by_profile = buried_table(measured.outcomes)
+        quiet_share, quiet_class, quiet_profile = buried_table(measured.quiet_outcomes)
         print(
-            f"## {suite_name} suite: buried {share:.3f} of {len(outcomes)} faults; the same "
-            f"faults under noise only (exact parameters, no loads, against the noise-only "
+            f"## {suite_name} suite: buried {share:.3f} of {len(measured.outcomes)} faults; the "
+            f"same faults under noise only (exact parameters, no loads, against the noise-only "
             f"spreads), this suite's floor without mismatch or loads: {quiet_share:.3f}"
         )
         for title, table, quiet in (
@@ -301,7 +320,7 @@ def main() -> None:
                 print(f"  {key:28s} {value:.2f} of {count}  (noise only {quiet[key][0]:.2f})")
         print()
     if {"old", "new"} <= results.keys():
-        old, new = (buried_table(results[k][-1])[0] for k in ("old", "new"))
+        old, new = (buried_table(results[k].outcomes)[0] for k in ("old", "new"))
         print(f"buried share: old {old:.3f}, new {new:.3f} (ratio {new / max(old, 1e-9):.2f})")
 
 
