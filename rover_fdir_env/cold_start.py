@@ -1,15 +1,16 @@
 """A cold start's compilation on two cores: the suite's and the rover's kernels side by side.
 
 With an empty cache the first closed-loop step compiles everything: the residual suite's
-kernels (about 15.5 s on a 2-core AMD EPYC, 5 s of it Genisa's Newton step), the rover's
-(about 7 s) and the shell that runs one env's rover and then its suite
-(:func:`~rover_fdir_env.simulation.advance_diagnosed`, about 2.5 s once both are cached).  numba
+kernels (about 15.5 s on a 2-core AMD EPYC, 5 s of it Genisa's Newton step) and the rover's
+(about 7 s), each half under the shell that runs it over a block of envs
+(:func:`~rover_fdir_env.residuals.advance_suite`, :func:`~rover_fdir_env.rover.advance_rovers`;
+:func:`~rover_fdir_env.simulation.advance_diagnosed` calls the two from Python).  numba
 compiles on one core, so in one process they take their sum.  :func:`compile_closed_loop`
 instead starts two Python processes that compile into the shared on-disk cache: one the
-suite's kernels, the other Genisa's step and then the rover's.  The suite's helper reaches
+suite's shell, the other Genisa's step and then the rover's shell.  The suite's helper reaches
 Genisa after the forward model, redundancy and identification kernels, by which time the other
 helper has cached it (if not, it compiles it too: slower, never different).  That splits the
-work about evenly, and the shell then loads both halves from the cache.
+work about evenly, and this process then loads both shells from the cache.
 
 Both halves in helper processes, rather than one here: measured, the suite compiled here beside
 a helper took 26-27 s when called from ``simulate()`` (16 s from ``simulate_batch``, for reasons
@@ -20,7 +21,7 @@ Both helpers compile the few kernels the two halves share (the RK4 step, Genisa'
 numba's cache index is written without a lock, which is harmless while both write the same
 entries (they do: one signature per kernel).
 
-A warm cache, or a shell already compiled in this process, skips all of it; so does
+A warm cache, or shells already compiled in this process, skips all of it; so does
 ``ROVER_FDIR_PARALLEL_COMPILE=0`` (one process, as before).  If a helper fails, or has not
 finished after ``HELPER_TIMEOUT_S``, this process compiles what it left, so the results are
 the same either way.  Each cold process starts its own helpers: processes forked from a warm
@@ -37,12 +38,13 @@ import threading
 import numba
 import numpy as np
 
-from .invsim import IMU_MODULE, genisa_step
+from .invsim import IMU_MODULE, N_GENISA_WORK_ROWS, NewtonSettings, genisa_step_row
 from .model import N_OUTPUTS, N_STATES
 from .parameters import RoverParameters
 from .residuals import ResidualSuite, SuiteConfig
 from .rover import RoverBatch
 from .scenarios import Scenario
+from .timing import KERNEL_STEP
 
 STEPS = 3
 """Steps each warm-up runs: enough to compile, too few to cost anything."""
@@ -62,10 +64,28 @@ os.register_at_fork(after_in_child=_new_lock_in_child)
 
 
 def compile_rover_kernels() -> None:
-    """Compile Genisa's Newton step (one InvSim step through :func:`genisa_step`, which calls
-    it with the suite's argument types), then the rover's kernels (one rover a few steps)."""
-    parameters = RoverParameters().to_vector()
-    genisa_step(np.zeros((1, N_STATES)), np.zeros((1, 2)), np.zeros((1, 2)), IMU_MODULE, parameters)
+    """Compile Genisa's Newton step (one InvSim step), then the rover's kernels (one rover a
+    few steps).
+
+    Genisa's per-env step is called directly, with the argument types the suite passes
+    (C-contiguous float arrays and a float step), not through the batch function
+    :func:`~rover_fdir_env.invsim.genisa_step`: numba generates the machine code of everything
+    a compiled function calls again for it, so compiling that function's shell would cost about
+    a second here that no simulation uses.
+    """
+    genisa_step_row(
+        np.zeros(N_STATES),
+        np.zeros(2),
+        np.zeros(2),
+        IMU_MODULE.to_vector(),
+        RoverParameters().to_vector(),
+        NewtonSettings().to_vector(),
+        KERNEL_STEP,
+        np.zeros((N_GENISA_WORK_ROWS, N_STATES)),
+        np.full((2, 2), np.nan),
+        np.zeros(N_STATES),
+        np.zeros(2),
+    )
     RoverBatch([Scenario()]).advance(STEPS)
 
 
@@ -85,16 +105,18 @@ def is_cold(shell: object) -> bool:
     return bool(index) and not getattr(shell, "signatures", True) and not os.path.exists(index)
 
 
-def compile_closed_loop(shell: object) -> None:
-    """Once per process: on a cold start, compile the suite's and the rover's kernels in two
-    helper processes, so that ``shell``'s own compilation finds both cached (module
-    docstring)."""
+def compile_closed_loop(*shells: object) -> None:
+    """Once per process: when any of ``shells`` (the numba dispatchers the caller will run) is
+    cold, compile the suite's and the rover's kernels in two helper processes, so that this
+    process finds them cached (module docstring)."""
     global _checked
     with _lock:
         if _checked:
             return
         _checked = True
-        if os.environ.get("ROVER_FDIR_PARALLEL_COMPILE", "1") == "0" or not is_cold(shell):
+        if os.environ.get("ROVER_FDIR_PARALLEL_COMPILE", "1") == "0" or not any(
+            map(is_cold, shells)
+        ):
             return
         environment = {
             **os.environ,

@@ -501,9 +501,10 @@ def advance_suite_env(
 
     ``workspace`` ``(SUITE_WORK_ROWS, 20)`` and ``values`` ``(records, 42)`` are scratch
     (:func:`advance_suite` gives one of each to every env of a block).  ``inputs`` and
-    ``outputs`` may hold a single env, read as this env's (the rover's scratch, see
-    :func:`~rover_fdir_env.simulation.advance_diagnosed`); ``diagnostics_out`` may hold the last
-    step only (step ``k`` goes to row ``k`` modulo its length).  ``estimates_out`` is
+    ``outputs`` may hold fewer envs than the batch, row ``env`` modulo their length read as
+    this env's (the rovers' scratch, see :func:`~rover_fdir_env.simulation.advance_diagnosed`);
+    ``diagnostics_out`` may hold the last step only (step ``k`` goes to row ``k`` modulo its
+    length).  ``estimates_out`` is
     ``(N, K, records, 42)`` to record every estimator's variables, the filtered measurements and
     the noise levels (:attr:`SuiteConfig.record_names`), or ``(N, 0, ...)`` not to.
     ``identification_steps`` is the number of steps from the episode's start that identify the
@@ -991,10 +992,9 @@ class ResidualSuite:
     ) -> tuple[SuiteOutput, tuple]:
         """The output arrays, and the arrays :func:`advance_suite_env` takes after its scratch
         (:meth:`advance` checks and assembles them here).  ``signals_through_scratch``:
-        ``inputs`` and ``outputs`` hold no env (zero rows), because the kernel that calls the
-        suite hands each env's from its rover through scratch
-        (:func:`~rover_fdir_env.simulation.advance_diagnosed`; any other kernel would read
-        past their zero rows)."""
+        ``inputs`` and ``outputs`` hold no env (zero rows), because the caller hands each env's
+        from its rover through scratch (:func:`~rover_fdir_env.simulation.advance_diagnosed`;
+        any other caller would read past their zero rows)."""
         if not self._is_reset:
             raise RuntimeError("call ResidualSuite.reset() before stepping it")
         inputs = np.ascontiguousarray(inputs, dtype=np.float64)

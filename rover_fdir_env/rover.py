@@ -173,8 +173,9 @@ def advance_rover_env(
     ``(N, 0, 0)`` for exact sensors.  ``rates_out`` and ``true_states_out``
     may hold fewer rows than steps: step ``k`` goes to row ``k`` modulo their length, so one row
     keeps the last step's (:meth:`RoverBatch.measurement_buffers`).  ``inputs_out`` and
-    ``outputs_out`` may hold a single env: then this env's go to that row (the scratch through
-    which :func:`~rover_fdir_env.simulation.advance_diagnosed` hands them to the suite).
+    ``outputs_out`` may hold fewer envs than the batch: then this env's go to row ``env``
+    modulo their length (the scratch through which
+    :func:`~rover_fdir_env.simulation.advance_diagnosed` hands a block's to its suites).
     ``step_index``, ``states``, ``measured_outputs``, ``controller_states`` and ``held`` are
     updated in place so the next call carries on.
     """

@@ -13,7 +13,7 @@ from .disturbances import Disturbance
 from .faults import Fault
 from .guidance import DEFAULT_PATH
 from .invsim import DIAGNOSTIC_NAMES
-from .jit import allocating_kernel, for_each_env
+from .jit import for_each_env
 from .model import N_OUTPUTS, N_STATES
 from .noise import SensorNoise
 from .nominal_fit import FitChange
@@ -23,10 +23,9 @@ from .residuals import (
     ResidualSuite,
     SuiteConfig,
     SuiteOutput,
-    advance_suite_env,
-    suite_scratch,
+    advance_suite,
 )
-from .rover import Measurements, RoverBatch, advance_rover_env, rover_scratch
+from .rover import Measurements, RoverBatch, advance_rover_env, advance_rovers
 from .scenarios import Scenario
 from .timing import KERNEL_STEP, steps_in
 
@@ -98,36 +97,47 @@ class Run:
 
 
 N_ROVER_ARGUMENTS = len(inspect.signature(advance_rover_env.py_func).parameters) - 2
-"""How many of :func:`advance_diagnosed`'s arrays are the rovers' (all but ``env`` and the
-workspace of :func:`~rover_fdir_env.rover.advance_rover_env`)."""
+"""How many of :func:`advance_diagnosed`'s arrays are the rovers' (those
+:func:`~rover_fdir_env.rover.advance_rover_env` takes after ``env`` and its workspace)."""
+
+BLOCK_ENVS = 64
+"""Envs whose rovers step before their suites do, in :func:`advance_diagnosed`: their measured
+signals of a 0.1 s call (1.4 kB an env) stay in the core's cache between the two."""
 
 
-@allocating_kernel
-def advance_diagnosed(first_env, stop_env, n_records, *arrays):
-    """Each env's rover and then its suite, envs ``first_env..stop_env`` one after another.
+def advance_diagnosed(first_env: int, stop_env: int, n_records: int, *arrays) -> None:
+    """Envs ``first_env..stop_env`` (one thread's), :data:`BLOCK_ENVS` at a time: the block's
+    rovers (:func:`~rover_fdir_env.rover.advance_rovers`), then their suites
+    (:func:`~rover_fdir_env.residuals.advance_suite`).
 
-    One env's measurements go from the rover to its suite while they are still in the core's
-    cache; stepping every rover first and every suite after would write and read back the whole
-    batch's (about 4 MB for 1024 envs a decision period).  ``arrays`` are
-    ``RoverBatch.kernel_arguments`` then ``ResidualSuite.kernel_arguments``, whose inputs and
-    outputs are the same arrays: the rover writes, and its suite reads, the suite's.  Where they
-    hold no env (``signals_through_scratch``), one env's go through this block's scratch
-    instead, which the next env overwrites (1.4 kB per env of a 0.1 s call kept out of the
-    batch's memory).
+    ``arrays`` are ``RoverBatch.kernel_arguments`` then ``ResidualSuite.kernel_arguments``,
+    whose inputs and outputs are the same arrays: the rovers write, and their suites read, the
+    suite's.  Where they hold no env (``signals_through_scratch``), a block's go through a
+    scratch of :data:`BLOCK_ENVS` rows instead (both kernels read env ``e``'s from row
+    ``e % rows``), which the next block overwrites: 1.4 kB per env of a 0.1 s call kept out of
+    the batch's memory.
+
+    Two compiled shells called from here, not one kernel that runs each env's rover and then
+    its suite: numba generates the machine code of everything a kernel calls again for it, so
+    such a kernel was the last 3.5-4.5 s of every cold start, compiled after both halves (the
+    halves' shells compile side by side in :mod:`~rover_fdir_env.cold_start`'s helpers).
+    Measured against it (2026-12-24, same process, interleaved): within the machine's 5 %
+    noise either way on 1 and 2 threads, for 1024 envs a 0.1 s call and for one 30 s episode,
+    and bit for bit the same residuals.
     """
-    rover_workspace = rover_scratch()
-    suite_workspace, values = suite_scratch(n_records)
     rover_arrays = arrays[:N_ROVER_ARGUMENTS]
     suite_arrays = arrays[N_ROVER_ARGUMENTS:]
     inputs, outputs = suite_arrays[0], suite_arrays[1]  # the rover's inputs_out, outputs_out
     if inputs.shape[0] == 0:
-        inputs = np.empty((1, inputs.shape[1], inputs.shape[2]))
-        outputs = np.empty((1, outputs.shape[1], outputs.shape[2]))
+        rows = min(BLOCK_ENVS, stop_env - first_env)
+        inputs = np.empty((rows, inputs.shape[1], inputs.shape[2]))
+        outputs = np.empty((rows, outputs.shape[1], outputs.shape[2]))
     rover_arrays = rover_arrays[:-4] + (inputs, outputs) + rover_arrays[-2:]
     suite_arrays = (inputs, outputs) + suite_arrays[2:]
-    for env in range(first_env, stop_env):
-        advance_rover_env(env, rover_workspace, *rover_arrays)
-        advance_suite_env(env, suite_workspace, values, *suite_arrays)
+    for block_start in range(first_env, stop_env, BLOCK_ENVS):
+        block_stop = min(block_start + BLOCK_ENVS, stop_env)
+        advance_rovers(block_start, block_stop, *rover_arrays)
+        advance_suite(block_start, block_stop, n_records, *suite_arrays)
 
 
 class DiagnosedRover:
@@ -139,7 +149,7 @@ class DiagnosedRover:
     """
 
     def __init__(self, scenarios: Sequence[Scenario], suite_config: SuiteConfig) -> None:
-        compile_closed_loop(advance_diagnosed)  # a cold start on two cores
+        compile_closed_loop(advance_rovers, advance_suite)  # a cold start on two cores
         scenarios = list(scenarios)
         self.rovers = RoverBatch(scenarios, dt=suite_config.dt)
         self.suite = ResidualSuite(suite_config, n_envs=len(scenarios))
@@ -378,6 +388,6 @@ def compile_kernels() -> bool:
     two cores (a fresh clone's ``make test`` on 2026-12-24: the suite 328 s after a 30 s compile,
     against 417 s without it).
     """
-    cold = is_cold(advance_diagnosed)
+    cold = is_cold(advance_rovers) or is_cold(advance_suite)
     simulate(duration=0.1)
     return cold

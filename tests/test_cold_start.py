@@ -22,18 +22,18 @@ import json, sys
 import numpy as np
 from rover_fdir_env import simulate
 from rover_fdir_env.simulation import compile_kernels
-from rover_fdir_env.residuals import advance_suite_env
-from rover_fdir_env.rover import advance_rover_env
+from rover_fdir_env.residuals import advance_suite
+from rover_fdir_env.rover import advance_rovers
 
 cold = compile_kernels()
 run = simulate(duration=2.0)
 np.save(sys.argv[1], run.residuals)
 print(json.dumps({
     "cold": cold,
-    "suite_cache_hits": sum(advance_suite_env.stats.cache_hits.values()),
-    "rover_cache_hits": sum(advance_rover_env.stats.cache_hits.values()),
-    "misses": sum(advance_suite_env.stats.cache_misses.values())
-    + sum(advance_rover_env.stats.cache_misses.values()),
+    "suite_cache_hits": sum(advance_suite.stats.cache_hits.values()),
+    "rover_cache_hits": sum(advance_rovers.stats.cache_hits.values()),
+    "misses": sum(advance_suite.stats.cache_misses.values())
+    + sum(advance_rovers.stats.cache_misses.values()),
     "warm_after": not compile_kernels(),
 }))
 """
@@ -41,7 +41,7 @@ print(json.dumps({
 
 def test_a_cold_start_loads_what_two_helpers_compiled(tmp_path) -> None:
     """``compile_kernels`` (``rover-fdir compile``) in a fresh process with an empty cache: the
-    suite's and the rover's kernels are cache hits there (the helpers wrote them; a miss would
+    suite's and the rover's shells are cache hits there (the helpers wrote them; a miss would
     mean it compiled them itself), a second call finds them compiled, and the residuals are a
     warm process's bit for bit."""
     environment = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
@@ -134,6 +134,12 @@ def test_no_helpers_without_a_cold_start(helpers, tmp_path, monkeypatch, case) -
         monkeypatch.setenv("ROVER_FDIR_PARALLEL_COMPILE", "0")
     compile_closed_loop(shell)
     assert helpers.started == []
+
+
+def test_one_cold_shell_of_two_starts_the_helpers(helpers, tmp_path) -> None:
+    (tmp_path / "warm").mkdir()
+    compile_closed_loop(_shell(tmp_path / "warm", cached=True), _shell(tmp_path))
+    assert len(helpers.started) == 2
 
 
 def test_a_hung_helper_is_stopped(helpers, tmp_path) -> None:

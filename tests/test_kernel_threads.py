@@ -24,6 +24,7 @@ from rover_fdir_env import (
     set_num_threads,
     simulate_batch,
     simulate_means,
+    simulation,
 )
 from rover_fdir_env.integrators import RK4_SCRATCH_ROWS, motor_rk4_step_row, rk4_step_row
 from rover_fdir_env.model import CURRENT, N_STATES
@@ -245,7 +246,7 @@ def test_a_rover_stepped_in_one_call_or_step_by_step_reads_alike() -> None:
 
 
 def test_public_steps_refuse_buffers_without_signals() -> None:
-    """Buffers whose inputs and outputs hold no env are for the fused kernel alone: the rover's
+    """Buffers whose inputs and outputs hold no env are for ``advance_diagnosed`` alone: the rover's
     and the suite's own steps refuse them instead of writing past them."""
     rover = DiagnosedRover(sampled(2), SuiteConfig.for_measurements(True))
     empty = rover.rovers.measurement_buffers(10, keep_signals=False)
@@ -255,12 +256,19 @@ def test_public_steps_refuse_buffers_without_signals() -> None:
         rover.suite.advance(empty.inputs, empty.outputs, empty.rates)
 
 
-@pytest.mark.parametrize(("noisy", "threads"), [(True, 1), (False, 1), (True, 2), (False, 2)])
-def test_keeping_the_last_state_only_changes_no_result(noisy: bool, threads: int) -> None:
+@pytest.mark.parametrize(
+    ("noisy", "threads", "block_envs"),
+    [(True, 1, 64), (False, 1, 64), (True, 2, 64), (False, 2, 64), (True, 1, 2), (False, 2, 2)],
+)
+def test_keeping_the_last_state_only_changes_no_result(
+    noisy: bool, threads: int, block_envs: int, monkeypatch
+) -> None:
     """``every_state=False`` (the vector env's buffers) gives the same residuals, the same last
     true state and the same last Newton diagnostics as every step's arrays, with the derivative
     filter and with exact rates, while the measured signals pass through each thread's scratch
-    (none kept)."""
+    (none kept), also where a thread's envs step in several blocks that share it
+    (``block_envs`` 2 for 3 envs)."""
+    monkeypatch.setattr(simulation, "BLOCK_ENVS", block_envs)
     scenarios = (
         sampled(3) if noisy else [dataclasses.replace(s, noise=SensorNoise()) for s in sampled(3)]
     )
