@@ -2,26 +2,28 @@
 
 With an empty cache the first closed-loop step compiles everything: the residual suite's
 kernels (about 15.5 s on a 2-core AMD EPYC, 5 s of it Genisa's Newton step) and the rover's
-(about 7 s), each half under the shell that runs it over a block of envs
+(about 7 s), each half one kernel over a block of envs
 (:func:`~rover_fdir_env.residuals.advance_suite`, :func:`~rover_fdir_env.rover.advance_rovers`;
 :func:`~rover_fdir_env.simulation.advance_diagnosed` calls the two from Python).  numba
 compiles on one core, so in one process they take their sum.  :func:`compile_closed_loop`
 instead starts two Python processes that compile into the shared on-disk cache: one the
-suite's shell, the other Genisa's step and then the rover's shell.  The suite's helper reaches
-Genisa after the forward model, redundancy and identification kernels, by which time the other
-helper has cached it (if not, it compiles it too: slower, never different).  That splits the
-work about evenly, and this process then loads both shells from the cache.
+rovers' reset and then the suite, the other Genisa's step and then the rovers' step.  The
+suite's helper reaches Genisa after the reset, the forward model, redundancy and
+identification kernels, by which time the other helper has cached it (if not, it compiles it
+too: slower, never different), and the other helper reaches the reset after Genisa, cached by
+then.  That splits the work about evenly, and this process then loads both halves from the
+cache.
 
 Both halves in helper processes, rather than one here: measured, the suite compiled here beside
 a helper took 26-27 s when called from ``simulate()`` (16 s from ``simulate_batch``, for reasons
 not found), which made the whole slower than one process; from two helpers every entry point
 takes the same time (``benchmarks/cold_start.py`` prints it against one process).
 
-Both helpers compile the few kernels the two halves share (the RK4 step, Genisa's mismatch);
-numba's cache index is written without a lock, which is harmless while both write the same
-entries (they do: one signature per kernel).
+Both helpers compile a kernel the two halves share (the RK4 step, Genisa's step) when one
+reaches it before the other has cached it; numba's cache index is written without a lock,
+which is harmless while both write the same entries (they do: one signature per kernel).
 
-A warm cache, or shells already compiled in this process, skips all of it; so does
+A warm cache, or kernels already compiled in this process, skips all of it; so does
 ``ROVER_FDIR_PARALLEL_COMPILE=0`` (one process, as before).  If a helper fails, or has not
 finished after ``HELPER_TIMEOUT_S``, this process compiles what it left, so the results are
 the same either way.  Each cold process starts its own helpers: processes forked from a warm
@@ -90,23 +92,30 @@ def compile_rover_kernels() -> None:
 
 
 def compile_suite_kernels() -> None:
-    """Compile the suite's kernels by running one suite a few steps on zero measurements."""
+    """Compile the rovers' reset (one rover built), then the suite's kernels (one suite a few
+    steps on zero measurements).
+
+    The reset first: the other helper needs it only after Genisa's step, and by then finds it
+    cached; it also brings this helper to Genisa's step in the suite about two seconds later,
+    after the other helper has cached it (module docstring).
+    """
+    RoverBatch([Scenario()])
     suite = ResidualSuite(SuiteConfig(), n_envs=1)
     suite.reset(np.zeros((1, N_STATES)), np.zeros((1, N_OUTPUTS)))
     zeros = np.zeros((1, STEPS, N_OUTPUTS))
     suite.advance(np.zeros((1, STEPS, 2)), zeros, zeros)
 
 
-def is_cold(shell: object) -> bool:
-    """Whether the numba dispatcher ``shell`` is compiled neither in this process nor in the
+def is_cold(dispatcher: object) -> bool:
+    """Whether the numba ``dispatcher`` is compiled neither in this process nor in the
     on-disk cache (False for anything else, e.g. with ``NUMBA_DISABLE_JIT``)."""
-    cache_file = getattr(getattr(shell, "_cache", None), "_cache_file", None)
+    cache_file = getattr(getattr(dispatcher, "_cache", None), "_cache_file", None)
     index = getattr(cache_file, "_index_path", None)
-    return bool(index) and not getattr(shell, "signatures", True) and not os.path.exists(index)
+    return bool(index) and not getattr(dispatcher, "signatures", True) and not os.path.exists(index)
 
 
-def compile_closed_loop(*shells: object) -> None:
-    """Once per process: when any of ``shells`` (the numba dispatchers the caller will run) is
+def compile_closed_loop(*kernels: object) -> None:
+    """Once per process: when any of ``kernels`` (the numba dispatchers the caller will run) is
     cold, compile the suite's and the rover's kernels in two helper processes, so that this
     process finds them cached (module docstring)."""
     global _checked
@@ -114,9 +123,8 @@ def compile_closed_loop(*shells: object) -> None:
         if _checked:
             return
         _checked = True
-        if os.environ.get("ROVER_FDIR_PARALLEL_COMPILE", "1") == "0" or not any(
-            map(is_cold, shells)
-        ):
+        opted_out = os.environ.get("ROVER_FDIR_PARALLEL_COMPILE", "1") == "0"
+        if opted_out or not any(map(is_cold, kernels)):
             return
         environment = {
             **os.environ,

@@ -48,7 +48,7 @@ def rk4_step_row(
     ``disturbance`` (under any voltages: the body's rates do not depend on them), so only the
     motors' are computed.  Genisa steps one state under several voltages; the rover's step
     starts where its readings' rate was computed
-    (:func:`~rover_fdir_env.rover.advance_rover_env`).  A float, not a bool: numba compiles a
+    (:func:`~rover_fdir_env.rover.advance_rovers`).  A float, not a bool: numba compiles a
     version of a kernel for each bool literal it is called with, and every caller passes it (one
     compiled version in all).
     """

@@ -9,8 +9,13 @@ guard their own singular cases):
   atomic reference-count updates, and a slice assignment (``a[:] = b``) a temporary copy, about
   a third of the suite's time under ``perf``.  Without the runtime both are compile errors, so
   none can creep back.  They release the GIL.
-* ``allocating_kernel``: the thin shells that allocate a block's scratch (or a helper's
-  outputs) and call a ``kernel`` per env.
+* ``allocating_kernel``: the few that allocate: the resets, and batch helpers that return
+  fresh arrays.  The closed loop's two kernels (the rovers', the suites') loop over their block
+  of envs themselves and take their scratch from the caller (:func:`for_each_env`'s
+  ``scratch``), with no allocating shell around them: numba generates the machine code of
+  everything a compiled function calls again for the caller, so such a shell cost every cold
+  start the code generation of its whole half again (2.3 s for the suite's, 0.7 s for the
+  rovers', 3.5-4.5 s for one around both, 2026-12-24).
 * ``inline_kernel``: inlined into its callers at numba-IR level, for the right-hand side and its
   helpers, which are as small as a call.  Each inlined copy is compiled again, so a kernel calls
   them from one place where it can (a loop over the RK4 stages, over the filter bank).
@@ -132,22 +137,30 @@ def gather_pieces(n: int) -> list[slice]:
     return [slice(start, start + GATHER_CHUNK) for start in range(0, n, GATHER_CHUNK)]
 
 
-def for_each_env(batch_kernel: Callable[..., None], n_envs: int, *arrays) -> None:
-    """``batch_kernel(first_env, stop_env, *arrays)`` over envs ``0..n_envs``, in parallel.
+def for_each_env(
+    batch_kernel: Callable[..., None],
+    n_envs: int,
+    *arrays,
+    scratch: Callable[[], tuple] = tuple,
+) -> None:
+    """``batch_kernel(first_env, stop_env, *scratch(), *arrays)`` over envs ``0..n_envs``, in
+    parallel.
 
     One contiguous block of envs per thread, at most one thread per env: a kernel call for one
-    env gains nothing from a second thread and would pay its hand-over.  Results do not depend
-    on the thread count (each env is computed by one thread, in order).
+    env gains nothing from a second thread and would pay its hand-over.  ``scratch`` makes each
+    block's work arrays (a kernel without numba's runtime cannot allocate them).  Results do not
+    depend on the thread count (each env is computed by one thread, in order).
     """
     blocks = max(1, min(_threads, n_envs))
     if blocks == 1:
-        batch_kernel(0, n_envs, *arrays)
+        batch_kernel(0, n_envs, *scratch(), *arrays)
         return
     bounds = [n_envs * b // blocks for b in range(blocks + 1)]
     pool = _thread_pool()
     futures = [
-        pool.submit(batch_kernel, bounds[b], bounds[b + 1], *arrays) for b in range(1, blocks)
+        pool.submit(batch_kernel, bounds[b], bounds[b + 1], *scratch(), *arrays)
+        for b in range(1, blocks)
     ]
-    batch_kernel(bounds[0], bounds[1], *arrays)  # the first block in this thread
+    batch_kernel(bounds[0], bounds[1], *scratch(), *arrays)  # the first block in this thread
     for future in futures:
         future.result()

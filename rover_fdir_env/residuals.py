@@ -63,7 +63,7 @@ from .invsim import (
     genisa_step_row,
     measured_quantities_row,
 )
-from .jit import allocating_kernel, for_each_env, gather_pieces, inline_kernel, kernel
+from .jit import for_each_env, gather_pieces, kernel
 from .model import (
     CURRENT,
     INPUT_NAMES,
@@ -451,8 +451,9 @@ def _fill_model_variables(state, side_voltage, parameters, zeros4, zeros6, value
 
 
 @kernel
-def advance_suite_env(
-    env,
+def advance_suite(
+    first_env,
+    stop_env,
     workspace,
     values,
     inputs,
@@ -497,10 +498,13 @@ def advance_suite_env(
     diagnostics_out,
     estimates_out,
 ):
-    """Run env ``env``'s suite over ``K = inputs.shape[1]`` steps, updating its states in place.
+    """Run the suites of envs ``first_env..stop_env`` over ``K = inputs.shape[1]`` steps each,
+    one after another, updating their states in place.
 
     ``workspace`` ``(SUITE_WORK_ROWS, 20)`` and ``values`` ``(records, 42)`` are scratch
-    (:func:`advance_suite` gives one of each to every env of a block).  ``inputs`` and
+    (:func:`suite_scratch`), which the envs share: one of each per thread.  The loop over envs
+    is in this kernel, with no compiled shell around it (see
+    :func:`~rover_fdir_env.rover.advance_rovers`).  ``inputs`` and
     ``outputs`` may hold fewer envs than the batch, row ``env`` modulo their length read as
     this env's (the rovers' scratch, see :func:`~rover_fdir_env.simulation.advance_diagnosed`);
     ``diagnostics_out`` may hold the last step only (step ``k`` goes to row ``k`` modulo its
@@ -517,222 +521,224 @@ def advance_suite_env(
     time constant) and learn their early level over ``noise_reference_steps``;
     ``noise_level_states`` ``(N, 0, ...)`` turns them off.
     """
-    n_steps = inputs.shape[1]
-    signal_row = env % inputs.shape[0]
-    n_modules = modules.shape[0]
-    redundant = 2 + n_modules
-    derivative_filtered = redundant + 1
-    redundancy_filtered = redundant + 2
-    running_noise, early_noise = redundant + 3, redundant + 4
-    watch_noise = noise_level_states.shape[1] > 0
-    record = estimates_out.shape[1] > 0
-    block = n_steps // max(residuals_out.shape[1], 1)  # steps averaged into a residual row
-    env_parameters = parameters[env]
-    forward_state = forward_states[env]
-    states = module_states[env]
-    voltages = module_voltages[env]
-    voltage_steps = module_voltage_steps[env]
-    jacobians = module_jacobians[env]
-    filter_state = filter_states[env]
-    redundancy_state = redundancy_states[env]
-    noise_state = noise_level_states[env]
-    coefficients = identified[env]
-    covariance = identification_covariances[env]
-    identification_filter = identification_filters[env]
-    pending = fit_pending[env]
-    normal = fit_normal[env]
-    cross = fit_cross[env]
-    fit_record = fit_records[env]
-    in_progress = pending.shape[0] - 1  # the running sum of the block in progress
-    steps = steps_taken[env]
-    scratch = workspace[:RK4_SCRATCH_ROWS]
-    work = workspace[RK4_SCRATCH_ROWS:GENISA_WORK_END]
-    next_state = workspace[NEXT_STATE]
-    zeros4 = workspace[ZERO_ROW, :N_MOTORS]
-    zeros6 = workspace[ZERO_ROW, N_MOTORS : N_MOTORS + 6]
-    zeros4[:] = 0.0
-    zeros6[:] = 0.0
-    measured = workspace[MEASURED_ROW, :N_OUTPUTS]
-    measured_rate = workspace[MEASURED_RATE_ROW, :N_OUTPUTS]
-    filtered_value = workspace[FILTERED_VALUE_ROW, :N_OUTPUTS]
-    filtered_rate = workspace[FILTERED_RATE_ROW, :N_OUTPUTS]
-    side_voltage = workspace[SMALL_VECTORS_ROW, 0:2]
-    target = workspace[SMALL_VECTORS_ROW, 2:4]
-    guess = workspace[SMALL_VECTORS_ROW, 4:6]
-    previous = workspace[SMALL_VECTORS_ROW, 6:8]
-    identification_work = workspace[SMALL_VECTORS_ROW, 8 : 8 + identification.N_COEFFICIENTS]
-    regressor = workspace[FIT_ROW, : nominal_fit.N_REGRESSORS]
-    fit_weights = workspace[FIT_ROW, nominal_fit.N_REGRESSORS : 2 * nominal_fit.N_REGRESSORS]
-    values[:, :] = np.nan
-    for step in range(n_steps):
-        side_voltage[0] = inputs[signal_row, step, 0]
-        side_voltage[1] = inputs[signal_row, step, 1]
-        for channel in range(N_OUTPUTS):
-            measured[channel] = outputs[signal_row, step, channel]
-            values[MEASURED, channel] = measured[channel]
-            if not use_filter:  # the filter estimates rates: then ``rates`` may be one row
-                measured_rate[channel] = rates[env, step, channel]
-        values[MEASURED, FIRST_INPUT_VARIABLE] = side_voltage[0]
-        values[MEASURED, FIRST_INPUT_VARIABLE + 1] = side_voltage[1]
-        # Forward model driven by the measured inputs.
-        rk4_step_row(
-            forward_state,
-            side_voltage,
-            zeros4,
-            zeros4,
-            zeros6,
-            env_parameters,
-            dt,
-            scratch,
-            next_state,
-            0.0,
-        )
-        for index in range(N_STATES):
-            forward_state[index] = next_state[index]
-        _fill_model_variables(
-            forward_state, side_voltage, env_parameters, zeros4, zeros6, values[FORWARD]
-        )
-        # Model-free redundancy, and the identification it feeds.
-        redundant_estimates_row(
-            redundancy_state,
-            redundancy_transition,
-            redundancy_input_gain,
-            redundancy_gains,
-            measured,
-            steps * dt,
-            dt,
-            values[redundant],
-            values[redundancy_filtered],
-        )
-        if watch_noise:
-            noise_levels_row(
-                noise_state,
-                measured,
-                steps,
-                noise_decay,
-                noise_reference_steps,
-                values[running_noise],
-                values[early_noise],
-            )
-        if steps < identification_steps:
-            identification_step_row(
-                identification_filter,
-                redundancy_state,
+    for env in range(first_env, stop_env):
+        n_steps = inputs.shape[1]
+        signal_row = env % inputs.shape[0]
+        n_modules = modules.shape[0]
+        redundant = 2 + n_modules
+        derivative_filtered = redundant + 1
+        redundancy_filtered = redundant + 2
+        running_noise, early_noise = redundant + 3, redundant + 4
+        watch_noise = noise_level_states.shape[1] > 0
+        record = estimates_out.shape[1] > 0
+        block = n_steps // max(residuals_out.shape[1], 1)  # steps averaged into a residual row
+        env_parameters = parameters[env]
+        forward_state = forward_states[env]
+        states = module_states[env]
+        voltages = module_voltages[env]
+        voltage_steps = module_voltage_steps[env]
+        jacobians = module_jacobians[env]
+        filter_state = filter_states[env]
+        redundancy_state = redundancy_states[env]
+        noise_state = noise_level_states[env]
+        coefficients = identified[env]
+        covariance = identification_covariances[env]
+        identification_filter = identification_filters[env]
+        pending = fit_pending[env]
+        normal = fit_normal[env]
+        cross = fit_cross[env]
+        fit_record = fit_records[env]
+        in_progress = pending.shape[0] - 1  # the running sum of the block in progress
+        steps = steps_taken[env]
+        scratch = workspace[:RK4_SCRATCH_ROWS]
+        work = workspace[RK4_SCRATCH_ROWS:GENISA_WORK_END]
+        next_state = workspace[NEXT_STATE]
+        zeros4 = workspace[ZERO_ROW, :N_MOTORS]
+        zeros6 = workspace[ZERO_ROW, N_MOTORS : N_MOTORS + 6]
+        zeros4[:] = 0.0
+        zeros6[:] = 0.0
+        measured = workspace[MEASURED_ROW, :N_OUTPUTS]
+        measured_rate = workspace[MEASURED_RATE_ROW, :N_OUTPUTS]
+        filtered_value = workspace[FILTERED_VALUE_ROW, :N_OUTPUTS]
+        filtered_rate = workspace[FILTERED_RATE_ROW, :N_OUTPUTS]
+        side_voltage = workspace[SMALL_VECTORS_ROW, 0:2]
+        target = workspace[SMALL_VECTORS_ROW, 2:4]
+        guess = workspace[SMALL_VECTORS_ROW, 4:6]
+        previous = workspace[SMALL_VECTORS_ROW, 6:8]
+        identification_work = workspace[SMALL_VECTORS_ROW, 8 : 8 + identification.N_COEFFICIENTS]
+        regressor = workspace[FIT_ROW, : nominal_fit.N_REGRESSORS]
+        fit_weights = workspace[FIT_ROW, nominal_fit.N_REGRESSORS : 2 * nominal_fit.N_REGRESSORS]
+        values[:, :] = np.nan
+        for step in range(n_steps):
+            side_voltage[0] = inputs[signal_row, step, 0]
+            side_voltage[1] = inputs[signal_row, step, 1]
+            for channel in range(N_OUTPUTS):
+                measured[channel] = outputs[signal_row, step, channel]
+                values[MEASURED, channel] = measured[channel]
+                if not use_filter:  # the filter estimates rates: then ``rates`` may be one row
+                    measured_rate[channel] = rates[env, step, channel]
+            values[MEASURED, FIRST_INPUT_VARIABLE] = side_voltage[0]
+            values[MEASURED, FIRST_INPUT_VARIABLE + 1] = side_voltage[1]
+            # Forward model driven by the measured inputs.
+            rk4_step_row(
+                forward_state,
                 side_voltage,
+                zeros4,
+                zeros4,
+                zeros6,
+                env_parameters,
+                dt,
+                scratch,
+                next_state,
+                0.0,
+            )
+            for index in range(N_STATES):
+                forward_state[index] = next_state[index]
+            _fill_model_variables(
+                forward_state, side_voltage, env_parameters, zeros4, zeros6, values[FORWARD]
+            )
+            # Model-free redundancy, and the identification it feeds.
+            redundant_estimates_row(
+                redundancy_state,
                 redundancy_transition,
                 redundancy_input_gain,
-                coefficients,
-                covariance,
-                identification_work,
-            )
-            if steps + 1 == identification_steps:
-                apply_coefficients_row(coefficients, env_parameters)
-        steps += 1
-        # Measured driving quantities: exact rates, or the causal derivative filter.
-        if use_filter:
-            for channel in range(N_FILTERED):
-                if channel < N_OUTPUTS:
-                    sample = measured[channel]
-                else:
-                    sample = side_voltage[channel - N_OUTPUTS]
-                second_order_step_row(
-                    filter_state[channel],
-                    derivative_transition,
-                    derivative_input_gain,
-                    sample,
-                )
-                values[derivative_filtered, channel] = filter_state[channel, 0]
-            for channel in range(N_OUTPUTS):
-                filtered_value[channel] = filter_state[channel, 0]
-                filtered_rate[channel] = filter_state[channel, 1]
-        # Each InvSim module: Genisa from its own accepted state.
-        diagnostic_row = step % diagnostics_out.shape[1]
-        for module in range(n_modules):
-            row = modules[module]
-            if use_filter:
-                measured_quantities_row(row, filtered_value, filtered_rate, target)
-            else:
-                measured_quantities_row(row, measured, measured_rate, target)
-            # Initial guess: the last solution carried on by its last change.
-            voltage = voltages[module]
-            voltage_step = voltage_steps[module]
-            guess[0] = voltage[0] + voltage_step[0]
-            guess[1] = voltage[1] + voltage_step[1]
-            previous[0] = voltage[0]
-            previous[1] = voltage[1]
-            iterations, converged, mismatch = genisa_step_row(
-                states[module],
-                guess,
-                target,
-                row,
-                env_parameters,
-                settings,
+                redundancy_gains,
+                measured,
+                steps * dt,
                 dt,
-                work,
-                jacobians[module],
-                next_state,
-                voltage,
+                values[redundant],
+                values[redundancy_filtered],
             )
-            voltage_step[0] = voltage[0] - previous[0]
-            voltage_step[1] = voltage[1] - previous[1]
-            for index in range(N_STATES):
-                states[module, index] = next_state[index]
-            diagnostics_out[env, diagnostic_row, module, 0] = iterations
-            diagnostics_out[env, diagnostic_row, module, 1] = 1.0 if converged else 0.0
-            diagnostics_out[env, diagnostic_row, module, 2] = mismatch
-            _fill_model_variables(
-                next_state, voltage, env_parameters, zeros4, zeros6, values[2 + module]
-            )
-        # The nominal fit: this step's operating point joins the block in progress, and the fit
-        # learnt so far (blocks older than the delay) gives each regressed residual's nominal value.
-        # A frozen fit (``fit_record[FROZEN]``) learns no more: its blocks are not gathered.
-        fitting = fit_rows > 0 and steps > fit_start_steps
-        learning = fitting and fit_record[nominal_fit.FROZEN] == 0.0
-        fit_ready = fitting and nominal_fit.blocks_learnt(normal) >= nominal_fit.MIN_FIT_BLOCKS
-        if fitting:
-            nominal_fit.operating_point_row(filtered_value, filtered_rate, regressor)
-        if learning:
-            for k in range(nominal_fit.N_REGRESSORS):
-                pending[in_progress, k] += regressor[k]
-        if fit_ready:
-            nominal_fit.fit_weights_row(normal, regressor, fit_weights)
-        # Each output row is the mean of ``block`` steps (1: every step), summed in step order
-        # and divided once, as numpy's mean over the steps would.
-        out_row = step // block
-        first = step % block == 0
-        last = step % block == block - 1
-        for row in range(table.shape[0]):
-            estimate, reference, variable = (
-                table[row, 0],
-                table[row, 1],
-                table[row, 2],
-            )
-            value = values[estimate, variable] - values[reference, variable]
-            if row < fit_rows:
-                column = fit_columns[row]
-                if learning and fit_gathers[row]:
-                    pending[in_progress, nominal_fit.N_REGRESSORS + column] += value
-                if fit_ready:
-                    for k in range(nominal_fit.N_REGRESSORS):
-                        value -= fit_weights[k] * cross[k, column]
+            if watch_noise:
+                noise_levels_row(
+                    noise_state,
+                    measured,
+                    steps,
+                    noise_decay,
+                    noise_reference_steps,
+                    values[running_noise],
+                    values[early_noise],
+                )
+            if steps < identification_steps:
+                identification_step_row(
+                    identification_filter,
+                    redundancy_state,
+                    side_voltage,
+                    redundancy_transition,
+                    redundancy_input_gain,
+                    coefficients,
+                    covariance,
+                    identification_work,
+                )
+                if steps + 1 == identification_steps:
+                    apply_coefficients_row(coefficients, env_parameters)
+            steps += 1
+            # Measured driving quantities: exact rates, or the causal derivative filter.
+            if use_filter:
+                for channel in range(N_FILTERED):
+                    if channel < N_OUTPUTS:
+                        sample = measured[channel]
+                    else:
+                        sample = side_voltage[channel - N_OUTPUTS]
+                    second_order_step_row(
+                        filter_state[channel],
+                        derivative_transition,
+                        derivative_input_gain,
+                        sample,
+                    )
+                    values[derivative_filtered, channel] = filter_state[channel, 0]
+                for channel in range(N_OUTPUTS):
+                    filtered_value[channel] = filter_state[channel, 0]
+                    filtered_rate[channel] = filter_state[channel, 1]
+            # Each InvSim module: Genisa from its own accepted state.
+            diagnostic_row = step % diagnostics_out.shape[1]
+            for module in range(n_modules):
+                row = modules[module]
+                if use_filter:
+                    measured_quantities_row(row, filtered_value, filtered_rate, target)
                 else:
-                    value = 0.0  # no nominal behaviour to compare with yet
-            if first:
-                residuals_out[env, out_row, row] = value
-            else:
-                residuals_out[env, out_row, row] += value
-            if last and block > 1:
-                residuals_out[env, out_row, row] /= block
-        if learning and (steps - fit_start_steps) % fit_block_steps == 0:
-            closed = (steps - fit_start_steps) // fit_block_steps - 1
-            nominal_fit.close_block_row(
-                pending, normal, cross, fit_record, fit_weights, closed, fit_block_steps
-            )
-        if record:
-            for estimator in range(values.shape[0]):
-                for variable in range(N_VARIABLES):
-                    estimates_out[env, step, estimator, variable] = values[estimator, variable]
-    steps_taken[env] = steps
+                    measured_quantities_row(row, measured, measured_rate, target)
+                # Initial guess: the last solution carried on by its last change.
+                voltage = voltages[module]
+                voltage_step = voltage_steps[module]
+                guess[0] = voltage[0] + voltage_step[0]
+                guess[1] = voltage[1] + voltage_step[1]
+                previous[0] = voltage[0]
+                previous[1] = voltage[1]
+                iterations, converged, mismatch = genisa_step_row(
+                    states[module],
+                    guess,
+                    target,
+                    row,
+                    env_parameters,
+                    settings,
+                    dt,
+                    work,
+                    jacobians[module],
+                    next_state,
+                    voltage,
+                )
+                voltage_step[0] = voltage[0] - previous[0]
+                voltage_step[1] = voltage[1] - previous[1]
+                for index in range(N_STATES):
+                    states[module, index] = next_state[index]
+                diagnostics_out[env, diagnostic_row, module, 0] = iterations
+                diagnostics_out[env, diagnostic_row, module, 1] = 1.0 if converged else 0.0
+                diagnostics_out[env, diagnostic_row, module, 2] = mismatch
+                _fill_model_variables(
+                    next_state, voltage, env_parameters, zeros4, zeros6, values[2 + module]
+                )
+            # The nominal fit: this step's operating point joins the block in progress, and the
+            # fit learnt so far (blocks older than the delay) gives each regressed residual's
+            # nominal value.  A frozen fit (``fit_record[FROZEN]``) learns no more: its blocks
+            # are not gathered.
+            fitting = fit_rows > 0 and steps > fit_start_steps
+            learning = fitting and fit_record[nominal_fit.FROZEN] == 0.0
+            fit_ready = fitting and nominal_fit.blocks_learnt(normal) >= nominal_fit.MIN_FIT_BLOCKS
+            if fitting:
+                nominal_fit.operating_point_row(filtered_value, filtered_rate, regressor)
+            if learning:
+                for k in range(nominal_fit.N_REGRESSORS):
+                    pending[in_progress, k] += regressor[k]
+            if fit_ready:
+                nominal_fit.fit_weights_row(normal, regressor, fit_weights)
+            # Each output row is the mean of ``block`` steps (1: every step), summed in step order
+            # and divided once, as numpy's mean over the steps would.
+            out_row = step // block
+            first = step % block == 0
+            last = step % block == block - 1
+            for row in range(table.shape[0]):
+                estimate, reference, variable = (
+                    table[row, 0],
+                    table[row, 1],
+                    table[row, 2],
+                )
+                value = values[estimate, variable] - values[reference, variable]
+                if row < fit_rows:
+                    column = fit_columns[row]
+                    if learning and fit_gathers[row]:
+                        pending[in_progress, nominal_fit.N_REGRESSORS + column] += value
+                    if fit_ready:
+                        for k in range(nominal_fit.N_REGRESSORS):
+                            value -= fit_weights[k] * cross[k, column]
+                    else:
+                        value = 0.0  # no nominal behaviour to compare with yet
+                if first:
+                    residuals_out[env, out_row, row] = value
+                else:
+                    residuals_out[env, out_row, row] += value
+                if last and block > 1:
+                    residuals_out[env, out_row, row] /= block
+            if learning and (steps - fit_start_steps) % fit_block_steps == 0:
+                closed = (steps - fit_start_steps) // fit_block_steps - 1
+                nominal_fit.close_block_row(
+                    pending, normal, cross, fit_record, fit_weights, closed, fit_block_steps
+                )
+            if record:
+                for estimator in range(values.shape[0]):
+                    for variable in range(N_VARIABLES):
+                        estimates_out[env, step, estimator, variable] = values[estimator, variable]
+        steps_taken[env] = steps
 
 
 # Rows of the suite's per-block workspace, each N_STATES wide.
@@ -748,22 +754,9 @@ FIT_ROW = SMALL_VECTORS_ROW + 1  # the nominal fit's regressors and weights
 SUITE_WORK_ROWS = FIT_ROW + 1
 
 
-@inline_kernel
-def suite_scratch(n_records):
-    """The scratch :func:`advance_suite_env` takes after ``env``: ``(workspace, values)``."""
+def suite_scratch(n_records: int) -> tuple[np.ndarray, np.ndarray]:
+    """The scratch :func:`advance_suite` takes after its envs: ``(workspace, values)``."""
     return np.empty((SUITE_WORK_ROWS, N_STATES)), np.empty((n_records, N_VARIABLES))
-
-
-@allocating_kernel
-def advance_suite(first_env, stop_env, n_records, *arrays):
-    """:func:`advance_suite_env` for envs ``first_env..stop_env``, sharing one workspace.
-
-    The per-env kernel runs without numba's reference counting (see :mod:`~rover_fdir_env.jit`),
-    so it cannot allocate: this shell allocates its scratch, once per block of envs.
-    """
-    workspace, values = suite_scratch(n_records)
-    for env in range(first_env, stop_env):
-        advance_suite_env(env, workspace, values, *arrays)
 
 
 @dataclass
@@ -976,7 +969,8 @@ class ResidualSuite:
         that steps over and over saves their allocation and page faults every call).
         """
         out, arguments = self.kernel_arguments(inputs, outputs, rates, record_estimates, out)
-        for_each_env(advance_suite, self.n_envs, len(self.record_names), *arguments)
+        scratch = functools.partial(suite_scratch, len(self.record_names))
+        for_each_env(advance_suite, self.n_envs, *arguments, scratch=scratch)
         self.finish(out)
         return out
 
@@ -990,7 +984,7 @@ class ResidualSuite:
         *,
         signals_through_scratch: bool = False,
     ) -> tuple[SuiteOutput, tuple]:
-        """The output arrays, and the arrays :func:`advance_suite_env` takes after its scratch
+        """The output arrays, and the arrays :func:`advance_suite` takes after its scratch
         (:meth:`advance` checks and assembles them here).  ``signals_through_scratch``:
         ``inputs`` and ``outputs`` hold no env (zero rows), because the caller hands each env's
         from its rover through scratch (:func:`~rover_fdir_env.simulation.advance_diagnosed`;

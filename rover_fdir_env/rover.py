@@ -141,8 +141,9 @@ def reset_rovers(
 
 
 @kernel
-def advance_rover_env(
-    env,
+def advance_rovers(
+    first_env,
+    stop_env,
     workspace,
     step_index,
     states,
@@ -166,96 +167,110 @@ def advance_rover_env(
     rates_out,
     true_states_out,
 ):
-    """Advance rover ``env`` by ``inputs_out.shape[1]`` steps, writing what each step emits.
+    """Advance rovers ``first_env..stop_env`` by ``inputs_out.shape[1]`` steps each, one after
+    another, writing what each step emits.
 
-    ``workspace`` is ``(ROVER_WORK_ROWS, 20)`` scratch.  Step ``k`` reads the standard normals
-    ``noise_blocks[env, noise_first[env] + k]`` (``NormalStreams.reserve``); ``noise_blocks`` is
-    ``(N, 0, 0)`` for exact sensors.  ``rates_out`` and ``true_states_out``
-    may hold fewer rows than steps: step ``k`` goes to row ``k`` modulo their length, so one row
-    keeps the last step's (:meth:`RoverBatch.measurement_buffers`).  ``inputs_out`` and
-    ``outputs_out`` may hold fewer envs than the batch: then this env's go to row ``env``
-    modulo their length (the scratch through which
-    :func:`~rover_fdir_env.simulation.advance_diagnosed` hands a block's to its suites).
-    ``step_index``, ``states``, ``measured_outputs``, ``controller_states`` and ``held`` are
-    updated in place so the next call carries on.
+    ``workspace`` is ``(ROVER_WORK_ROWS, 20)`` scratch (:func:`rover_scratch`), which the rovers
+    share: one per thread.  The loop over rovers is in this kernel, with no compiled shell
+    around it: numba generates the machine code of everything a compiled function calls again
+    for the caller, so a shell cost a cold start seconds (:mod:`~rover_fdir_env.cold_start`),
+    and this kernel cannot allocate its scratch itself (:mod:`~rover_fdir_env.jit`).
+
+    Step ``k`` reads the standard normals ``noise_blocks[env, noise_first[env] + k]``
+    (``NormalStreams.reserve``); ``noise_blocks`` is ``(N, 0, 0)`` for exact sensors.
+    ``rates_out`` and ``true_states_out`` may hold fewer rows than steps: step ``k`` goes to row
+    ``k`` modulo their length, so one row keeps the last step's
+    (:meth:`RoverBatch.measurement_buffers`).  ``inputs_out`` and ``outputs_out`` may hold fewer
+    envs than the batch: then env ``e``'s go to row ``e`` modulo their length (the scratch
+    through which :func:`~rover_fdir_env.simulation.advance_diagnosed` hands a block's to its
+    suites).  ``step_index``, ``states``, ``measured_outputs``, ``controller_states`` and
+    ``held`` are updated in place so the next call carries on.
     """
-    n_steps = inputs_out.shape[1]
-    signal_row = env % inputs_out.shape[0]
-    noisy = noise_blocks.shape[2] > 0
-    state = states[env]
-    measured = measured_outputs[env]
-    control = controller_states[env]
-    env_faults = faults[env]
-    env_held = held[env]
-    env_parameters = parameters[env]
-    gains = controller_gains[env]
-    path = waypoints[env]
-    disturbance = disturbances[env]
-    std = noise_std[env]
-    bias = noise_bias[env]
-    env_quantum = quantum[env]
-    scratch = workspace[:RK4_SCRATCH_ROWS]
-    next_state = workspace[NEXT_STATE]
-    # The state's rate at t_{k+1}, for the readings' exact rates, is the next step's first RK4
-    # slope: its body entries do not depend on the voltages, so that step computes only the
-    # motors' (rk4_step_row's ``body_slope_known``; bit for bit the same).
-    derivative = scratch[0]
-    rates = workspace[RATES, :N_OUTPUTS]
-    draw = workspace[DRAW, : N_OUTPUTS if noisy else 0]
-    command = workspace[SMALL_VECTORS, 0:2]
-    applied = workspace[SMALL_VECTORS, 2:4]
-    torque_gain = workspace[SMALL_VECTORS, 4:8]
-    torque_offset = workspace[SMALL_VECTORS, 8:12]
-    load = workspace[SMALL_VECTORS, 12:18]
-    for step in range(n_steps):
-        time = step_index[env] * dt
-        controller_step_row(
-            measured, path, n_waypoints[env], gains, env_parameters, dt, control, command
-        )
-        applied[0] = command[0]
-        applied[1] = command[1]
-        apply_faults_row(env_faults, env_held, time, applied, float(FIRST_INPUT_SLOT))
-        torque_fault_row(env_faults, time, torque_gain, torque_offset)
-        disturbance_row(disturbance, state[YAW], time, load)
-        rk4_step_row(
-            state,
-            applied,
-            torque_gain,
-            torque_offset,
-            load,
-            env_parameters,
-            dt,
-            scratch,
-            next_state,
-            0.0 if step == 0 else 1.0,
-        )
-        for index in range(N_STATES):
-            state[index] = next_state[index]
-        step_index[env] += 1
-        time = step_index[env] * dt
-        for channel in range(draw.shape[0]):
-            draw[channel] = noise_blocks[env, noise_first[env] + step, channel]
-        # The readings and the exact output rates of the true system at t_{k+1} (one body force
-        # serves both; measure_row is the same without the rates).
-        torque_fault_row(env_faults, time, torque_gain, torque_offset)
-        disturbance_row(disturbance, state[YAW], time, load)
-        derivative_and_outputs_row(
-            state, applied, torque_gain, torque_offset, load, env_parameters, derivative, measured
-        )
-        corrupt_outputs_row(time, env_faults, env_held, std, bias, env_quantum, draw, measured)
-        for channel in range(N_OUTPUTS):
-            source = OUTPUT_STATE[channel]
-            rates[channel] = derivative[source] if source >= 0 else np.nan
-        apply_fault_rates_row(env_faults, time, rates, 0)
-        inputs_out[signal_row, step, 0] = command[0]
-        inputs_out[signal_row, step, 1] = command[1]
-        rate_row = step % rates_out.shape[1]
-        state_row = step % true_states_out.shape[1]
-        for channel in range(N_OUTPUTS):
-            outputs_out[signal_row, step, channel] = measured[channel]
-            rates_out[env, rate_row, channel] = rates[channel]
-        for index in range(N_STATES):
-            true_states_out[env, state_row, index] = state[index]
+    for env in range(first_env, stop_env):
+        n_steps = inputs_out.shape[1]
+        signal_row = env % inputs_out.shape[0]
+        noisy = noise_blocks.shape[2] > 0
+        state = states[env]
+        measured = measured_outputs[env]
+        control = controller_states[env]
+        env_faults = faults[env]
+        env_held = held[env]
+        env_parameters = parameters[env]
+        gains = controller_gains[env]
+        path = waypoints[env]
+        disturbance = disturbances[env]
+        std = noise_std[env]
+        bias = noise_bias[env]
+        env_quantum = quantum[env]
+        scratch = workspace[:RK4_SCRATCH_ROWS]
+        next_state = workspace[NEXT_STATE]
+        # The state's rate at t_{k+1}, for the readings' exact rates, is the next step's first RK4
+        # slope: its body entries do not depend on the voltages, so that step computes only the
+        # motors' (rk4_step_row's ``body_slope_known``; bit for bit the same).
+        derivative = scratch[0]
+        rates = workspace[RATES, :N_OUTPUTS]
+        draw = workspace[DRAW, : N_OUTPUTS if noisy else 0]
+        command = workspace[SMALL_VECTORS, 0:2]
+        applied = workspace[SMALL_VECTORS, 2:4]
+        torque_gain = workspace[SMALL_VECTORS, 4:8]
+        torque_offset = workspace[SMALL_VECTORS, 8:12]
+        load = workspace[SMALL_VECTORS, 12:18]
+        for step in range(n_steps):
+            time = step_index[env] * dt
+            controller_step_row(
+                measured, path, n_waypoints[env], gains, env_parameters, dt, control, command
+            )
+            applied[0] = command[0]
+            applied[1] = command[1]
+            apply_faults_row(env_faults, env_held, time, applied, float(FIRST_INPUT_SLOT))
+            torque_fault_row(env_faults, time, torque_gain, torque_offset)
+            disturbance_row(disturbance, state[YAW], time, load)
+            rk4_step_row(
+                state,
+                applied,
+                torque_gain,
+                torque_offset,
+                load,
+                env_parameters,
+                dt,
+                scratch,
+                next_state,
+                0.0 if step == 0 else 1.0,
+            )
+            for index in range(N_STATES):
+                state[index] = next_state[index]
+            step_index[env] += 1
+            time = step_index[env] * dt
+            for channel in range(draw.shape[0]):
+                draw[channel] = noise_blocks[env, noise_first[env] + step, channel]
+            # The readings and the exact output rates of the true system at t_{k+1} (one body force
+            # serves both; measure_row is the same without the rates).
+            torque_fault_row(env_faults, time, torque_gain, torque_offset)
+            disturbance_row(disturbance, state[YAW], time, load)
+            derivative_and_outputs_row(
+                state,
+                applied,
+                torque_gain,
+                torque_offset,
+                load,
+                env_parameters,
+                derivative,
+                measured,
+            )
+            corrupt_outputs_row(time, env_faults, env_held, std, bias, env_quantum, draw, measured)
+            for channel in range(N_OUTPUTS):
+                source = OUTPUT_STATE[channel]
+                rates[channel] = derivative[source] if source >= 0 else np.nan
+            apply_fault_rates_row(env_faults, time, rates, 0)
+            inputs_out[signal_row, step, 0] = command[0]
+            inputs_out[signal_row, step, 1] = command[1]
+            rate_row = step % rates_out.shape[1]
+            state_row = step % true_states_out.shape[1]
+            for channel in range(N_OUTPUTS):
+                outputs_out[signal_row, step, channel] = measured[channel]
+                rates_out[env, rate_row, channel] = rates[channel]
+            for index in range(N_STATES):
+                true_states_out[env, state_row, index] = state[index]
 
 
 # Rows of a rover's workspace, each N_STATES wide.
@@ -266,19 +281,10 @@ SMALL_VECTORS = DRAW + 1  # command, applied voltages, torque faults, load
 ROVER_WORK_ROWS = SMALL_VECTORS + 1
 
 
-@inline_kernel
-def rover_scratch():
-    """The workspace :func:`advance_rover_env` takes after ``env``."""
-    return np.empty((ROVER_WORK_ROWS, N_STATES))
-
-
-@allocating_kernel
-def advance_rovers(first_env, stop_env, *arrays):
-    """:func:`advance_rover_env` for rovers ``first_env..stop_env``, sharing one workspace
-    (the per-rover kernel cannot allocate, see :mod:`~rover_fdir_env.jit`)."""
-    workspace = rover_scratch()
-    for env in range(first_env, stop_env):
-        advance_rover_env(env, workspace, *arrays)
+def rover_scratch() -> tuple[np.ndarray]:
+    """The workspace :func:`advance_rovers` takes after its envs, as a 1-tuple (a
+    ``for_each_env`` scratch)."""
+    return (np.empty((ROVER_WORK_ROWS, N_STATES)),)
 
 
 @dataclass
@@ -468,13 +474,14 @@ class RoverBatch:
         over and over saves allocating, and the page faults of, fresh ones every call).
         """
         out = out or self.measurement_buffers(n_steps)
-        for_each_env(advance_rovers, self.n_envs, *self.kernel_arguments(n_steps, out))
+        arguments = self.kernel_arguments(n_steps, out)
+        for_each_env(advance_rovers, self.n_envs, *arguments, scratch=rover_scratch)
         return out
 
     def kernel_arguments(
         self, n_steps: int, out: Measurements, *, signals_through_scratch: bool = False
     ) -> tuple:
-        """The arrays :func:`advance_rover_env` takes after its workspace, for ``n_steps``
+        """The arrays :func:`advance_rovers` takes after its workspace, for ``n_steps``
         steps written into ``out``.  ``signals_through_scratch``: ``out`` keeps no inputs or
         outputs (``measurement_buffers(keep_signals=False)``); only for
         :func:`~rover_fdir_env.simulation.advance_diagnosed`, which substitutes scratch of its

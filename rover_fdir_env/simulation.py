@@ -24,8 +24,9 @@ from .residuals import (
     SuiteConfig,
     SuiteOutput,
     advance_suite,
+    suite_scratch,
 )
-from .rover import Measurements, RoverBatch, advance_rover_env, advance_rovers
+from .rover import Measurements, RoverBatch, advance_rovers, rover_scratch
 from .scenarios import Scenario
 from .timing import KERNEL_STEP, steps_in
 
@@ -96,9 +97,9 @@ class Run:
         return self.scenario.faults[fault_index].value(self.time)
 
 
-N_ROVER_ARGUMENTS = len(inspect.signature(advance_rover_env.py_func).parameters) - 2
+N_ROVER_ARGUMENTS = len(inspect.signature(advance_rovers.py_func).parameters) - 3
 """How many of :func:`advance_diagnosed`'s arrays are the rovers' (those
-:func:`~rover_fdir_env.rover.advance_rover_env` takes after ``env`` and its workspace)."""
+:func:`~rover_fdir_env.rover.advance_rovers` takes after its envs and its workspace)."""
 
 BLOCK_ENVS = 64
 """Envs whose rovers step before their suites do, in :func:`advance_diagnosed`: their measured
@@ -117,14 +118,16 @@ def advance_diagnosed(first_env: int, stop_env: int, n_records: int, *arrays) ->
     ``e % rows``), which the next block overwrites: 1.4 kB per env of a 0.1 s call kept out of
     the batch's memory.
 
-    Two compiled shells called from here, not one kernel that runs each env's rover and then
-    its suite: numba generates the machine code of everything a kernel calls again for it, so
-    such a kernel was the last 3.5-4.5 s of every cold start, compiled after both halves (the
-    halves' shells compile side by side in :mod:`~rover_fdir_env.cold_start`'s helpers).
+    Two compiled kernels called from here, not one that runs each env's rover and then its
+    suite: numba generates the machine code of everything a kernel calls again for it, so such
+    a kernel was the last 3.5-4.5 s of every cold start, compiled after both halves (which
+    compile side by side in :mod:`~rover_fdir_env.cold_start`'s helpers).
     Measured against it (2026-12-24, same process, interleaved): within the machine's 5 %
     noise either way on 1 and 2 threads, for 1024 envs a 0.1 s call and for one 30 s episode,
     and bit for bit the same residuals.
     """
+    rover_workspace = rover_scratch()
+    suite_workspace = suite_scratch(n_records)
     rover_arrays = arrays[:N_ROVER_ARGUMENTS]
     suite_arrays = arrays[N_ROVER_ARGUMENTS:]
     inputs, outputs = suite_arrays[0], suite_arrays[1]  # the rover's inputs_out, outputs_out
@@ -136,8 +139,8 @@ def advance_diagnosed(first_env: int, stop_env: int, n_records: int, *arrays) ->
     suite_arrays = (inputs, outputs) + suite_arrays[2:]
     for block_start in range(first_env, stop_env, BLOCK_ENVS):
         block_stop = min(block_start + BLOCK_ENVS, stop_env)
-        advance_rovers(block_start, block_stop, *rover_arrays)
-        advance_suite(block_start, block_stop, n_records, *suite_arrays)
+        advance_rovers(block_start, block_stop, *rover_workspace, *rover_arrays)
+        advance_suite(block_start, block_stop, *suite_workspace, *suite_arrays)
 
 
 class DiagnosedRover:

@@ -41,7 +41,7 @@ print(json.dumps({
 
 def test_a_cold_start_loads_what_two_helpers_compiled(tmp_path) -> None:
     """``compile_kernels`` (``rover-fdir compile``) in a fresh process with an empty cache: the
-    suite's and the rover's shells are cache hits there (the helpers wrote them; a miss would
+    suite's and the rovers' kernels are cache hits there (the helpers wrote them; a miss would
     mean it compiled them itself), a second call finds them compiled, and the residuals are a
     warm process's bit for bit."""
     environment = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
