@@ -504,12 +504,11 @@ def advance_suite(
     ``workspace`` ``(SUITE_WORK_ROWS, 20)`` and ``values`` ``(records, 42)`` are scratch
     (:func:`suite_scratch`), which the envs share: one of each per thread.  The loop over envs
     is in this kernel, with no compiled shell around it (see
-    :func:`~rover_fdir_env.rover.advance_rovers`).  ``inputs`` and
-    ``outputs`` may hold fewer envs than the batch, row ``env`` modulo their length read as
-    this env's (the rovers' scratch, see :func:`~rover_fdir_env.simulation.advance_diagnosed`);
-    ``diagnostics_out`` may hold the last step only (step ``k`` goes to row ``k`` modulo its
-    length).  ``estimates_out`` is
-    ``(N, K, records, 42)`` to record every estimator's variables, the filtered measurements and
+    :func:`~rover_fdir_env.rover.advance_rovers`).  ``inputs`` and ``outputs`` may hold fewer
+    envs than the batch, row ``e`` modulo their length read as env ``e``'s (the rovers'
+    scratch, see :func:`~rover_fdir_env.simulation.advance_diagnosed`); ``diagnostics_out`` may
+    hold the last step only (step ``k`` goes to row ``k`` modulo its length).  ``estimates_out``
+    is ``(N, K, records, 42)`` to record every estimator's variables, the filtered measurements and
     the noise levels (:attr:`SuiteConfig.record_names`), or ``(N, 0, ...)`` not to.
     ``identification_steps`` is the number of steps from the episode's start that identify the
     motors (0: none); ``parameters`` rows get the identified values.  The first ``fit_rows``
