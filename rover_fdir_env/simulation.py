@@ -14,7 +14,6 @@ from .faults import Fault
 from .guidance import DEFAULT_PATH
 from .invsim import DIAGNOSTIC_NAMES
 from .jit import for_each_env
-from .model import N_OUTPUTS, N_STATES
 from .noise import SensorNoise
 from .nominal_fit import FitChange
 from .plumbing import check_count
@@ -30,7 +29,7 @@ from .rover import Measurements, RoverBatch, advance_rovers, rover_scratch
 from .scenarios import Scenario
 from .timing import KERNEL_STEP, steps_in
 
-CHUNK_STEPS = 500  # steps per kernel call: bounds memory for large batches
+CHUNK_STEPS = 500  # steps per kernel call of simulate_means: bounds its every-step buffers
 
 
 @dataclass(frozen=True)
@@ -265,45 +264,31 @@ def simulate_batch(
     record_estimates: bool = False,
     dt: float = KERNEL_STEP,
 ) -> list[Run]:
-    """Simulate several scenarios in one batch (they must share a duration)."""
+    """Simulate several scenarios in one batch (they must share a duration).
+
+    One kernel call runs the whole duration into the buffers the runs then keep: the runs hold
+    every step anyway, so calls of fewer steps would only add their buffers and a copy of each
+    into the runs' arrays (a tenth of a 30 s ``simulate()``, most of it the page faults of the
+    second set of arrays).
+    """
     config, n_steps = _batch_settings("simulate_batch", scenarios, suite_config, dt)
     rover = DiagnosedRover(scenarios, config)
     suite = rover.suite
-    n = len(scenarios)
-    residuals = np.empty((n, n_steps, suite.n_residuals))
-    diagnostics = np.empty((n, n_steps, len(suite.module_names), len(DIAGNOSTIC_NAMES)))
-    inputs = np.empty((n, n_steps, 2))
-    outputs = np.empty((n, n_steps, N_OUTPUTS))
-    true_states = np.empty((n, n_steps, N_STATES))
-    estimates = (
-        np.empty((n, n_steps, len(suite.record_names), len(VARIABLE_NAMES)))
-        if record_estimates
-        else None
-    )
-    for start in range(0, n_steps, CHUNK_STEPS):
-        stop = min(start + CHUNK_STEPS, n_steps)
-        measured, result = rover.advance(stop - start, record_estimates)
-        residuals[:, start:stop] = result.residuals
-        diagnostics[:, start:stop] = result.diagnostics
-        inputs[:, start:stop] = measured.inputs
-        outputs[:, start:stop] = measured.outputs
-        true_states[:, start:stop] = measured.true_states
-        if estimates is not None:
-            estimates[:, start:stop] = result.estimates
+    measured, result = rover.advance(n_steps, record_estimates)
     time = np.arange(1, n_steps + 1) * dt
     return [
         Run(
             scenario=scenario,
             time=time,
             names=suite.names,
-            residuals=residuals[env],
+            residuals=result.residuals[env],
             module_names=suite.module_names,
-            diagnostics=diagnostics[env],
-            inputs=inputs[env],
-            outputs=outputs[env],
-            true_states=true_states[env],
+            diagnostics=result.diagnostics[env],
+            inputs=measured.inputs[env],
+            outputs=measured.outputs[env],
+            true_states=measured.true_states[env],
             estimator_names=suite.record_names,
-            estimates=None if estimates is None else estimates[env],
+            estimates=None if result.estimates is None else result.estimates[env],
             fit_change=fit_change,
         )
         for env, (scenario, fit_change) in enumerate(
