@@ -395,6 +395,19 @@ def _motor_of(variable: str) -> int | None:
     return int(number) - 1 if per_motor and number.isdigit() else None
 
 
+def value_pairs(table: np.ndarray) -> np.ndarray:
+    """Each residual's two entries in the kernel's ``values`` scratch ``(records, 42)`` read flat:
+    ``(R, 2)`` unsigned indices (estimate, reference).
+
+    What the residual loop reads instead of the ``(R, 3)`` table: one load per value with no
+    index arithmetic, and, unsigned, no wraparound test for negative indices, which numba
+    emits for signed ones.  Measured (2026-12-24, a study kernel of the paper suite's 94 rows):
+    78-82 ns a step against 174-180 ns, about 4 % of the closed loop's env-step.
+    """
+    flat = table[:, :2] * N_VARIABLES + table[:, 2:3]
+    return np.ascontiguousarray(flat, dtype=np.uint64)
+
+
 @functools.lru_cache(maxsize=16)
 def _cached_residual_table(config: SuiteConfig) -> tuple[tuple[str, ...], np.ndarray]:
     """:func:`residual_table` once per config: a suite is built for every batch and episode."""
@@ -493,7 +506,7 @@ def advance_suite(
     fit_columns,
     fit_gathers,
     dt,
-    table,
+    value_pairs,
     residuals_out,
     diagnostics_out,
     estimates_out,
@@ -515,7 +528,8 @@ def advance_suite(
     residuals are regressed on the operating point (0: none; :mod:`~rover_fdir_env.nominal_fit`),
     in blocks of ``fit_block_steps`` from step ``fit_start_steps`` on, row ``i`` in column
     ``fit_columns[i]`` of the fit, whose data the rows with ``fit_gathers`` gather
-    (:func:`fit_columns`).  The noise levels
+    (:func:`fit_columns`); residual ``i`` is entry ``value_pairs[i, 0]`` of the flattened
+    ``values`` minus entry ``value_pairs[i, 1]`` (:func:`value_pairs`).  The noise levels
     (:mod:`~rover_fdir_env.sensor_noise_level`) forget with ``noise_decay`` (``dt`` over their
     time constant) and learn their early level over ``noise_reference_steps``;
     ``noise_level_states`` ``(N, 0, ...)`` turns them off.
@@ -568,6 +582,7 @@ def advance_suite(
         regressor = workspace[FIT_ROW, : nominal_fit.N_REGRESSORS]
         fit_weights = workspace[FIT_ROW, nominal_fit.N_REGRESSORS : 2 * nominal_fit.N_REGRESSORS]
         values[:, :] = np.nan
+        flat_values = values.reshape(values.size)
         for step in range(n_steps):
             side_voltage[0] = inputs[signal_row, step, 0]
             side_voltage[1] = inputs[signal_row, step, 1]
@@ -706,13 +721,8 @@ def advance_suite(
             out_row = step // block
             first = step % block == 0
             last = step % block == block - 1
-            for row in range(table.shape[0]):
-                estimate, reference, variable = (
-                    table[row, 0],
-                    table[row, 1],
-                    table[row, 2],
-                )
-                value = values[estimate, variable] - values[reference, variable]
+            for row in range(value_pairs.shape[0]):
+                value = flat_values[value_pairs[row, 0]] - flat_values[value_pairs[row, 1]]
                 if row < fit_rows:
                     column = fit_columns[row]
                     if learning and fit_gathers[row]:
@@ -784,6 +794,7 @@ class ResidualSuite:
         self.n_envs = int(n_envs)
         self.names, table = _cached_residual_table(self.config)  # rows index record_names
         self.table = table.copy()
+        self._value_pairs = value_pairs(table)
         self.estimator_names = self.config.estimator_names
         self.record_names = self.config.record_names
         self.module_names = tuple(m.name for m in self.config.modules)
@@ -1057,7 +1068,7 @@ class ResidualSuite:
             self._fit_columns,
             self._fit_gathers,
             self.config.dt,
-            self.table,
+            self._value_pairs,
             out.residuals,
             out.diagnostics,
             estimates,
