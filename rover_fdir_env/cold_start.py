@@ -87,6 +87,7 @@ def compile_rover_kernels() -> None:
         np.full((2, 2), np.nan),
         np.zeros(N_STATES),
         np.zeros(2),
+        0.0,
     )
     RoverBatch([Scenario()]).advance(STEPS)
 

@@ -335,15 +335,20 @@ def genisa_step_row(
     jacobian,
     next_state_out,
     voltage_out,
+    body_slope_known,
 ):
     """Solve one Genisa step in place: ``voltage_out`` and ``next_state_out`` get the solution.
 
-    ``work`` is a ``(N_GENISA_WORK_ROWS, 20)`` scratch array.  ``jacobian`` (2 x 2) carries the
-    chord Jacobian from step to step (NaN in ``[0, 0]``: compute one now); it is refreshed when an
-    iteration contracts the mismatch by less than ``CONTRACTION``.  Newton stops when the update it
-    proposes is below the tolerance, so a converged step costs no extra integration.  Returns
-    ``(iterations, converged, mismatch)``: updates made, whether the last proposal was below the
-    tolerance, and the larger absolute error of the two driving quantities.
+    ``work`` is a ``(N_GENISA_WORK_ROWS, 20)`` scratch array.  ``body_slope_known`` (1.0 or
+    0.0): its first row already holds the body entries of the nominal model's rate at ``state``
+    (the suite keeps them from the step that accepted ``state``), so no RK4 step of this call
+    computes them (see :func:`~rover_fdir_env.integrators.rk4_step_row`).  ``jacobian`` (2 x 2)
+    carries the chord Jacobian from step to step (NaN in ``[0, 0]``: compute one now); it is
+    refreshed when an iteration contracts the mismatch by less than ``CONTRACTION``.  Newton
+    stops when the update it proposes is below the tolerance, so a converged step costs no extra
+    integration.  Returns ``(iterations, converged, mismatch)``: updates made, whether the last
+    proposal was below the tolerance, and the larger absolute error of the two driving
+    quantities.
     """
     work[ZEROS] = 0.0
     mismatch = work[NEWTON, 0:2]
@@ -356,7 +361,16 @@ def genisa_step_row(
     voltage_out[0] = min(max(guess[0], -bound), bound)
     voltage_out[1] = min(max(guess[1], -bound), bound)
     _mismatch(
-        state, voltage_out, module, parameters, dt, target, work, next_state_out, mismatch, 0.0
+        state,
+        voltage_out,
+        module,
+        parameters,
+        dt,
+        target,
+        work,
+        next_state_out,
+        mismatch,
+        body_slope_known,
     )
     error = max(abs(mismatch[0]), abs(mismatch[1]))
     fresh = False
@@ -423,7 +437,7 @@ def genisa_step_row(
             jacobian[1, 1] += surprise_1 * moved_1 / moved_squared
         error = new_error
     if reads_motors_only(module):  # the whole state at the voltages found (the last mismatch's)
-        rk4_step_row(
+        rk4_step_row(  # the motors' steps above left the body entries of the first row alone
             state,
             voltage_out,
             work[ZEROS, :N_MOTORS],
@@ -433,7 +447,7 @@ def genisa_step_row(
             dt,
             work[:RK4_SCRATCH_ROWS],
             next_state_out,
-            0.0,
+            body_slope_known,
         )
     return iterations, converged, error
 
@@ -459,6 +473,7 @@ def _genisa_step_batch(states, guesses, targets, module, parameters, settings, d
             jacobian,
             next_states[env],
             voltages[env],
+            0.0,
         )
         diagnostics[env, 0] = iterations
         diagnostics[env, 1] = 1.0 if converged else 0.0

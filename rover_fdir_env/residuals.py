@@ -63,7 +63,7 @@ from .invsim import (
     genisa_step_row,
     measured_quantities_row,
 )
-from .jit import for_each_env, gather_pieces, kernel
+from .jit import for_each_env, gather_pieces, inline_kernel, kernel
 from .model import (
     CURRENT,
     INPUT_NAMES,
@@ -77,8 +77,10 @@ from .model import (
     SIDE_TWIN,
     SPEED,
     STATE_NAMES,
+    body_force_moment,
+    outputs_from_force_row,
     process_torques_row,
-    sensor_outputs_row,
+    rigid_body_derivative_row,
 )
 from .parameters import RoverParameters
 from .redundancy import redundant_estimates_row
@@ -452,8 +454,15 @@ def derivative_filter_matrices(bandwidth: float, dt: float) -> tuple[np.ndarray,
 
 
 @kernel
-def _fill_model_variables(state, side_voltage, parameters, zeros4, zeros6, values) -> None:
-    sensor_outputs_row(state, zeros4, zeros4, zeros6, parameters, values[:N_OUTPUTS])
+def _fill_model_variables(
+    state, side_voltage, parameters, zeros4, zeros6, values, body_rate_out
+) -> None:
+    """A nominal model's variables at ``state`` into its ``values`` row, and the body entries
+    of its rate there (the first :data:`~rover_fdir_env.model.CURRENT`) into ``body_rate_out``,
+    which the model's next step starts from: the body force is then computed once a state."""
+    forces = body_force_moment(state, zeros4, zeros4, zeros6, parameters)
+    outputs_from_force_row(state, forces, parameters, values[:N_OUTPUTS])
+    rigid_body_derivative_row(state, forces, parameters, body_rate_out)
     values[FIRST_INPUT_VARIABLE] = side_voltage[0]
     values[FIRST_INPUT_VARIABLE + 1] = side_voltage[1]
     process_torques_row(
@@ -461,6 +470,19 @@ def _fill_model_variables(state, side_voltage, parameters, zeros4, zeros6, value
     )
     for index in range(N_STATES):
         values[FIRST_STATE_VARIABLE + index] = state[index]
+
+
+@inline_kernel
+def _load_body_rate(body_rate, slope_out) -> float:
+    """``body_rate`` (a model's, :func:`_fill_model_variables`) into the body entries of the
+    first RK4 slope ``slope_out``: 1.0, or 0.0 where it is not known (NaN after a reset or a
+    change of parameters), the ``body_slope_known`` flag of
+    :func:`~rover_fdir_env.integrators.rk4_step_row`."""
+    if math.isnan(body_rate[0]):
+        return 0.0
+    for index in range(CURRENT):
+        slope_out[index] = body_rate[index]
+    return 1.0
 
 
 @kernel
@@ -474,6 +496,7 @@ def advance_suite(
     rates,
     forward_states,
     module_states,
+    body_rates,
     module_voltages,
     module_voltage_steps,
     module_jacobians,
@@ -548,6 +571,7 @@ def advance_suite(
         env_parameters = parameters[env]
         forward_state = forward_states[env]
         states = module_states[env]
+        env_body_rates = body_rates[env]
         voltages = module_voltages[env]
         voltage_steps = module_voltage_steps[env]
         jacobians = module_jacobians[env]
@@ -604,12 +628,18 @@ def advance_suite(
                 dt,
                 scratch,
                 next_state,
-                0.0,
+                _load_body_rate(env_body_rates[0], scratch[0]),
             )
             for index in range(N_STATES):
                 forward_state[index] = next_state[index]
             _fill_model_variables(
-                forward_state, side_voltage, env_parameters, zeros4, zeros6, values[FORWARD]
+                forward_state,
+                side_voltage,
+                env_parameters,
+                zeros4,
+                zeros6,
+                values[FORWARD],
+                env_body_rates[0],
             )
             # Model-free redundancy, and the identification it feeds.
             redundant_estimates_row(
@@ -646,6 +676,7 @@ def advance_suite(
                 )
                 if steps + 1 == identification_steps:
                     apply_coefficients_row(coefficients, env_parameters)
+                    env_body_rates[:, 0] = np.nan  # computed under the parameters replaced
             steps += 1
             # Measured driving quantities: exact rates, or the causal derivative filter.
             if use_filter:
@@ -691,6 +722,7 @@ def advance_suite(
                     jacobians[module],
                     next_state,
                     voltage,
+                    _load_body_rate(env_body_rates[1 + module], work[0]),
                 )
                 voltage_step[0] = voltage[0] - previous[0]
                 voltage_step[1] = voltage[1] - previous[1]
@@ -700,7 +732,13 @@ def advance_suite(
                 diagnostics_out[env, diagnostic_row, module, 1] = 1.0 if converged else 0.0
                 diagnostics_out[env, diagnostic_row, module, 2] = mismatch
                 _fill_model_variables(
-                    next_state, voltage, env_parameters, zeros4, zeros6, values[2 + module]
+                    next_state,
+                    voltage,
+                    env_parameters,
+                    zeros4,
+                    zeros6,
+                    values[2 + module],
+                    env_body_rates[1 + module],
                 )
             # The nominal fit: this step's operating point joins the block in progress, and the
             # fit learnt so far (blocks older than the delay) gives each regressed residual's
@@ -818,6 +856,9 @@ class ResidualSuite:
         self.parameters = self.nominal_parameters.copy()  # identified values replace nominal ones
         self.forward_states = np.zeros((n, N_STATES))
         self.module_states = np.zeros((n, m, N_STATES))
+        # The body entries of each model's rate at its state (forward, then the modules'): their
+        # next step starts from them (NaN: not known, computed then).
+        self.body_rates = np.full((n, 1 + m, CURRENT), np.nan)
         self.module_voltages = np.zeros((n, m, 2))
         self.module_voltage_steps = np.zeros((n, m, 2))
         self.module_jacobians = np.full((n, m, 2, 2), np.nan)  # NaN: compute at the next step
@@ -933,6 +974,7 @@ class ResidualSuite:
             )
         self.forward_states[envs] = initial_states
         self.module_states[envs] = initial_states[:, None, :]
+        self.body_rates[envs] = np.nan
         self.module_voltages[envs] = 0.0
         self.module_voltage_steps[envs] = 0.0
         self.module_jacobians[envs] = np.nan
@@ -1040,6 +1082,7 @@ class ResidualSuite:
             rates,
             self.forward_states,
             self.module_states,
+            self.body_rates,
             self.module_voltages,
             self.module_voltage_steps,
             self.module_jacobians,
