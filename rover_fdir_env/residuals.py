@@ -397,17 +397,31 @@ def _motor_of(variable: str) -> int | None:
     return int(number) - 1 if per_motor and number.isdigit() else None
 
 
-def value_pairs(table: np.ndarray) -> np.ndarray:
-    """Each residual's two entries in the kernel's ``values`` scratch ``(records, 42)`` read flat:
-    ``(R, 2)`` unsigned indices (estimate, reference).
+def value_runs(table: np.ndarray, fit_rows: int) -> np.ndarray:
+    """The residual table as the kernel reads it: runs of consecutive residuals whose entries
+    in the ``values`` scratch ``(records, 42)``, read flat, are consecutive too, ``(runs, 4)``
+    unsigned: the first estimate's entry, the first reference's, the first residual, how many.
+    No run crosses ``fit_rows``, so a run is all regressed on the operating point or none.
 
-    What the residual loop reads instead of the ``(R, 3)`` table: one load per value with no
-    index arithmetic, and, unsigned, no wraparound test for negative indices, which numba
-    emits for signed ones.  Measured (2026-12-24, a study kernel of the paper suite's 94 rows):
-    78-82 ns a step against 174-180 ns, about 4 % of the closed loop's env-step.
+    The loop over the ``(R, 3)`` table itself was 8 % of the closed loop's env-step (perf,
+    2026-12-24): per residual it loaded three indices, did the stride arithmetic and numba's
+    wraparound test for signed indices.  The paper suite's 94 residuals are 19 runs, whose
+    loops vectorise.
     """
     flat = table[:, :2] * N_VARIABLES + table[:, 2:3]
-    return np.ascontiguousarray(flat, dtype=np.uint64)
+    runs: list[list[int]] = []
+    for row, (estimate, reference) in enumerate(flat.tolist()):
+        last = runs[-1] if runs else None
+        if (
+            last is not None
+            and row != fit_rows
+            and estimate == last[0] + last[3]
+            and reference == last[1] + last[3]
+        ):
+            last[3] += 1
+        else:
+            runs.append([estimate, reference, row, 1])
+    return np.array(runs, dtype=np.uint64).reshape(len(runs), 4)
 
 
 @functools.lru_cache(maxsize=16)
@@ -529,7 +543,7 @@ def advance_suite(
     fit_columns,
     fit_gathers,
     dt,
-    value_pairs,
+    value_runs,
     residuals_out,
     diagnostics_out,
     estimates_out,
@@ -551,8 +565,8 @@ def advance_suite(
     residuals are regressed on the operating point (0: none; :mod:`~rover_fdir_env.nominal_fit`),
     in blocks of ``fit_block_steps`` from step ``fit_start_steps`` on, row ``i`` in column
     ``fit_columns[i]`` of the fit, whose data the rows with ``fit_gathers`` gather
-    (:func:`fit_columns`); residual ``i`` is entry ``value_pairs[i, 0]`` of the flattened
-    ``values`` minus entry ``value_pairs[i, 1]`` (:func:`value_pairs`).  The noise levels
+    (:func:`fit_columns`); the residuals are runs of entries of the flattened ``values`` minus
+    as many others (:func:`value_runs`).  The noise levels
     (:mod:`~rover_fdir_env.sensor_noise_level`) forget with ``noise_decay`` (``dt`` over their
     time constant) and learn their early level over ``noise_reference_steps``;
     ``noise_level_states`` ``(N, 0, ...)`` turns them off.
@@ -759,23 +773,39 @@ def advance_suite(
             out_row = step // block
             first = step % block == 0
             last = step % block == block - 1
-            for row in range(value_pairs.shape[0]):
-                value = flat_values[value_pairs[row, 0]] - flat_values[value_pairs[row, 1]]
-                if row < fit_rows:
-                    column = fit_columns[row]
-                    if learning and fit_gathers[row]:
-                        pending[in_progress, nominal_fit.N_REGRESSORS + column] += value
-                    if fit_ready:
-                        for k in range(nominal_fit.N_REGRESSORS):
-                            value -= fit_weights[k] * cross[k, column]
-                    else:
-                        value = 0.0  # no nominal behaviour to compare with yet
-                if first:
-                    residuals_out[env, out_row, row] = value
+            out = residuals_out[env, out_row]
+            for run in range(value_runs.shape[0]):
+                estimate_start, reference_start = value_runs[run, 0], value_runs[run, 1]
+                first_row, length = value_runs[run, 2], value_runs[run, 3]
+                if first_row < fit_rows:  # regressed residuals, one at a time
+                    for j in range(length):
+                        row = first_row + j
+                        value = flat_values[estimate_start + j] - flat_values[reference_start + j]
+                        column = fit_columns[row]
+                        if learning and fit_gathers[row]:
+                            pending[in_progress, nominal_fit.N_REGRESSORS + column] += value
+                        if fit_ready:
+                            for k in range(nominal_fit.N_REGRESSORS):
+                                value -= fit_weights[k] * cross[k, column]
+                        else:
+                            value = 0.0  # no nominal behaviour to compare with yet
+                        if first:
+                            out[row] = value
+                        else:
+                            out[row] += value
+                elif first:  # contiguous on both sides: these loops vectorise
+                    for j in range(length):
+                        out[first_row + j] = (
+                            flat_values[estimate_start + j] - flat_values[reference_start + j]
+                        )
                 else:
-                    residuals_out[env, out_row, row] += value
-                if last and block > 1:
-                    residuals_out[env, out_row, row] /= block
+                    for j in range(length):
+                        out[first_row + j] += (
+                            flat_values[estimate_start + j] - flat_values[reference_start + j]
+                        )
+            if last and block > 1:
+                for row in range(out.shape[0]):
+                    out[row] /= block
             if learning and (steps - fit_start_steps) % fit_block_steps == 0:
                 closed = (steps - fit_start_steps) // fit_block_steps - 1
                 nominal_fit.close_block_row(
@@ -832,7 +862,6 @@ class ResidualSuite:
         self.n_envs = int(n_envs)
         self.names, table = _cached_residual_table(self.config)  # rows index record_names
         self.table = table.copy()
-        self._value_pairs = value_pairs(table)
         self.estimator_names = self.config.estimator_names
         self.record_names = self.config.record_names
         self.module_names = tuple(m.name for m in self.config.modules)
@@ -878,6 +907,7 @@ class ResidualSuite:
         # model-based ones, are regressed, in the columns of fit_columns.
         self._fit_rows, columns, gathers = _cached_fit_layout(self.config)
         self._fit_columns, self._fit_gathers = columns.copy(), gathers.copy()
+        self._value_runs = value_runs(table, self._fit_rows)
         n_columns = int(gathers.sum())
         self._fit_start_steps = steps_in(self.config.identification_time, self.config.dt)
         self._fit_block_steps = max(1, steps_in(self.config.fit_block, self.config.dt))
@@ -1111,7 +1141,7 @@ class ResidualSuite:
             self._fit_columns,
             self._fit_gathers,
             self.config.dt,
-            self._value_pairs,
+            self._value_runs,
             out.residuals,
             out.diagnostics,
             estimates,
