@@ -48,10 +48,14 @@ from .model import (
     OUTPUT_STATE,
     SPEED,
     SURGE,
+    VELOCITY,
     YAW,
     batch_rows,
-    derivative_and_outputs_row,
+    body_acceleration_row,
+    body_force_moment,
     motor_derivative_row,
+    outputs_from_force_row,
+    pose_rate_row,
 )
 from .timing import KERNEL_STEP
 
@@ -182,21 +186,27 @@ def driving_quantities_row(
     """The module's two driving quantities of the nominal model at ``state``.
 
     Only what the channels need is evaluated: the motor subsystem alone when every channel is an
-    encoder's (the motors do not depend on the body), else the right-hand side and the sensor
-    model together, which share the body force.
+    encoder's (the motors do not depend on the body), else the body force, once for the
+    accelerations and the sensor model, and the pose's rates (the heading's cosine and sine)
+    only for a channel that is the rate of a pose output.
     """
     outputs = work[0, :N_OUTPUTS]
     derivative = work[1]
     reads_accelerometer = False
     needs_body_rates = False
+    needs_pose_rates = False
     for j in range(2):
-        channel = int(module[CHANNEL_0 + j])
-        reads_accelerometer |= OUTPUT_STATE[channel] < 0
-        needs_body_rates |= module[ORDER_0 + j] == 1 and OUTPUT_STATE[channel] < SPEED
+        source = OUTPUT_STATE[int(module[CHANNEL_0 + j])]
+        reads_accelerometer |= source < 0
+        needs_body_rates |= module[ORDER_0 + j] == 1 and source < SPEED
+        needs_pose_rates |= module[ORDER_0 + j] == 1 and 0 <= source < VELOCITY
     if reads_accelerometer or needs_body_rates:  # one body force serves both
-        derivative_and_outputs_row(
-            state, side_voltage, zeros4, zeros4, zeros6, parameters, derivative, outputs
-        )
+        forces = body_force_moment(state, zeros4, zeros4, zeros6, parameters)
+        if needs_pose_rates:
+            pose_rate_row(state, derivative)
+        body_acceleration_row(state, forces, parameters, derivative)
+        motor_derivative_row(state, side_voltage, parameters, derivative)
+        outputs_from_force_row(state, forces, parameters, outputs)
     elif module[ORDER_0] + module[ORDER_1] > 0:
         motor_derivative_row(state, side_voltage, parameters, derivative)
     for j in range(2):

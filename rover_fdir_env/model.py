@@ -140,7 +140,7 @@ PLANE_LOCKED_OUTPUTS: tuple[str, ...] = (
     "gyro_x",
     "gyro_y",
 )
-"""Outputs the ground contact holds in the model (:func:`rigid_body_derivative_row`: no heave,
+"""Outputs the ground contact holds in the model (:func:`body_acceleration_row`: no heave,
 roll or pitch acceleration).  From a level start (:data:`LEVEL_STATES` zero) roll and pitch stay
 zero, so these outputs follow only the start state, whatever drives the model: two models that
 start from one state give them alike.  Tilted, the pitch rate and the height take up the yaw rate
@@ -274,8 +274,16 @@ def motor_derivative_row(state, side_voltage, parameters, derivative_out) -> Non
 @inline_kernel
 def rigid_body_derivative_row(state, forces, parameters, derivative_out) -> None:
     """The first 12 state rates (eqs 9-12) under the body force and moment ``forces``
-    (:func:`body_force_moment`)."""
-    force_x, force_y, force_z, moment_x, moment_y, moment_z = forces
+    (:func:`body_force_moment`): :func:`pose_rate_row` and :func:`body_acceleration_row`."""
+    pose_rate_row(state, derivative_out)
+    body_acceleration_row(state, forces, parameters, derivative_out)
+
+
+@inline_kernel
+def pose_rate_row(state, derivative_out) -> None:
+    """The pose's rates, the first 6 state rates (eqs 9-11): kinematics alone.  No other rate
+    depends on the position or the heading, so a caller that needs only the body's and the
+    motors' rates skips these (and the heading's cosine and sine)."""
     roll, pitch, yaw = state[ATTITUDE], state[ATTITUDE + 1], state[ATTITUDE + 2]
     u, v, w = state[VELOCITY], state[VELOCITY + 1], state[VELOCITY + 2]
     p, q, r = state[RATE], state[RATE + 1], state[RATE + 2]
@@ -292,6 +300,14 @@ def rigid_body_derivative_row(state, forces, parameters, derivative_out) -> None
     derivative_out[4] = cr * q - sr * r
     derivative_out[5] = (sr * q + cr * r) / cp
 
+
+@inline_kernel
+def body_acceleration_row(state, forces, parameters, derivative_out) -> None:
+    """State rates 6-11, the body's linear and angular accelerations (eq 12), under the body
+    force and moment ``forces``."""
+    force_x, force_y, force_z, moment_x, moment_y, moment_z = forces
+    u, v, w = state[VELOCITY], state[VELOCITY + 1], state[VELOCITY + 2]
+    p, q, r = state[RATE], state[RATE + 1], state[RATE + 2]
     # Newton-Euler (eq 12): v' = F/m - omega x v, omega' = I^-1 (M - omega x I omega).
     mass = parameters[MASS]
     ixx, iyy, izz = parameters[INERTIA_XX], parameters[INERTIA_YY], parameters[INERTIA_ZZ]
