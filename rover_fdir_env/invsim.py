@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .integrators import RK4_SCRATCH_ROWS, motor_rk4_step_row, rk4_step, rk4_step_row
-from .jit import allocating_kernel, inline_kernel, kernel
+from .jit import allocating_kernel, forced_inline_kernel, inline_kernel, kernel
 from .model import (
     ACCEL_X,
     N_MOTORS,
@@ -251,7 +251,7 @@ def reads_motors_only(module) -> bool:
     )
 
 
-@kernel
+@forced_inline_kernel
 def _mismatch(
     state,
     side_voltage,
@@ -332,7 +332,7 @@ def _jacobian(
         jacobian_out[1, j] = (probe_mismatch[1] - base_mismatch[1]) / step
 
 
-@kernel
+@forced_inline_kernel
 def genisa_step_row(
     state,
     guess,

@@ -63,7 +63,7 @@ from .invsim import (
     genisa_step_row,
     measured_quantities_row,
 )
-from .jit import for_each_env, gather_pieces, inline_kernel, kernel
+from .jit import for_each_env, forced_inline_kernel, gather_pieces, inline_kernel, kernel
 from .model import (
     CURRENT,
     INPUT_NAMES,
@@ -467,7 +467,7 @@ def derivative_filter_matrices(bandwidth: float, dt: float) -> tuple[np.ndarray,
     return state_variable_filter(2, bandwidth, dt)
 
 
-@kernel
+@forced_inline_kernel
 def _fill_model_variables(
     state, side_voltage, parameters, zeros4, zeros6, values, body_rate_out
 ) -> None:
