@@ -397,18 +397,22 @@ def _motor_of(variable: str) -> int | None:
     return int(number) - 1 if per_motor and number.isdigit() else None
 
 
-def value_runs(table: np.ndarray, fit_rows: int) -> np.ndarray:
+def value_runs(table: np.ndarray, fit_rows: int, fit_columns: np.ndarray) -> np.ndarray:
     """The residual table as the kernel reads it: runs of consecutive residuals whose entries
-    in the ``values`` scratch ``(records, 42)``, read flat, are consecutive too, ``(runs, 4)``
-    unsigned: the first estimate's entry, the first reference's, the first residual, how many.
-    No run crosses ``fit_rows``, so a run is all regressed on the operating point or none.
+    in the ``values`` scratch ``(records, 42)``, read flat, are consecutive too, and so are the
+    columns of the nominal fit of those regressed; ``(runs, 5)`` unsigned: the first estimate's
+    entry, the first reference's, the first residual, how many, the first fit column (0 where
+    not regressed).  No run crosses ``fit_rows``, so a run is all regressed on the operating
+    point or none.
 
     The loop over the ``(R, 3)`` table itself was 8 % of the closed loop's env-step (perf,
     2026-12-24): per residual it loaded three indices, did the stride arithmetic and numba's
-    wraparound test for signed indices.  The paper suite's 94 residuals are 19 runs, whose
-    loops vectorise.
+    wraparound test for signed indices.  In runs the loops vectorise, the fit's too (each
+    residual still subtracts its coefficients' terms in order); the paper suite's 94 residuals
+    are 19 runs, the robust suite's 88 are 35.
     """
     flat = table[:, :2] * N_VARIABLES + table[:, 2:3]
+    columns = [int(c) for c in fit_columns[:fit_rows]] + [0] * (len(table) - fit_rows)
     runs: list[list[int]] = []
     for row, (estimate, reference) in enumerate(flat.tolist()):
         last = runs[-1] if runs else None
@@ -417,11 +421,12 @@ def value_runs(table: np.ndarray, fit_rows: int) -> np.ndarray:
             and row != fit_rows
             and estimate == last[0] + last[3]
             and reference == last[1] + last[3]
+            and (row > fit_rows or columns[row] == last[4] + last[3])
         ):
             last[3] += 1
         else:
-            runs.append([estimate, reference, row, 1])
-    return np.array(runs, dtype=np.uint64).reshape(len(runs), 4)
+            runs.append([estimate, reference, row, 1, columns[row]])
+    return np.array(runs, dtype=np.uint64).reshape(len(runs), 5)
 
 
 @functools.lru_cache(maxsize=16)
@@ -774,25 +779,31 @@ def advance_suite(
             first = step % block == 0
             last = step % block == block - 1
             out = residuals_out[env, out_row]
+            pending_residuals = pending[in_progress, nominal_fit.N_REGRESSORS :]
             for run in range(value_runs.shape[0]):
                 estimate_start, reference_start = value_runs[run, 0], value_runs[run, 1]
                 first_row, length = value_runs[run, 2], value_runs[run, 3]
-                if first_row < fit_rows:  # regressed residuals, one at a time
+                if first_row < fit_rows:  # regressed residuals, in consecutive fit columns
+                    column_start = value_runs[run, 4]
+                    if learning:
+                        for j in range(length):
+                            if fit_gathers[first_row + j]:
+                                pending_residuals[column_start + j] += (
+                                    flat_values[estimate_start + j]
+                                    - flat_values[reference_start + j]
+                                )
                     for j in range(length):
-                        row = first_row + j
-                        value = flat_values[estimate_start + j] - flat_values[reference_start + j]
-                        column = fit_columns[row]
-                        if learning and fit_gathers[row]:
-                            pending[in_progress, nominal_fit.N_REGRESSORS + column] += value
+                        value = 0.0  # no nominal behaviour to compare with yet
                         if fit_ready:
+                            value = (
+                                flat_values[estimate_start + j] - flat_values[reference_start + j]
+                            )
                             for k in range(nominal_fit.N_REGRESSORS):
-                                value -= fit_weights[k] * cross[k, column]
-                        else:
-                            value = 0.0  # no nominal behaviour to compare with yet
+                                value -= fit_weights[k] * cross[k, column_start + j]
                         if first:
-                            out[row] = value
+                            out[first_row + j] = value
                         else:
-                            out[row] += value
+                            out[first_row + j] += value
                 elif first:  # contiguous on both sides: these loops vectorise
                     for j in range(length):
                         out[first_row + j] = (
@@ -907,7 +918,7 @@ class ResidualSuite:
         # model-based ones, are regressed, in the columns of fit_columns.
         self._fit_rows, columns, gathers = _cached_fit_layout(self.config)
         self._fit_columns, self._fit_gathers = columns.copy(), gathers.copy()
-        self._value_runs = value_runs(table, self._fit_rows)
+        self._value_runs = value_runs(table, self._fit_rows, columns)
         n_columns = int(gathers.sum())
         self._fit_start_steps = steps_in(self.config.identification_time, self.config.dt)
         self._fit_block_steps = max(1, steps_in(self.config.fit_block, self.config.dt))
