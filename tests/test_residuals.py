@@ -16,6 +16,7 @@ from rover_fdir_env.residuals import (
     ResidualSuite,
     SuiteConfig,
     derivative_filter_matrices,
+    value_runs,
 )
 from rover_fdir_env.rover import RoverBatch
 from rover_fdir_env.scenarios import Scenario
@@ -181,6 +182,25 @@ def test_residual_is_estimate_minus_reference():
     # The measured estimator really holds the measurements and the commanded inputs.
     np.testing.assert_array_equal(estimates[:, 0, :16], measured.outputs[0])
     np.testing.assert_array_equal(estimates[:, 0, 16:18], measured.inputs[0])
+
+
+@pytest.mark.parametrize("robust", [False, True])
+def test_value_runs_cover_the_table_in_order(robust):
+    """The kernel's runs, expanded, give each residual its estimate's and reference's entries of
+    the flattened values and its fit column, row by row, with no run across ``fit_rows``."""
+    suite = ResidualSuite(SuiteConfig.for_measurements(robust))
+    table, fit_rows, columns = suite.table, suite._fit_rows, suite._fit_columns
+    runs = value_runs(table, fit_rows, columns).astype(np.int64)
+    rows = [(e + j, r + j, row + j, c + j) for e, r, row, n, c in runs for j in range(n)]
+    assert [row for _, _, row, _ in rows] == list(range(len(table)))
+    width = len(VARIABLE_NAMES)
+    for estimate, reference, row, column in rows:
+        assert estimate == table[row, 0] * width + table[row, 2]
+        assert reference == table[row, 1] * width + table[row, 2]
+        if row < fit_rows:
+            assert column == columns[row]
+    assert not any(row < fit_rows < row + n for _, _, row, n, _ in runs)
+    assert (fit_rows > 0) == robust
 
 
 def test_bad_shapes_raise():
