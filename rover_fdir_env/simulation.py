@@ -267,9 +267,10 @@ def simulate_batch(
     """Simulate several scenarios in one batch (they must share a duration).
 
     One kernel call runs the whole duration into the buffers the runs then keep: the runs hold
-    every step anyway, so calls of fewer steps would only add their buffers and a copy of each
-    into the runs' arrays (a tenth of a 30 s ``simulate()``, most of it the page faults of the
-    second set of arrays).
+    every step anyway, so calls of fewer steps only added their buffers and a copy of each into
+    the runs' arrays (a tenth of a 30 s ``simulate()``, 2026-12-24).  The peak memory is about
+    the same: a 30 s noisy run's exact rates and standard normals for the whole duration (0.8
+    MB) instead of 500-step buffers of everything (0.7 MB), beside the runs' own 3.2 MB.
     """
     config, n_steps = _batch_settings("simulate_batch", scenarios, suite_config, dt)
     rover = DiagnosedRover(scenarios, config)
