@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .jit import inline_kernel, kernel
+from .jit import forced_inline_kernel, inline_kernel
 from .model import INPUT_NAMES, N_OUTPUTS, OUTPUT_NAMES, PROCESS_NAMES
 
 LOCATIONS = ("output", "input", "process")
@@ -236,7 +236,7 @@ def _profile_offset(row, time: float) -> float:
     return row[MAGNITUDE]
 
 
-@kernel
+@forced_inline_kernel
 def apply_faults_row(faults, held, time, values, first_slot) -> None:
     """Apply the faults on slots ``first_slot .. first_slot + len(values)`` to ``values`` in place.
 
@@ -277,7 +277,7 @@ def apply_fault_rates_row(faults, time, rates, first_slot) -> None:
             rates[channel] += row[MAGNITUDE] / row[RAMP_TIME]
 
 
-@kernel
+@forced_inline_kernel
 def torque_fault_row(faults, time, torque_gain, torque_offset) -> None:
     """Process faults as the affine map ``tau -> tau * (1 + gain) + offset`` per wheel."""
     torque_gain[:] = 0.0
