@@ -21,11 +21,12 @@ guard their own singular cases):
   them from one place where it can (a loop over the RK4 stages, over the filter bank).
 * ``forced_inline_kernel``: a ``kernel`` that LLVM inlines into its callers (numba's
   ``forceinline``): typed and compiled once like a ``kernel``, with no call at run time.  For
-  the helpers the suite calls several times a step: Genisa's step and its mismatch, and each
-  model's variables.  A call of a ``kernel`` passes every array as its data pointer, shape and
-  strides and makes the caller save its registers around it; made forced-inline, these three took
-  the suite's kernel from 1.65-1.69 to 1.41-1.46 us an env-step (1024 envs, 1 thread,
-  2026-12-24, in the same minutes, residuals byte-identical) for 1.5-2.5 s more of a cold start.
+  the helpers called several times a step: Genisa's step and its mismatch, each model's
+  variables, the rover's fault kernels.  A call of a ``kernel`` passes every array as its data
+  pointer, shape and strides and makes the caller save its registers around it; made
+  forced-inline, the first three took the suite's kernel from 1.65-1.69 to 1.41-1.46 us an
+  env-step (1024 envs, 1 thread, 2026-12-24, in the same minutes, residuals byte-identical)
+  for 1.5-2.5 s more of a cold start, the fault kernels the rovers' from 0.34 to 0.30 us.
   The RK4 step is left a call: inlined as well it gained nothing measurable.
 
 Which of the two a helper is, is a trade of run time against compile time.  Inlining is what
