@@ -168,6 +168,30 @@ class NormalStreams:
         block[unread:] = self._generators[env].standard_normal((len(block) - unread, self.width))
         self._next[env], self._end[env] = 0, len(block)
 
+    def __getstate__(self) -> dict:
+        """What a pickle keeps (an RL training state, a subprocess env): each env's unread rows,
+        not every block drawn ahead (52 of the 82 MB of a 256-env training state before)."""
+        state = self.__dict__.copy()
+        unread = [
+            self._blocks[env, self._next[env] : self._end[env]]
+            for env in range(len(self._generators))
+        ]
+        state["_blocks"] = (self._blocks.shape, np.concatenate(unread), self._end - self._next)
+        del state["_next"], state["_end"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        """Blocks of the pickled shape with each env's unread rows first: the same numbers to
+        come (the generators' sequences do not depend on how they are drawn)."""
+        shape, rows, counts = state.pop("_blocks")
+        self.__dict__.update(state)
+        self._blocks = np.empty(shape)
+        self._next = np.zeros(shape[0], dtype=np.int64)
+        self._end = np.asarray(counts, dtype=np.int64).copy()
+        starts = np.concatenate([[0], np.cumsum(self._end)])
+        for env in range(shape[0]):
+            self._blocks[env, : self._end[env]] = rows[starts[env] : starts[env + 1]]
+
     def _grow(self, n_steps: int) -> None:
         """Blocks of ``n_steps`` rows, keeping every env's unread rows."""
         grown = np.empty((len(self._generators), n_steps, self.width))

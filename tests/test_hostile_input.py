@@ -429,8 +429,9 @@ def test_a_training_error_does_not_land_on_the_progress_bars_line(capsys, monkey
 
     class Failing:
         tensorboard_log = None
+        num_timesteps = 0
 
-        def learn(self, total, callback, tb_log_name):
+        def learn(self, total, callback, tb_log_name, reset_num_timesteps):
             progress = callback.callbacks[0]  # the bar, before any callback the caller adds
             progress.bar.update(5)
             progress.bar.refresh()

@@ -7,6 +7,7 @@ thread count; the threads are Python's, so a process that has stepped a batch ma
 from __future__ import annotations
 
 import dataclasses
+import pickle
 import subprocess
 import sys
 
@@ -144,7 +145,8 @@ def test_diagnosed_rover_reuses_its_step_buffers() -> None:
 def test_noise_streams_give_what_each_generator_gives_directly(limits) -> None:
     """Blocks drawn ahead (small here, so calls top them up, outgrow them and restart envs)
     hand out each env's standard normals in the order its own generator gives them, copied
-    (``draw``) or in place for every env (``reserve``, what the rover kernel reads)."""
+    (``draw``) or in place for every env (``reserve``, what the rover kernel reads), and so does
+    a pickled copy, which keeps only each env's unread rows."""
     streams = NormalStreams(3, 16, **limits)
     assert streams.nbytes == 3 * 4 * 16 * 8
     direct = {}
@@ -166,6 +168,11 @@ def test_noise_streams_give_what_each_generator_gives_directly(limits) -> None:
         if n_steps == 7:  # a restarted env reads its new generator from its first number
             streams.restart(2, np.random.default_rng(99))
             direct[2] = np.random.default_rng(99)
+        if n_steps == 3:  # a pickled copy (an RL training state) goes on with the same numbers
+            unread = int((streams._end - streams._next).sum())
+            streams = pickle.loads(pickle.dumps(streams))
+            assert streams._blocks.shape == (3, 4, 16)
+            assert int(streams._end.sum()) == unread and not streams._next.any()
 
 
 def test_a_few_envs_draw_small_noise_blocks() -> None:

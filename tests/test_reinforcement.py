@@ -9,23 +9,31 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import sys
+import types
 
 import numpy as np
 import pytest
 import torch
+from gymnasium import spaces
 from stable_baselines3 import PPO
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 
 from classifiers import policies
 from classifiers.policies import ObservationNormaliser, PolicyIsolator, stack_window
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.fault_classes import FAULT_CLASSES
 from rover_fdir_env.observations import sanitise
+from rover_fdir_env.plumbing import write_text
 from rover_fdir_env.residual_features import FEATURES
 from rover_fdir_env.scenarios import SamplerConfig
+from training import rl_state
 from training.datasets import DatasetConfig, simulate_samples
 from training.presets import FROM_REWARD
 from training.reinforcement import RLConfig, _build, check_device, load_policy, train_policy
+from training.rl_state import load_state
 
 from support import EASY_FAULTS, N_NOISY
 
@@ -419,3 +427,169 @@ def test_the_same_seed_writes_the_same_policy_bytes(ppo, tmp_path):
 def test_a_device_torch_cannot_name_is_refused(device):
     with pytest.raises(ValueError, match="RLConfig.device must be cpu, cuda, cuda:N or auto"):
         RLConfig(device=device)
+
+
+REPLAY = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+
+
+class _Steps(BaseCallback):
+    """Counts the timesteps a training takes; raises KeyboardInterrupt (an interrupt) at
+    ``stop``; keeps DQN's replay buffer as each checkpoint leaves it (``at_checkpoint``) and as a
+    resumed run starts with it (``at_start``)."""
+
+    def __init__(self, stop: int | None = None) -> None:
+        super().__init__()
+        self.stop, self.taken = stop, 0
+        self.at_checkpoint: dict | None = None
+        self.at_start: dict | None = None
+
+    def _replay(self) -> dict | None:
+        buffer = getattr(self.model, "replay_buffer", None)
+        if buffer is None:
+            return None
+        rows = buffer.buffer_size if buffer.full else buffer.pos
+        arrays = {key: getattr(buffer, key)[:rows].copy() for key in REPLAY}
+        return {"pos": buffer.pos, "full": buffer.full, **arrays}
+
+    def _on_training_start(self) -> None:
+        self.at_start = self._replay()
+
+    def _on_rollout_start(self) -> None:  # after the checkpoint (it runs first)
+        if self.num_timesteps and self.num_timesteps % 96 == 0:
+            self.at_checkpoint = self._replay()
+
+    def _on_step(self) -> bool:
+        self.taken += self.training_env.num_envs
+        if self.stop is not None and self.num_timesteps >= self.stop:
+            raise KeyboardInterrupt
+        return True
+
+
+RESUMED_CONFIGS = {
+    # PPO checkpoints every 2 rollouts of 128 steps; the interrupt falls in the 4th rollout
+    "ppo": dataclasses.replace(TINY, total_timesteps=640, checkpoint_every=256),
+    "recurrent-ppo": dataclasses.replace(
+        TINY, algorithm="recurrent-ppo", net_arch=(16,), total_timesteps=640, checkpoint_every=256
+    ),
+    # DQN's buffer (50 rows of 4 envs) wraps twice: the state keeps only the chunks still read.
+    # Declarations end episodes at any step, so every chunk holds terminal observations.
+    "dqn": dataclasses.replace(
+        TINY_DQN,
+        task="declare",
+        total_timesteps=512,
+        buffer_size=200,
+        checkpoint_every=96,
+        observation="features",
+    ),
+}
+
+
+@pytest.mark.parametrize("algorithm", sorted(RESUMED_CONFIGS))
+def test_an_interrupted_run_resumes_to_the_policy_of_one_never_interrupted(algorithm, tmp_path):
+    config = RESUMED_CONFIGS[algorithm]
+    whole = train_policy(SAMPLER, config, tmp_path / "whole", progress=False)
+    cut = tmp_path / "cut"
+    interrupted = _Steps(stop=400)
+    with pytest.raises(KeyboardInterrupt):
+        train_policy(SAMPLER, config, cut, progress=False, callbacks=[interrupted])
+    kept = load_state(cut / "training-state.pt")
+    checkpoint = kept["counters"]["num_timesteps"]
+    assert 256 <= checkpoint < 400 and not kept["finished"]
+    if algorithm == "dqn":
+        chunks = sorted(p.name for p in (cut / "training-state").iterdir())
+        assert chunks == sorted(name for name, _, _ in kept["replay"])
+        rows = [rows for _, _, rows in kept["replay"]]
+        assert sum(rows[1:]) < 50 <= sum(rows)  # the chunks cover the 50 rows, and no more
+    steps = _Steps()
+    resumed = train_policy(SAMPLER, config, cut, progress=False, callbacks=[steps])
+    assert steps.taken == config.total_timesteps - checkpoint  # it went on, not from the start
+    if algorithm == "dqn":  # the replay buffer as it was, next observations and all
+        assert set(steps.at_start) == set(interrupted.at_checkpoint)
+        for key, value in interrupted.at_checkpoint.items():
+            np.testing.assert_array_equal(steps.at_start[key], value, err_msg=key)
+    for name in ("policy.pt", "policy.json"):
+        assert (cut / "policy" / name).read_bytes() == (whole.checkpoint / name).read_bytes()
+    assert resumed.episode_rewards == whole.episode_rewards
+    assert not (cut / "training-state").exists() or not any((cut / "training-state").iterdir())
+    again = _Steps()  # a finished run is returned at once
+    train_policy(SAMPLER, config, cut, progress=False, callbacks=[again])
+    assert again.taken == 0
+    assert (cut / "policy" / "policy.pt").read_bytes() == (
+        whole.checkpoint / "policy.pt"
+    ).read_bytes()
+
+
+def test_a_state_another_training_wrote_is_not_resumed(tmp_path):
+    config = RESUMED_CONFIGS["ppo"]
+    with pytest.raises(KeyboardInterrupt):
+        train_policy(SAMPLER, config, tmp_path, progress=False, callbacks=[_Steps(stop=400)])
+    other = dataclasses.replace(config, seed=1)
+    steps = _Steps()
+    trained = train_policy(SAMPLER, other, tmp_path, progress=False, callbacks=[steps])
+    assert steps.taken == config.total_timesteps  # from the start
+    fresh = train_policy(SAMPLER, other, tmp_path / "fresh", progress=False)
+    assert (trained.checkpoint / "policy.pt").read_bytes() == (
+        fresh.checkpoint / "policy.pt"
+    ).read_bytes()
+
+
+class _Runs:
+    """Unpickles as a call of ``function(argument)``: what a hostile state file would hold."""
+
+    def __init__(self, function, argument) -> None:
+        self.function, self.argument = function, argument
+
+    def __reduce__(self):
+        return self.function, (self.argument,)
+
+
+@pytest.mark.parametrize("function", [os.mkdir, write_text])
+def test_a_state_file_that_would_run_code_is_not_read(function, tmp_path, caplog):
+    """A state naming a global outside the allowed ones (a function of the standard library,
+    or one of the project's that is not a class) is refused before anything is built."""
+    config = RESUMED_CONFIGS["ppo"]
+    marker = tmp_path / "ran"
+    tmp_path.joinpath("run").mkdir()
+    torch.save(
+        {"fingerprint": "x", "payload": _Runs(function, str(marker))},
+        tmp_path / "run" / "training-state.pt",
+    )
+    steps = _Steps()
+    train_policy(SAMPLER, config, tmp_path / "run", progress=False, callbacks=[steps])
+    assert not marker.exists()
+    assert steps.taken == config.total_timesteps
+    assert "not resumed" in caplog.text and function.__name__ in caplog.text
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_replay_chunks_rebuild_the_buffer_next_observations_and_all(seed, tmp_path):
+    """DQN's buffer written as the chunks of each checkpoint (rows since the last one, the next
+    observations only where an episode ended) and read back: every array as SB3 filled it,
+    episodes ending at random steps and envs, the ring wrapped twice."""
+    space = spaces.Box(-1.0, 1.0, (3,), np.float32)
+    size, n_envs = 20, 2
+
+    def buffer() -> ReplayBuffer:
+        return ReplayBuffer(size * n_envs, space, spaces.Discrete(4), n_envs=n_envs)
+
+    rng = np.random.default_rng(seed)
+    filled, state = buffer(), {}
+    model = types.SimpleNamespace(replay_buffer=filled, num_timesteps=0)
+    observation = rng.standard_normal((n_envs, 3)).astype(np.float32)
+    for step in range(1, 58):
+        new = rng.standard_normal((n_envs, 3)).astype(np.float32)
+        ended = rng.random(n_envs) < 0.3
+        following = new.copy()  # SB3: the terminal observation where an episode ended
+        following[ended] = rng.standard_normal((int(ended.sum()), 3))
+        action = rng.integers(0, 4, (n_envs, 1))
+        filled.add(observation, following, action, rng.random(n_envs), ended, [{}] * n_envs)
+        observation = new
+        if step % 7 == 0 or step == 57:  # chunks of 7 rows, the last of 1
+            model.num_timesteps = step * n_envs
+            state["replay"] = rl_state._write_replay(tmp_path, model, state)
+    assert sum(rows for _, _, rows in state["replay"][1:]) < size  # only chunks still read
+    restored = buffer()
+    rl_state._restore_replay(tmp_path, state, restored, observation)
+    assert (restored.pos, restored.full) == (filled.pos, filled.full)
+    for key in REPLAY:
+        np.testing.assert_array_equal(getattr(restored, key), getattr(filled, key), err_msg=key)

@@ -30,7 +30,9 @@ its statistics travel with the checkpoint.  ``VecMonitor`` records each episode'
 length (``rollout/ep_rew_mean`` in TensorBoard).  Checkpoints hold only the policy's tensors and
 plain values (``policy.pt``, loaded with ``weights_only=True``) beside a JSON config, so loading
 one never unpickles code; ``policy.zip`` beside them is SB3's own format for SB3 users
-(``PPO.load``), which this package never loads.
+(``PPO.load``), which this package never loads.  With an output folder each checkpoint also
+writes the whole training state, and an interrupted run called again resumes from it to the same
+policy bit for bit (:mod:`training.rl_state`).
 """
 
 from __future__ import annotations
@@ -76,8 +78,10 @@ from rover_fdir_env.plumbing import atomic_path, json_ready, reason, replace_che
 from rover_fdir_env.scenarios import SamplerConfig
 from rover_fdir_env.timing import steps_in
 from training.datasets import EpisodeArrays
+from training.rl_state import fingerprint, read_state, restore_state, write_state
 
 OBSERVATION_CLIP = 10.0
+RESUMED = ("next_save", "episode_rewards", "replay", "replay_steps")  # the checkpoints' record
 
 
 @dataclass(frozen=True)
@@ -230,23 +234,34 @@ class TrainedPolicy:
 
 
 class _Progress(BaseCallback):
-    """tqdm bar over timesteps, the episode returns ``VecMonitor`` reports, and periodic atomic
-    checkpoints."""
+    """tqdm bar over timesteps, the episode returns ``VecMonitor`` reports, and a checkpoint
+    (``save``) at the first rollout start after every ``every`` timesteps."""
 
-    def __init__(self, total: int, every: int, save, show: bool) -> None:
+    def __init__(self, total: int, every: int, save, show: bool, state: dict, done: int) -> None:
         super().__init__()
-        self.bar = tqdm(total=total, unit="step", desc="train rl", disable=not show)
-        self.every, self.save, self.next_save = every, save, every
-        self.episode_rewards: list[float] = []
+        self.every, self.save, self.state = every, save, state
+        self.state.setdefault("next_save", every)
+        self.state.setdefault("episode_rewards", [])
+        self.episode_rewards: list[float] = self.state["episode_rewards"]
+        self.bar = tqdm(
+            total=total,
+            initial=min(done, total),
+            unit="step",
+            desc="train rl",
+            disable=not show,
+        )
+
+    def _on_rollout_start(self) -> None:
+        # Here PPO's rollout buffer is empty and the last update done (training.rl_state).
+        if self.num_timesteps >= self.state["next_save"]:
+            self.state["next_save"] += self.every
+            self.save(finished=False)
 
     def _on_step(self) -> bool:
         self.episode_rewards.extend(
-            info["episode"]["r"] for info in self.locals["infos"] if "episode" in info
+            float(info["episode"]["r"]) for info in self.locals["infos"] if "episode" in info
         )
         self.bar.update(len(self.locals["infos"]))
-        if self.num_timesteps >= self.next_save:
-            self.save()
-            self.next_save += self.every
         return True
 
     def _on_training_end(self) -> None:
@@ -457,6 +472,26 @@ def _clone(
             optimiser.step()
 
 
+def _fingerprint(
+    config: RLConfig,
+    sampler: SamplerConfig,
+    reward: DiagnoseReward | DeclareReward,
+    nominal_noise: NominalNoise | None,
+    demonstrations: EpisodeArrays | None,
+) -> str:
+    """What makes two RL trainings the same (a state is resumed only by its own training)."""
+    records = [
+        asdict(config),
+        json_ready(asdict(sampler)),
+        asdict(reward),
+        None if nominal_noise is None else _noise_record(nominal_noise),
+    ]
+    if demonstrations is None:
+        return fingerprint(*records)
+    records.append(list(demonstrations.residual_names))
+    return fingerprint(*records, arrays=(demonstrations.residuals, demonstrations.labels))
+
+
 def train_policy(
     sampler: SamplerConfig,
     config: RLConfig,
@@ -502,29 +537,43 @@ def train_policy(
     else:  # SB3's default logger would make an empty SB3-<date> folder in the temp directory
         model.set_logger(Logger(folder=None, output_formats=[]))
     names = tuple(base.env.step_names)
-    if demonstrations is not None:
+    # What a checkpoint keeps beside the run's own state (training.rl_state), and what resumes.
+    state: dict = {}
+    saved = None
+    if out is not None:
+        state["fingerprint"] = _fingerprint(config, sampler, reward, nominal_noise, demonstrations)
+        saved = read_state(out, state["fingerprint"])
+    if saved is not None:
+        restore_state(out, saved, model, venv)
+        state.update({key: saved[key] for key in RESUMED if key in saved})
+    elif demonstrations is not None:
         _clone(model, venv, demonstrations, names, config, progress, nominal_noise)
 
-    def save() -> None:
+    def save(finished: bool) -> None:
         if out is not None:
             normaliser = ObservationNormaliser.from_running(venv.obs_rms, OBSERVATION_CLIP)
             save_policy(
                 out / "policy", model, normaliser, config, sampler, names, reward, nominal_noise
             )
+            write_state(out, model, venv, state, finished)
 
-    callback = _Progress(config.total_timesteps, config.checkpoint_every, save, progress)
+    callback = _Progress(
+        config.total_timesteps, config.checkpoint_every, save, progress, state, model.num_timesteps
+    )
     # One env step is ~0.1 ms of kernel work for the whole batch: spread over threads it costs
     # more in synchronisation than it saves, and torch's policy update wants the other core.
     try:
         with num_threads(1):
-            model.learn(
-                config.total_timesteps,
-                callback=CallbackList([callback, *callbacks]),
-                tb_log_name=config.algorithm,
-            )
+            if model.num_timesteps < config.total_timesteps:  # a finished state learns no more
+                model.learn(
+                    config.total_timesteps - model.num_timesteps,
+                    callback=CallbackList([callback, *callbacks]),
+                    tb_log_name=config.algorithm,
+                    reset_num_timesteps=saved is None,
+                )
     finally:
         callback.bar.close()  # ends the bar's line, so an error prints on a line of its own
-    save()
+    save(finished=True)
     normaliser = ObservationNormaliser.from_running(venv.obs_rms, OBSERVATION_CLIP)
     venv.close()
     return TrainedPolicy(
