@@ -28,7 +28,7 @@ from rover_fdir_env.fault_classes import FAULT_CLASSES
 from rover_fdir_env.observations import sanitise
 from rover_fdir_env.plumbing import write_text
 from rover_fdir_env.residual_features import FEATURES
-from rover_fdir_env.scenarios import SamplerConfig
+from rover_fdir_env.scenarios import SamplerConfig, Scenario
 from training import rl_state
 from training.datasets import DatasetConfig, simulate_samples
 from training.presets import FROM_REWARD
@@ -559,6 +559,17 @@ def test_a_state_file_that_would_run_code_is_not_read(function, tmp_path, caplog
     assert not marker.exists()
     assert steps.taken == config.total_timesteps
     assert "not resumed" in caplog.text and function.__name__ in caplog.text
+
+
+def test_a_state_naming_a_module_not_imported_imports_nothing():
+    """Importing ``rover_fdir_env.__main__`` would run the command line: a state's globals are
+    looked up among the modules already imported, never imported on its word."""
+    assert "rover_fdir_env.__main__" not in sys.modules
+    for name in ("rover_fdir_env.__main__.sys", "rover_fdir_env.no_such_module.Thing"):
+        with pytest.raises(ValueError, match="which no training state holds"):
+            rl_state._allowed([name])
+    assert "rover_fdir_env.__main__" not in sys.modules
+    assert rl_state._allowed(["rover_fdir_env.scenarios.Scenario"])[0] is Scenario
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -42,6 +42,7 @@ import json
 import logging
 import pickle
 import random
+import sys
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -224,7 +225,10 @@ def _allowed(names: list[str]) -> list[Any]:
         if name not in OUTSIDE_GLOBALS and not project:
             refused.append(name)
             continue
-        value = getattr(importlib.import_module(module_name), attribute, None)
+        # The project's modules only as already imported (the env that was just built imported
+        # every one its state needs): importing one a file names could run it (``__main__``).
+        module = sys.modules.get(module_name) if project else importlib.import_module(module_name)
+        value = getattr(module, attribute, None)
         if project and not (isinstance(value, type) and value.__module__ == module_name):
             refused.append(name)  # one of the project's functions, not its plain data
             continue
