@@ -69,6 +69,20 @@ def test_version_and_module_entry_point():
     assert version.stdout.strip() == f"rover-fdir {rover_fdir_env.__version__}"
 
 
+@pytest.mark.parametrize(("command", "resumes"), [("train-rl", True), ("simulate", False)])
+def test_an_interrupt_prints_one_line_that_says_whether_a_rerun_resumes(
+    command, resumes, capsys, monkeypatch
+):
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setitem(cli.COMMANDS, command, (cli.COMMANDS[command][0], interrupted))
+    assert cli.main([command, "--out", "unused"]) == 130
+    err = capsys.readouterr().err
+    assert err.startswith("rover-fdir: interrupted") and err.count("\n") == 1
+    assert ("goes on from where it stopped" in err) is resumes
+
+
 def test_compile_on_a_warm_cache_says_it_only_loaded_the_kernels(capsys):
     """This process has run the closed loop, so its kernels are in the cache (the cold path runs
     in ``test_cold_start.py``, in a fresh process)."""

@@ -358,6 +358,9 @@ def _signatures(args: argparse.Namespace) -> None:
     log.info(f"wrote the structural and empirical signature/isolability plots into {args.out}")
 
 
+# What an interrupted run of these keeps: dataset shards, training states (each epoch, each RL
+# checkpoint), finished trials; the same command again makes only what is missing.
+RESUMABLE = ("generate", "train-supervised", "train-rl", "benchmark", "sweep")
 COMMANDS: dict[str, tuple[str, Callable[[argparse.Namespace], None]]] = {
     "simulate": ("simulate one episode and write its residuals (.npz)", _simulate),
     "compile": (
@@ -600,6 +603,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not argv:  # a bare call: what the command takes, on one line
         print(" ".join(parser.format_usage().split()), file=sys.stderr)
         return 2
+    args = None
     try:
         args = parser.parse_args(argv)
         _configure_output(args)
@@ -611,7 +615,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"rover-fdir: error: {reason(error)}", file=sys.stderr)  # one line, always
         return 2
     except KeyboardInterrupt:
-        print("rover-fdir: interrupted", file=sys.stderr)
+        resumes = args is not None and args.command in RESUMABLE
+        hint = "; the same command again goes on from where it stopped" if resumes else ""
+        print(f"rover-fdir: interrupted{hint}", file=sys.stderr)
         return 130
     return 0
 
