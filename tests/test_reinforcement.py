@@ -25,11 +25,12 @@ from classifiers import policies
 from classifiers.policies import ObservationNormaliser, PolicyIsolator, stack_window
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.fault_classes import FAULT_CLASSES
+from rover_fdir_env.faults import Fault
 from rover_fdir_env.observations import sanitise
 from rover_fdir_env.plumbing import write_text
 from rover_fdir_env.residual_features import FEATURES
 from rover_fdir_env.scenarios import SamplerConfig, Scenario
-from training import rl_state
+from training import reinforcement, rl_state
 from training.datasets import DatasetConfig, simulate_samples
 from training.presets import FROM_REWARD
 from training.reinforcement import RLConfig, _build, check_device, load_policy, train_policy
@@ -472,10 +473,14 @@ RESUMED_CONFIGS = {
         TINY, algorithm="recurrent-ppo", net_arch=(16,), total_timesteps=640, checkpoint_every=256
     ),
     # DQN's buffer (50 rows of 4 envs) wraps twice: the state keeps only the chunks still read.
-    # Declarations end episodes at any step, so every chunk holds terminal observations.
+    # It bootstraps (gamma 0.99) from a target network updated every 5 calls (below); its
+    # epsilon still falls at the checkpoint (from 1 to 0.9 over 90 % of the steps), so the
+    # first step resumed acts at random, as it would have.
     "dqn": dataclasses.replace(
         TINY_DQN,
-        task="declare",
+        gamma=0.99,
+        exploration_fraction=0.9,
+        exploration_final_eps=0.9,
         total_timesteps=512,
         buffer_size=200,
         checkpoint_every=96,
@@ -485,8 +490,19 @@ RESUMED_CONFIGS = {
 
 
 @pytest.mark.parametrize("algorithm", sorted(RESUMED_CONFIGS))
-def test_an_interrupted_run_resumes_to_the_policy_of_one_never_interrupted(algorithm, tmp_path):
+def test_an_interrupted_run_resumes_to_the_policy_of_one_never_interrupted(
+    algorithm, tmp_path, monkeypatch
+):
     config = RESUMED_CONFIGS[algorithm]
+    build = reinforcement._build
+
+    def often_updated(config, venv):  # SB3's default target update, 10,000 steps, never comes
+        model = build(config, venv)
+        if config.algorithm == "dqn":
+            model.target_update_interval = 20
+        return model
+
+    monkeypatch.setattr(reinforcement, "_build", often_updated)
     whole = train_policy(SAMPLER, config, tmp_path / "whole", progress=False)
     cut = tmp_path / "cut"
     interrupted = _Steps(stop=400)
@@ -498,6 +514,10 @@ def test_an_interrupted_run_resumes_to_the_policy_of_one_never_interrupted(algor
     if algorithm == "dqn":
         chunks = sorted(p.name for p in (cut / "training-state").iterdir())
         assert chunks == sorted(name for name, _, _ in kept["replay"])
+        assert all(name.startswith(f"replay-{kept['fingerprint'][:16]}-") for name in chunks)
+        # what a killed write leaves under a temporary name, which the next checkpoint removes
+        (cut / "training-state" / ".replay-x-1-0.npz.killed.tmp").write_bytes(b"half")
+        (cut / ".training-state.pt.killed.tmp").write_bytes(b"half")
         rows = [rows for _, _, rows in kept["replay"]]
         assert sum(rows[1:]) < 50 <= sum(rows)  # the chunks cover the 50 rows, and no more
     steps = _Steps()
@@ -511,6 +531,7 @@ def test_an_interrupted_run_resumes_to_the_policy_of_one_never_interrupted(algor
         assert (cut / "policy" / name).read_bytes() == (whole.checkpoint / name).read_bytes()
     assert resumed.episode_rewards == whole.episode_rewards
     assert not (cut / "training-state").exists() or not any((cut / "training-state").iterdir())
+    assert not list(cut.glob(".*.tmp"))
     again = _Steps()  # a finished run is returned at once
     train_policy(SAMPLER, config, cut, progress=False, callbacks=[again])
     assert again.taken == 0
@@ -561,6 +582,31 @@ def test_a_state_file_that_would_run_code_is_not_read(function, tmp_path, caplog
     assert "not resumed" in caplog.text and function.__name__ in caplog.text
 
 
+def test_a_state_that_fails_to_build_or_is_malformed_starts_afresh(tmp_path, caplog):
+    """Each is refused and overwritten, with a warning: a project class built from bad
+    arguments, a state of the right fingerprint without what a state holds, and one whose
+    replay chunk names a file outside its folder."""
+    config = RESUMED_CONFIGS["dqn"]
+    with pytest.raises(KeyboardInterrupt):
+        train_policy(SAMPLER, config, tmp_path / "real", progress=False, callbacks=[_Steps(400)])
+    real = load_state(tmp_path / "real" / "training-state.pt")
+    outside = dict(real, replay=[("../../etc/passwd", 0, 1)])
+    cases = {
+        "bad": {"fingerprint": real["fingerprint"], "payload": _Runs(Fault, "nowhere")},
+        "short": {"fingerprint": real["fingerprint"]},
+        "outside": outside,
+    }
+    for name, state in cases.items():
+        folder = tmp_path / name
+        folder.mkdir()
+        torch.save(state, folder / "training-state.pt")
+        steps = _Steps()
+        train_policy(SAMPLER, config, folder, progress=False, callbacks=[steps])
+        assert steps.taken == config.total_timesteps, name
+    assert caplog.text.count("not resumed") == 3
+    assert "it lacks next_save" in caplog.text and "'../../etc/passwd'" in caplog.text
+
+
 def test_a_state_naming_a_module_not_imported_imports_nothing():
     """Importing ``rover_fdir_env.__main__`` would run the command line: a state's globals are
     looked up among the modules already imported, never imported on its word."""
@@ -576,7 +622,8 @@ def test_a_state_naming_a_module_not_imported_imports_nothing():
 def test_replay_chunks_rebuild_the_buffer_next_observations_and_all(seed, tmp_path):
     """DQN's buffer written as the chunks of each checkpoint (rows since the last one, the next
     observations only where an episode ended) and read back: every array as SB3 filled it,
-    episodes ending at random steps and envs, the ring wrapped twice."""
+    episodes ending at random steps and envs, the ring wrapped twice, once between two
+    checkpoints."""
     space = spaces.Box(-1.0, 1.0, (3,), np.float32)
     size, n_envs = 20, 2
 
@@ -584,7 +631,7 @@ def test_replay_chunks_rebuild_the_buffer_next_observations_and_all(seed, tmp_pa
         return ReplayBuffer(size * n_envs, space, spaces.Discrete(4), n_envs=n_envs)
 
     rng = np.random.default_rng(seed)
-    filled, state = buffer(), {}
+    filled, state = buffer(), {"fingerprint": "0" * 64}
     model = types.SimpleNamespace(replay_buffer=filled, num_timesteps=0)
     observation = rng.standard_normal((n_envs, 3)).astype(np.float32)
     for step in range(1, 58):
@@ -595,7 +642,7 @@ def test_replay_chunks_rebuild_the_buffer_next_observations_and_all(seed, tmp_pa
         action = rng.integers(0, 4, (n_envs, 1))
         filled.add(observation, following, action, rng.random(n_envs), ended, [{}] * n_envs)
         observation = new
-        if step % 7 == 0 or step == 57:  # chunks of 7 rows, the last of 1
+        if step in (7, 14, 45, 52, 57):  # 31 rows between two: more than the ring holds
             model.num_timesteps = step * n_envs
             state["replay"] = rl_state._write_replay(tmp_path, model, state)
     assert sum(rows for _, _, rows in state["replay"][1:]) < size  # only chunks still read

@@ -481,7 +481,7 @@ def _fingerprint(
 ) -> str:
     """What makes two RL trainings the same (a state is resumed only by its own training)."""
     records = [
-        asdict(config),
+        {k: v for k, v in asdict(config).items() if k != "checkpoint_every"},  # results alike
         json_ready(asdict(sampler)),
         asdict(reward),
         None if nominal_noise is None else _noise_record(nominal_noise),

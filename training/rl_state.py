@@ -19,19 +19,23 @@ the run reads:
 Checkpoints fall at the start of a rollout (SB3's ``on_rollout_start``): PPO's rollout buffer is
 empty there and the last update done, so no half-collected rollout needs keeping.  DQN's replay
 buffer (2.8 GB for ``training.presets.FROM_REWARD``) is not written whole each time: each
-checkpoint writes the rows added since the last one to ``training-state/replay-<steps>-<row>.npz``
-(numpy arrays, read with ``allow_pickle=False``), and a chunk all of whose rows later chunks
-overwrote is deleted, so the run writes each transition once.  A finished run's state keeps no
-replay buffer and its chunks are deleted: the folder keeps only what the policy needs.
+checkpoint writes the rows added since the last one to
+``training-state/replay-<fingerprint>-<steps>-<row>.npz`` (numpy arrays, read with
+``allow_pickle=False``; of the next observations only those that end an episode), and a chunk
+all of whose rows later chunks overwrote is deleted, so the run writes each transition once.
+A finished run's state keeps no replay buffer and its chunks are deleted: the folder keeps only
+what the policy needs.
 
-Nothing in the file can run code when read: ``torch.load(weights_only=True)`` builds only
-tensors, plain containers and the globals allowed here: the project's own classes
-(``rover_fdir_env``'s plain data, whose unpickling sets attributes and calls none of their code
-beyond ``NormalStreams.__setstate__``), numpy's arrays, dtypes, scalars and random generators,
-and gymnasium's spaces. A file naming any other global is not read (training starts afresh and
-overwrites it), nor is a state another training wrote (see :func:`fingerprint`). CUDA's random
-generators are not kept: on a GPU a resumed run is a continuation, not a bit-for-bit replay, as
-GPU kernels do not promise one anyway.
+Reading the file runs no code but the project's: ``torch.load(weights_only=True)`` builds
+only tensors, plain containers and the globals allowed here, the project's own classes (looked
+up among the modules already imported, never imported on the file's word; their constructors
+and checks run on the file's arguments, as they do on a config read from a file) and numpy's
+arrays, dtypes, scalars and random generators and gymnasium's spaces.  A file naming any other
+global is not read, nor one that fails to build or lacks what a state holds, nor a state another
+training wrote (its :func:`fingerprint`: config, sampler, reward, noise reference,
+demonstrations and this layout's version; chunk names carry it too): training then starts
+afresh and overwrites it.  CUDA's random generators are not kept: on a GPU a resumed run is a
+continuation, not a bit-for-bit replay, as GPU kernels do not promise one anyway.
 """
 
 from __future__ import annotations
@@ -40,8 +44,8 @@ import hashlib
 import importlib
 import json
 import logging
-import pickle
 import random
+import re
 import sys
 from collections import deque
 from pathlib import Path
@@ -57,6 +61,8 @@ log = logging.getLogger(__name__)
 
 STATE_FILE = "training-state.pt"
 REPLAY_FOLDER = "training-state"
+STATE_VERSION = 1  # in the fingerprint: a state of another layout is not read
+CHUNK_TAG = 16  # hex digits of the fingerprint in a chunk's name: no training reads another's
 
 # Globals outside the project that an env batch pickles to (numpy's arrays and generators,
 # gymnasium's spaces); every class of ``rover_fdir_env`` is allowed besides (_allowed).
@@ -88,6 +94,24 @@ COUNTERS = (
     "exploration_rate",  # DQN
 )
 LAST_STEP = ("_last_obs", "_last_episode_starts", "_last_original_obs")
+# What every state holds (write_state).
+STATE_KEYS = (
+    "fingerprint",
+    "next_save",
+    "episode_rewards",
+    "replay",
+    "finished",
+    "counters",
+    "last_step",
+    "episode_info",
+    "lstm",
+    "policy",
+    "optimiser",
+    "normaliser",
+    "monitor",
+    "env",
+    "random",
+)
 # What the SB3 view of the env keeps besides its spaces (which the model shares).
 ENV_ATTRIBUTES = ("env", "_actions", "reset_infos", "_seeds", "_options")
 # A replay chunk's arrays; of the next observations only those that end an episode: every other
@@ -98,7 +122,7 @@ REPLAY_ARRAYS = ("observations", "actions", "rewards", "dones", "timeouts")
 def fingerprint(*records: Any, arrays: tuple[np.ndarray, ...] = ()) -> str:
     """What makes two trainings the same: JSON-ready ``records`` (config, sampler, reward,
     noise reference) and the bytes of ``arrays`` (the demonstrations)."""
-    digest = hashlib.sha256(json.dumps(records, sort_keys=True).encode())
+    digest = hashlib.sha256(json.dumps([STATE_VERSION, records], sort_keys=True).encode())
     for array in arrays:
         digest.update(json.dumps([array.dtype.str, list(array.shape)]).encode())
         digest.update(np.ascontiguousarray(array).data)
@@ -147,9 +171,12 @@ def write_state(out: Path, model, venv: VecNormalize, state: dict, finished: boo
         torch.save(record, file)
     kept = {name for name, _, _ in replay}
     folder = out / REPLAY_FOLDER
-    for chunk in folder.glob("replay-*.npz") if folder.is_dir() else ():
-        if chunk.name not in kept:  # superseded (or the run finished): only after the state
-            chunk.unlink()
+    # Only after the state: chunks it no longer reads (superseded, the run's end, another
+    # training's) and what a killed write left under a temporary name.
+    leftovers = [*folder.glob("replay-*.npz"), *folder.glob(".replay-*.tmp")]
+    for path in [*leftovers, *out.glob(f".{STATE_FILE}.*.tmp")]:
+        if path.name not in kept:
+            path.unlink(missing_ok=True)
     state["replay"] = replay
 
 
@@ -168,7 +195,7 @@ def _write_replay(out: Path, model, state: dict) -> list[tuple[str, int, int]]:
     if first + new > buffer.buffer_size:
         stretches.append((0, first + new - buffer.buffer_size))
     for start, stop in stretches if new > 0 else ():
-        name = f"replay-{model.num_timesteps}-{start}.npz"
+        name = f"replay-{state['fingerprint'][:CHUNK_TAG]}-{model.num_timesteps}-{start}.npz"
         arrays = {key: getattr(buffer, key)[start:stop] for key in REPLAY_ARRAYS}
         ended = buffer.dones[start:stop] != 0
         arrays["final_observations"] = buffer.next_observations[start:stop][ended]
@@ -193,18 +220,36 @@ def read_state(out: Path, expected: str) -> dict | None:
     if not path.exists():
         return None
     try:
+        # Any error: reading builds the file's objects (the allowed classes' constructors check
+        # their arguments), so a damaged or foreign file fails in many ways.
         state = load_state(path)
-    except (RuntimeError, pickle.UnpicklingError, EOFError, ValueError) as error:
+    except Exception as error:  # noqa: BLE001
         log.warning(f"{path} not resumed, training starts afresh ({reason(error)})")
         return None
     if not isinstance(state, dict) or state.get("fingerprint") != expected:
         log.info(f"{path} belongs to another training: training starts afresh")
         return None
-    missing = [name for name, _, _ in state["replay"] if not (out / REPLAY_FOLDER / name).exists()]
-    if missing:
-        log.warning(f"{path} not resumed, its replay chunk {missing[0]} is gone")
+    problem = _structure_problem(state, out)
+    if problem:
+        log.warning(f"{path} not resumed, training starts afresh ({problem})")
         return None
     return state
+
+
+def _structure_problem(state: dict, out: Path) -> str | None:
+    """What is wrong with a state of the right fingerprint, or None."""
+    missing = [key for key in STATE_KEYS if key not in state]
+    if missing:
+        return f"it lacks {', '.join(missing)}"
+    chunk = re.compile(rf"replay-{state['fingerprint'][:CHUNK_TAG]}-\d+-\d+\.npz")
+    for entry in state["replay"]:
+        if not (isinstance(entry, tuple | list) and len(entry) == 3):
+            return f"its replay entry {entry!r} is not (name, first row, rows)"
+        if not (isinstance(entry[0], str) and chunk.fullmatch(entry[0])):
+            return f"its replay chunk name {entry[0]!r} is not one of this training's"
+        if not (out / REPLAY_FOLDER / entry[0]).is_file():
+            return f"its replay chunk {entry[0]} is gone"
+    return None
 
 
 def load_state(path: Path) -> Any:
@@ -241,10 +286,11 @@ def _allowed(names: list[str]) -> list[Any]:
 def restore_state(out: Path, state: dict, model, venv: VecNormalize) -> None:
     """Put the run of ``state`` back into a freshly built ``model`` and its ``venv``."""
     monitor, base = _wrappers(venv)
-    for name, value in state["counters"].items():
-        setattr(model, name, value)
-    for name, value in state["last_step"].items():
-        setattr(model, name, value)
+    for name in COUNTERS:
+        if hasattr(model, name):
+            setattr(model, name, state["counters"][name])
+    for name in LAST_STEP:
+        setattr(model, name, state["last_step"][name])
     info, success = state["episode_info"]
     model.ep_info_buffer = deque(info, maxlen=model._stats_window_size)
     model.ep_success_buffer = deque(success, maxlen=model._stats_window_size)
@@ -259,8 +305,8 @@ def restore_state(out: Path, state: dict, model, venv: VecNormalize) -> None:
     venv.returns, venv.old_obs = normaliser["returns"], normaliser["old_obs"]
     venv.old_reward = normaliser["old_reward"]
     monitor.episode_returns, monitor.episode_lengths, monitor.episode_count = state["monitor"]
-    for name, value in state["env"].items():
-        setattr(base, name, value)
+    for name in ENV_ATTRIBUTES:
+        setattr(base, name, state["env"][name])
     generators = state["random"]
     torch.set_rng_state(generators["torch"])
     np.random.set_state(generators["numpy"])  # noqa: NPY002
