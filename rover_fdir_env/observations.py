@@ -39,6 +39,10 @@ def sanitise(residuals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     Returns the values and, per row, the number of non-finite entries (NaN reads
     ``+OBSERVATION_BOUND``, +-inf the bound of its sign) and of finite entries clipped.
     """
+    peak = np.abs(residuals).max(initial=0.0)  # NaN where any entry is NaN
+    if peak <= OBSERVATION_BOUND:  # the usual case, in two passes over the array, not six
+        counts = np.zeros(len(residuals), dtype=np.int64)
+        return residuals.astype(np.float32), counts, counts.copy()
     finite = np.isfinite(residuals)
     non_finite = residuals.shape[1] - np.count_nonzero(finite, axis=1)
     if non_finite.any():  # each at the bound, so not counted as clipped

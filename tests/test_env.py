@@ -290,6 +290,14 @@ def test_sanitise_clips_and_counts() -> None:
     bound = OBSERVATION_BOUND
     np.testing.assert_array_equal(values[0], [0.5, bound, bound, -bound, bound, -bound, -3.0])
     assert values.dtype == np.float32 and non_finite[0] == 3 and clipped[0] == 2
+    # rows within the bound (the usual case, a shorter path) and a row with NaN beside them
+    within = np.array([[0.5, -bound, bound], [1e-30, 0.0, -7.25]])
+    for raw, expected in ((within, [0, 0]), (np.vstack([within, [[np.nan, 0.0, 1.0]]]), [0, 0, 1])):
+        values, non_finite, clipped = sanitise(raw)
+        np.testing.assert_array_equal(values[: len(within)], within.astype(np.float32))
+        np.testing.assert_array_equal(non_finite, expected)
+        np.testing.assert_array_equal(clipped, np.zeros(len(raw)))
+        assert non_finite.dtype == clipped.dtype == np.int64
 
 
 def test_observation_is_the_residual_mean_over_the_decision_period() -> None:

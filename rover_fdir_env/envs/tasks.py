@@ -85,22 +85,16 @@ class DiagnoseReward:
         _check_weights(self)
 
     def __call__(self, outcomes: np.ndarray) -> np.ndarray:
-        """Rewards of :mod:`~rover_fdir_env.diagnosis` step outcome codes."""
-        return np.select(
-            [
-                outcomes == CORRECT,
-                outcomes == FALSE_ALARM,
-                outcomes == WRONG_CLASS,
-                outcomes == UNDETECTED,
-            ],
-            [
-                self.right_class_reward,
-                -self.false_alarm_cost,
-                -self.wrong_class_cost,
-                -self.undetected_cost,
-            ],
-            0.0,
+        """Rewards of :mod:`~rover_fdir_env.diagnosis` step outcome codes, looked up by code
+        (``np.select`` over one mask per outcome took a fifth of a single env's step)."""
+        by_code = np.zeros(len(STEP_OUTCOMES))  # quiet: 0
+        by_code[[CORRECT, FALSE_ALARM, WRONG_CLASS, UNDETECTED]] = (
+            self.right_class_reward,
+            -self.false_alarm_cost,
+            -self.wrong_class_cost,
+            -self.undetected_cost,
         )
+        return by_code[np.asarray(outcomes)]
 
 
 @dataclass(frozen=True)
