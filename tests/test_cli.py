@@ -590,6 +590,24 @@ def test_train_rl_picks_the_learner_that_works_for_the_task(
     assert description["config"]["observation"] == observation
 
 
+def test_train_rl_checkpoints_as_often_as_asked_and_a_finished_run_is_not_trained_again(
+    capsys, tmp_path
+):
+    argv = ["train-rl", "--timesteps", "96", "--num-envs", "2", "--checkpoint-every", "32"]
+    code, _, err = run_main(capsys, [*argv, "--out", tmp_path])
+    assert code == 0, err
+    description = json.loads((tmp_path / "policy" / "policy.json").read_text())
+    assert description["config"]["checkpoint_every"] == 32
+    first = (tmp_path / "policy" / "policy.pt").read_bytes()
+    assert (tmp_path / "training-state.pt").is_file()
+    runs = sorted(p.name for p in (tmp_path / "tensorboard").iterdir())
+    code, _, err = run_main(capsys, [*argv, "--out", tmp_path])  # finished: nothing to train
+    assert code == 0, err
+    assert (tmp_path / "policy" / "policy.pt").read_bytes() == first
+    # a run that trained again would have logged a second TensorBoard run (dqn_2)
+    assert sorted(p.name for p in (tmp_path / "tensorboard").iterdir()) == runs == ["dqn_1"]
+
+
 def test_train_rl_adapts_to_noise_against_a_reference_dataset(capsys, tmp_path):
     """``--noise-reference`` measures the noise of a dataset's fault-free runs; the policy's
     checkpoint keeps it: a positive level for each residual that moves in the 1-3 s reference

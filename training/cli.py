@@ -252,6 +252,7 @@ def _train_rl(args: argparse.Namespace) -> None:
         total_timesteps=args.timesteps,
         num_envs=args.num_envs,
         seed=args.seed,
+        checkpoint_every=args.checkpoint_every,
         task=args.task,
         device=args.device,
         window=args.window,
@@ -526,6 +527,13 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--timesteps", type=int, help=FROM_CONFIG % "RL")
     rl.add_argument("--num-envs", type=int, help=FROM_CONFIG % "RL")
     rl.add_argument("--seed", type=_seed, help=FROM_CONFIG % "RL")
+    rl.add_argument(
+        "--checkpoint-every",
+        type=int,
+        metavar="STEPS",
+        help="timesteps between checkpoints (the policy and the whole training state, which a "
+        "rerun resumes from); " + FROM_CONFIG % "RL",
+    )
     rl.add_argument(
         "--task",
         choices=TASKS,
