@@ -37,9 +37,12 @@ def step_outcomes(alarm: np.ndarray, diagnosed: np.ndarray, acting: np.ndarray) 
     acting = np.asarray(acting, dtype=bool)
     faulty = acting.any(axis=-1)
     exact = np.all(diagnosed == acting, axis=-1)
-    outcomes = np.full(alarm.shape, QUIET, dtype=np.int64)
-    outcomes[alarm & ~faulty] = FALSE_ALARM
-    outcomes[~alarm & faulty] = UNDETECTED
-    outcomes[alarm & faulty] = WRONG_CLASS
-    outcomes[alarm & faulty & exact] = CORRECT
-    return outcomes
+    return np.asarray(_BY_CASE[4 * alarm + 2 * faulty + exact])
+
+
+# The outcome of each case, indexed 4 alarm + 2 faulty + exact (the table above: without an
+# alarm what is named does not count, nor is it with an alarm while no fault acts).
+_BY_CASE = np.array(
+    [QUIET, QUIET, UNDETECTED, UNDETECTED, FALSE_ALARM, FALSE_ALARM, WRONG_CLASS, CORRECT],
+    dtype=np.int64,
+)

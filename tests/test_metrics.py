@@ -8,6 +8,14 @@ import math
 import numpy as np
 import pytest
 
+from rover_fdir_env.diagnosis import (
+    CORRECT,
+    FALSE_ALARM,
+    QUIET,
+    UNDETECTED,
+    WRONG_CLASS,
+    step_outcomes,
+)
 from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, FAULT_CLASSES
 from training.metrics import (
     DECISION_LABELS,
@@ -231,3 +239,31 @@ def test_evaluate_reports_each_rate_with_its_interval():
     assert metrics["false_alarms_per_hour_ci95"] == pytest.approx(
         list(poisson_rate_interval(0, hours))
     )
+
+
+def test_step_outcomes_follow_the_table_of_the_diagnosis_module():
+    """Each case of ``rover_fdir_env.diagnosis``'s table, one row each, then the same cases as
+    a (2, 4) batch."""
+    one, none, both = [True, False], [False, False], [True, True]
+    cases = [  # alarm, classes named, classes acting, outcome
+        (False, none, none, QUIET),
+        (False, one, none, QUIET),  # without an alarm what is named does not count
+        (True, one, none, FALSE_ALARM),
+        (True, none, none, FALSE_ALARM),  # an alarm of unknown cause
+        (False, none, one, UNDETECTED),
+        (False, one, one, UNDETECTED),
+        (True, [False, True], one, WRONG_CLASS),
+        (True, both, one, WRONG_CLASS),  # more than the acting set
+        (True, none, one, WRONG_CLASS),
+        (True, one, one, CORRECT),
+        (True, both, both, CORRECT),
+        (True, one, both, WRONG_CLASS),
+    ]
+    alarm, named, acting, expected = (np.array(column) for column in zip(*cases, strict=True))
+    for k in range(len(cases)):
+        assert step_outcomes(alarm[k], named[k], acting[k]) == expected[k], cases[k]
+    batched = step_outcomes(
+        alarm[:8].reshape(2, 4), named[:8].reshape(2, 4, 2), acting[:8].reshape(2, 4, 2)
+    )
+    assert batched.dtype == np.int64
+    np.testing.assert_array_equal(batched, expected[:8].reshape(2, 4))
