@@ -115,7 +115,7 @@ STATE_KEYS = (
 # What the SB3 view of the env keeps besides its spaces (which the model shares).
 ENV_ATTRIBUTES = ("env", "_actions", "reset_infos", "_seeds", "_options")
 # A replay chunk's arrays; of the next observations only those that end an episode: every other
-# is the next row's observation (_restore_next_observations).
+# is the next row's observation (_restore_replay).
 REPLAY_ARRAYS = ("observations", "actions", "rewards", "dones", "timeouts")
 
 
