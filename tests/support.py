@@ -79,15 +79,15 @@ def _busy_workers(title: bytes) -> list[int]:
     return pids
 
 
-def killing_one_worker(title: bytes, work) -> list[int]:
-    """Run ``work()`` while a thread SIGKILLs the first worker it catches running ``title``;
-    returns the killed pid (none if it caught none)."""
+def killing_one_worker(title: bytes, work, ready=lambda: True) -> list[int]:
+    """Run ``work()`` while a thread SIGKILLs the first worker it catches running ``title``
+    once ``ready()`` holds; returns the killed pid (none if it caught none)."""
     killed: list[int] = []
     stop = threading.Event()
 
     def kill_first() -> None:
         while not stop.is_set():
-            busy = _busy_workers(title)
+            busy = _busy_workers(title) if ready() else []
             if busy:
                 os.kill(busy[0], signal.SIGKILL)
                 killed.append(busy[0])

@@ -53,7 +53,7 @@ def test_ray_shards_equal_the_local_backend_byte_for_byte(
     assert files(folder) == files(small_reference)
 
 
-def _generatekilling_one_worker(folder: Path, backend: RayBackend) -> list[int]:
+def _generate_killing_one_worker(folder: Path, backend: RayBackend) -> list[int]:
     """Generate LONGER while one worker is SIGKILLed mid-shard."""
     return killing_one_worker(
         b"ray::make_shard",
@@ -69,7 +69,7 @@ def longer_reference(tmp_path_factory) -> Path:
 def test_a_worker_killed_mid_shard_is_retried_and_the_output_is_identical(
     ray_instance, longer_reference, tmp_path
 ):
-    killed = _generatekilling_one_worker(tmp_path / "ray", RayBackend())
+    killed = _generate_killing_one_worker(tmp_path / "ray", RayBackend())
     assert len(killed) == 1, "no worker was caught mid-shard"
     with pytest.raises(ProcessLookupError):
         os.kill(killed[0], 0)  # it really died
@@ -82,7 +82,7 @@ def test_a_shard_out_of_retries_fails_the_run_but_keeps_every_other_shard(
 ):
     folder = tmp_path / "ray"
     with pytest.raises(ClusterError, match=r"1 shard\(s\) lost their Ray worker more than 0 times"):
-        _generatekilling_one_worker(folder, RayBackend(max_retries=0))
+        _generate_killing_one_worker(folder, RayBackend(max_retries=0))
     stored = files(folder)
     shards = [name for name in stored if name.startswith("data/")]
     assert len(shards) == LONGER.n_shards - 1  # all but the lost shard, no .tmp

@@ -3,7 +3,8 @@ fixture).
 
 Trials draw within their bounds, each trial's score is what the metrics module gives the same
 training outside Ray, a rerun reports the trials it finished instead of training them, and a
-trial whose worker is killed runs again to the same score.
+trial whose worker is killed runs again to the same score (an RL trial from its last
+checkpoint).
 """
 
 from __future__ import annotations
@@ -142,31 +143,33 @@ def test_a_folder_holding_another_sweep_is_refused(supervised_sweep):
         run_sweep(supervised_sweep[0], other, progress=False)
 
 
+RL_SWEEP = {
+    "method": "rl",
+    "samples": 2,
+    "seed": 1,
+    "data": {
+        "train_episodes": 8,
+        "validation_episodes": 8,
+        "sampler": {"duration": 6.0, "onset": [1.0, 4.0]},
+    },
+    "fixed": {
+        "total_timesteps": 256,
+        "num_envs": 4,
+        "n_steps": 32,
+        "batch_size": 64,
+        "n_epochs": 1,
+        "demonstration_epochs": 1,
+    },
+    "search": {
+        "learning_rate": {"loguniform": [1e-5, 1e-4]},
+        "reward": {"false_alarm_cost": {"uniform": [0.5, 2.0]}},
+    },
+}
+"""A small sweep of the RL method: reward weights drawn beside a config field."""
+
+
 def test_rl_sweep_draws_reward_weights_and_trains_a_policy_per_trial(ray_instance, tmp_path):
-    config = SweepConfig.from_mapping(
-        {
-            "method": "rl",
-            "samples": 2,
-            "seed": 1,
-            "data": {
-                "train_episodes": 8,
-                "validation_episodes": 8,
-                "sampler": {"duration": 6.0, "onset": [1.0, 4.0]},
-            },
-            "fixed": {
-                "total_timesteps": 256,
-                "num_envs": 4,
-                "n_steps": 32,
-                "batch_size": 64,
-                "n_epochs": 1,
-                "demonstration_epochs": 1,
-            },  # fmt: skip
-            "search": {
-                "learning_rate": {"loguniform": [1e-5, 1e-4]},
-                "reward": {"false_alarm_cost": {"uniform": [0.5, 2.0]}},
-            },
-        }
-    )
+    config = SweepConfig.from_mapping(RL_SWEEP)
     best = run_sweep(tmp_path, config, progress=False)
     trials = json.loads((tmp_path / "trials.json").read_text())
     assert len(trials) == 2 and all(t["error"] is None for t in trials)
@@ -177,3 +180,34 @@ def test_rl_sweep_draws_reward_weights_and_trains_a_policy_per_trial(ray_instanc
     assert best["reward"]["false_alarm_cost"] == winner["params"]["reward.false_alarm_cost"]
     assert best["reward"]["right_class_reward"] == 0.1  # weights not drawn keep their defaults
     assert best["config"]["learning_rate"] == winner["params"]["learning_rate"]
+
+
+def test_an_rl_trial_whose_worker_is_killed_resumes_from_its_checkpoint(ray_instance, tmp_path):
+    """SIGKILL an RL trial's worker after its first checkpoint: Tune's retry resumes the
+    training from the state in the trial's folder (its TensorBoard run goes on; a fresh start
+    would open a second one) and ends on the policy and score of a training never
+    interrupted."""
+    fixed = {**RL_SWEEP["fixed"], "total_timesteps": 20480, "checkpoint_every": 512}
+    config = SweepConfig.from_mapping({**RL_SWEEP, "samples": 1, "fixed": fixed})
+    trial = tmp_path / "sweep" / "tune" / "sweep" / "trial-00000"
+    killed = killing_one_worker(
+        b"ray::ImplicitFunc.train",
+        lambda: run_sweep(tmp_path / "sweep", config, progress=False),
+        ready=(trial / "training-state.pt").exists,
+    )
+    assert len(killed) == 1, "no trial was caught training after a checkpoint"
+    assert [p.name for p in (trial / "tensorboard").iterdir()] == ["ppo_1"]
+    assert len(list((trial / "tensorboard" / "ppo_1").iterdir())) == 2  # two processes wrote it
+    (record,) = json.loads((tmp_path / "sweep" / "trials.json").read_text())
+    assert record["error"] is None
+    train = load_dataset(tmp_path / "sweep" / "datasets" / "train")
+    validation = load_dataset(tmp_path / "sweep" / "datasets" / "validation")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.cpus_per_trial)  # as the trial ran
+    try:
+        metrics = run_trial(config, record["params"], train, validation, tmp_path / "plain")
+    finally:
+        torch.set_num_threads(threads)
+    policy = Path("policy", "policy.pt")
+    assert (trial / policy).read_bytes() == (tmp_path / "plain" / policy).read_bytes()
+    assert same_json(record["metrics"], metrics)
