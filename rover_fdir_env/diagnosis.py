@@ -2,7 +2,7 @@
 
 A diagnoser at a step either raises an alarm or not, and names a set of fault classes (one class
 for the env's actions and most isolators; none for an alarm of unknown cause).  Against the
-faults acting at that step (the classes of every fault whose onset has passed):
+faults acting at that step (the classes of every fault with ``onset <= t < end``):
 
 =================  ===============================================
 ``quiet``          no alarm, no fault acts

@@ -21,13 +21,13 @@ column layout below; fault values are held over each 0.01 s step (zero-order hol
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass
 
 import numpy as np
 
 from .jit import forced_inline_kernel, inline_kernel
 from .model import INPUT_NAMES, N_OUTPUTS, OUTPUT_NAMES, PROCESS_NAMES
+from .plumbing import is_finite_number
 
 LOCATIONS = ("output", "input", "process")
 PROFILES = ("step", "ramp", "intermittent", "stuck", "gain")
@@ -184,8 +184,7 @@ def magnitude_limit(fault_name: str, profile: str) -> float:
 
 
 def _require_finite(name: str, value: float) -> None:
-    ok = isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
-    if not ok or not math.isfinite(value):
+    if not is_finite_number(value):
         raise ValueError(f"Fault.{name} must be a finite number, got {value!r}")
 
 

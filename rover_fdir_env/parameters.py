@@ -8,10 +8,11 @@ source); the compiled kernels read them as one float64 vector, in the field orde
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, fields
 
 import numpy as np
+
+from .plumbing import is_finite_number
 
 __all__ = ["RoverParameters", "PARAMETER_NAMES", "N_PARAMETERS"]
 
@@ -88,7 +89,7 @@ class RoverParameters:
     def __post_init__(self) -> None:
         for field in fields(self):
             value = getattr(self, field.name)
-            if not isinstance(value, int | float) or not math.isfinite(value):
+            if not is_finite_number(value):
                 raise ValueError(
                     f"RoverParameters.{field.name} must be a finite number, got {value!r}"
                 )

@@ -18,6 +18,7 @@ import dataclasses
 import importlib
 import json
 import math
+import numbers
 import os
 import tempfile
 import tomllib
@@ -144,6 +145,12 @@ def reason(error: BaseException) -> str:
 # ---------------------------------------------------------------------------------------------
 # Argument checks
 # ---------------------------------------------------------------------------------------------
+
+
+def is_finite_number(value: Any) -> bool:
+    """A finite real number, numpy's scalars included (a tuner's draw may be one), not a bool."""
+    real = isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
+    return real and math.isfinite(value)
 
 
 def check_count(name: str, value: Any, minimum: int = 1, maximum: int | None = None) -> None:

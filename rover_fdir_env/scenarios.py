@@ -21,7 +21,7 @@ from .guidance import DEFAULT_PATH, ControllerConfig
 from .model import INPUT_NAMES
 from .noise import SensorNoise
 from .parameters import PARAMETER_NAMES, RoverParameters
-from .plumbing import check_seed
+from .plumbing import check_seed, is_finite_number
 from .timing import steps_in
 
 
@@ -65,7 +65,7 @@ class Scenario:
                     f"{getattr(self, name)!r}"
                 )
         top = SAMPLER_LIMITS["duration"]
-        if not _is_number(self.duration) or not 0.0 < self.duration <= top:
+        if not is_finite_number(self.duration) or not 0.0 < self.duration <= top:
             raise ValueError(
                 f"Scenario.duration must be in (0, {top:g}] s (an episode of {top:g} s already "
                 f"takes about 0.3 GB of residuals), got {self.duration!r}"
@@ -298,7 +298,9 @@ class SamplerConfig:
                 f"SamplerConfig.random_paths must be true or false, got {self.random_paths!r}"
             )
         counts = self.n_waypoints if isinstance(self.n_waypoints, tuple) else ()
-        integers = all(isinstance(v, int) and not isinstance(v, bool) for v in counts)
+        integers = all(
+            isinstance(v, numbers.Integral) and not isinstance(v, bool | np.bool_) for v in counts
+        )
         top = SAMPLER_LIMITS["n_waypoints"]
         if len(counts) != 2 or not integers or not 1 <= counts[0] <= counts[1] <= top:
             raise ValueError(
@@ -351,12 +353,6 @@ def _applicable_profiles(mode: str) -> tuple[str, ...]:
     return tuple(p for p in PROFILES_BY_LOCATION[location] if p not in excluded)
 
 
-def _is_number(value: Any) -> bool:
-    """A finite real number (numpy scalars included), not a bool."""
-    real = isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
-    return real and math.isfinite(value)
-
-
 def _check_number(
     name: str,
     value: Any,
@@ -365,7 +361,7 @@ def _check_number(
     open_low: bool = False,
     open_high: bool = False,
 ) -> None:
-    ok = _is_number(value)
+    ok = is_finite_number(value)
     ok = ok and (value > low if open_low else value >= low)
     ok = ok and (value < high if open_high else value <= high)
     if not ok:
@@ -376,7 +372,7 @@ def _check_number(
 
 
 def _check_range(name: str, value: Any) -> None:
-    ok = isinstance(value, tuple) and len(value) == 2 and all(_is_number(v) for v in value)
+    ok = isinstance(value, tuple) and len(value) == 2 and all(is_finite_number(v) for v in value)
     if not ok or not 0.0 < value[0] <= value[1]:
         raise ValueError(
             f"SamplerConfig.{name} must be a range (low, high) of finite numbers with "

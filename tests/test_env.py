@@ -112,6 +112,8 @@ def test_spaces_names_and_make_kwargs(recwarn) -> None:
         ({"no_fault_probability": 1.2}, "no_fault_probability"),
         ({"disturbance_probability": -0.5}, "disturbance_probability"),
         ({"window": 0}, "window"),
+        ({"window": 41, **SHORT}, "window must be at most the episode's 40 decision steps"),
+        ({"decision_period": np.bool_(True)}, "decision_period"),
         ({"observation": "images"}, "observation must be one of residuals, features"),
         ({"task": "declare", "wrong_class_penalty": -1.0}, "DeclareReward.wrong_class_penalty"),
         ({"task": "declare", "wrong_class_ends": 1}, "DeclareReward.wrong_class_ends"),
@@ -269,6 +271,62 @@ def test_diagnose_pays_every_step_for_its_outcome() -> None:
     assert reward == weights.right_class_reward and info["time"] == pytest.approx(6.0)
     with pytest.raises(gym.error.ResetNeeded):
         env.step(0)
+
+
+def test_a_fault_that_has_ended_no_longer_acts() -> None:
+    """``Fault.duration`` ends a fault (as in the datasets' labels): after it "no fault" is
+    right again, and the declare task's delay stops accruing."""
+    ended = Scenario(
+        faults=(Fault("output", "accel_x", 0.5, onset=2.0, duration=1.5),), duration=6.0
+    )
+    env = RoverFDIREnv(decision_period=0.5, duration=6.0, onset=(1.0, 5.0))
+    env.reset(options={"scenario": ended})
+    run_to(env, 2.0)
+    assert env.step(0)[-1]["outcome"] == "undetected"  # t = 2 s, the fault acts
+    run_to(env, 3.5, start=2.5)
+    _, reward, *_, info = env.step(0)  # t = 3.5 s: its end
+    assert info["outcome"] == "quiet" and reward == 0.0
+    assert env.step(declare("output.accel_x"))[-1]["outcome"] == "false_alarm"
+
+    weights = DeclareReward()
+    env = RoverFDIREnv(task="declare", decision_period=0.5, duration=6.0, onset=(1.0, 5.0))
+    env.reset(options={"scenario": ended})
+    paid = run_to(env, 5.5)
+    _, reward, terminated, _, info = env.step(0)
+    assert terminated and info["outcome"] == "no_alarm" and reward == 0.0
+    assert paid == pytest.approx(-weights.delay_penalty * 1.5)  # while it acted, no more
+
+
+def test_declare_time_to_go_stays_in_its_space_in_long_episodes() -> None:
+    env = gym.make("RoverFDIR-v0", task="declare", duration=1200.0, decision_period=1.0)
+    space = env.observation_space
+    assert space.low[-1] == 0.0 and space.high[-1] == 3600.0
+    assert space.high[0] == OBSERVATION_BOUND  # the residuals keep their bound
+    obs, _ = env.reset(seed=0)
+    assert obs[-1] == 1200.0 and space.contains(obs)
+    assert space.contains(env.step(0)[0])
+
+
+def test_boolean_actions_are_refused_as_by_the_vector_env() -> None:
+    env = RoverFDIREnv(**SHORT)
+    env.reset(seed=0)
+    for action in (True, np.bool_(True)):
+        with pytest.raises(ValueError, match="action must be an integer"):
+            env.step(action)
+    env.step(np.int64(1))
+
+
+def test_numpy_scalars_are_numbers_to_the_checks() -> None:
+    """What a tuner or a numpy grid hands over (np.float32, np.int64) is taken like a float or
+    an int, and gives the env the plain numbers would."""
+    plain = RoverFDIREnv(decision_period=0.5, false_alarm_cost=0.25, n_waypoints=(4, 5), **SHORT)
+    numpy = RoverFDIREnv(
+        decision_period=np.float32(0.5),
+        false_alarm_cost=np.float32(0.25),
+        n_waypoints=(np.int64(4), np.int64(5)),
+        **SHORT,
+    )
+    assert rollout(plain, 3, 10)[-1][0].tobytes() == rollout(numpy, 3, 10)[-1][0].tobytes()
 
 
 def test_forced_scenarios_are_checked() -> None:

@@ -129,8 +129,14 @@ def test_reset_options_and_step_checks() -> None:
         envs.reset(options={"reset_mask": np.zeros(3, dtype=bool)})
     with pytest.raises(ValueError, match="actions"):
         envs.step(np.array([0, 0]))
-    with pytest.raises(RuntimeError, match="reset"):
+    with pytest.raises(gym.error.ResetNeeded, match="reset"):  # as the single env
         RoverFDIRVectorEnv(2).step(np.zeros(2, dtype=np.int64))
+    fresh = RoverFDIRVectorEnv(2, **SHORT)
+    with pytest.raises(ValueError, match=r"reset_mask must include every sub-env .*\[1\]"):
+        fresh.reset(seed=0, options={"reset_mask": np.array([True, False])})
+    fresh.reset(seed=0)  # the refused reset left nothing half started
+    fresh.reset(options={"reset_mask": np.array([False, True])})  # later, a part may restart
+    fresh.step(np.zeros(2, dtype=np.int64))
 
 
 def test_row_resets_match_fresh_batches() -> None:
@@ -270,6 +276,9 @@ def test_sb3_adapter_follows_the_vecenv_convention() -> None:
     for _ in range(30):
         *_, dones, infos = diagnosing.step(np.array([0, 3]))
     assert dones.all() and all(info["TimeLimit.truncated"] for info in infos)
+    diagnosing.set_options({"scenery": None})  # a typo is refused, as by the env itself
+    with pytest.raises(ValueError, match=r"unknown reset options \['scenery'\]"):
+        diagnosing.reset()
 
 
 EASY = {**EASY_FAULTS, "decision_period": 0.5, "task": "declare"}

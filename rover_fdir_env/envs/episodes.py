@@ -23,6 +23,7 @@ from ..diagnosis import CORRECT, FALSE_ALARM, WRONG_CLASS, step_outcomes
 from ..fault_classes import FAULT_CLASSES, NO_FAULT, fault_class
 from ..noise_adaptation import NominalNoise, RunNoiseRatio
 from ..observations import OBSERVATIONS, bounded, check_observation, sanitise
+from ..plumbing import is_finite_number
 from ..residual_features import ResidualFeatures, feature_names
 from ..residuals import ResidualSuite, SuiteConfig
 from ..scenarios import SAMPLER_FIELDS, SamplerConfig, Scenario, ScenarioSampler
@@ -125,7 +126,7 @@ def _check_nominal_noise(
 def steps_per_decision(decision_period: float) -> int:
     """Kernel steps in one decision period (:func:`~rover_fdir_env.timing.steps_in`), with an
     error that names the field."""
-    if not isinstance(decision_period, int | float) or isinstance(decision_period, bool):
+    if not is_finite_number(decision_period):
         raise ValueError(f"decision_period must be a number of seconds, got {decision_period!r}")
     return steps_in(decision_period, what="decision_period")
 
@@ -184,6 +185,13 @@ class EpisodeBatch:
                 f"got {window!r}"
             )
         self.task = check_task(task)
+        horizon = self.horizon_steps(sampler_config.duration)  # refuses one off the grid
+        if self.window > horizon:
+            raise ValueError(
+                f"window must be at most the episode's {horizon} decision steps "
+                f"(duration {sampler_config.duration} s / decision_period {decision_period} s), "
+                f"got {window!r}"
+            )
         if not isinstance(reward, REWARDS[self.task]):
             raise ValueError(
                 f"task={self.task!r} needs a {REWARDS[self.task].__name__}, got {reward!r}"
@@ -191,7 +199,6 @@ class EpisodeBatch:
         self.reward = reward
         self.outcome_names = DIAGNOSE_OUTCOMES if self.task == "diagnose" else DECLARE_OUTCOMES
         self.sampler = ScenarioSampler(sampler_config)
-        self.horizon_steps(sampler_config.duration)  # refuses a duration off the decision grid
         if suite_config is None:
             suite_config = SuiteConfig.for_measurements(sampler_config.noise_level > 0.0)
         if not isinstance(suite_config, SuiteConfig):
@@ -224,8 +231,9 @@ class EpisodeBatch:
         self.windows = np.zeros((n, self.window, len(step_entries)), dtype=np.float32)
         self.decisions = np.zeros(n, dtype=np.int64)
         self.horizons = np.ones(n, dtype=np.int64)
-        # Faults of each episode: onset [s] (inf pads) and FAULT_CLASSES index (-1 pads).
+        # Faults of each episode: onset and end [s] (inf pads) and FAULT_CLASSES index (-1 pads).
         self.fault_onsets = np.full((n, 1), np.inf)
+        self.fault_ends = np.full((n, 1), np.inf)
         self.fault_class_ids = np.full((n, 1), -1, dtype=np.int64)
         self.labels = np.full(n, NO_FAULT, dtype=object)
         self.onsets = np.full(n, np.inf)
@@ -283,13 +291,16 @@ class EpisodeBatch:
         if n_faults > self.fault_onsets.shape[1]:
             pad = ((0, 0), (0, n_faults - self.fault_onsets.shape[1]))
             self.fault_onsets = np.pad(self.fault_onsets, pad, constant_values=np.inf)
+            self.fault_ends = np.pad(self.fault_ends, pad, constant_values=np.inf)
             self.fault_class_ids = np.pad(self.fault_class_ids, pad, constant_values=-1)
         for env, scenario in zip(envs, scenarios, strict=True):
             faults = sorted(scenario.faults, key=lambda f: f.onset)
             self.fault_onsets[env] = np.inf
+            self.fault_ends[env] = np.inf
             self.fault_class_ids[env] = -1
             for column, fault in enumerate(faults):
                 self.fault_onsets[env, column] = fault.onset
+                self.fault_ends[env, column] = fault.end
                 self.fault_class_ids[env, column] = FAULT_CLASSES.index(fault_class(fault))
             self.labels[env] = fault_class(faults[0]) if faults else NO_FAULT
             self.onsets[env] = faults[0].onset if faults else math.inf
@@ -305,11 +316,12 @@ class EpisodeBatch:
         return np.concatenate([flat, time_to_go.astype(np.float32).reshape(-1, 1)], axis=1)
 
     def acting(self, times: np.ndarray) -> np.ndarray:
-        """``(N, C)`` bool: the classes of each episode's faults whose onset is at or before
-        ``times`` ``(N,)`` [s]."""
-        started = self.fault_onsets <= times[:, None]
+        """``(N, C)`` bool: the classes of each episode's faults acting at ``times`` ``(N,)``
+        [s], ``onset <= t < end`` (as the datasets' labels)."""
+        now = times[:, None]
+        active = (self.fault_onsets <= now) & (now < self.fault_ends)
         classes = np.arange(len(FAULT_CLASSES))
-        return ((self.fault_class_ids[:, :, None] == classes) & started[:, :, None]).any(axis=1)
+        return ((self.fault_class_ids[:, :, None] == classes) & active[:, :, None]).any(axis=1)
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Act on every episode by the task's rule (:mod:`rover_fdir_env.envs.tasks`)."""
@@ -369,8 +381,10 @@ class EpisodeBatch:
             non_finite = np.zeros(self.n_envs, dtype=np.int64)
             clipped = np.zeros(self.n_envs, dtype=np.int64)
         now = self.times()
-        # delay accrued over the watched period [t, t + period] after the first onset
-        accrued = np.clip(now - np.maximum(times, self.onsets), 0.0, None)
+        # delay accrued over the watched period [t, t + period] while the first fault acts
+        # (faults are kept in order of onset: column 0 is the first)
+        first_end = self.fault_ends[:, 0]
+        accrued = np.clip(np.minimum(now, first_end) - np.maximum(times, self.onsets), 0.0, None)
         horizon = watch & (self.decisions >= self.horizons)
         faulty_at_horizon = self.acting(now).any(axis=1)
         codes = np.full(self.n_envs, WATCHING, dtype=np.int64)

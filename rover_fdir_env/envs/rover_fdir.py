@@ -31,7 +31,8 @@ each residual is described instead by 8 causal window statistics of its past in 
 (``rover_fdir_env.residual_features``: the level, its 3-s mean, its shift from the run's start
 level, the largest and smallest recent and episode-long 1-s changes, its 1-s spread), a memory
 for a memoryless policy: ``(8 R,)``, named ``<residual>#<feature>``.  Under
-``task="declare"`` one entry follows, ``task.time_to_go_s``: seconds left to the horizon.
+``task="declare"`` one entry follows, ``task.time_to_go_s``: seconds left to the horizon, within
+``[0, 3600]`` (the longest episode a scenario may run).
 ``env.unwrapped.residual_names`` names every entry (``output.accel_x:measured-forward``; with a
 window, ``output.accel_x:measured-forward@-2`` is two decision steps old).  Units are the
 residual's own (m, rad, m/s^2, rad/s, V, N m, A).  An entry that is not finite, or beyond the
@@ -42,8 +43,9 @@ bound, is clipped to ``+-OBSERVATION_BOUND`` = 1000 (NaN reads +1000) and counte
 An action answers the latest observation and is scored at its time ``t`` by the rule of
 :mod:`rover_fdir_env.diagnosis` (the benchmark's rule): ``correct`` names exactly the acting
 fault, ``false_alarm`` names a fault while none acts, ``wrong_class`` another fault than the
-acting one, ``undetected`` says no fault while one acts.  A fault acts from its onset, so it is
-nameable from the first observation that contains it.
+acting one, ``undetected`` says no fault while one acts.  A fault acts from its onset until its
+end (``Fault.duration``; the sampler's last to the end of the run), as in the datasets' labels,
+so it is nameable from the first observation that contains it.
 
 * ``diagnose``: every step pays :class:`~rover_fdir_env.envs.tasks.DiagnoseReward` [+0.1 correct,
   -0.2 false alarm, -0.05 wrong class, -0.05 undetected, 0 quiet].  The action does not change the
@@ -107,7 +109,7 @@ from ..fault_classes import FAULT_CLASSES
 from ..noise_adaptation import NominalNoise
 from ..observations import OBSERVATION_BOUND, OBSERVATIONS
 from ..residuals import SuiteConfig
-from ..scenarios import SamplerConfig, Scenario
+from ..scenarios import SAMPLER_LIMITS, SamplerConfig, Scenario
 from .episodes import EpisodeBatch, resolve_configs
 from .tasks import TASKS, DeclareReward, DiagnoseReward
 
@@ -186,7 +188,11 @@ class EpisodeBatchView:
     def _observation_space(self) -> spaces.Box:
         """The single-episode observation space."""
         size = len(self._batch.observation_names)
-        return spaces.Box(-OBSERVATION_BOUND, OBSERVATION_BOUND, shape=(size,), dtype=np.float32)
+        low = np.full(size, -OBSERVATION_BOUND, dtype=np.float32)
+        high = np.full(size, OBSERVATION_BOUND, dtype=np.float32)
+        if self._batch.task == "declare":  # the time to go, last: an episode's length at most
+            low[-1], high[-1] = 0.0, SAMPLER_LIMITS["duration"]
+        return spaces.Box(low, high, dtype=np.float32)
 
     def _frame(self, env: int) -> np.ndarray:
         """Episode ``env``'s current frame, ``(H, W, 3)`` uint8."""
@@ -262,8 +268,8 @@ class RoverFDIREnv(EpisodeBatchView, gym.Env[np.ndarray, np.int64]):
     def step(self, action: int | np.integer) -> tuple[np.ndarray, float, bool, bool, dict]:
         if not self._is_reset:
             raise gym.error.ResetNeeded("call reset() before step(), and again after the end")
-        if not self.action_space.contains(action):
-            raise ValueError(
+        if isinstance(action, bool | np.bool_) or not self.action_space.contains(action):
+            raise ValueError(  # True is no action (as in the vector env), though Discrete takes it
                 f"action must be an integer in [0, {self.action_space.n}), got {action!r}"
             )
         result = self._batch.step(np.array([action]))

@@ -57,6 +57,9 @@ class RoverFDIRSB3VecEnv(VecEnv):
         seeds = None if all(s is None for s in self._seeds) else self._seeds
         options = None
         if any(self._options):
+            unknown = sorted({key for o in self._options for key in o} - {"scenario"})
+            if unknown:  # as the env refuses them (this adapter would drop them)
+                raise ValueError(f"unknown reset options {unknown}; allowed: scenario")
             options = {"scenarios": [o.get("scenario") for o in self._options]}
         observations, infos = self.env.reset(seed=seeds, options=options)
         self.reset_infos = _info_list(infos, self.num_envs)

@@ -27,12 +27,12 @@ Undiscounted, a correct declaration still returns ``correct_bonus - delay_penalt
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..diagnosis import CORRECT, FALSE_ALARM, STEP_OUTCOMES, UNDETECTED, WRONG_CLASS
+from ..plumbing import is_finite_number
 
 TASKS = ("diagnose", "declare")
 """The env's task modes; the first is the default."""
@@ -57,12 +57,7 @@ def _check_weights(reward: object) -> None:
                     f"{type(reward).__name__}.{field.name} must be True or False, got {value!r}"
                 )
             continue
-        if (
-            not isinstance(value, int | float)
-            or isinstance(value, bool)
-            or not math.isfinite(value)
-            or value < 0.0
-        ):
+        if not is_finite_number(value) or value < 0.0:
             raise ValueError(
                 f"{type(reward).__name__}.{field.name} must be a finite number >= 0, got {value!r}"
             )

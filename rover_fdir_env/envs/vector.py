@@ -28,6 +28,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
@@ -117,6 +118,11 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
         mask = np.asarray(options.get("reset_mask", np.ones(n, dtype=bool)))
         if mask.shape != (n,) or mask.dtype != np.bool_ or not mask.any():
             raise ValueError(f"reset_mask must be a bool array of shape ({n},) with a True entry")
+        never = [env for env in range(n) if self._rngs[env] is None and not mask[env]]
+        if never:
+            raise ValueError(
+                f"reset_mask must include every sub-env not reset yet; sub-envs {never} are not"
+            )
         seeds = _seed_list(seed, n)
         forced = _forced_scenarios(options, n)
         envs = np.flatnonzero(mask)
@@ -134,8 +140,8 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
     def step(
         self, actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        if self._rngs[0] is None:
-            raise RuntimeError("call reset() before step()")
+        if self._rngs[0] is None:  # reset() starts every sub-env the first time
+            raise gym.error.ResetNeeded("call reset() before step()")
         actions = np.asarray(actions)
         integral = actions.dtype.kind in "iu"  # 1.7 or True is no action (the single env agrees)
         if (
