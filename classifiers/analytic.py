@@ -63,6 +63,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
+from rover_fdir_env.plumbing import is_finite_number
 
 from .magnitude import MagnitudeConfig, MagnitudeEstimator
 from .noise_level import noise_ratio, nominal_noise_level, run_noise_level
@@ -82,12 +83,7 @@ MIN_TRIP = 1.0
 
 def _check_number(name: str, value: object, low: float, strict: bool) -> None:
     """Raise unless ``value`` is a finite number above ``low`` (``strict``) or at least it."""
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, int | float)
-        or not math.isfinite(value)
-        or (value <= low if strict else value < low)
-    ):
+    if not is_finite_number(value) or (value <= low if strict else value < low):
         bound = f"> {low:g}" if strict else f">= {low:g}"
         raise ValueError(f"AnalyticConfig.{name} must be a finite number {bound}, got {value!r}")
 

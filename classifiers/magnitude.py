@@ -30,6 +30,7 @@ import numpy as np
 
 from rover_fdir_env.fault_classes import FAULT_CLASSES, MERGED_MODES
 from rover_fdir_env.faults import PAIRED_TORQUES
+from rover_fdir_env.plumbing import is_finite_number
 
 from .protocol import Episodes, IsolatorOutput, ProbabilisticIsolator
 from .run_level import RunLevel, chunks, sample_period, window_mean, window_sum
@@ -80,8 +81,7 @@ class MagnitudeConfig:
     def __post_init__(self) -> None:
         for name in ("warmup_s", "reference_end_s", "response_window_s"):
             value = getattr(self, name)
-            number = isinstance(value, int | float) and not isinstance(value, bool)
-            if not number or not math.isfinite(value):
+            if not is_finite_number(value):
                 raise ValueError(f"MagnitudeConfig.{name} must be a finite number, got {value!r}")
         if not 0.0 <= self.warmup_s < self.reference_end_s:
             raise ValueError(

@@ -51,7 +51,7 @@ from classifiers.protocol import (
 )
 from rover_fdir_env.envs.tasks import DiagnoseReward
 from rover_fdir_env.fault_classes import FAULT_CLASSES, NO_FAULT
-from rover_fdir_env.plumbing import json_ready, read_toml, write_json
+from rover_fdir_env.plumbing import is_finite_number, json_ready, read_toml, write_json
 from rover_fdir_env.scenarios import FAULT_SCALES, SamplerConfig
 from training.datasets import (
     DatasetConfig,
@@ -152,7 +152,7 @@ class BenchmarkConfig:
                 raise ValueError(f"BenchmarkConfig.{name} must be an integer >= 1, got {value!r}")
         for name in ("validation_driving_hours", "false_alarms_per_hour"):
             value = getattr(self, name)
-            if not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
+            if not is_finite_number(value) or value <= 0:
                 raise ValueError(f"BenchmarkConfig.{name} must be a number > 0, got {value!r}")
         if not self.methods or len(set(self.methods)) != len(self.methods):
             raise ValueError(

@@ -74,7 +74,14 @@ from rover_fdir_env.envs.tasks import (
 from rover_fdir_env.jit import num_threads
 from rover_fdir_env.noise_adaptation import NominalNoise
 from rover_fdir_env.observations import OBSERVATIONS
-from rover_fdir_env.plumbing import atomic_path, json_ready, reason, replace_checked, write_text
+from rover_fdir_env.plumbing import (
+    atomic_path,
+    is_finite_number,
+    json_ready,
+    reason,
+    replace_checked,
+    write_text,
+)
 from rover_fdir_env.scenarios import SamplerConfig
 from rover_fdir_env.timing import steps_in
 from training.datasets import EpisodeArrays
@@ -152,7 +159,7 @@ class RLConfig:
                 raise ValueError(f"RLConfig.{name} must be finite and >= 0, got {value!r}")
         for name in ("exploration_fraction", "exploration_final_eps"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value <= 1:
+            if not is_finite_number(value) or not 0 <= value <= 1:
                 raise ValueError(f"RLConfig.{name} must be in [0, 1], got {value!r}")
         if not 0.0 < self.clip_range <= 1.0:
             raise ValueError(f"RLConfig.clip_range must be in (0, 1], got {self.clip_range!r}")
