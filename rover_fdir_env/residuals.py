@@ -167,8 +167,8 @@ class SuiteConfig:
       ``redundant`` estimator's pose residuals take their place.
     * ``open_loop_yaw_rate``: compare ``gyro_z`` of the same open-loop estimators with the
       measurement.  Their yaw rate follows the nominal yaw friction and inertia, which the
-      motor identification cannot see, so under +-5 % mismatch its 2-s window spread is 7.4x
-      (forward model) and 4.1x (encoder InvSim) its noise-only value even after the nominal
+      motor identification cannot see, so under +-5 % mismatch its 2-s window spread is 6.2x
+      (forward model) and 4.0x (encoder InvSim) its noise-only value even after the nominal
       fit, the only two residuals of the robust suite beyond 3x; a ``gyro_z`` fault still shows
       in the IMU module's voltages and torques and in the ``redundant`` estimator's yaw rate.
       But they carry much of what isolates a torque fault, so the robust suite keeps them.

@@ -126,6 +126,9 @@ def test_dataframe_tools_open_the_data_folder_in_one_call(reference, arrays):
     assert checked.returncode == 0, checked.stdout + checked.stderr
     card = (reference / "README.md").read_text()
     assert fingerprint(CONFIG) in card and 'pandas.read_parquet(f"{folder}/data")' in card
+    snippet = card.split("```python\n", 1)[1].split("```", 1)[0]
+    exec(snippet.replace("path/to/this/folder", str(reference)), {})  # runs with our packages
+    assert all(f"`{column}`" in card for column in episodes.columns)  # the card names each one
     try:
         import polars
     except ImportError:

@@ -530,7 +530,8 @@ def test_an_interrupted_run_resumes_to_the_policy_of_one_never_interrupted(
     for name in ("policy.pt", "policy.json"):
         assert (cut / "policy" / name).read_bytes() == (whole.checkpoint / name).read_bytes()
     assert resumed.episode_rewards == whole.episode_rewards
-    assert not (cut / "training-state").exists() or not any((cut / "training-state").iterdir())
+    assert not (cut / "training-state").exists()  # the replay chunks and their folder
+    assert not (tmp_path / "whole" / "training-state").exists()
     assert not list(cut.glob(".*.tmp"))
     again = _Steps()  # a finished run is returned at once
     train_policy(SAMPLER, config, cut, progress=False, callbacks=[again])

@@ -294,6 +294,10 @@ def test_an_interrupted_training_resumes_to_the_same_result(tmp_path, monkeypatc
         assert torch.equal(resumed.model.state_dict()[name], tensor), name
     again = train_classifier(TRAIN, VALIDATION, config, progress=False, state_path=state)
     assert len(calls) == 7 and again.history == whole.history  # nothing trained again
+    for run, classifier in enumerate((whole, resumed, again)):  # and the same checkpoint bytes
+        classifier.save(tmp_path / f"{run}.pt")
+    assert (tmp_path / "0.pt").read_bytes() == (tmp_path / "1.pt").read_bytes()
+    assert (tmp_path / "0.pt").read_bytes() == (tmp_path / "2.pt").read_bytes()
 
 
 def test_the_state_of_another_training_is_not_resumed(tmp_path):

@@ -459,7 +459,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     generate.add_argument("--sampler", type=Path, help="TOML file of SamplerConfig fields")
     generate.add_argument(
-        "--stride", type=int, default=10, help="store every N-th 0.01 s step (default 10)"
+        "--stride", type=int, default=10, help="store the mean of every N 0.01 s steps (default 10)"
     )
     generate.add_argument(
         "--shard-size", type=int, default=32, help="episodes per shard (default 32)"

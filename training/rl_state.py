@@ -177,6 +177,8 @@ def write_state(out: Path, model, venv: VecNormalize, state: dict, finished: boo
     for path in [*leftovers, *out.glob(f".{STATE_FILE}.*.tmp")]:
         if path.name not in kept:
             path.unlink(missing_ok=True)
+    if finished and folder.is_dir() and not any(folder.iterdir()):
+        folder.rmdir()  # the run's end left no chunk: no empty folder either
     state["replay"] = replay
 
 

@@ -24,8 +24,10 @@ import json
 import math
 import os
 import pickle
+import sys
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
+from typing import Any
 
 import numpy as np
 import torch
@@ -108,6 +110,22 @@ class SupervisedConfig:
                 )
 
 
+def _interned(value: Any) -> Any:
+    """``value`` (JSON-like: dicts, lists, strings, numbers) with every string interned.
+
+    Pickle writes a string seen before as a reference to it, by object identity: a history
+    built in this process shares its key objects, one read back from a training state does not,
+    and the same checkpoint came out in other bytes after a resume.  Interned, equal strings
+    are one object whichever way they came, so the bytes follow the content only."""
+    if isinstance(value, str):
+        return sys.intern(value)
+    if isinstance(value, dict):
+        return {_interned(key): _interned(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(_interned(item) for item in value)
+    return value
+
+
 @dataclass
 class TrainedClassifier:
     """A trained model with what it needs to be used and judged."""
@@ -129,10 +147,14 @@ class TrainedClassifier:
         """Write the checkpoint atomically."""
         payload = {
             "state_dict": self.model.state_dict(),
-            "config": asdict(self.config),
-            "residual_names": list(self.residual_names),
-            "class_names": list(self.class_names),
-            "history": self.history,
+            **_interned(
+                {
+                    "config": asdict(self.config),
+                    "residual_names": list(self.residual_names),
+                    "class_names": list(self.class_names),
+                    "history": self.history,
+                }
+            ),
         }
         with atomic_path(path) as temporary, open(temporary, "wb") as file:
             torch.save(payload, file)  # a file object: the archive is not named after the path
