@@ -44,8 +44,9 @@ a flag or offset that callers pass as a constant is a float (one version), not a
 
 Strict IEEE arithmetic, no ``fastmath``.  Its value-safe part (``{"contract", "arcp",
 "nsz"}``: fused multiply-adds, reciprocals, no signed zeros; ``nnan``/``ninf`` would break the
-suite's non-finite checks) made the suite step 12-16 % faster (1 env, 1 thread, 1.87 -> 1.57
-us; 2026-12-24, two runs against five), but it moves the residuals by up to 1.8e-8 on residuals
+suite's non-finite checks) made the suite step 1.87 -> 1.57 us (1 env, 1 thread) and the
+1-thread env-step 1.95 -> 1.75 us (best runs of the same hour, 2026-12-24), but it moves the
+residuals by up to 1.8e-8 on residuals
 of size 3 (the paper's case 1 by 1.55e-8, 64 training-sampler runs by 1-18e-9): rounding of
 another order changes where Newton stops, by about its tolerance.  The speed issue allows
 1e-9, and the same seed would no longer give the same bits on a CPU without FMA.
