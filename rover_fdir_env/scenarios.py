@@ -265,8 +265,10 @@ class SamplerConfig:
             _check_number(name, getattr(self, name), 0.0, SAMPLER_LIMITS[name])
         _check_number("max_turn_deg", self.max_turn_deg, 0.0, 180.0)
         _check_number("duration", self.duration, 0.0, SAMPLER_LIMITS["duration"], open_low=True)
+        steps_in(self.duration, what="SamplerConfig.duration")  # before the onsets it bounds
         for name in _RANGE_FIELDS:
-            _check_range(name, getattr(self, name))
+            low = MIN_FAULT_FREE_START if name == "onset" else 0.0
+            _check_range(name, getattr(self, name), low, open_low=name != "onset")
         for location in LOCATIONS:
             name = f"{location}_magnitude"
             largest = min(
@@ -371,12 +373,12 @@ def _check_number(
         )
 
 
-def _check_range(name: str, value: Any) -> None:
+def _check_range(name: str, value: Any, low: float = 0.0, open_low: bool = True) -> None:
     ok = isinstance(value, tuple) and len(value) == 2 and all(is_finite_number(v) for v in value)
-    if not ok or not 0.0 < value[0] <= value[1]:
+    if not ok or not (low < value[0] if open_low else low <= value[0]) or value[0] > value[1]:
         raise ValueError(
             f"SamplerConfig.{name} must be a range (low, high) of finite numbers with "
-            f"0 < low <= high, got {value!r}"
+            f"{low:g} {'<' if open_low else '<='} low <= high, got {value!r}"
         )
 
 

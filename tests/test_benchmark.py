@@ -303,7 +303,8 @@ def test_scenarios_file_without_tables_changes_nothing(tmp_path):
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ("[trian]\nnoise_level = 1.0\n", r"unknown tables \['trian'\]"),
+        ("[trian]\nnoise_level = 1.0\n", r"unknown top-level entries \['trian'\]"),
+        ("noise_level = 1.0\n", r"entries \['noise_level'\]; allowed: the tables \[train\]"),
         ("[train]\nnoise_levle = 1.0\n", r"unknown SamplerConfig keys \['noise_levle'\]"),
         ("[test.x]\nnoise_levle = 2.0\n", r"\[test.x\]: unknown SamplerConfig keys"),
         ("[test.x]\nnoise_level = -2.0\n", r"\[test.x\]: SamplerConfig.noise_level"),
@@ -315,6 +316,7 @@ def test_scenarios_file_without_tables_changes_nothing(tmp_path):
     ],
     ids=[
         "unknown-table",
+        "sampler-key-outside-train",
         "unknown-train-key",
         "unknown-test-key",
         "bad-test-value",

@@ -42,7 +42,7 @@ def assert_one_line_refusal(code: int, out: str, err: str) -> None:
     assert out == ""
     lines = err.splitlines()
     assert len(lines) == 1, err
-    # "rover-fdir: error: ..." or, for an option of a subcommand, "rover-fdir generate: error: ..."
+    # "rover-fdir generate: error: ..." (or "rover-fdir: error: ..." before a command is known)
     assert re.match(r"rover-fdir( [a-z-]+)?: error: ", lines[0]), lines[0]
     assert "Traceback" not in err
 
@@ -109,6 +109,25 @@ def test_a_bad_option_names_its_subcommand(capsys):
     code, out, err = run_main(capsys, ["simulate", "--duration", "x", "--out", "run.npz"])
     assert_one_line_refusal(code, out, err)
     assert err.startswith("rover-fdir simulate: error: argument --duration: invalid float")
+
+
+def test_a_reader_that_goes_away_stops_the_command_quietly(tmp_path):
+    """``rover-fdir paper | head -1``: once the reader has closed the pipe (here after the
+    first line, before the figures are drawn) the next line ends the command with the shell's
+    SIGPIPE status, and no traceback (logging printed one per later line)."""
+    command = subprocess.Popen(
+        [*ROVER_FDIR, "paper", "--out", str(tmp_path / "figures")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    first = command.stdout.readline()
+    command.stdout.close()
+    status = command.wait(timeout=300)
+    assert first.startswith("ok ")
+    assert status == 141
+    assert command.stderr.read() == ""
+    command.stderr.close()
 
 
 def test_quiet_progress_and_verbose(tmp_path):

@@ -328,6 +328,23 @@ def test_corrupted_shard_is_refused_then_regenerated(reference, tmp_path):
     assert files(folder) == files(reference)
 
 
+def test_a_changed_label_table_or_a_lost_checksum_file_is_refused_then_restored(
+    reference, tmp_path
+):
+    """Every file's checksum is verified on load, not only the shards': a label table that
+    pandas would read as the dataset's is refused, and so is a folder without SHA256SUMS (which
+    is not blamed on an intact shard); generating again restores both."""
+    folder = copy_of(reference, tmp_path)
+    (folder / "episodes.parquet").write_bytes(b"junk")
+    with pytest.raises(ValueError, match=r"episodes\.parquet is missing or was changed"):
+        load_dataset(folder)
+    (folder / "SHA256SUMS").unlink()
+    with pytest.raises(ValueError, match=r"unfinished \(SHA256SUMS does not list episodes"):
+        load_dataset(folder)
+    generate_dataset(folder, CONFIG, workers=1, progress=False)
+    assert files(folder) == files(reference)
+
+
 @pytest.mark.parametrize(
     "content", [b"this is no parquet file", "truncated"], ids=["junk", "truncated"]
 )

@@ -381,12 +381,29 @@ def test_a_bad_network_shape_is_refused_at_once(net_arch):
         RLConfig(net_arch=net_arch)
 
 
-def test_train_rl_refuses_a_file_as_out_before_training(capsys, tmp_path):
-    out = tmp_path / "file"
-    out.write_text("x")
-    one_line_refusal(
-        capsys, ["train-rl", "--timesteps", "10", "--out", out], "is a file; the policy"
-    )
+OUT_COMMANDS = {
+    "simulate": ["--duration", "600"],
+    "paper": [],
+    "signatures": [],
+    "generate": ["--episodes", "2"],
+    "train-rl": ["--timesteps", "10"],
+    "benchmark": ["--quick"],
+}
+
+
+@pytest.mark.parametrize("command", sorted(OUT_COMMANDS))
+def test_an_out_under_a_file_is_refused_before_any_work(capsys, tmp_path, command):
+    """Not after a 600 s simulation or a benchmark, and naming --out, not an errno."""
+    blocker = tmp_path / "run.npz"
+    blocker.write_text("x")
+    out = blocker / "deeper" / ("x.npz" if command == "simulate" else "results")
+    code, stdout, err = run_cli(capsys, [command, *OUT_COMMANDS[command], "--out", out])
+    assert code == 2 and stdout == "" and len(err.splitlines()) == 1, err
+    assert err.startswith(f"rover-fdir {command}: error: --out {out}: {blocker} is a file"), err
+    if command != "simulate":  # a folder output named by a file
+        code, stdout, err = run_cli(capsys, [command, *OUT_COMMANDS[command], "--out", blocker])
+        assert code == 2 and f"--out {blocker} is a file, not a folder" in err, err
+    assert blocker.read_text() == "x"
 
 
 def test_sweep_bounds_are_checked_before_ray_starts(tmp_path):

@@ -180,6 +180,6 @@ def test_an_address_where_no_cluster_answers_is_refused_at_once(tmp_path, addres
     )
     assert result.returncode == 2
     (line,) = result.stderr.splitlines()
-    assert line.startswith(f"rover-fdir: error: no Ray cluster answers at {address}: ")
+    assert line.startswith(f"rover-fdir generate: error: no Ray cluster answers at {address}: ")
     assert "refused" in line
     assert not folder.exists()  # connected before writing anything

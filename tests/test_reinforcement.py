@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import os
 import sys
@@ -291,15 +292,23 @@ def test_cloning_from_demonstrations_imitates_their_labels(observation: str):
     assert cloned_faulty > 0.5
 
 
-def test_demonstrations_must_match_the_env():
+def test_demonstrations_must_match_the_env(tmp_path, caplog):
     demonstrations = _demonstrations(2, seed=0)
-    with pytest.raises(ValueError, match="ppo"):
+    earlier = tmp_path / "earlier"
+    earlier.mkdir()
+    (earlier / "training-state.pt").write_bytes(b"another training's state")
+    with caplog.at_level(logging.INFO), pytest.raises(ValueError, match="ppo"):
         train_policy(
             SAMPLER,
             dataclasses.replace(TINY, algorithm="dqn"),
+            earlier,
             progress=False,
             demonstrations=demonstrations,
         )
+    # Refused before the env is built or the folder read: nothing said, nothing touched.
+    assert caplog.records == []
+    assert [p.name for p in earlier.iterdir()] == ["training-state.pt"]
+    assert (earlier / "training-state.pt").read_bytes() == b"another training's state"
     with pytest.raises(ValueError, match="decides every"):
         train_policy(
             SAMPLER,

@@ -166,6 +166,7 @@ BAD_CONFIGS = [
     ({"segment_length": (0.0, 1.0)}, "segment_length"),
     ({"max_turn_deg": 200.0}, "max_turn_deg"),
     ({"duration": 0.0}, "duration"),
+    ({"duration": 0.005}, "duration is 0.005 s, not a whole multiple"),  # not the onset
     ({"random_paths": "yes"}, "random_paths"),
 ]
 
@@ -174,6 +175,12 @@ BAD_CONFIGS = [
 def test_bad_config_is_refused_naming_the_field(changes: dict, field: str) -> None:
     with pytest.raises(ValueError, match=f"SamplerConfig.{field}"):
         SamplerConfig(**changes)
+
+
+@pytest.mark.parametrize("onset", [(0.5, 10.0), (20.0, 5.0), (1.0, math.inf)])
+def test_every_bad_onset_states_the_same_bound(onset: tuple[float, float]) -> None:
+    with pytest.raises(ValueError, match=r"SamplerConfig.onset .* 1(\.0)? <= low <= high"):
+        SamplerConfig(onset=onset)
 
 
 def test_from_mapping_reads_a_toml_table_strictly() -> None:

@@ -265,6 +265,16 @@ def test_a_window_longer_than_the_episodes_is_refused_before_any_log(tmp_path):
     assert not (tmp_path / "tb").exists()
 
 
+def test_a_training_that_diverges_says_so_and_keeps_no_state(tmp_path):
+    """A learning rate far too large makes every loss non-finite: a one-line error naming the
+    rate, and no saved state a rerun would resume into the same blow-up."""
+    config = dataclasses.replace(CONFIG, learning_rate=1e9)
+    state = tmp_path / "training-state.pt"
+    with pytest.raises(ValueError, match=r"diverged in epoch 0.*learning_rate \(1e\+09\)"):
+        train_classifier(TRAIN, VALIDATION, config, progress=False, state_path=state)
+    assert not state.exists()
+
+
 # --- resuming --------------------------------------------------------------------------------
 
 

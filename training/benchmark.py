@@ -222,7 +222,10 @@ def read_scenarios_file(path: str | os.PathLike[str]) -> dict[str, Any]:
     document = read_toml(path, "scenarios file")
     unknown = sorted(set(document) - {"train", "test"})
     if unknown:
-        raise ValueError(f"{path}: unknown tables {unknown}; allowed: train, test")
+        raise ValueError(
+            f"{path}: unknown top-level entries {unknown}; allowed: the tables [train] (sampler "
+            "fields, e.g. noise_level = 1.0 under [train]) and [test.NAME]"
+        )
     changes: dict[str, Any] = {}
     train = TRAIN_SAMPLER
     if "train" in document:

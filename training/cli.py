@@ -18,6 +18,7 @@ import argparse
 import importlib.metadata
 import logging
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -41,10 +42,23 @@ class UsageError(Exception):
 
 
 def _folder(path: Path, command: str) -> Path:
-    """An output folder: refused at once if it is a file (not after the work it would hold)."""
+    """An output folder: refused at once if it or a folder above it is a file (not after the
+    work it would hold)."""
     if path.exists() and not path.is_dir():
         raise UsageError(f"rover-fdir {command}: error: --out {path} is a file, not a folder")
+    _check_parents(path, command)
     return path
+
+
+def _check_parents(path: Path, command: str) -> None:
+    """Refuse ``--out`` at once when the nearest existing folder above it is a file."""
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UsageError(
+                    f"rover-fdir {command}: error: --out {path}: {parent} is a file, not a folder"
+                )
+            return
 
 
 def _seed(text: str) -> int:
@@ -64,10 +78,21 @@ log = logging.getLogger(__name__)
 LOGGERS = ("rover_fdir_env", "classifiers", "training")
 
 
+class _StdoutHandler(logging.StreamHandler):
+    """Log lines on stdout.  When the reader has gone (``rover-fdir paper | head -3``) the
+    command stops, as Unix tools do, instead of logging's traceback for every later line."""
+
+    def handleError(self, record: logging.LogRecord) -> None:
+        error = sys.exc_info()[1]
+        if isinstance(error, BrokenPipeError):
+            raise error
+        super().handleError(record)
+
+
 def _configure_output(args: argparse.Namespace) -> None:
     """Route the packages' log messages to stdout at the chosen level; decide on progress bars."""
     level = logging.WARNING if args.quiet else logging.DEBUG if args.verbose else logging.INFO
-    handler = logging.StreamHandler(sys.stdout)
+    handler = _StdoutHandler(sys.stdout)
     handler.setFormatter(logging.Formatter("%(message)s"))
     for name in LOGGERS:
         logger = logging.getLogger(name)
@@ -91,6 +116,7 @@ def _simulate(args: argparse.Namespace) -> None:
         raise UsageError(
             f"rover-fdir simulate: error: --out must name a file, got {str(args.out)!r}"
         )
+    _check_parents(args.out, "simulate")
     top = SAMPLER_LIMITS["noise_level"]  # the sampler's and the env's bound
     if not 0.0 <= args.noise <= top:
         raise UsageError(
@@ -235,6 +261,7 @@ def _train_rl(args: argparse.Namespace) -> None:
     from training.reinforcement import RLConfig, train_policy
     from training.sweep import read_best
 
+    _folder(args.out, "train-rl")
     # A sweep's winner was trained on its sweep's sampler and cloned from its training episodes;
     # both are the defaults with --config, so the command repeats the winning trial.
     best = None if args.config is None else read_best(args.config, "rl")
@@ -619,8 +646,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as error:
         print(reason(error), file=sys.stderr)  # "rover-fdir <command>: error: ..."
         return 2
+    except BrokenPipeError:  # stdout's reader has gone: stop quietly, as SIGPIPE would
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no error at exit
+        return 141  # 128 + SIGPIPE (13), what a shell reports for such a command
     except (ValueError, OSError, MissingExtraError, ClusterError) as error:
-        print(f"rover-fdir: error: {reason(error)}", file=sys.stderr)  # one line, always
+        command = "rover-fdir" if args is None else f"rover-fdir {args.command}"
+        print(f"{command}: error: {reason(error)}", file=sys.stderr)  # one line, always
         return 2
     except KeyboardInterrupt:
         resumes = args is not None and args.command in RESUMABLE

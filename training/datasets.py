@@ -724,15 +724,28 @@ class EpisodeArrays:
 
 
 def load_dataset(folder: str | os.PathLike[str], progress: bool = False) -> EpisodeArrays:
-    """Read every shard of a dataset, verifying checksums and fingerprints (a scenarios-only
-    dataset is simulated from its manifest, with a progress bar when ``progress``)."""
+    """Read every shard of a dataset, verifying every file's checksum and the shards'
+    fingerprints (a scenarios-only dataset is simulated from its manifest, with a progress bar
+    when ``progress``)."""
     folder = Path(folder)
     manifest = read_manifest(folder)
     config = manifest_config(folder, manifest)
+    checksums = read_checksums(folder)
+    for name in (EPISODES, CARD):  # written last, by a generation that finished
+        path = folder / name
+        if name not in checksums:
+            raise ValueError(
+                f"{folder} is unfinished ({CHECKSUMS} does not list {name}); "
+                "run the generation again to finish it"
+            )
+        if not path.exists() or checksums[name] != _sha256(path):
+            raise ValueError(
+                f"{path} is missing or was changed after generation (checksum mismatch in "
+                f"{CHECKSUMS}); run the generation again to restore it"
+            )
     if config.scenarios_only:
         return regenerate_arrays(folder, progress=progress)
     names = tuple(manifest["residual_names"])
-    checksums = read_checksums(folder)
     residuals, labels, episodes = [], [], []
     for shard in range(config.n_shards):
         path = shard_path(folder, shard)

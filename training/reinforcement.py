@@ -436,11 +436,6 @@ def _clone(
     nominal_noise: NominalNoise | None,
 ) -> None:
     """Behaviour cloning: fit the policy's action distribution to the demonstrations' labels."""
-    if config.algorithm != "ppo" or config.task != "diagnose":
-        raise ValueError(
-            "demonstrations warm-start PPO policies of task 'diagnose' only (their labels are "
-            "per-step diagnoses): use --algorithm ppo --task diagnose"
-        )
     if tuple(demonstrations.residual_names) != names:
         raise ValueError("the demonstrations' residual names differ from the env's observation")
     period = float(demonstrations.time[1] - demonstrations.time[0])
@@ -521,6 +516,11 @@ def train_policy(
     out = Path(out_dir) if out_dir is not None else None
     if out is not None and out.exists() and not out.is_dir():
         raise ValueError(f"{out} is a file; the policy and its logs need a folder")
+    if demonstrations is not None and (config.algorithm != "ppo" or config.task != "diagnose"):
+        raise ValueError(  # before anything is built or read, so nothing else is said first
+            "demonstrations warm-start PPO policies of task 'diagnose' only (their labels are "
+            "per-step diagnoses): use --algorithm ppo --task diagnose"
+        )
     config.check_episodes(sampler)
     check_device(config.device)
     reward = config.reward(reward)

@@ -332,66 +332,76 @@ def train_classifier(
         total=config.epochs,
         disable=not progress,
     )
-    for epoch in epochs:
-        episodes = _epoch_set(train, epoch, progress) if config.fresh_episodes else train
-        model.train()
-        total = count = 0.0
-        for inputs, targets in _training_batches(episodes, config, generator):
-            logits = model(inputs)
-            if config.window is not None:  # a window is judged at its last step
-                logits = logits[:, -1]
-            loss = loss_function(logits.reshape(-1, n_classes), targets.reshape(-1))
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-            total += loss.item() * len(inputs)
-            count += len(inputs)
-        learning_rate = optimiser.param_groups[0]["lr"]
-        if scheduler is not None:
-            scheduler.step()
-        model.eval()
-        with torch.no_grad():
-            val_logits = model(x_val)
-            val_loss = float(loss_function(val_logits.reshape(-1, n_classes), y_val.reshape(-1)))
-            val_accuracy = float((val_logits.argmax(-1) == y_val).float().mean())
-        record = {
-            "epoch": epoch,
-            "train_loss": total / count,
-            "validation_loss": val_loss,
-            "validation_step_accuracy": val_accuracy,
-            "learning_rate": learning_rate,
-            "train_episodes": len(episodes.residuals),
-        }
-        history.append(record)
-        if writer is not None:
-            for key, value in record.items():
-                if key != "epoch":
-                    writer.add_scalar(key, value, epoch)
-        epochs.set_postfix(val_loss=f"{val_loss:.3f}", val_acc=f"{val_accuracy:.3f}")
-        if val_loss < best_loss - 1e-6:
-            best_loss, stale = val_loss, 0
-            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        else:
-            stale += 1
-        if state_path is not None:
-            state = {
-                "fingerprint": fingerprint,
+    try:
+        for epoch in epochs:
+            episodes = _epoch_set(train, epoch, progress) if config.fresh_episodes else train
+            model.train()
+            total = count = 0.0
+            for inputs, targets in _training_batches(episodes, config, generator):
+                logits = model(inputs)
+                if config.window is not None:  # a window is judged at its last step
+                    logits = logits[:, -1]
+                loss = loss_function(logits.reshape(-1, n_classes), targets.reshape(-1))
+                optimiser.zero_grad()
+                loss.backward()
+                optimiser.step()
+                total += loss.item() * len(inputs)
+                count += len(inputs)
+            learning_rate = optimiser.param_groups[0]["lr"]
+            if scheduler is not None:
+                scheduler.step()
+            model.eval()
+            with torch.no_grad():
+                val_logits = model(x_val)
+                val_loss = float(
+                    loss_function(val_logits.reshape(-1, n_classes), y_val.reshape(-1))
+                )
+                val_accuracy = float((val_logits.argmax(-1) == y_val).float().mean())
+            record = {
                 "epoch": epoch,
-                "model": model.state_dict(),
-                "optimiser": optimiser.state_dict(),
-                "scheduler": {} if scheduler is None else scheduler.state_dict(),
-                "best_loss": best_loss,
-                "best_state": best_state,
-                "stale": stale,
-                "history": history,
-                "numpy_generator": generator.bit_generator.state,
-                "torch_generator": torch.get_rng_state(),
+                "train_loss": total / count,
+                "validation_loss": val_loss,
+                "validation_step_accuracy": val_accuracy,
+                "learning_rate": learning_rate,
+                "train_episodes": len(episodes.residuals),
             }
-            with atomic_path(state_path) as temporary, open(temporary, "wb") as file:
-                torch.save(state, file)
-        if stale >= config.patience:
-            break
-    if writer is not None:
-        writer.close()
+            if not (math.isfinite(record["train_loss"]) and math.isfinite(val_loss)):
+                raise ValueError(  # before its state is saved: a rerun must not resume a blow-up
+                    f"training diverged in epoch {epoch}: the training loss is "
+                    f"{record['train_loss']:g} and the validation loss {val_loss:g}; "
+                    f"SupervisedConfig.learning_rate ({config.learning_rate:g}) is too large"
+                )
+            history.append(record)
+            if writer is not None:
+                for key, value in record.items():
+                    if key != "epoch":
+                        writer.add_scalar(key, value, epoch)
+            epochs.set_postfix(val_loss=f"{val_loss:.3f}", val_acc=f"{val_accuracy:.3f}")
+            if val_loss < best_loss - 1e-6:
+                best_loss, stale = val_loss, 0
+                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            else:
+                stale += 1
+            if state_path is not None:
+                state = {
+                    "fingerprint": fingerprint,
+                    "epoch": epoch,
+                    "model": model.state_dict(),
+                    "optimiser": optimiser.state_dict(),
+                    "scheduler": {} if scheduler is None else scheduler.state_dict(),
+                    "best_loss": best_loss,
+                    "best_state": best_state,
+                    "stale": stale,
+                    "history": history,
+                    "numpy_generator": generator.bit_generator.state,
+                    "torch_generator": torch.get_rng_state(),
+                }
+                with atomic_path(state_path) as temporary, open(temporary, "wb") as file:
+                    torch.save(state, file)
+            if stale >= config.patience:
+                break
+    finally:
+        if writer is not None:
+            writer.close()
     model.load_state_dict(best_state)
     return TrainedClassifier(model, config, train.residual_names, train.class_names, history)
