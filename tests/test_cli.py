@@ -130,6 +130,18 @@ def test_a_reader_that_goes_away_stops_the_command_quietly(tmp_path):
     command.stderr.close()
 
 
+def test_a_broken_pipe_that_is_not_stdout_stays_an_error(capsys, monkeypatch):
+    """A worker's pipe breaking is a failure to report, not a reader that went away."""
+
+    def broken(args):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setitem(cli.COMMANDS, "compile", (cli.COMMANDS["compile"][0], broken))
+    code, out, err = run_main(capsys, ["compile"])
+    assert_one_line_refusal(code, out, err)
+    assert err.startswith("rover-fdir compile: error: ") and "Broken pipe" in err
+
+
 def test_quiet_progress_and_verbose(tmp_path):
     """Messages on stdout unless --quiet; bars on stderr only on a terminal or with --progress;
     with --verbose a resumed dataset says what it kept."""

@@ -78,14 +78,18 @@ log = logging.getLogger(__name__)
 LOGGERS = ("rover_fdir_env", "classifiers", "training")
 
 
+class _ReaderGone(Exception):
+    """stdout's reader has closed the pipe."""
+
+
 class _StdoutHandler(logging.StreamHandler):
     """Log lines on stdout.  When the reader has gone (``rover-fdir paper | head -3``) the
-    command stops, as Unix tools do, instead of logging's traceback for every later line."""
+    command stops, as Unix tools do, instead of logging's traceback for every later line.  Only
+    a broken stdout counts: a broken pipe elsewhere (a worker's) stays an error."""
 
     def handleError(self, record: logging.LogRecord) -> None:
-        error = sys.exc_info()[1]
-        if isinstance(error, BrokenPipeError):
-            raise error
+        if isinstance(sys.exc_info()[1], BrokenPipeError):
+            raise _ReaderGone from None
         super().handleError(record)
 
 
@@ -646,7 +650,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as error:
         print(reason(error), file=sys.stderr)  # "rover-fdir <command>: error: ..."
         return 2
-    except BrokenPipeError:  # stdout's reader has gone: stop quietly, as SIGPIPE would
+    except _ReaderGone:  # stop quietly, as SIGPIPE would
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no error at exit
         return 141  # 128 + SIGPIPE (13), what a shell reports for such a command
     except (ValueError, OSError, MissingExtraError, ClusterError) as error:
