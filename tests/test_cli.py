@@ -306,6 +306,25 @@ def test_bad_generate_input_writes_nothing(capsys, tmp_path, extra, sampler_text
     assert not folder.exists()
 
 
+@pytest.mark.parametrize(
+    ("argv", "start"),
+    [
+        (["generate", "--episodes", "0"], "--episodes (DatasetConfig.n_episodes) must be"),
+        (["generate", "--shard-size", "0"], "--shard-size (DatasetConfig.shard_size) must be"),
+        (["generate", "--workers", "0"], "argument --workers: must be an integer >= 1"),
+        (["train-rl", "--timesteps", "0"], "--timesteps (RLConfig.total_timesteps) must be"),
+        (["train-rl", "--num-envs", "0"], "--num-envs (RLConfig.num_envs) must be"),
+        (["simulate", "--duration", "0.005"], "--duration (Scenario.duration) is 0.005 s"),
+    ],
+)
+def test_a_refused_value_is_named_by_the_flag_typed(capsys, tmp_path, argv, start):
+    """The flag the user typed comes first, then the field it sets."""
+    code, out, err = run_main(capsys, [*argv, "--out", tmp_path / "out"])
+    assert_one_line_refusal(code, out, err)
+    assert err.startswith(f"rover-fdir {argv[0]}: error: {start}"), err
+    assert not (tmp_path / "out").exists()
+
+
 def test_generate_refuses_a_folder_of_another_dataset(capsys, tmp_path):
     folder = tmp_path / "data"
     sampler = tmp_path / "sampler.toml"

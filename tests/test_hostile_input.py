@@ -304,7 +304,7 @@ def test_durations_off_the_step_grid_are_refused(capsys, tmp_path, duration):
     one_line_refusal(
         capsys,
         ["simulate", "--duration", duration, "--out", tmp_path / "r.npz"],
-        f"Scenario.duration is {duration} s, not a whole multiple of the 0.01 s step",
+        f"--duration (Scenario.duration) is {duration} s, not a whole multiple of the 0.01 s step",
     )
 
 

@@ -74,6 +74,17 @@ def _seed(text: str) -> int:
     return value
 
 
+def _count(text: str) -> int:
+    """A count such as ``--workers``: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return value
+
+
 log = logging.getLogger(__name__)
 LOGGERS = ("rover_fdir_env", "classifiers", "training")
 
@@ -129,7 +140,10 @@ def _simulate(args: argparse.Namespace) -> None:
         )
     faults = [parse_fault(text) for text in args.fault]
     noise = SensorNoise.realistic().scaled(args.noise) if args.noise != 0 else None
-    run = simulate(faults, duration=args.duration, seed=args.seed, noise=noise)
+    try:
+        run = simulate(faults, duration=args.duration, seed=args.seed, noise=noise)
+    except ValueError as error:
+        raise _naming_the_flag(error, "Scenario", ("duration",)) from None
     if run.divergence_time is not None:
         raise UsageError(
             f"rover-fdir simulate: error: the simulated rover diverged at "
@@ -195,8 +209,8 @@ def _generate(args: argparse.Namespace) -> None:
     _folder(args.out, "generate")
     from training.datasets import DatasetConfig, generate_dataset
 
-    config = DatasetConfig(
-        sampler=_sampler(args.sampler),
+    config = _with_flags(
+        DatasetConfig(sampler=_sampler(args.sampler)),
         n_episodes=args.episodes,
         seed=args.seed,
         stride=args.stride,
@@ -219,11 +233,32 @@ def _generate(args: argparse.Namespace) -> None:
     )
 
 
+FLAG_OF_FIELD = {"n_episodes": "--episodes", "total_timesteps": "--timesteps"}
+"""The flags not spelt as their config field (``--num-envs`` sets ``num_envs``)."""
+
+
 def _with_flags(config, **flags):
-    """``config`` with the flags that were given on the command line (not None)."""
+    """``config`` with the flags that were given on the command line (not None); a value the
+    config refuses is reported under the flag typed and the field (``--episodes
+    (DatasetConfig.n_episodes) must be ...``)."""
     import dataclasses
 
-    return dataclasses.replace(config, **{k: v for k, v in flags.items() if v is not None})
+    given = {field: value for field, value in flags.items() if value is not None}
+    try:
+        return dataclasses.replace(config, **given)
+    except ValueError as error:
+        raise _naming_the_flag(error, type(config).__name__, given) from None
+
+
+def _naming_the_flag(error: ValueError, owner: str, fields) -> ValueError:
+    """``error`` with the flag of the field it starts with (``Owner.field ...``) put first."""
+    text = str(error)
+    for field in fields:
+        name = f"{owner}.{field}"
+        if text.startswith(f"{name} "):
+            flag = FLAG_OF_FIELD.get(field, "--" + field.replace("_", "-"))
+            return ValueError(f"{flag} ({name}){text[len(name) :]}")
+    return error
 
 
 def _train_supervised(args: argparse.Namespace) -> None:
@@ -497,7 +532,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     generate.add_argument(
         "--workers",
-        type=int,
+        type=_count,
         help="local: processes (default 1, whose kernel uses every core); ray: shards at once "
         "(default: every CPU of the cluster) and the CPUs of a local Ray instance",
     )
@@ -601,7 +636,7 @@ def build_parser() -> argparse.ArgumentParser:
     benchmark.add_argument("--quick", action="store_true", help="the small default (< 10 min)")
     benchmark.add_argument("--scenarios", type=Path, help="TOML: [train] and [test.NAME] tables")
     benchmark.add_argument(
-        "--workers", type=int, help="dataset processes (default 1, whose kernel uses every core)"
+        "--workers", type=_count, help="dataset processes (default 1, whose kernel uses every core)"
     )
     benchmark.add_argument(
         "--supervised-config", type=Path, help="a supervised sweep's best.json to train with"
