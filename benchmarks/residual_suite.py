@@ -6,7 +6,9 @@ Prints, each beside the baselines run on the same model in the same process, wit
 * the time per 10 ms env-step, in microseconds, of ``simulate_batch`` (1024 episodes by default,
   with the ``Run`` records it builds) and of the closed loop alone (``DiagnosedRover.advance``,
   called a 0.1 s decision period at a time as the vector env does: controller, faulted true
-  rover, sensors, forward model and both Genisa InvSim modules), on all threads and on one;
+  rover, sensors, forward model and both Genisa InvSim modules), on all threads and on one: the
+  paper's suite on exact scenarios (the headline), and what the env runs by default, the
+  training sampler's scenarios (noise, mismatch, loads, random paths) with the robust suite;
 * one residual-suite step per env on recorded measurements (the paper's suite, the robust one
   over 10 s, and the robust one without its nominal fit, what the fit costs);
 * the bytes per env of the batch state and of what a 0.1 s call returns, and what 100,000 envs
@@ -41,6 +43,7 @@ from scipy.integrate import solve_ivp
 from rover_fdir_env import (
     Fault,
     Scenario,
+    ScenarioSampler,
     get_num_threads,
     num_threads,
     simulate,
@@ -61,6 +64,7 @@ from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
 from rover_fdir_env.rover import RoverBatch
 from rover_fdir_env.simulation import DiagnosedRover
 from rover_fdir_env.timing import KERNEL_STEP
+from training.presets import TRAIN_SAMPLER
 
 ROBUST = SuiteConfig.for_measurements(True)
 ROBUST_UNFITTED = dataclasses.replace(ROBUST, fit_nominal=False)
@@ -335,13 +339,31 @@ def suite_step_time(
     return best_of(repeats, run) / (n_envs * n_steps)
 
 
-def env_step_time(n_envs: int, n_steps: int, repeats: int, steps_per_call: int = 10) -> float:
+def training_scenarios(n: int) -> list[Scenario]:
+    """What the env and the benchmark's training run on: the training sampler's 30 s scenarios
+    (noise, +-5 % mismatch, loads on 20 %, random paths)."""
+    sampler = ScenarioSampler(TRAIN_SAMPLER)
+    return [sampler.sample(i) for i in range(n)]
+
+
+def env_step_time(
+    n_envs: int, n_steps: int, repeats: int, steps_per_call: int = 10, realistic: bool = False
+) -> float:
     """Seconds per 10 ms env-step of the whole closed loop: controller, faulted true rover,
     sensors, forward model and both InvSim modules (``DiagnosedRover.advance``), called a
-    0.1 s decision period at a time as the vector env does."""
+    0.1 s decision period at a time as the vector env does.  The paper's suite on exact
+    scenarios, or with ``realistic`` the training sampler's scenarios and the robust suite."""
     calls = max(1, n_steps // steps_per_call)
-    scenarios = batch_scenarios(n_envs, (repeats + 1) * calls * steps_per_call * KERNEL_STEP)
-    rover = DiagnosedRover(scenarios, SuiteConfig())
+    duration = (repeats + 1) * calls * steps_per_call * KERNEL_STEP
+    if realistic:
+        if duration > TRAIN_SAMPLER.duration:
+            raise ValueError(
+                f"the timing needs {duration:g} s of episode; the training scenarios last "
+                f"{TRAIN_SAMPLER.duration:g} s"
+            )
+        rover = DiagnosedRover(training_scenarios(n_envs), ROBUST)
+    else:
+        rover = DiagnosedRover(batch_scenarios(n_envs, duration), SuiteConfig())
     rover.advance(steps_per_call)  # its buffers
 
     def run():
@@ -433,12 +455,14 @@ def main() -> None:
     # Library: the closed loop and its suite per env-step, and the suite alone.
     steps = 200 if args.quick else 500
     env_many = env_step_time(batch, steps, repeats)
+    realistic_many = env_step_time(batch, steps, repeats, realistic=True)
     suite_many = suite_step_time(batch, steps, repeats)
     # The robust suite over 10 s, so that its nominal fit (ready at 4.5 s) is most of the time.
     robust_many = suite_step_time(batch, 1000, repeats, ROBUST)
     unfitted_many = suite_step_time(batch, 1000, repeats, ROBUST_UNFITTED)
     with num_threads(1):
         env_one = env_step_time(batch, steps, repeats)
+        realistic_one = env_step_time(batch, steps, repeats, realistic=True)
         suite_one = suite_step_time(1, steps, repeats)
         robust_one = suite_step_time(1, 1000, repeats, ROBUST)
         unfitted_one = suite_step_time(1, 1000, repeats, ROBUST_UNFITTED)
@@ -486,6 +510,8 @@ def main() -> None:
         ),
         (f"env-step, {batch} envs, {threads} threads [us]", *per_step(env_many, "env")),
         (f"env-step, {batch} envs, 1 thread [us]", *per_step(env_one, "env")),
+        (f"  training sampler, robust suite, {threads} thr [us]", *per_step(realistic_many, "env")),
+        ("  training sampler, robust suite, 1 thread [us]", *per_step(realistic_one, "env")),
         ("suite step, 1 env, 1 thread [us]", *per_step(suite_one, "suite")),
         (f"suite step, {batch} envs, {threads} threads [us]", *per_step(suite_many, "suite")),
         ("robust suite step, 1 env, 1 thread [us]", *per_step(robust_one, "suite")),
@@ -509,10 +535,12 @@ def main() -> None:
         "  env-step: controller, faulted true rover, sensors, forward model and both InvSim "
         f"modules (DiagnosedRover.advance, {steps} steps"
     )
+    print(f"            in 0.1 s calls, best of {repeats}), the paper's suite on exact scenarios;")
     print(
-        f"            in 0.1 s calls, best of {repeats}); suite step: forward model and both "
-        "InvSim modules on recorded measurements"
+        "            training sampler: noise, mismatch, loads, random paths and the robust suite "
+        "(the env's default)"
     )
+    print("  suite step: forward model and both InvSim modules on recorded measurements")
     noise_ahead = 10 * N_OUTPUTS * 8  # a noisy env's normals for one 0.1 s call, at the least
     print(
         f"  memory: {persistent_bytes:,.0f} bytes per env of batch state, {returned_bytes:,.0f} "
