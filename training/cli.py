@@ -21,7 +21,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -250,7 +250,7 @@ def _with_flags(config, **flags):
         raise _naming_the_flag(error, type(config).__name__, given) from None
 
 
-def _naming_the_flag(error: ValueError, owner: str, fields) -> ValueError:
+def _naming_the_flag(error: ValueError, owner: str, fields: Iterable[str]) -> ValueError:
     """``error`` with the flag of the field it starts with (``Owner.field ...``) put first."""
     text = str(error)
     for field in fields:
