@@ -290,7 +290,7 @@ class SamplerConfig:
             raise ValueError(
                 f"SamplerConfig.duty_cycle must lie in (0, 1], got {self.duty_cycle!r}"
             )
-        if self.onset[0] < MIN_FAULT_FREE_START or self.onset[1] >= self.duration:
+        if self.onset[1] >= self.duration:  # its low end is checked with the other ranges
             raise ValueError(
                 f"SamplerConfig.onset must satisfy {MIN_FAULT_FREE_START} <= low <= high < "
                 f"duration ({self.duration} s), got {self.onset!r}"

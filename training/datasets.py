@@ -312,6 +312,12 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+def _matches_checksum(folder: Path, checksums: dict[str, str], path: Path) -> bool:
+    """``path`` is there and has the digest ``SHA256SUMS`` (``checksums``) lists for it."""
+    listed = checksums.get(path.relative_to(folder).as_posix())
+    return listed is not None and path.exists() and listed == _sha256(path)
+
+
 def read_checksums(folder: Path) -> dict[str, str]:
     """``SHA256SUMS`` of a dataset folder: relative path -> hex digest (empty when absent)."""
     path = folder / CHECKSUMS
@@ -341,8 +347,7 @@ def _shard_complete(
     """The shard's file is there, matches its checksum, and says it is this dataset's shard
     ``shard`` (a shard copied over another, checksum and all, is not)."""
     path = shard_path(folder, shard)
-    name = path.relative_to(folder).as_posix()
-    if not path.exists() or checksums.get(name) != _sha256(path):
+    if not _matches_checksum(folder, checksums, path):
         return False
     try:
         metadata = _shard_metadata(path)
@@ -738,7 +743,7 @@ def load_dataset(folder: str | os.PathLike[str], progress: bool = False) -> Epis
                 f"{folder} is unfinished ({CHECKSUMS} does not list {name}); "
                 "run the generation again to finish it"
             )
-        if not path.exists() or checksums[name] != _sha256(path):
+        if not _matches_checksum(folder, checksums, path):
             raise ValueError(
                 f"{path} is missing or was changed after generation (checksum mismatch in "
                 f"{CHECKSUMS}); run the generation again to restore it"
@@ -749,7 +754,7 @@ def load_dataset(folder: str | os.PathLike[str], progress: bool = False) -> Epis
     residuals, labels, episodes = [], [], []
     for shard in range(config.n_shards):
         path = shard_path(folder, shard)
-        if not path.exists() or checksums.get(path.relative_to(folder).as_posix()) != _sha256(path):
+        if not _matches_checksum(folder, checksums, path):
             raise ValueError(
                 f"{path} is missing, incomplete or corrupted (checksum mismatch); "
                 "run the generation again to finish it"
