@@ -13,7 +13,11 @@ two open-loop ``gyro_z`` residuals):
   the share of the same faults buried under noise only (exact parameters, no loads, against the
   noise-only spreads): the suite's floor, which robustness to mismatch and loads cannot lower
   (the paper's suite, whose open-loop pose is exact there, shows how far below it the sensors
-  reach with an exact model);
+  reach with an exact model); and the share of output faults that are *unshowable*: their own
+  sensor's reading moves, in the same window, by less than 5 of that sensor's noise spreads
+  (:meth:`SensorNoise.window_mean_std`), so no residual that compares the sensor with an
+  estimate of its value, however exact, shows them (a gain fault of an accelerometer that reads
+  nearly zero while the rover cruises);
 * for suites with the nominal fit, how often its change test stopped the fit of a fault-free
   run under the training conditions, when, and which residuals fired it (``Run.fit_change``):
   a stopped fit learns no more, so what it fires on in fault-free runs widens the spreads;
@@ -28,6 +32,9 @@ fault-free runs; each fault scenario is simulated with and without its fault, it
 ``|response| / spread`` over all residuals is below 5.  Residuals that are identically zero in
 nominal runs (spread below ``1e-12``) are listed apart: their ratio is not defined.
 
+Every share comes with its 95 % Wilson interval and sample size; the default 2,048 faults give
+about 100 of each class.  The worst excursion is also given over the runs without a load.
+
     python benchmarks/residual_robustness.py            # 1,000 nominal runs per condition
     python benchmarks/residual_robustness.py --quick    # 128 nominal runs, 128 faults
 """
@@ -37,18 +44,22 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import math
 import sys
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 from tqdm import tqdm
 
-from rover_fdir_env import nominal_fit
+from rover_fdir_env import Disturbance, Fault, nominal_fit
 from rover_fdir_env.fault_classes import fault_class
+from rover_fdir_env.model import OUTPUT_NAMES, OUTPUT_STATE
 from rover_fdir_env.nominal_fit import FitChange
 from rover_fdir_env.residuals import SuiteConfig
 from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
-from rover_fdir_env.simulation import simulate_batch
+from rover_fdir_env.simulation import Run, simulate_batch
+from training.metrics import wilson_interval
 from training.presets import TRAIN_SAMPLER
 
 TRAINING = TRAIN_SAMPLER
@@ -56,6 +67,10 @@ TRAINING = TRAIN_SAMPLER
 NOISE_ONLY = dataclasses.replace(TRAIN_SAMPLER, mismatch_level=0.0, disturbance_probability=0.0)
 BURIED_BELOW = 5.0
 SILENT_SPREAD = 1e-12
+BLOCK_STEPS = 10  # kernel steps of 0.01 s in a 0.1 s block
+WINDOW_BLOCKS = 20  # a 2-s window
+LEVEL_BLOCKS = slice(10, 25)  # the run's own 1.0-2.5 s level
+FIRST_WINDOW_BLOCK = 30  # nominal windows from 3 s on
 
 SuiteFor = Callable[[Scenario], SuiteConfig]
 SUITES: dict[str, SuiteFor] = {
@@ -83,6 +98,8 @@ class SuiteMeasurement:
     spread_quiet: np.ndarray
     spread_full: np.ndarray
     excursion: np.ndarray
+    excursion_unloaded: np.ndarray  # the same over the runs without a load
+    n_unloaded: int
     changes: list
     quiet_outcomes: list
     outcomes: list
@@ -95,16 +112,16 @@ NEW_ESTIMATORS = ("redundant",)
 def block_means(residuals: np.ndarray) -> np.ndarray:
     """0.1 s block means ``(N, T/10, R)`` of ``(N, T, R)`` residuals; non-finite made huge."""
     x = np.nan_to_num(residuals, nan=1e6, posinf=1e6, neginf=-1e6)
-    n = (x.shape[1] // 10) * 10
+    n = (x.shape[1] // BLOCK_STEPS) * BLOCK_STEPS
     x = x[:, x.shape[1] - n :]
-    return x.reshape(x.shape[0], n // 10, 10, -1).mean(2)
+    return x.reshape(x.shape[0], n // BLOCK_STEPS, BLOCK_STEPS, -1).mean(2)
 
 
 def simulate_blocks(
     scenarios: Sequence[Scenario], suite: SuiteFor
-) -> tuple[tuple, np.ndarray, list[FitChange | None]]:
-    """Residual names, 0.1 s block means of a batch of scenarios under one suite, and where
-    each run's nominal fit was stopped."""
+) -> tuple[tuple, np.ndarray, list[FitChange | None], list[Run]]:
+    """Residual names, 0.1 s block means of a batch of scenarios under one suite, where each
+    run's nominal fit was stopped, and the runs."""
     runs = simulate_batch(list(scenarios), suite(scenarios[0]))
     names = runs[0].names
     if suite is SUITES["old"]:
@@ -113,14 +130,15 @@ def simulate_blocks(
         keep = list(range(len(names)))
     residuals = np.stack([run.residuals[:, keep] for run in runs])
     changes = [run.fit_change for run in runs]
-    return tuple(names[i] for i in keep), block_means(residuals), changes
+    return tuple(names[i] for i in keep), block_means(residuals), changes, runs
 
 
 def nominal_windows(blocks: np.ndarray) -> np.ndarray:
     """2-s window means minus each run's 1.0-2.5 s level: ``(runs, windows, R)``."""
-    reference = blocks[:, 10:25].mean(1, keepdims=True)
-    starts = range(30, blocks.shape[1] - 20, 20)
-    return np.stack([blocks[:, a : a + 20].mean(1) for a in starts], axis=1) - reference
+    reference = blocks[:, LEVEL_BLOCKS].mean(1, keepdims=True)
+    starts = range(FIRST_WINDOW_BLOCK, blocks.shape[1] - WINDOW_BLOCKS, WINDOW_BLOCKS)
+    windows = [blocks[:, a : a + WINDOW_BLOCKS].mean(1) for a in starts]
+    return np.stack(windows, axis=1) - reference
 
 
 def robust_spread(windows: np.ndarray) -> np.ndarray:
@@ -129,14 +147,17 @@ def robust_spread(windows: np.ndarray) -> np.ndarray:
 
 
 def run_nominal(conditions: SamplerConfig, n_runs: int, batch: int, suite: SuiteFor, label: str):
+    """Per fault-free run: its 2-s windows (:func:`nominal_windows`), where its fit stopped and
+    whether it carried a load."""
     sampler = ScenarioSampler(dataclasses.replace(conditions, no_fault_probability=1.0))
-    windows, changes = [], []
+    windows, changes, loaded = [], [], []
     for start in tqdm(range(0, n_runs, batch), desc=label, leave=False, file=sys.stderr):
         scenarios = [sampler.sample(9000 + k) for k in range(start, min(start + batch, n_runs))]
-        names, blocks, stopped = simulate_blocks(scenarios, suite)
+        names, blocks, stopped, _ = simulate_blocks(scenarios, suite)
         windows.append(nominal_windows(blocks))
         changes += stopped
-    return names, np.concatenate(windows), changes
+        loaded += [scenario.disturbance != Disturbance() for scenario in scenarios]
+    return names, np.concatenate(windows), changes, np.array(loaded)
 
 
 FIT_OUTCOMES = ("before the onset", "at the onset", "later", "never")
@@ -160,6 +181,39 @@ def fit_outcome(change: FitChange | None, onset: float, block: float) -> str:
     return "at the onset" if change.time <= onset + block else "later"
 
 
+class FaultOutcome(NamedTuple):
+    """What the measurement found of one fault (see the module docstring)."""
+
+    fault_class: str
+    profile: str
+    best_ratio: float  # largest |response| / spread over the residuals
+    fit_stopped: str  # fit_outcome
+    onset: float  # s
+    own_sensor_ratio: float  # own_sensor_change's window mean / the sensor's noise; NaN if none
+
+
+def own_sensor_change(fault: Fault, with_fault: Run, without: Run) -> np.ndarray | None:
+    """Per step, what an output fault adds to its own sensor's error (the measurement less the
+    true value the sensor reads), from the same scenario run with and without the fault (same
+    noise); None for input and process faults, which have no sensor of their own.
+
+    A residual that compared the sensor with the exact true value would respond by this much,
+    against the sensor noise of :meth:`SensorNoise.window_mean_std`: that ratio is what *any*
+    residual of the form measurement less an estimate of it could show at most."""
+    if fault.location != "output":
+        return None
+    channel = OUTPUT_NAMES.index(fault.channel)
+    change = with_fault.outputs[:, channel] - without.outputs[:, channel]
+    state = OUTPUT_STATE[channel]
+    if state >= 0:  # a pose, gyro or encoder reading: the closed loop may have moved its truth
+        return change - (with_fault.true_states[:, state] - without.true_states[:, state])
+    if not np.array_equal(with_fault.true_states, without.true_states):
+        raise RuntimeError(
+            f"a fault of {fault.channel} moved the rover, yet the controller does not read it"
+        )
+    return change
+
+
 def run_faults(
     n_faults: int,
     batch: int,
@@ -168,8 +222,7 @@ def run_faults(
     label: str,
     conditions: SamplerConfig = TRAINING,
 ):
-    """Per fault: its class, profile, best response/spread over the residuals and where the
-    nominal fit stopped (:func:`fit_outcome`).  The faults and paths are the same under any
+    """Per fault, a :class:`FaultOutcome`.  The faults and paths are the same under any
     ``conditions`` (the sampler draws them from their own streams)."""
     sampler = ScenarioSampler(dataclasses.replace(conditions, no_fault_probability=0.0))
     usable = spread > SILENT_SPREAD
@@ -177,43 +230,79 @@ def run_faults(
     for start in tqdm(range(0, n_faults, batch), desc=label, leave=False, file=sys.stderr):
         scenarios = [sampler.sample(5000 + k) for k in range(start, min(start + batch, n_faults))]
         clean = [dataclasses.replace(s, faults=()) for s in scenarios]
-        _, with_fault, changes = simulate_blocks(scenarios, suite)
+        _, with_fault, changes, faulty_runs = simulate_blocks(scenarios, suite)
         block = suite(scenarios[0]).fit_block
-        _, without, _ = simulate_blocks(clean, suite)
+        _, without, _, clean_runs = simulate_blocks(clean, suite)
         for k, scenario in enumerate(scenarios):
             fault = scenario.faults[0]
             a = int(np.ceil((fault.onset + 0.5) * 10))
-            e = min(with_fault.shape[1], a + 20)
+            e = min(with_fault.shape[1], a + WINDOW_BLOCKS)
             response = np.abs((with_fault[k, a:e] - without[k, a:e]).mean(0))
             # A residual that never moves nominally shows any change: use the floor as spread.
             ratio = response / np.where(usable, spread, SILENT_SPREAD)
-            stopped = fit_outcome(changes[k], fault.onset, block)
+            own = own_sensor_change(fault, faulty_runs[k], clean_runs[k])
+            own_ratio = math.nan
+            if own is not None:
+                level_steps = (LEVEL_BLOCKS.stop - LEVEL_BLOCKS.start) * BLOCK_STEPS
+                noise = scenario.noise.window_mean_std(WINDOW_BLOCKS * BLOCK_STEPS, level_steps)
+                own_mean = block_means(own[None, :, None])[0, a:e, 0].mean()
+                own_ratio = abs(own_mean) / max(noise[OUTPUT_NAMES.index(fault.channel)], 1e-300)
             outcomes.append(
-                (fault_class(fault), fault.profile, float(ratio.max()), stopped, fault.onset)
+                FaultOutcome(
+                    fault_class(fault),
+                    fault.profile,
+                    float(ratio.max()),
+                    fit_outcome(changes[k], fault.onset, block),
+                    fault.onset,
+                    own_ratio,
+                )
             )
     return outcomes
 
 
-def share_table(outcomes, flags) -> tuple[float, dict, dict]:
-    """The share of faults with ``flags`` set: overall, by class and by profile (with counts)."""
+Count = tuple[int, int]
+"""How many faults had a property, of how many."""
+
+
+def share_table(outcomes, flags) -> tuple[Count, dict[str, Count], dict[str, Count]]:
+    """How many faults have ``flags`` set, of how many: overall, by class and by profile."""
     shares = {}
-    for key in (0, 1):
+    for key in ("fault_class", "profile"):
         hits, counts = collections.Counter(), collections.Counter()
         for outcome, flag in zip(outcomes, flags, strict=True):
-            hits[outcome[key]] += flag
-            counts[outcome[key]] += 1
-        shares[key] = {k: (hits[k] / counts[k], counts[k]) for k in sorted(counts)}
-    return float(np.mean(flags)), shares[0], shares[1]
+            hits[getattr(outcome, key)] += bool(flag)
+            counts[getattr(outcome, key)] += 1
+        shares[key] = {k: (hits[k], counts[k]) for k in sorted(counts)}
+    return (int(np.sum(flags)), len(flags)), shares["fault_class"], shares["profile"]
+
+
+def share(count: Count, digits: int = 2) -> str:
+    """``0.33 [0.25, 0.43] of 107``: the share with its 95 % Wilson interval and sample size."""
+    hits, n = count
+    if n == 0:
+        return "no faults"
+    low, high = wilson_interval(hits, n)
+    return f"{hits / n:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}] of {n}"
 
 
 def buried_table(outcomes) -> tuple[float, dict, dict]:
-    return share_table(outcomes, [ratio < BURIED_BELOW for _, _, ratio, *_ in outcomes])
+    return share_table(outcomes, [o.best_ratio < BURIED_BELOW for o in outcomes])
+
+
+def unshowable_table(outcomes) -> tuple[float, dict, dict]:
+    """The share of output faults whose own sensor change stays below ``BURIED_BELOW`` noise
+    spreads (:func:`own_sensor_change`): buried for any residual that compares the sensor
+    with an estimate of its value, however exact."""
+    own = [o for o in outcomes if not math.isnan(o.own_sensor_ratio)]
+    return share_table(own, [o.own_sensor_ratio < BURIED_BELOW for o in own])
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--nominal", type=int, default=1000, help="fault-free runs per condition")
-    parser.add_argument("--faulty", type=int, default=256, help="fault scenarios")
+    parser.add_argument(
+        "--faulty", type=int, default=2048, help="fault scenarios (about 100 of each class)"
+    )
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--quick", action="store_true", help="128 nominal runs, 128 faults")
     parser.add_argument("--suites", nargs="+", default=list(DEFAULT_SUITES), choices=list(SUITES))
@@ -224,16 +313,28 @@ def main() -> None:
     results = {}
     for suite_name in args.suites:
         suite = SUITES[suite_name]
-        names, quiet, _ = run_nominal(NOISE_ONLY, args.nominal, args.batch, suite, "noise only")
-        _, full, changes = run_nominal(TRAINING, args.nominal, args.batch, suite, "training")
+        names, quiet, _, _ = run_nominal(NOISE_ONLY, args.nominal, args.batch, suite, "noise only")
+        _, full, changes, loaded = run_nominal(
+            TRAINING, args.nominal, args.batch, suite, "training"
+        )
         spread_quiet, spread_full = robust_spread(quiet), robust_spread(full)
-        excursion = np.abs(full).max(axis=(0, 1)) / np.maximum(spread_full, SILENT_SPREAD)
+        floor = np.maximum(spread_full, SILENT_SPREAD)
+        excursion = np.abs(full).max(axis=(0, 1)) / floor
+        excursion_unloaded = np.abs(full[~loaded]).max(axis=(0, 1)) / floor
         outcomes = run_faults(args.faulty, args.batch, suite, spread_full, "faults")
         quiet_outcomes = run_faults(
             args.faulty, args.batch, suite, spread_quiet, "faults, noise only", NOISE_ONLY
         )
         results[suite_name] = SuiteMeasurement(
-            names, spread_quiet, spread_full, excursion, changes, quiet_outcomes, outcomes
+            names,
+            spread_quiet,
+            spread_full,
+            excursion,
+            excursion_unloaded,
+            int((~loaded).sum()),
+            changes,
+            quiet_outcomes,
+            outcomes,
         )
 
     print(
@@ -262,7 +363,9 @@ def main() -> None:
             f"\nratio training / noise-only spread: median {np.median(finite):.2f}, "
             f"max {finite.max():.1f}; residuals within 3x: {(finite <= 3).sum()} of {finite.size}; "
             f"worst excursion within 10x spread: {(excursion[~silent] <= 10).sum()} of "
-            f"{finite.size}; identically zero: {int(silent.sum())}\n"
+            f"{finite.size} ({(measured.excursion_unloaded[~silent] <= 10).sum()} over the "
+            f"{measured.n_unloaded} runs without a load); identically zero: "
+            f"{int(silent.sum())}\n"
         )
     fitted = {name: SUITES[name](Scenario()) for name in results}
     fitted = {name: config for name, config in fitted.items() if config.fit_nominal}
@@ -283,45 +386,49 @@ def main() -> None:
         if suite_name not in fitted:
             continue
         outcomes = measured.outcomes
-        counts = collections.Counter(stopped for *_, stopped, _ in outcomes)
+        counts = collections.Counter(o.fit_stopped for o in outcomes)
         print(
             f"## {suite_name} suite: where the nominal fit of the {len(outcomes)} faulty runs "
             "stopped: " + ", ".join(f"{where} {counts[where]}" for where in FIT_OUTCOMES)
         )
-        learnt = [stopped in ("later", "never") for *_, stopped, _ in outcomes]
-        share, by_class, by_profile = share_table(outcomes, learnt)
+        learnt = [o.fit_stopped in ("later", "never") for o in outcomes]
+        overall, by_class, by_profile = share_table(outcomes, learnt)
         ready_s = change_test_ready(fitted[suite_name])
-        ready = [onset >= ready_s for *_, onset in outcomes]
-        late = np.mean([hit for hit, r in zip(learnt, ready, strict=True) if r])
+        ready = [o.onset >= ready_s for o in outcomes]
+        late = [hit for hit, r in zip(learnt, ready, strict=True) if r]
         print(
-            f"faults partly or wholly learnt as normal (stopped later or never): {share:.3f}; "
-            f"{late:.3f} of the {sum(ready)} with their onset after the change test can first "
-            f"fire ({ready_s:.1f} s)"
+            f"faults partly or wholly learnt as normal (stopped later or never): "
+            f"{share(overall, 3)}; with their onset after the change test can first fire "
+            f"({ready_s:.1f} s): {share((sum(late), len(late)), 3)}"
         )
         for title, table in (("class", by_class), ("profile", by_profile)):
             print(f"by {title}:")
-            for key, (value, count) in table.items():
-                print(f"  {key:28s} {value:.2f} of {count}")
+            for key, count in table.items():
+                print(f"  {key:28s} {share(count)}")
         print()
     for suite_name, measured in results.items():
-        share, by_class, by_profile = buried_table(measured.outcomes)
-        quiet_share, quiet_class, quiet_profile = buried_table(measured.quiet_outcomes)
+        overall, by_class, by_profile = buried_table(measured.outcomes)
+        quiet_overall, quiet_class, quiet_profile = buried_table(measured.quiet_outcomes)
+        own_overall, own_class, own_profile = unshowable_table(measured.outcomes)
         print(
-            f"## {suite_name} suite: buried {share:.3f} of {len(measured.outcomes)} faults; the "
-            f"same faults under noise only (exact parameters, no loads, against the noise-only "
-            f"spreads), this suite's floor without mismatch or loads: {quiet_share:.3f}"
+            f"## {suite_name} suite: buried {share(overall, 3)} faults; the same faults under "
+            f"noise only (exact parameters, no loads, against the noise-only spreads), this "
+            f"suite's floor without mismatch or loads: {share(quiet_overall, 3)}; output faults "
+            f"whose own sensor changes by less than {BURIED_BELOW:g} noise spreads, buried for "
+            f"any residual (unshowable): {share(own_overall, 3)}"
         )
-        for title, table, quiet in (
-            ("class", by_class, quiet_class),
-            ("profile", by_profile, quiet_profile),
+        for title, table, quiet, own in (
+            ("class", by_class, quiet_class, own_class),
+            ("profile", by_profile, quiet_profile, own_profile),
         ):
-            print(f"by {title}:")
-            for key, (value, count) in table.items():
-                print(f"  {key:28s} {value:.2f} of {count}  (noise only {quiet[key][0]:.2f})")
+            print(f"  {'by ' + title:22s} {'buried':24s} {'noise only':24s} unshowable")
+            for key, count in table.items():
+                unshowable = share(own[key]) if key in own else "-"
+                print(f"  {key:22s} {share(count):24s} {share(quiet[key]):24s} {unshowable}")
         print()
     if {"old", "new"} <= results.keys():
         old, new = (buried_table(results[k].outcomes)[0] for k in ("old", "new"))
-        print(f"buried share: old {old:.3f}, new {new:.3f} (ratio {new / max(old, 1e-9):.2f})")
+        print(f"buried share: old {share(old, 3)}, new {share(new, 3)}")
 
 
 if __name__ == "__main__":

@@ -88,6 +88,20 @@ class SensorNoise:
         """Bias standard deviation of each of the 16 outputs."""
         return self._per_channel("_bias_std")
 
+    def window_mean_std(self, window_steps: int, reference_steps: int) -> np.ndarray:
+        """Standard deviation of each output's sensor error averaged over ``window_steps``
+        samples, less its average over ``reference_steps`` other samples: how much a residual
+        that compared the measurement with the exact true value would vary in the
+        robust-residuals measurement (a 2-s window mean less the run's early level, where the
+        bias cancels).  Quantisation counts as white noise of variance ``quantum^2 / 12``; the
+        error of a slowly changing reading is correlated from sample to sample, so for the
+        encoders the figure is a lower bound (measured 1.2-1.3x under the sampler's paths)."""
+        for name, steps in (("window_steps", window_steps), ("reference_steps", reference_steps)):
+            if int(steps) != steps or steps < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {steps!r}")
+        per_sample = np.sqrt(self.std_vector() ** 2 + self.quantum_vector() ** 2 / 12.0)
+        return per_sample * math.sqrt(1.0 / window_steps + 1.0 / reference_steps)
+
     def quantum_vector(self) -> np.ndarray:
         """Quantisation step of each output (0 where not quantised)."""
         quantum = np.zeros(N_OUTPUTS)

@@ -18,10 +18,12 @@ import pytest
 from rover_fdir_env import Disturbance, Fault, SensorNoise, simulate
 from rover_fdir_env.filters import state_variable_filter
 from rover_fdir_env.identification import motor_coefficients_row
+from rover_fdir_env.model import sensor_outputs
 from rover_fdir_env.parameters import RoverParameters
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
 from rover_fdir_env.rover import RoverBatch
-from rover_fdir_env.scenarios import Scenario
+from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
+from rover_fdir_env.simulation import simulate_batch
 
 MISMATCH = {
     "resistance": 0.05,
@@ -182,3 +184,28 @@ def test_the_open_loop_yaw_rate_option_drops_only_its_two_residuals():
     assert set(without) < set(robust)
     assert "output.gyro_z:invsim_imu-measured" in without  # a gyro_z fault still shows
     assert "output.gyro_z:measured-redundant" in without
+
+
+def test_window_mean_std_matches_the_simulated_sensor_error():
+    """The closed form against what the sensors of noisy simulated runs actually read: the
+    measurement less the model's noise-free reading of the true state, as a 2-s mean less the
+    1.0-2.5 s level (the robust-residuals measurement's windows)."""
+    config = SamplerConfig(
+        no_fault_probability=1.0, noise_level=1.0, mismatch_level=0.0, disturbance_probability=0.0
+    )
+    sampler = ScenarioSampler(config)
+    scenarios = [sampler.sample(seed) for seed in range(32)]
+    windows = []
+    for scenario, run in zip(scenarios, simulate_batch(scenarios), strict=True):
+        error = run.outputs - sensor_outputs(run.true_states, scenario.true_parameters.to_vector())
+        level = error[100:250].mean(0)
+        windows += [error[a : a + 200].mean(0) - level for a in range(300, len(error) - 200, 200)]
+    measured = np.std(windows, axis=0)
+    predicted = SensorNoise.realistic().window_mean_std(200, 150)
+    quantised = SensorNoise.realistic().quantum_vector() > 0.0
+    white = ~quantised & (predicted > 0.0)
+    np.testing.assert_allclose(measured[white], predicted[white], rtol=0.2)
+    ratio = measured[quantised] / predicted[quantised]
+    assert np.all((ratio >= 0.95) & (ratio <= 1.5))  # a lower bound there, not a loose one
+    with pytest.raises(ValueError, match="window_steps must be an integer >= 1"):
+        SensorNoise.realistic().window_mean_std(0, 150)
