@@ -172,11 +172,11 @@ class SuiteConfig:
       fit, the only two residuals of the robust suite beyond 3x; a ``gyro_z`` fault still shows
       in the IMU module's voltages and torques and in the ``redundant`` estimator's yaw rate.
       But they carry much of what isolates a torque fault, so the robust suite keeps them.
-      Measured (2026-12-24, without them): every residual within 3x, the same 0.082 buried
-      (``benchmarks/residual_robustness.py``), but on the quick benchmark the analytic scheme
-      isolated 4 of 76 torque faults instead of 17 and the GRU 26 instead of 36 (isolation
-      accuracy analytic 0.820 -> 0.800, features 0.877 -> 0.874, GRU 0.815 -> 0.784, ensemble
-      0.896 -> 0.887).
+      Measured (2026-12-24, without them): every residual within 3x, 0.074 of 2,048 faults
+      buried against 0.073 with them (``benchmarks/residual_robustness.py``), but on the quick
+      benchmark the analytic scheme isolated 4 of 76 torque faults instead of 17 and the GRU 26
+      instead of 36 (isolation accuracy analytic 0.820 -> 0.800, features 0.877 -> 0.874, GRU
+      0.815 -> 0.784, ensemble 0.896 -> 0.887).
     * ``redundancy_bandwidth`` [rad/s]: the order-3 filter of the ``redundant`` estimator and of
       the identification.
     * ``noise_levels``: add the ``noise.<channel>:measured-early`` residuals, each sensor's noise
