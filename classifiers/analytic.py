@@ -215,7 +215,7 @@ class AnalyticBaseline:
         quiet = labels == 0
         usable, later = self.level.fault_free(labels, time)
         self._fit_normalisation(residuals, time, later)
-        self._fit_noise_level(residuals, time, usable)
+        self._fit_noise_level(residuals, time, usable, names)
         onsets = _onsets(train.episodes)
         acting = (labels > 0) & (time[None, :] >= onsets[:, None] + config.settle_s)
         statistic, response, deviation_end = self._evaluate_all(residuals, time, acting)
@@ -240,7 +240,9 @@ class AnalyticBaseline:
         spread = 1.4826 * np.median(np.abs(samples - location[:, None]), axis=1)
         self.scale = np.maximum(np.nan_to_num(spread), self.config.min_scale)
 
-    def _fit_noise_level(self, residuals: np.ndarray, time: np.ndarray, usable: np.ndarray) -> None:
+    def _fit_noise_level(
+        self, residuals: np.ndarray, time: np.ndarray, usable: np.ndarray, names: tuple[str, ...]
+    ) -> None:
         """The nominal noise level of ``z`` over the training runs whose reference stretch is
         fault-free (``usable``), before any ratio divides it."""
         self.nominal_noise = np.empty(0)
@@ -252,7 +254,7 @@ class AnalyticBaseline:
         for part in chunks(len(rows)):
             z = self.level.deviation(residuals[rows[part]], time) / self.scale.astype(np.float32)
             levels.append(run_noise_level(_noise_input(z), start, stop)[:, stop - 1])
-        self.nominal_noise = nominal_noise_level(np.concatenate(levels))
+        self.nominal_noise = nominal_noise_level(np.concatenate(levels), names)
 
     def _normalised(self, deviation: np.ndarray, time: np.ndarray) -> np.ndarray:
         """``z`` from the deviation: zero in the warm-up, NaN -> ``+z_limit``, clipped."""

@@ -448,7 +448,8 @@ class FeatureIsolator:
         for lo in range(0, len(clean), self.config.chunk_episodes):
             z = self._normalised(train, clean[lo : lo + self.config.chunk_episodes])
             levels.append(run_noise_level(z, start, stop)[:, stop - 1])
-        self.nominal_noise = nominal_noise_level(np.concatenate(levels))
+        names = tuple(train.residual_names[c] for c in self.columns)
+        self.nominal_noise = nominal_noise_level(np.concatenate(levels), names)
 
     def _whiten(self, train: Episodes, quiet: np.ndarray, period_s: float) -> None:
         """Nominal whitening of every distance's base feature, from the fault-free samples of

@@ -45,10 +45,12 @@ class ResidualScaler(nn.Module):
         residuals: np.ndarray,
         labels: np.ndarray | None = None,
         reference: tuple[int, int] | None = None,
+        residual_names: tuple[str, ...] | None = None,
     ) -> ResidualScaler:
         """Median and a robust spread (the larger of the IQR/1.349 and a floor) per residual;
         with a ``reference`` window, the nominal noise levels of the runs fault-free through it
-        (``labels`` 0, or all runs without labels)."""
+        (``labels`` 0, or all runs without labels) for the residuals ``residual_names``
+        (:func:`~classifiers.noise_level.nominal_noise_level`)."""
         flat = residuals.reshape(-1, residuals.shape[-1]).astype(np.float64)
         centre = np.median(flat, axis=0)
         q25, q75 = np.percentile(flat, [25, 75], axis=0)
@@ -57,11 +59,14 @@ class ResidualScaler(nn.Module):
         self.centre.copy_(torch.as_tensor(centre, dtype=torch.float32))
         self.scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
         if reference is not None:
+            if residual_names is None:
+                raise ValueError("ResidualScaler.fit needs residual_names with a reference window")
             start, stop = reference
             clean = np.ones(len(residuals), bool) if labels is None else ~labels[:, :stop].any(1)
             z = (residuals[:, :stop][clean].astype(np.float64) - centre) / scale
             levels = run_noise_level(z, start, stop)[:, -1]
-            self.nominal_noise.copy_(torch.as_tensor(nominal_noise_level(levels)))
+            nominal = nominal_noise_level(levels, residual_names)
+            self.nominal_noise.copy_(torch.as_tensor(nominal))
             self.reference.copy_(torch.as_tensor(reference))
         return self
 

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rover_fdir_env.noise_adaptation import median_gaussian_rms
+from rover_fdir_env.noise_adaptation import measures_noise_ratio, median_gaussian_rms
 
 
 def run_noise_level(z: np.ndarray, start: int, stop: int) -> np.ndarray:
@@ -48,11 +48,16 @@ def run_noise_level(z: np.ndarray, start: int, stop: int) -> np.ndarray:
     return rms / median_rms[None, :, None]
 
 
-def nominal_noise_level(levels: np.ndarray) -> np.ndarray:
-    """``(R,)`` the median of fault-free runs' frozen levels ``(E, R)``; NaN for a residual
-    that does not move from sample to sample (it carries no noise level)."""
+def nominal_noise_level(levels: np.ndarray, residual_names: tuple[str, ...]) -> np.ndarray:
+    """``(R,)`` the median of fault-free runs' frozen levels ``(E, R)`` of the residuals
+    ``residual_names``; NaN for a residual that does not move from sample to sample (it carries
+    no noise level) or does not grow with the sensors' noise
+    (:func:`~rover_fdir_env.noise_adaptation.measures_noise_ratio`): the ratio leaves both out."""
+    if len(residual_names) != levels.shape[-1]:
+        raise ValueError(f"{len(residual_names)} residual names for {levels.shape[-1]} levels")
     level = np.median(levels, axis=0) if len(levels) else np.full(levels.shape[-1], np.nan)
-    return np.where(np.isfinite(level) & (level > 0), level, np.nan)
+    measured = measures_noise_ratio(residual_names) & np.isfinite(level) & (level > 0)
+    return np.where(measured, level, np.nan)
 
 
 def noise_ratio(z: np.ndarray, start: int, stop: int, nominal: np.ndarray) -> np.ndarray:

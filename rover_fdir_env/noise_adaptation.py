@@ -31,6 +31,24 @@ from scipy.stats import chi2
 
 REFERENCE_S = (1.0, 3.0)
 """The window [s] whose step-to-step changes measure a run's noise (the isolators' default)."""
+NOISE_INVARIANT_GROUPS = ("noise",)
+"""Residual groups whose spread does not grow with the sensors' noise: the sensor noise levels
+(``noise.<channel>:measured-early``, :mod:`~rover_fdir_env.sensor_noise_level`) are each
+sensor's level relative to its own early level, so they read the same at any noise."""
+
+
+def measures_noise_ratio(residual_names: tuple[str, ...] | list[str]) -> np.ndarray:
+    """``(R,)`` bool: the residuals a run's noise ratio is measured on, all but those of
+    :data:`NOISE_INVARIANT_GROUPS`.  Their level stays at 1 when the sensors are noisier, so
+    counted in the ratio's median they pulled it down: with the sensor noise levels on, 6 of the
+    12 residuals that move in the reference window are noise levels (the nominal fit holds the
+    others at 0 until 4.5 s), and at twice the noise the ratio came out 1.45 instead of 2.0, which
+    left the noise-dominated residuals twice as noisy as the isolators had learnt (quick
+    benchmark, ``double_noise``: the analytic scheme alarmed in 12 of 27 fault-free runs, 1
+    without the levels and 1 with them left out of the ratio; 2026-12-24)."""
+    return np.array(
+        [name.split(".", 1)[0] not in NOISE_INVARIANT_GROUPS for name in residual_names]
+    )
 
 
 @dataclass(frozen=True)
@@ -91,7 +109,8 @@ class NominalNoise:
         changes = np.diff(values[:, start:stop], axis=1)
         rms = np.sqrt(np.mean(changes**2, axis=1)) / median_gaussian_rms(stop - start - 1)
         level = np.median(rms, axis=0)
-        levels = np.where(np.isfinite(level) & (level > 0.0), level, np.nan)
+        measured = measures_noise_ratio(residual_names) & np.isfinite(level) & (level > 0.0)
+        levels = np.where(measured, level, np.nan)
         centres = np.nan_to_num(np.median(values.reshape(-1, values.shape[-1]), axis=0))
         return cls(
             tuple(residual_names),

@@ -31,7 +31,7 @@ def test_nominal_levels_are_the_batch_levels_of_the_runs():
     runs = _gaussian_runs(scales, 1024, 50, seed=1)
     names = tuple(f"r{k}" for k in range(4))
     nominal = NominalNoise.from_runs(runs, names, PERIOD_S)
-    expected = nominal_noise_level(run_noise_level(runs, START, STOP)[:, -1])
+    expected = nominal_noise_level(run_noise_level(runs, START, STOP)[:, -1], names)
     np.testing.assert_allclose(nominal.levels[:3], expected[:3], rtol=1e-12)
     assert math.isnan(nominal.levels[3]) and math.isnan(expected[3])
     np.testing.assert_allclose(nominal.centres, np.median(runs.reshape(-1, 4), axis=0))
@@ -142,3 +142,10 @@ def test_env_refuses_a_reference_of_other_residuals_or_period(nominal):
         RoverFDIRVectorEnv(num_envs=1, decision_period=0.2, nominal_noise=nominal)
     with pytest.raises(ValueError, match="nominal_noise must be a rover_fdir_env.NominalNoise"):
         RoverFDIRVectorEnv(num_envs=1, nominal_noise={"levels": [1.0]})
+
+
+def test_nominal_noise_leaves_the_sensor_noise_levels_out_of_the_ratio():
+    runs = _gaussian_runs(np.array([1.0, 1.0]), 64, 50, seed=4)
+    names = ("output.gyro_z:measured-redundant", "noise.gyro_z:measured-early")
+    nominal = NominalNoise.from_runs(runs, names, PERIOD_S)
+    assert math.isfinite(nominal.levels[0]) and math.isnan(nominal.levels[1])

@@ -26,6 +26,7 @@ from training.supervised import (
 
 CLASSES = ("no_fault", "fault_a", "fault_b", "fault_c")
 N_RESIDUALS = 6
+NAMES = tuple(f"output.r{k}:a-b" for k in range(N_RESIDUALS))
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -76,7 +77,8 @@ def trained() -> dict[str, TrainedClassifier]:
 def fitted_model(kind: str) -> nn.Module:
     torch.manual_seed(0)
     model = build_model(kind, N_RESIDUALS, len(CLASSES))
-    model.scaler.fit(np.random.default_rng(0).normal(size=(4, 30, N_RESIDUALS)), reference=(10, 30))
+    residuals = np.random.default_rng(0).normal(size=(4, 30, N_RESIDUALS))
+    model.scaler.fit(residuals, reference=(10, 30), residual_names=NAMES)
     return model.eval()
 
 
@@ -101,7 +103,7 @@ def test_scaler_noise_ratio_is_the_isolators_noise_ratio():
     rng = np.random.default_rng(3)
     spreads = np.array([1.0, 2.0, 0.5, 3.0, 1.0, 0.0])  # the last residual is silent
     nominal = rng.normal(size=(64, 50, N_RESIDUALS)) * spreads + rng.normal(size=(64, 1, 6))
-    scaler = ResidualScaler(N_RESIDUALS).fit(nominal, reference=(10, 30))
+    scaler = ResidualScaler(N_RESIDUALS).fit(nominal, reference=(10, 30), residual_names=NAMES)
     assert torch.isnan(scaler.nominal_noise[-1]) and torch.isfinite(scaler.nominal_noise[:-1]).all()
     runs = rng.normal(size=(8, 50, N_RESIDUALS)) * spreads * rng.uniform(0.5, 3.0, (8, 1, 1))
     runs[6, 24, 1] = np.nan  # a NaN in one residual, and in three of five: numpy's ratio is 1
@@ -118,7 +120,7 @@ def test_noise_adaptive_scaler_reads_a_noisier_run_as_a_nominal_one():
     rng = np.random.default_rng(4)
     spreads = np.array([1.0, 2.0, 0.5, 3.0, 1.0, 4.0])
     nominal = rng.normal(size=(64, 50, N_RESIDUALS)) * spreads
-    adaptive = ResidualScaler(N_RESIDUALS).fit(nominal, reference=(10, 30))
+    adaptive = ResidualScaler(N_RESIDUALS).fit(nominal, reference=(10, 30), residual_names=NAMES)
     plain = ResidualScaler(N_RESIDUALS).fit(nominal)
 
     def spread(scaler: ResidualScaler, noise: float) -> float:

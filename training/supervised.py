@@ -296,7 +296,7 @@ def train_classifier(
     if config.noise_adaptive and config.window is None:
         period_s = float(train.time[1] - train.time[0])
         reference = tuple(int(round(t / period_s)) for t in NOISE_REFERENCE_S)
-    model.scaler.fit(train.residuals, train.labels, reference)
+    model.scaler.fit(train.residuals, train.labels, reference, tuple(train.residual_names))
     optimiser = torch.optim.AdamW(
         model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
     )
