@@ -257,9 +257,9 @@ class SuiteConfig:
         derivative filter, like-with-like comparisons, motor identification, no open-loop pose
         comparisons, InvSim bounded to the supply limit and the nominal fit, the settings the
         robust-residuals measurements (``benchmarks/residual_robustness.py``) were made with.
-        The sensor noise levels (``noise_levels``) are not on by default yet: they bury fewer
-        faults, but the benchmark's isolators raised more false alarms at twice the noise with
-        them (:mod:`~rover_fdir_env.sensor_noise_level` has the figures).
+        The sensor noise levels (``noise_levels``) are not on by default yet: they bury a few
+        fewer faults, within the benchmark's intervals (:mod:`~rover_fdir_env.sensor_noise_level`
+        and the README have the figures).
         """
         parameters = parameters or RoverParameters()
         if not noisy:

@@ -32,10 +32,12 @@ An option of the suite (``SuiteConfig.noise_levels``), not yet on by default.  M
 default benchmark run, false alarms per hour on ``double_noise`` (without the levels: analytic
 2.2, ``features`` 4.4, the DQN policy 4.0): levels in the channel's unit gave 1.8, 0.9 and 155
 (the DQN has no noise adaptation, and such a level doubles with the noise); relative ones gave
-24.8, 23.0 and 1.8 (why the analytic and ``features`` alarm there is not understood yet:
-leaving the levels out of their noise ratio did not help).  With the levels the training
-conditions' buried share falls from 0.075 to 0.068 (1,024 faults) and no stuck fault is
-buried.
+24.8, 23.0 and 1.8.  The analytic and ``features`` alarms came from the isolators' noise ratio,
+which counted the levels although they do not grow with the noise; since they take no part in
+it (:func:`~rover_fdir_env.noise_adaptation.measures_noise_ratio`) the quick benchmark's
+``double_noise`` false alarms are those without the levels (README, "Sensor noise levels").
+With the levels the training conditions' buried share falls from 0.073 to 0.069 (2,048 faults)
+and no stuck fault is buried.
 
 Channels.  Those the sampler freezes (``scenarios.VALUE_FAULT_EXCLUSIONS`` lists the others) and
 whose realistic noise is continuous.  The encoders are left out: their only noise is the 0.052
