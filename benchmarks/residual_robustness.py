@@ -71,6 +71,8 @@ BLOCK_STEPS = 10  # kernel steps of 0.01 s in a 0.1 s block
 WINDOW_BLOCKS = 20  # a 2-s window
 LEVEL_BLOCKS = slice(10, 25)  # the run's own 1.0-2.5 s level
 FIRST_WINDOW_BLOCK = 30  # nominal windows from 3 s on
+WINDOW_STEPS = WINDOW_BLOCKS * BLOCK_STEPS
+LEVEL_STEPS = (LEVEL_BLOCKS.stop - LEVEL_BLOCKS.start) * BLOCK_STEPS
 
 SuiteFor = Callable[[Scenario], SuiteConfig]
 SUITES: dict[str, SuiteFor] = {
@@ -247,8 +249,7 @@ def run_faults(
             own = own_sensor_change(fault, faulty_runs[k], clean_runs[k])
             own_ratio = math.nan
             if own is not None:
-                level_steps = (LEVEL_BLOCKS.stop - LEVEL_BLOCKS.start) * BLOCK_STEPS
-                noise = scenario.noise.window_mean_std(WINDOW_BLOCKS * BLOCK_STEPS, level_steps)
+                noise = scenario.noise.window_mean_std(WINDOW_STEPS, LEVEL_STEPS)
                 own_mean = block_means(own[None, :, None])[0, a:e, 0].mean()
                 own_ratio = abs(own_mean) / max(noise[OUTPUT_NAMES.index(fault.channel)], 1e-300)
             outcomes.append(
@@ -289,11 +290,11 @@ def share(count: Count, digits: int = 2) -> str:
     return f"{hits / n:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}] of {n}"
 
 
-def buried_table(outcomes) -> tuple[float, dict, dict]:
+def buried_table(outcomes) -> tuple[Count, dict[str, Count], dict[str, Count]]:
     return share_table(outcomes, [o.best_ratio < BURIED_BELOW for o in outcomes])
 
 
-def unshowable_table(outcomes) -> tuple[float, dict, dict]:
+def unshowable_table(outcomes) -> tuple[Count, dict[str, Count], dict[str, Count]]:
     """The share of output faults whose own sensor change stays below ``BURIED_BELOW`` noise
     spreads (:func:`own_sensor_change`): buried for any residual that compares the sensor
     with an estimate of its value, however exact."""

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rover_fdir_env.noise_adaptation import measures_noise_ratio, median_gaussian_rms
+from rover_fdir_env.noise_adaptation import median_gaussian_rms, ratio_levels
 
 
 def run_noise_level(z: np.ndarray, start: int, stop: int) -> np.ndarray:
@@ -52,12 +52,9 @@ def nominal_noise_level(levels: np.ndarray, residual_names: tuple[str, ...]) -> 
     """``(R,)`` the median of fault-free runs' frozen levels ``(E, R)`` of the residuals
     ``residual_names``; NaN for a residual that does not move from sample to sample (it carries
     no noise level) or does not grow with the sensors' noise
-    (:func:`~rover_fdir_env.noise_adaptation.measures_noise_ratio`): the ratio leaves both out."""
-    if len(residual_names) != levels.shape[-1]:
-        raise ValueError(f"{len(residual_names)} residual names for {levels.shape[-1]} levels")
+    (:func:`~rover_fdir_env.noise_adaptation.ratio_levels`): the ratio leaves both out."""
     level = np.median(levels, axis=0) if len(levels) else np.full(levels.shape[-1], np.nan)
-    measured = measures_noise_ratio(residual_names) & np.isfinite(level) & (level > 0)
-    return np.where(measured, level, np.nan)
+    return ratio_levels(level, residual_names)
 
 
 def noise_ratio(z: np.ndarray, start: int, stop: int, nominal: np.ndarray) -> np.ndarray:

@@ -43,12 +43,21 @@ def measures_noise_ratio(residual_names: tuple[str, ...] | list[str]) -> np.ndar
     counted in the ratio's median they pulled it down: with the sensor noise levels on, 6 of the
     12 residuals that move in the reference window are noise levels (the nominal fit holds the
     others at 0 until 4.5 s), and at twice the noise the ratio came out 1.45 instead of 2.0, which
-    left the noise-dominated residuals twice as noisy as the isolators had learnt (quick
+    left the noise-dominated residuals 1.4 times as noisy as the isolators had learnt (quick
     benchmark, ``double_noise``: the analytic scheme alarmed in 12 of 27 fault-free runs, 1
     without the levels and 1 with them left out of the ratio; 2026-12-24)."""
     return np.array(
         [name.split(".", 1)[0] not in NOISE_INVARIANT_GROUPS for name in residual_names]
     )
+
+
+def ratio_levels(levels: np.ndarray, residual_names: tuple[str, ...] | list[str]) -> np.ndarray:
+    """``(R,)`` nominal ``levels`` where a run's noise ratio reads them: finite, positive and of
+    a residual :func:`measures_noise_ratio` keeps; NaN elsewhere (the ratio leaves those out)."""
+    if len(residual_names) != levels.shape[-1]:
+        raise ValueError(f"{len(residual_names)} residual names for {levels.shape[-1]} levels")
+    measured = measures_noise_ratio(residual_names) & np.isfinite(levels) & (levels > 0.0)
+    return np.where(measured, levels, np.nan)
 
 
 @dataclass(frozen=True)
@@ -108,9 +117,7 @@ class NominalNoise:
         values = residuals.astype(np.float64)
         changes = np.diff(values[:, start:stop], axis=1)
         rms = np.sqrt(np.mean(changes**2, axis=1)) / median_gaussian_rms(stop - start - 1)
-        level = np.median(rms, axis=0)
-        measured = measures_noise_ratio(residual_names) & np.isfinite(level) & (level > 0.0)
-        levels = np.where(measured, level, np.nan)
+        levels = ratio_levels(np.median(rms, axis=0), residual_names)
         centres = np.nan_to_num(np.median(values.reshape(-1, values.shape[-1]), axis=0))
         return cls(
             tuple(residual_names),
