@@ -37,6 +37,7 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/env_throughput.py
 	$(BIN)/python benchmarks/generation_backends.py
 	$(BIN)/python benchmarks/residual_robustness.py --quick
+	$(BIN)/python benchmarks/load_kinds.py --quick
 	$(BIN)/python benchmarks/soak.py --quick
 
 clean:

@@ -91,6 +91,32 @@ GRU 0.815, ensemble 0.887 with the fit as it is):
   loaded runs', which it leaves as they were), and the quick benchmark moved within its noise
   (analytic 0.820 both, features 0.877 -> 0.890, GRU 0.815 -> 0.807, DQN 0.621 -> 0.586,
   ensemble 0.896 -> 0.899), too little to change every dataset and the default run's figures.
+* *Studentised residuals* (2026-12-25): each regressed residual divided by ``sqrt(1 + h)``, or
+  by ``sqrt(max(1, h))``, with ``h = phi^T A^-1 phi`` the step's leverage (``fit_weights_row``
+  already solves ``A^-1 phi``), so a residual at an operating point the fit has not learnt
+  (standing still at the path's end after cruising, a first sharp turn) is scaled to the
+  extrapolation's uncertainty.  On 256 fault-free runs and 512 faults of
+  ``residual_robustness.py`` it kept 64-65 of 84 residuals within 10 spreads over the unloaded
+  runs (46 without it), 40 of 84 over all (32), buried 0.070-0.072 of the faults (0.076), 77 of
+  84 within 3x (78).  But faults are operating points the fit has not learnt either: the
+  controller answers a voltage or torque fault with a steady left-right asymmetry, and the
+  scaling shrank them as it shrank nominal extrapolation.  On the quick benchmark the analytic
+  scheme's fault sizes within 10 % fell from 0.82 to 0.09-0.14 of 22 (median relative error
+  0.015 -> 0.35-0.49, the same for every method), and isolation moved within its noise
+  (``max(1, h)``: analytic 0.820 -> 0.810, features 0.877 -> 0.875, GRU 0.815 -> 0.782, ensemble
+  0.896 -> 0.901).
+* *Residuals divided by their expected spread at the operating point* (the robust-residuals
+  issue's third option), a numpy prototype: per residual a non-negative combination of (1, yaw
+  rate^2, yaw acceleration^2, wheel acceleration^2, wheel speed^2, standing still) fitted to its
+  squared 0.1 s block means over 512 fault-free training-condition runs.  Same 256 runs and 512
+  faults: 52 of 84 within 10 spreads over the unloaded runs (46), 34 over all (32), buried
+  0.074 (0.076).  A calibration table tied to the sampler's conditions for a small gain, and
+  the loaded runs' windows, which hold the worst, it leaves as they were
+  (``benchmarks/load_kinds.py``: the slopes).
+* *Left-minus-right differences* of the IMU module's torque, current and voltage residuals,
+  meant to cancel a slope's force at the body's centre: their worst windows were 22-38 spreads
+  against 49-98 for one side's, halved but not within 10 (a slope's sideways force reaches the
+  yaw through the wheels' slip), and they buried no fewer faults.
 """
 
 from __future__ import annotations

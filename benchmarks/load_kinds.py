@@ -1,0 +1,109 @@
+"""Which part of the training sampler's loads pushes the residuals' fault-free excursions out.
+
+The robust-residuals issue asks that no fault-free 2-s window of a residual go beyond 10 times
+its spread over 1,000 training-condition runs; the runs with a load hold the worst windows
+(``residual_robustness.py``).  A sampled load has four parts: a force fixed in the world (a
+slope), a force along the body (soft soil), a yaw moment and a slow sinusoidal variation of the
+whole.  This benchmark runs the same loads on the same paths (every run loaded) as drawn,
+without their variation, and each part alone without it, and prints for each how many residuals
+stay within 10 spreads and the worst window and 99th percentile of the residuals that go
+furthest.  Spreads are those of the training conditions (``residual_robustness.py``'s method
+and seeds), and the unloaded runs of the same paths are the reference.
+
+    python benchmarks/load_kinds.py            # 256 loaded runs, spreads from 1,000
+    python benchmarks/load_kinds.py --quick    # 64 and 128
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+
+import numpy as np
+import residual_robustness as robustness  # this folder: run as a script
+from tqdm import tqdm
+
+from rover_fdir_env import Disturbance
+from rover_fdir_env.scenarios import Scenario, ScenarioSampler
+
+SUITE = robustness.SUITES["new"]
+SHOWN = {
+    "state.surge_velocity:invsim_imu-invsim_encoder": "surge imu-enc",
+    "process.torque_1:invsim_imu-invsim_encoder": "torque imu-enc",
+    "process.torque_1:invsim_imu-forward": "torque imu-fwd",
+    "input.voltage_left:invsim_imu-measured": "voltage imu-meas",
+}
+"""The IMU module's residuals that the loads move furthest, one of each kind, and their column
+headings."""
+
+
+def load_variants(loaded: list[Scenario]) -> dict[str, list[Scenario]]:
+    """The same scenarios with their load as drawn, in parts, or none."""
+
+    def each(make) -> list[Scenario]:
+        return [dataclasses.replace(s, disturbance=make(s.disturbance)) for s in loaded]
+
+    return {
+        "no load": each(lambda d: Disturbance()),
+        "as drawn": loaded,
+        "without variation": each(lambda d: dataclasses.replace(d, variation=0.0)),
+        "world force alone": each(lambda d: Disturbance(world_force=d.world_force)),
+        "body force alone": each(lambda d: Disturbance(body_force_x=d.body_force_x)),
+        "yaw moment alone": each(lambda d: Disturbance(yaw_moment=d.yaw_moment)),
+    }
+
+
+def windows(scenarios: list[Scenario], batch: int, label: str) -> tuple[tuple, np.ndarray]:
+    """Residual names and the runs' 2-s windows (``residual_robustness.nominal_windows``)."""
+    names, out = (), []
+    for start in tqdm(range(0, len(scenarios), batch), desc=label, leave=False, file=sys.stderr):
+        names, blocks, _, _ = robustness.simulate_blocks(scenarios[start : start + batch], SUITE)
+        out.append(robustness.nominal_windows(blocks))
+    return names, np.concatenate(out)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=256, help="loaded runs per variant")
+    parser.add_argument("--nominal", type=int, default=1000, help="runs the spreads come from")
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--quick", action="store_true", help="64 loaded runs, spreads from 128")
+    args = parser.parse_args()
+    if args.quick:
+        args.runs, args.nominal = 64, 128
+
+    names, nominal, _, _ = robustness.run_nominal(
+        robustness.TRAINING, args.nominal, args.batch, SUITE, "spreads"
+    )
+    spread = robustness.robust_spread(nominal)
+    usable = spread > robustness.SILENT_SPREAD
+    every_run_loaded = dataclasses.replace(
+        robustness.TRAINING, no_fault_probability=1.0, disturbance_probability=1.0
+    )
+    sampler = ScenarioSampler(every_run_loaded)
+    loaded = [sampler.sample(9000 + k) for k in range(args.runs)]
+    print(
+        f"# Fault-free excursions by load part: {args.runs} runs, each with a load, spreads "
+        f"from {args.nominal} training-condition runs; {int(usable.sum())} residuals\n"
+    )
+    header = "".join(f" {heading:>16s}" for heading in SHOWN.values())
+    print(f"{'loads':20s} {'within 10x':>10s}{header}   (worst / 99th percentile, spreads)")
+    for label, scenarios in load_variants(loaded).items():
+        _, runs = windows(scenarios, args.batch, label)
+        ratio = np.abs(runs[..., usable]) / spread[usable]
+        kept = [n for n, u in zip(names, usable, strict=True) if u]
+        worst = ratio.max(axis=(0, 1))
+        high = np.quantile(ratio.reshape(-1, ratio.shape[-1]), 0.99, axis=0)
+        shown = "".join(
+            f" {worst[kept.index(n)]:8.0f} / {high[kept.index(n)]:4.0f}  " for n in SHOWN
+        )
+        print(f"{label:20s} {int((worst <= 10).sum()):>4d} of {len(kept)}{shown}")
+    print(
+        "\ncolumns: " + "; ".join(SHOWN) + ".  'within 10x': residuals whose worst window over "
+        "these runs is at most 10 spreads."
+    )
+
+
+if __name__ == "__main__":
+    main()
