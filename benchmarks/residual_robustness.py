@@ -33,7 +33,10 @@ fault-free runs; each fault scenario is simulated with and without its fault, it
 nominal runs (spread below ``1e-12``) are listed apart: their ratio is not defined.
 
 Every share comes with its 95 % Wilson interval and sample size; the default 2,048 faults give
-about 100 of each class.  The worst excursion is also given over the runs without a load.
+about 100 of each class.  The worst excursion is also given over the runs without a load and
+at the 99.9th percentile of the windows, and each class's buried share also among its showable
+faults (output faults not unshowable; every input and process fault): the figures the
+robust-residuals issue's criteria would read under the restatement its notes ask for.
 
     python benchmarks/residual_robustness.py            # 1,000 nominal runs per condition
     python benchmarks/residual_robustness.py --quick    # 128 nominal runs, 128 faults
@@ -72,6 +75,7 @@ WINDOW_BLOCKS = 20  # a 2-s window
 LEVEL_BLOCKS = slice(10, 25)  # the run's own 1.0-2.5 s level
 FIRST_WINDOW_BLOCK = 30  # nominal windows from 3 s on
 WINDOW_STEPS = WINDOW_BLOCKS * BLOCK_STEPS
+EXCURSION_QUANTILE = 0.999  # of the fault-free windows: 12 of the 12,000 of 1,000 runs beyond it
 LEVEL_STEPS = (LEVEL_BLOCKS.stop - LEVEL_BLOCKS.start) * BLOCK_STEPS
 
 SuiteFor = Callable[[Scenario], SuiteConfig]
@@ -105,6 +109,7 @@ class SuiteMeasurement:
     spread_full: np.ndarray
     excursion: np.ndarray
     excursion_unloaded: np.ndarray  # the same over the runs without a load
+    excursion_quantile: np.ndarray  # EXCURSION_QUANTILE of the windows, in spreads
     n_unloaded: int
     changes: list
     quiet_outcomes: list
@@ -294,6 +299,12 @@ def buried_table(outcomes) -> tuple[Count, dict[str, Count], dict[str, Count]]:
     return share_table(outcomes, [o.best_ratio < BURIED_BELOW for o in outcomes])
 
 
+def showable(outcome: FaultOutcome) -> bool:
+    """Not unshowable: an input or process fault, or an output fault whose own sensor's change
+    reaches ``BURIED_BELOW`` noise spreads (:func:`unshowable_table`)."""
+    return math.isnan(outcome.own_sensor_ratio) or outcome.own_sensor_ratio >= BURIED_BELOW
+
+
 def unshowable_table(outcomes) -> tuple[Count, dict[str, Count], dict[str, Count]]:
     """The share of output faults whose own sensor change stays below ``BURIED_BELOW`` noise
     spreads (:func:`own_sensor_change`): buried for any residual that compares the sensor
@@ -326,6 +337,8 @@ def main() -> None:
         floor = np.maximum(spread_full, SILENT_SPREAD)
         excursion = np.abs(full).max(axis=(0, 1)) / floor
         excursion_unloaded = np.abs(full[~loaded]).max(axis=(0, 1)) / floor
+        flat = np.abs(full).reshape(-1, full.shape[-1])
+        excursion_quantile = np.quantile(flat, EXCURSION_QUANTILE, axis=0) / floor
         outcomes = run_faults(args.faulty, args.batch, suite, spread_full, "faults")
         quiet_outcomes = run_faults(
             args.faulty, args.batch, suite, spread_quiet, "faults, noise only", NOISE_ONLY
@@ -336,6 +349,7 @@ def main() -> None:
             spread_full,
             excursion,
             excursion_unloaded,
+            excursion_quantile,
             int((~loaded).sum()),
             changes,
             quiet_outcomes,
@@ -369,7 +383,9 @@ def main() -> None:
             f"max {finite.max():.1f}; residuals within 3x: {(finite <= 3).sum()} of {finite.size}; "
             f"worst excursion within 10x spread: {(excursion[~silent] <= 10).sum()} of "
             f"{finite.size} ({(measured.excursion_unloaded[~silent] <= 10).sum()} over the "
-            f"{measured.n_unloaded} runs without a load); identically zero: "
+            f"{measured.n_unloaded} runs without a load; "
+            f"{(measured.excursion_quantile[~silent] <= 10).sum()} at the "
+            f"{100 * EXCURSION_QUANTILE:g}th percentile of the windows); identically zero: "
             f"{int(silent.sum())}\n"
         )
     fitted = {name: SUITES[name](Scenario()) for name in results}
@@ -415,21 +431,37 @@ def main() -> None:
         overall, by_class, by_profile = buried_table(measured.outcomes)
         quiet_overall, quiet_class, quiet_profile = buried_table(measured.quiet_outcomes)
         own_overall, own_class, own_profile = unshowable_table(measured.outcomes)
+        shown = buried_table([o for o in measured.outcomes if showable(o)])
         print(
             f"## {suite_name} suite: buried {share(overall, 3)} faults; the same faults under "
             f"noise only (exact parameters, no loads, against the noise-only spreads), this "
             f"suite's floor without mismatch or loads: {share(quiet_overall, 3)}; output faults "
             f"whose own sensor changes by less than {BURIED_BELOW:g} noise spreads, buried for "
-            f"any residual (unshowable): {share(own_overall, 3)}"
+            f"any residual (unshowable): {share(own_overall, 3)}; buried of the showable "
+            f"faults: {share(shown[0], 3)}"
         )
-        for title, table, quiet, own in (
-            ("class", by_class, quiet_class, own_class),
-            ("profile", by_profile, quiet_profile, own_profile),
+        for title, table, quiet, own, of_showable in (
+            ("class", by_class, quiet_class, own_class, shown[1]),
+            ("profile", by_profile, quiet_profile, own_profile, shown[2]),
         ):
-            print(f"  {'by ' + title:22s} {'buried':24s} {'noise only':24s} unshowable")
+            print(
+                f"  {'by ' + title:22s} {'buried':24s} {'noise only':24s} {'unshowable':24s} "
+                "buried of the showable"
+            )
             for key, count in table.items():
                 unshowable = share(own[key]) if key in own else "-"
-                print(f"  {key:22s} {share(count):24s} {share(quiet[key]):24s} {unshowable}")
+                print(
+                    f"  {key:22s} {share(count):24s} {share(quiet[key]):24s} {unshowable:24s} "
+                    f"{share(of_showable.get(key, (0, 0)))}"
+                )
+            above = [key for key, (hits, n) in table.items() if n and hits / n > 0.25]
+            above_shown = [key for key, (hits, n) in of_showable.items() if n and hits / n > 0.25]
+            print(
+                f"  {'classes' if title == 'class' else 'profiles'} above 25 % buried: "
+                f"{len(above)} of {len(table)}"
+                f" ({', '.join(above) or 'none'}); of the showable faults: {len(above_shown)}"
+                f" ({', '.join(above_shown) or 'none'})"
+            )
         print()
     if {"old", "new"} <= results.keys():
         old, new = (buried_table(results[k].outcomes)[0] for k in ("old", "new"))
