@@ -117,6 +117,10 @@ GRU 0.815, ensemble 0.887 with the fit as it is):
   meant to cancel a slope's force at the body's centre: their worst windows were 22-38 spreads
   against 49-98 for one side's, halved but not within 10 (a slope's sideways force reaches the
   yaw through the wheels' slip), and they buried no fewer faults.
+* *Each run's residual divided by its own RMS* (2026-12-25, numpy on 512 fault-free runs): by
+  the RMS of the run's earlier 2-s windows (causal), 0 of 84 residuals stay within 10 spreads,
+  since the first windows' RMS is tiny; by the RMS over the whole run (not causal) every window
+  is bounded by the square root of the run's 12 windows by construction, which says nothing.
 """
 
 from __future__ import annotations
