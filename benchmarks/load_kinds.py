@@ -2,13 +2,14 @@
 
 The robust-residuals issue asks that no fault-free 2-s window of a residual go beyond 10 times
 its spread over 1,000 training-condition runs; the runs with a load hold the worst windows
-(``residual_robustness.py``).  A sampled load has four parts: a force fixed in the world (a
-slope), a force along the body (soft soil), a yaw moment and a slow sinusoidal variation of the
-whole.  This benchmark runs the same loads on the same paths (every run loaded) as drawn,
-without their variation, and each part alone without it, and prints for each how many residuals
-stay within 10 spreads and the worst window and 99th percentile of the residuals that go
-furthest.  Spreads are those of the training conditions (``residual_robustness.py``'s method
-and seeds), and the unloaded runs of the same paths are the reference.
+(``residual_robustness.py``).  A sampled load has four parts: a force fixed in the world (the
+sampler's slope, applied as a level push: no tilt), a force along the body (soft soil), a yaw
+moment and a slow sinusoidal variation of the whole.  This benchmark runs the same loads on
+the same paths (every run loaded) as drawn, without their variation, and each part alone
+without it, and prints for each how many residuals stay within 10 spreads and the worst
+window and 99th percentile of the residuals that go furthest.  Spreads are those of the
+training conditions (``residual_robustness.py``'s method and seeds); the same paths without a
+load are the reference.
 
     python benchmarks/load_kinds.py            # 256 loaded runs, spreads from 1,000
     python benchmarks/load_kinds.py --quick    # 64 and 128
@@ -54,13 +55,13 @@ def load_variants(loaded: list[Scenario]) -> dict[str, list[Scenario]]:
     }
 
 
-def windows(scenarios: list[Scenario], batch: int, label: str) -> tuple[tuple, np.ndarray]:
-    """Residual names and the runs' 2-s windows (``residual_robustness.nominal_windows``)."""
-    names, out = (), []
+def windows(scenarios: list[Scenario], batch: int, label: str) -> np.ndarray:
+    """The runs' 2-s windows (``residual_robustness.nominal_windows``)."""
+    out = []
     for start in tqdm(range(0, len(scenarios), batch), desc=label, leave=False, file=sys.stderr):
-        names, blocks, _, _ = robustness.simulate_blocks(scenarios[start : start + batch], SUITE)
+        _, blocks, _, _ = robustness.simulate_blocks(scenarios[start : start + batch], SUITE)
         out.append(robustness.nominal_windows(blocks))
-    return names, np.concatenate(out)
+    return np.concatenate(out)
 
 
 def main() -> None:
@@ -90,7 +91,7 @@ def main() -> None:
     header = "".join(f" {heading:>16s}" for heading in SHOWN.values())
     print(f"{'loads':20s} {'within 10x':>10s}{header}   (worst / 99th percentile, spreads)")
     for label, scenarios in load_variants(loaded).items():
-        _, runs = windows(scenarios, args.batch, label)
+        runs = windows(scenarios, args.batch, label)
         ratio = np.abs(runs[..., usable]) / spread[usable]
         kept = [n for n, u in zip(names, usable, strict=True) if u]
         worst = ratio.max(axis=(0, 1))
