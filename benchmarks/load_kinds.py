@@ -4,31 +4,32 @@ The robust-residuals issue asks that no fault-free 2-s window of a residual go b
 its spread over 1,000 training-condition runs; the runs with a load hold the worst windows
 (``residual_robustness.py``).  A sampled load has four parts: a force fixed in the world (the
 sampler's slope, applied as a level push: no tilt), a force along the body (soft soil), a yaw
-moment and a slow sinusoidal variation of the whole.  This benchmark runs the same loads on
-the same paths (every run loaded) as drawn, without their variation, and each part alone
-without it, and prints for each how many residuals stay within 10 spreads and the worst
-window and 99th percentile of the residuals that go furthest.  Spreads are those of the
-training conditions (``residual_robustness.py``'s method and seeds); the same paths without a
-load are the reference.
+moment and a slow sinusoidal variation of the whole.  This benchmark draws runs that each carry
+a load, from seeds the spreads' runs do not use, and runs them as drawn, without their load's
+variation, with each part alone and without a load (the same paths, noise and mismatch).  For
+each it prints how many residuals stay within 10 spreads, and the worst window and the 99th
+percentile of the residuals that go furthest.  Spreads are those of the training conditions
+(``residual_robustness.py``'s method and seeds).
 
-    python benchmarks/load_kinds.py            # 256 loaded runs, spreads from 1,000
-    python benchmarks/load_kinds.py --quick    # 64 and 128
+    python benchmarks/load_kinds.py            # 256 loaded runs, spreads from 1,000 runs
+    python benchmarks/load_kinds.py --quick    # 64 loaded runs, spreads from 128 runs
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
+from collections.abc import Callable
 
 import numpy as np
 import residual_robustness as robustness  # this folder: run as a script
-from tqdm import tqdm
 
 from rover_fdir_env import Disturbance
 from rover_fdir_env.scenarios import Scenario, ScenarioSampler
 
 SUITE = robustness.SUITES["new"]
+LOADED_SEED = 20_000  # loaded run k is the sampler's scenario LOADED_SEED + k
+TAIL_QUANTILE = 0.99  # 256 runs hold 3,328 windows: 33 beyond it (3 beyond the 99.9th)
 SHOWN = {
     "state.surge_velocity:invsim_imu-invsim_encoder": "surge imu-enc",
     "process.torque_1:invsim_imu-invsim_encoder": "torque imu-enc",
@@ -40,28 +41,19 @@ headings."""
 
 
 def load_variants(loaded: list[Scenario]) -> dict[str, list[Scenario]]:
-    """The same scenarios with their load as drawn, in parts, or none."""
+    """The same scenarios with no load, their load as drawn, and in parts."""
 
-    def each(make) -> list[Scenario]:
+    def with_load(make: Callable[[Disturbance], Disturbance]) -> list[Scenario]:
         return [dataclasses.replace(s, disturbance=make(s.disturbance)) for s in loaded]
 
     return {
-        "no load": each(lambda d: Disturbance()),
+        "no load": with_load(lambda d: Disturbance()),
         "as drawn": loaded,
-        "without variation": each(lambda d: dataclasses.replace(d, variation=0.0)),
-        "world force alone": each(lambda d: Disturbance(world_force=d.world_force)),
-        "body force alone": each(lambda d: Disturbance(body_force_x=d.body_force_x)),
-        "yaw moment alone": each(lambda d: Disturbance(yaw_moment=d.yaw_moment)),
+        "without variation": with_load(lambda d: dataclasses.replace(d, variation=0.0)),
+        "world force alone": with_load(lambda d: Disturbance(world_force=d.world_force)),
+        "body force alone": with_load(lambda d: Disturbance(body_force_x=d.body_force_x)),
+        "yaw moment alone": with_load(lambda d: Disturbance(yaw_moment=d.yaw_moment)),
     }
-
-
-def windows(scenarios: list[Scenario], batch: int, label: str) -> np.ndarray:
-    """The runs' 2-s windows (``residual_robustness.nominal_windows``)."""
-    out = []
-    for start in tqdm(range(0, len(scenarios), batch), desc=label, leave=False, file=sys.stderr):
-        _, blocks, _, _ = robustness.simulate_blocks(scenarios[start : start + batch], SUITE)
-        out.append(robustness.nominal_windows(blocks))
-    return np.concatenate(out)
 
 
 def main() -> None:
@@ -79,27 +71,27 @@ def main() -> None:
     )
     spread = robustness.robust_spread(nominal)
     usable = spread > robustness.SILENT_SPREAD
+    column = {name: k for k, name in enumerate(np.array(names)[usable])}
     every_run_loaded = dataclasses.replace(
         robustness.TRAINING, no_fault_probability=1.0, disturbance_probability=1.0
     )
     sampler = ScenarioSampler(every_run_loaded)
-    loaded = [sampler.sample(9000 + k) for k in range(args.runs)]
+    loaded = [sampler.sample(LOADED_SEED + k) for k in range(args.runs)]
     print(
         f"# Fault-free excursions by load part: {args.runs} runs, each with a load, spreads "
         f"from {args.nominal} training-condition runs; {int(usable.sum())} residuals\n"
     )
-    header = "".join(f" {heading:>16s}" for heading in SHOWN.values())
-    print(f"{'loads':20s} {'within 10x':>10s}{header}   (worst / 99th percentile, spreads)")
+    header = "".join(f" {heading:>17s}" for heading in SHOWN.values())
+    print(
+        f"{'loads':20s} {'within 10x':>10s}{header}   (worst / {100 * TAIL_QUANTILE:g}th "
+        "percentile, spreads)"
+    )
     for label, scenarios in load_variants(loaded).items():
-        runs = windows(scenarios, args.batch, label)
-        ratio = np.abs(runs[..., usable]) / spread[usable]
-        kept = [n for n, u in zip(names, usable, strict=True) if u]
-        worst = ratio.max(axis=(0, 1))
-        high = np.quantile(ratio.reshape(-1, ratio.shape[-1]), 0.99, axis=0)
-        shown = "".join(
-            f" {worst[kept.index(n)]:8.0f} / {high[kept.index(n)]:4.0f}  " for n in SHOWN
-        )
-        print(f"{label:20s} {int((worst <= 10).sum()):>4d} of {len(kept)}{shown}")
+        _, runs, _ = robustness.batch_windows(scenarios, args.batch, SUITE, label)
+        worst = robustness.excursions(runs, spread)[usable]
+        tail = robustness.excursions(runs, spread, TAIL_QUANTILE)[usable]
+        shown = "".join(f" {worst[column[n]]:8.0f} / {tail[column[n]]:4.0f}  " for n in SHOWN)
+        print(f"{label:20s} {int((worst <= 10).sum()):>4d} of {usable.sum()}{shown}")
     print(
         "\ncolumns: " + "; ".join(SHOWN) + ".  'within 10x': residuals whose worst window over "
         "these runs is at most 10 spreads."

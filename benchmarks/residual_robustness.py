@@ -75,7 +75,9 @@ WINDOW_BLOCKS = 20  # a 2-s window
 LEVEL_BLOCKS = slice(10, 25)  # the run's own 1.0-2.5 s level
 FIRST_WINDOW_BLOCK = 30  # nominal windows from 3 s on
 WINDOW_STEPS = WINDOW_BLOCKS * BLOCK_STEPS
-EXCURSION_QUANTILE = 0.999  # of the fault-free windows: 12 of the 12,000 of 1,000 runs beyond it
+EXCURSION_QUANTILE = 0.999  # of the fault-free windows: 13 of the 13,000 of 1,000 runs beyond it
+CLASS_BURIED_LIMIT = 0.25  # the robust-residuals issue's most for any class
+NOMINAL_SEED = 9000  # fault-free run k is the sampler's scenario NOMINAL_SEED + k
 LEVEL_STEPS = (LEVEL_BLOCKS.stop - LEVEL_BLOCKS.start) * BLOCK_STEPS
 
 SuiteFor = Callable[[Scenario], SuiteConfig]
@@ -145,7 +147,9 @@ def simulate_blocks(
 
 
 def nominal_windows(blocks: np.ndarray) -> np.ndarray:
-    """2-s window means minus each run's 1.0-2.5 s level: ``(runs, windows, R)``."""
+    """2-s window means minus each run's 1.0-2.5 s level: ``(runs, windows, R)``, from 3 s on
+    and as ``../shared/tools/buried_faults.py`` counts them (13 in a 30 s run: the window that
+    ends with the run is left out)."""
     reference = blocks[:, LEVEL_BLOCKS].mean(1, keepdims=True)
     starts = range(FIRST_WINDOW_BLOCK, blocks.shape[1] - WINDOW_BLOCKS, WINDOW_BLOCKS)
     windows = [blocks[:, a : a + WINDOW_BLOCKS].mean(1) for a in starts]
@@ -157,18 +161,35 @@ def robust_spread(windows: np.ndarray) -> np.ndarray:
     return 1.4826 * np.median(np.abs(flat - np.median(flat, 0)), 0)
 
 
+def batch_windows(
+    scenarios: Sequence[Scenario], batch: int, suite: SuiteFor, label: str
+) -> tuple[tuple[str, ...], np.ndarray, list[FitChange | None]]:
+    """Residual names, each run's 2-s windows (:func:`nominal_windows`) and where its fit
+    stopped, simulated ``batch`` runs at a time."""
+    names, windows, changes = (), [], []
+    for start in tqdm(range(0, len(scenarios), batch), desc=label, leave=False, file=sys.stderr):
+        names, blocks, stopped, _ = simulate_blocks(scenarios[start : start + batch], suite)
+        windows.append(nominal_windows(blocks))
+        changes += stopped
+    return names, np.concatenate(windows), changes
+
+
 def run_nominal(conditions: SamplerConfig, n_runs: int, batch: int, suite: SuiteFor, label: str):
     """Per fault-free run: its 2-s windows (:func:`nominal_windows`), where its fit stopped and
     whether it carried a load."""
     sampler = ScenarioSampler(dataclasses.replace(conditions, no_fault_probability=1.0))
-    windows, changes, loaded = [], [], []
-    for start in tqdm(range(0, n_runs, batch), desc=label, leave=False, file=sys.stderr):
-        scenarios = [sampler.sample(9000 + k) for k in range(start, min(start + batch, n_runs))]
-        names, blocks, stopped, _ = simulate_blocks(scenarios, suite)
-        windows.append(nominal_windows(blocks))
-        changes += stopped
-        loaded += [scenario.disturbance != Disturbance() for scenario in scenarios]
-    return names, np.concatenate(windows), changes, np.array(loaded)
+    scenarios = [sampler.sample(NOMINAL_SEED + k) for k in range(n_runs)]
+    names, windows, changes = batch_windows(scenarios, batch, suite, label)
+    loaded = np.array([scenario.disturbance != Disturbance() for scenario in scenarios])
+    return names, windows, changes, loaded
+
+
+def excursions(windows: np.ndarray, spread: np.ndarray, quantile: float = 1.0) -> np.ndarray:
+    """Each residual's largest ``|window|`` (or that ``quantile`` of them) over ``(runs,
+    windows, R)``, in units of its ``spread`` (floored at ``SILENT_SPREAD``)."""
+    flat = np.abs(windows).reshape(-1, windows.shape[-1])
+    tail = flat.max(axis=0) if quantile == 1.0 else np.quantile(flat, quantile, axis=0)
+    return tail / np.maximum(spread, SILENT_SPREAD)
 
 
 FIT_OUTCOMES = ("before the onset", "at the onset", "later", "never")
@@ -299,18 +320,22 @@ def buried_table(outcomes) -> tuple[Count, dict[str, Count], dict[str, Count]]:
     return share_table(outcomes, [o.best_ratio < BURIED_BELOW for o in outcomes])
 
 
-def showable(outcome: FaultOutcome) -> bool:
-    """Not unshowable: an input or process fault, or an output fault whose own sensor's change
-    reaches ``BURIED_BELOW`` noise spreads (:func:`unshowable_table`)."""
-    return math.isnan(outcome.own_sensor_ratio) or outcome.own_sensor_ratio >= BURIED_BELOW
+def unshowable(outcome: FaultOutcome) -> bool:
+    """An output fault whose own sensor change stays below ``BURIED_BELOW`` noise spreads
+    (:func:`own_sensor_change`): buried for any residual that compares the sensor with an
+    estimate of its value, however exact.  Input and process faults have no such sensor."""
+    return not math.isnan(outcome.own_sensor_ratio) and outcome.own_sensor_ratio < BURIED_BELOW
 
 
 def unshowable_table(outcomes) -> tuple[Count, dict[str, Count], dict[str, Count]]:
-    """The share of output faults whose own sensor change stays below ``BURIED_BELOW`` noise
-    spreads (:func:`own_sensor_change`): buried for any residual that compares the sensor
-    with an estimate of its value, however exact."""
+    """The share of output faults that are :func:`unshowable`."""
     own = [o for o in outcomes if not math.isnan(o.own_sensor_ratio)]
-    return share_table(own, [o.own_sensor_ratio < BURIED_BELOW for o in own])
+    return share_table(own, [unshowable(o) for o in own])
+
+
+def above_limit(table: dict[str, Count]) -> list[str]:
+    """The keys of ``table`` whose share is above ``CLASS_BURIED_LIMIT``."""
+    return [key for key, (hits, n) in table.items() if n and hits / n > CLASS_BURIED_LIMIT]
 
 
 def main() -> None:
@@ -334,11 +359,9 @@ def main() -> None:
             TRAINING, args.nominal, args.batch, suite, "training"
         )
         spread_quiet, spread_full = robust_spread(quiet), robust_spread(full)
-        floor = np.maximum(spread_full, SILENT_SPREAD)
-        excursion = np.abs(full).max(axis=(0, 1)) / floor
-        excursion_unloaded = np.abs(full[~loaded]).max(axis=(0, 1)) / floor
-        flat = np.abs(full).reshape(-1, full.shape[-1])
-        excursion_quantile = np.quantile(flat, EXCURSION_QUANTILE, axis=0) / floor
+        excursion = excursions(full, spread_full)
+        excursion_unloaded = excursions(full[~loaded], spread_full)
+        excursion_quantile = excursions(full, spread_full, EXCURSION_QUANTILE)
         outcomes = run_faults(args.faulty, args.batch, suite, spread_full, "faults")
         quiet_outcomes = run_faults(
             args.faulty, args.batch, suite, spread_quiet, "faults, noise only", NOISE_ONLY
@@ -431,36 +454,37 @@ def main() -> None:
         overall, by_class, by_profile = buried_table(measured.outcomes)
         quiet_overall, quiet_class, quiet_profile = buried_table(measured.quiet_outcomes)
         own_overall, own_class, own_profile = unshowable_table(measured.outcomes)
-        shown = buried_table([o for o in measured.outcomes if showable(o)])
+        shown_overall, shown_class, shown_profile = buried_table(
+            [o for o in measured.outcomes if not unshowable(o)]
+        )
         print(
             f"## {suite_name} suite: buried {share(overall, 3)} faults; the same faults under "
             f"noise only (exact parameters, no loads, against the noise-only spreads), this "
             f"suite's floor without mismatch or loads: {share(quiet_overall, 3)}; output faults "
             f"whose own sensor changes by less than {BURIED_BELOW:g} noise spreads, buried for "
             f"any residual (unshowable): {share(own_overall, 3)}; buried of the showable "
-            f"faults: {share(shown[0], 3)}"
+            f"faults: {share(shown_overall, 3)}"
         )
         for title, table, quiet, own, of_showable in (
-            ("class", by_class, quiet_class, own_class, shown[1]),
-            ("profile", by_profile, quiet_profile, own_profile, shown[2]),
+            ("class", by_class, quiet_class, own_class, shown_class),
+            ("profile", by_profile, quiet_profile, own_profile, shown_profile),
         ):
             print(
                 f"  {'by ' + title:22s} {'buried':24s} {'noise only':24s} {'unshowable':24s} "
                 "buried of the showable"
             )
             for key, count in table.items():
-                unshowable = share(own[key]) if key in own else "-"
+                own_share = share(own[key]) if key in own else "-"
                 print(
-                    f"  {key:22s} {share(count):24s} {share(quiet[key]):24s} {unshowable:24s} "
+                    f"  {key:22s} {share(count):24s} {share(quiet[key]):24s} {own_share:24s} "
                     f"{share(of_showable.get(key, (0, 0)))}"
                 )
-            above = [key for key, (hits, n) in table.items() if n and hits / n > 0.25]
-            above_shown = [key for key, (hits, n) in of_showable.items() if n and hits / n > 0.25]
+            above, above_shown = above_limit(table), above_limit(of_showable)
             print(
-                f"  {'classes' if title == 'class' else 'profiles'} above 25 % buried: "
-                f"{len(above)} of {len(table)}"
-                f" ({', '.join(above) or 'none'}); of the showable faults: {len(above_shown)}"
-                f" ({', '.join(above_shown) or 'none'})"
+                f"  {'classes' if title == 'class' else 'profiles'} above "
+                f"{100 * CLASS_BURIED_LIMIT:g} % buried: {len(above)} of {len(table)}"
+                f" ({', '.join(above) or 'none'}); of the showable faults: {len(above_shown)} of "
+                f"{len(of_showable)} ({', '.join(above_shown) or 'none'})"
             )
         print()
     if {"old", "new"} <= results.keys():
