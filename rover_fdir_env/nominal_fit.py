@@ -54,8 +54,9 @@ the run); the residual of that step is non-finite as before.
 Measured (``benchmarks/residual_robustness.py``, training conditions): see the README's robust
 residuals table.
 
-Tried and not kept (2026-12-23; quick benchmark figures against analytic 0.820, features 0.869,
-GRU 0.815, ensemble 0.887 with the fit as it is):
+Tried and not kept (quick benchmark figures against the fit as it was on the day: on 2026-12-23
+analytic 0.820, features 0.869, GRU 0.815, ensemble 0.887; from 2026-12-24 on, with the tree's
+later changes, 0.820, 0.877, 0.815 and 0.896):
 
 * *Yaw-moment regressors* for the yaw rate's rows only: the left-minus-right wheel acceleration
   and ``W W'`` difference, the torque error ``dJm W' + dB W`` (and the efficiency's ``W W'``
@@ -110,9 +111,9 @@ GRU 0.815, ensemble 0.887 with the fit as it is):
   rate^2, yaw acceleration^2, wheel acceleration^2, wheel speed^2, standing still) fitted to its
   squared 0.1 s block means over 512 fault-free training-condition runs.  Same 256 runs and 512
   faults: 52 of 84 within 10 spreads over the unloaded runs (46), 34 over all (32), buried
-  0.074 (0.076).  A calibration table tied to the sampler's conditions for a small gain, and
-  the loaded runs' windows, which hold the worst, it leaves as they were
-  (``benchmarks/load_kinds.py``: the slopes).
+  0.074 (0.076).  Not kept: a calibration table tied to the sampler's conditions, for a small
+  gain; and it leaves the loaded runs' windows, which hold the worst, as they were
+  (``benchmarks/load_kinds.py``: the world-fixed force).
 * *Left-minus-right differences* of the IMU module's torque, current and voltage residuals,
   meant to cancel a slope's force at the body's centre: their worst windows were 22-38 spreads
   against 49-98 for one side's, halved but not within 10 (a slope's sideways force reaches the
@@ -120,7 +121,7 @@ GRU 0.815, ensemble 0.887 with the fit as it is):
 * *Each run's residual divided by its own RMS* (2026-12-25, numpy on 512 fault-free runs): by
   the RMS of the run's earlier 2-s windows (causal), 0 of 84 residuals stay within 10 spreads,
   since the first windows' RMS is tiny; by the RMS over the whole run (not causal) every window
-  is bounded by the square root of the run's 12 windows by construction, which says nothing.
+  is bounded by the square root of the run's 13 windows by construction, which says nothing.
 """
 
 from __future__ import annotations
