@@ -37,7 +37,10 @@ which counted the levels although they do not grow with the noise; since they ta
 it (:func:`~rover_fdir_env.noise_adaptation.measures_noise_ratio`) the quick benchmark's
 ``double_noise`` false alarms are those without the levels (README, "Sensor noise levels").
 With the levels the training conditions' buried share falls from 0.073 to 0.069 (2,048 faults)
-and no stuck fault is buried.
+and no stuck fault is buried.  Over three training seeds of the quick benchmark (2026-12-25)
+they raise the analytic scheme's isolation accuracy by 0.004-0.010 and leave the learned
+methods within their seed noise (README, "Sensor noise levels"); they stay off only so that
+the published datasets and figures stay as they are until the default run is measured again.
 
 Channels.  Those the sampler freezes (``scenarios.VALUE_FAULT_EXCLUSIONS`` lists the others) and
 whose realistic noise is continuous.  The encoders are left out: their only noise is the 0.052
