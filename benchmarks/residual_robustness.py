@@ -75,10 +75,11 @@ WINDOW_BLOCKS = 20  # a 2-s window
 LEVEL_BLOCKS = slice(10, 25)  # the run's own 1.0-2.5 s level
 FIRST_WINDOW_BLOCK = 30  # nominal windows from 3 s on
 WINDOW_STEPS = WINDOW_BLOCKS * BLOCK_STEPS
+LEVEL_STEPS = (LEVEL_BLOCKS.stop - LEVEL_BLOCKS.start) * BLOCK_STEPS
 EXCURSION_QUANTILE = 0.999  # of the fault-free windows: 13 of the 13,000 of 1,000 runs beyond it
 CLASS_BURIED_LIMIT = 0.25  # the robust-residuals issue's most for any class
 NOMINAL_SEED = 9000  # fault-free run k is the sampler's scenario NOMINAL_SEED + k
-LEVEL_STEPS = (LEVEL_BLOCKS.stop - LEVEL_BLOCKS.start) * BLOCK_STEPS
+FAULT_SEED = 5000  # fault scenario k is the sampler's scenario FAULT_SEED + k
 
 SuiteFor = Callable[[Scenario], SuiteConfig]
 SUITES: dict[str, SuiteFor] = {
@@ -260,7 +261,8 @@ def run_faults(
     usable = spread > SILENT_SPREAD
     outcomes = []
     for start in tqdm(range(0, n_faults, batch), desc=label, leave=False, file=sys.stderr):
-        scenarios = [sampler.sample(5000 + k) for k in range(start, min(start + batch, n_faults))]
+        stop = min(start + batch, n_faults)
+        scenarios = [sampler.sample(FAULT_SEED + k) for k in range(start, stop)]
         clean = [dataclasses.replace(s, faults=()) for s in scenarios]
         _, with_fault, changes, faulty_runs = simulate_blocks(scenarios, suite)
         block = suite(scenarios[0]).fit_block
