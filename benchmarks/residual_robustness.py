@@ -91,14 +91,14 @@ SUITES: dict[str, SuiteFor] = {
     "no open-loop yaw rate": lambda s: dataclasses.replace(
         SuiteConfig.for_measurements(True, s.parameters), open_loop_yaw_rate=False
     ),
-    "noise levels": lambda s: dataclasses.replace(
-        SuiteConfig.for_measurements(True, s.parameters), noise_levels=True
+    "no noise levels": lambda s: dataclasses.replace(
+        SuiteConfig.for_measurements(True, s.parameters), noise_levels=False
     ),
 }
 DEFAULT_SUITES = ("old", "no fit", "new")
 """What a plain run measures; on request ``no open-loop yaw rate`` (the default without the two
-``gyro_z`` residuals its 3x criterion fails on, see :class:`SuiteConfig`) and ``noise levels``
-(the default with the sensor noise levels, an option not yet on by default)."""
+``gyro_z`` residuals its 3x criterion fails on, see :class:`SuiteConfig`) and ``no noise levels``
+(the default without the sensor noise levels, the default suite of 0.1.0)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -19,7 +19,7 @@ from .residuals import ResidualSuite, SuiteConfig
 from .scenarios import SamplerConfig, Scenario, ScenarioSampler
 from .simulation import Run, simulate, simulate_batch, simulate_means
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "ENCODER_MODULE",

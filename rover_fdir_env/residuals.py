@@ -192,9 +192,8 @@ class SuiteConfig:
       Needs ``derivatives="filter"``.
 
     Defaults for noisy runs (:meth:`for_measurements`): the filter, like with like, motor
-    identification, no open-loop pose, InvSim bounded to the supply and the nominal fit; the
-    noise levels are an option: ``replace(SuiteConfig.for_measurements(True),
-    noise_levels=True)``.
+    identification, no open-loop pose, InvSim bounded to the supply, the sensor noise levels and
+    the nominal fit.
     """
 
     modules: tuple[InvSimModule, ...] = (IMU_MODULE, ENCODER_MODULE)
@@ -255,11 +254,11 @@ class SuiteConfig:
 
         Exact sensors: exact derivatives, the paper's suite unchanged.  Noisy sensors: the
         derivative filter, like-with-like comparisons, motor identification, no open-loop pose
-        comparisons, InvSim bounded to the supply limit and the nominal fit, the settings the
-        robust-residuals measurements (``benchmarks/residual_robustness.py``) were made with.
-        The sensor noise levels (``noise_levels``) are not on by default yet: they bury a few
-        fewer faults, within the benchmark's intervals (:mod:`~rover_fdir_env.sensor_noise_level`
-        and the README have the figures).
+        comparisons, InvSim bounded to the supply limit, the sensor noise levels and the nominal
+        fit, the settings the robust-residuals measurements (``benchmarks/residual_robustness.py``)
+        and the benchmark's figures were made with.  The noise levels are on since 0.2.0: they
+        bury fewer faults (no stuck sensor) and raise the analytic scheme's isolation accuracy a
+        little on every seed tried (:mod:`~rover_fdir_env.sensor_noise_level` has the figures).
         """
         parameters = parameters or RoverParameters()
         if not noisy:
@@ -271,6 +270,7 @@ class SuiteConfig:
             identify_motors=True,
             open_loop_pose=False,
             newton=replace(NewtonSettings(), input_bound=parameters.voltage_limit),
+            noise_levels=True,
             fit_nominal=True,
         )
 

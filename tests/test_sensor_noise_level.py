@@ -23,7 +23,7 @@ from rover_fdir_env.sensor_noise_level import (
 
 DT = 0.01
 REFERENCE_STEPS = round(REFERENCE_TIME / DT)
-ROBUST = replace(SuiteConfig.for_measurements(True), noise_levels=True)  # an option for now
+ROBUST = SuiteConfig.for_measurements(True)
 REALISTIC = SensorNoise.realistic()
 
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
@@ -219,7 +217,7 @@ def test_wheel_torque_faults_act_as_an_external_load_does() -> None:
 def test_a_noise_level_answers_to_its_own_sensor_only() -> None:
     """``noise.<channel>:measured-early`` reads one sensor's noise: its signature is that
     sensor's fault, every other column zero."""
-    robust = ResidualSuite(replace(SuiteConfig.for_measurements(True), noise_levels=True)).names
+    robust = ResidualSuite(SuiteConfig.for_measurements(True)).names
     noise_names = [n for n in robust if n.startswith("noise.")]
     assert noise_names
     signature = structural_signature(robust)
