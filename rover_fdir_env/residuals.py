@@ -409,7 +409,7 @@ def value_runs(table: np.ndarray, fit_rows: int, fit_columns: np.ndarray) -> np.
     2026-12-24): per residual it loaded three indices, did the stride arithmetic and numba's
     wraparound test for signed indices.  In runs the loops vectorise, the fit's too (each
     residual still subtracts its coefficients' terms in order); the paper suite's 94 residuals
-    are 19 runs, the robust suite's 88 are 35.
+    are 19 runs, the robust suite's 94 are 38.
     """
     flat = table[:, :2] * N_VARIABLES + table[:, 2:3]
     columns = [int(c) for c in fit_columns[:fit_rows]] + [0] * (len(table) - fit_rows)

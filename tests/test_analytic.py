@@ -177,9 +177,14 @@ def test_sensors_noisier_than_the_training_do_not_trip() -> None:
     adaptive, plain = AnalyticBaseline(), AnalyticBaseline(AnalyticConfig(noise_adaptive=False))
     adaptive.fit(train, train)
     plain.fit(train, train)
-    # The nominal level is unit white noise's RMS change, sqrt(2), in spreads.
+    # The nominal level is unit white noise's RMS change, sqrt(2), in spreads; the sensor noise
+    # levels (noise.*) read the same at any noise, so the ratio leaves them out (NaN).
+    invariant = np.array([name.startswith("noise.") for name in NAMES])
+    assert invariant.any() and np.isnan(adaptive.nominal_noise[invariant]).all()
     np.testing.assert_allclose(
-        adaptive.nominal_noise, math.sqrt(2.0) * SCALE / adaptive.scale, rtol=0.1
+        adaptive.nominal_noise[~invariant],
+        (math.sqrt(2.0) * SCALE / adaptive.scale)[~invariant],
+        rtol=0.1,
     )
     louder = synthetic(rng, [None] * 100, noise=2.0)
 

@@ -23,6 +23,7 @@ from rover_fdir_env.parameters import RoverParameters
 from rover_fdir_env.residuals import ResidualSuite, SuiteConfig
 from rover_fdir_env.rover import RoverBatch
 from rover_fdir_env.scenarios import SamplerConfig, Scenario, ScenarioSampler
+from rover_fdir_env.sensor_noise_level import NOISE_CHANNELS
 from rover_fdir_env.simulation import simulate_batch
 
 MISMATCH = {
@@ -166,7 +167,8 @@ def test_like_with_like_removes_the_turn_spike():
 def test_robust_suite_drops_only_the_open_loop_pose():
     paper, robust = ResidualSuite(SuiteConfig()).names, ResidualSuite(ROBUST).names
     dropped = set(paper) - set(robust)
-    assert set(robust) <= set(paper)  # the noise levels are an option, off by default
+    added = set(robust) - set(paper)  # the sensor noise levels, nothing else
+    assert added == {f"noise.{c}:measured-early" for c in NOISE_CHANNELS}
     assert dropped == {
         f"output.{c}:{e}"
         for c in ("position_x", "position_y", "yaw")

@@ -23,7 +23,7 @@ fault" (diagnose) or keeps watching (declare); under ``declare`` a class ends th
 ## Observation Space
 
 ``Box(-1000, 1000, (window * R,), float32)`` with the ``R`` residuals of the suite
-:meth:`SuiteConfig.for_measurements` picks (88 robust residuals with sensor noise, the default;
+:meth:`SuiteConfig.for_measurements` picks (94 robust residuals with sensor noise, the default;
 the paper's 94 with exact sensors):
 the mean residual vector over the latest decision period, or with ``window > 1`` the last
 ``window`` of them, oldest first (zeros before the first step).  With ``observation="features"``
