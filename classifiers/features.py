@@ -20,7 +20,7 @@ residuals (:mod:`classifiers.magnitude`).
 (1.4826 x MAD; the standard deviation where the MAD is 0; 1 where both are) over fault-free
 training samples after the warm-up, so features are in units of the nominal spread.  A residual
 column that is an exact copy (or negative) of an earlier one over the whole training set
-carries nothing of its own and is dropped (20 of the 88 of the robust suite).
+carries nothing of its own and is dropped (20 of the 94 of the robust suite).
 
 **Noise adaptation** (``noise_adaptive``, on by default).  Each run's normalised residuals are
 divided by its noise ratio (:mod:`classifiers.noise_level`: its own sample-to-sample noise over

@@ -28,19 +28,20 @@ it reads the same whatever the sensor's noise: a sensor twice as noisy as the tr
 benchmark's ``double_noise``) does not look faulty to an isolator that never saw it.  It uses no
 model parameter, so mismatch and loads do not move it either.
 
-An option of the suite (``SuiteConfig.noise_levels``), not yet on by default.  Measured on the
-default benchmark run, false alarms per hour on ``double_noise`` (without the levels: analytic
-2.2, ``features`` 4.4, the DQN policy 4.0): levels in the channel's unit gave 1.8, 0.9 and 155
-(the DQN has no noise adaptation, and such a level doubles with the noise); relative ones gave
-24.8, 23.0 and 1.8.  The analytic and ``features`` alarms came from the isolators' noise ratio,
-which counted the levels although they do not grow with the noise; since they take no part in
-it (:func:`~rover_fdir_env.noise_adaptation.measures_noise_ratio`) the quick benchmark's
-``double_noise`` false alarms are those without the levels (README, "Sensor noise levels").
-With the levels the training conditions' buried share falls from 0.073 to 0.069 (2,048 faults)
-and no stuck fault is buried.  Over three training seeds of the quick benchmark (2026-12-25)
-they raise the analytic scheme's isolation accuracy by 0.004-0.010 and leave the learned
-methods within their seed noise (README, "Sensor noise levels"); they stay off only so that
-the published datasets and figures stay as they are until the default run is measured again.
+Part of the suite for noisy runs since 0.2.0 (``SuiteConfig.noise_levels``; off gives the
+suite of 0.1.0).  Measured on the default benchmark run, false alarms per hour on
+``double_noise`` (without the levels: analytic 2.2, ``features`` 4.4, the DQN policy 4.0):
+levels in the channel's unit gave 1.8, 0.9 and 155 (the DQN has no noise adaptation, and such a
+level doubles with the noise); relative ones gave 24.8, 23.0 and 1.8.  The analytic and
+``features`` alarms came from the isolators' noise ratio, which counted the levels although they
+do not grow with the noise; they take no part in it
+(:func:`~rover_fdir_env.noise_adaptation.measures_noise_ratio`).  With the levels the training
+conditions' buried share falls from 0.073 to 0.069 (2,048 faults) and no stuck fault is buried.
+Over three training seeds of the quick benchmark (2026-12-25) they raised the analytic scheme's
+isolation accuracy by 0.004-0.010 and left the learned methods within their seed noise; on the
+default run (3,964 test episodes) analytic 0.812 -> 0.823, the ensemble 0.914 either way, 253
+buried faults of 2,800 instead of 267, and on ``double_noise`` false alarms an hour of 1.8
+(analytic), 1.3 (``features``) and 0 (DQN) (README, "How well it isolates").
 
 Channels.  Those the sampler freezes (``scenarios.VALUE_FAULT_EXCLUSIONS`` lists the others) and
 whose realistic noise is continuous.  The encoders are left out: their only noise is the 0.052
