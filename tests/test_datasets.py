@@ -427,6 +427,21 @@ def test_folder_of_another_dataset_is_refused(reference, tmp_path):
     assert files(folder) == before
 
 
+def test_dataset_of_another_version_is_refused_with_that_version(tmp_path, monkeypatch):
+    """Another version's suite may give other residuals (0.2.0 added the noise levels): its
+    dataset is refused by name of its version, on loading and on generating into its folder."""
+    folder = tmp_path / "old"
+    monkeypatch.setattr(rover_fdir_env, "__version__", "0.0.9")
+    generate_dataset(folder, CONFIG, workers=1, progress=False)
+    monkeypatch.undo()
+    before = files(folder)
+    with pytest.raises(ValueError, match="written by rover-fdir 0.0.9, this is "):
+        load_dataset(folder)
+    with pytest.raises(ValueError, match="holds another dataset of rover-fdir 0.0.9"):
+        generate_dataset(folder, CONFIG, workers=1, progress=False)
+    assert files(folder) == before
+
+
 def test_bad_dataset_config_is_refused():
     for field, value in (("n_episodes", 0), ("stride", -1), ("shard_size", 1.5), ("seed", -2)):
         with pytest.raises(ValueError, match=f"DatasetConfig.{field}"):

@@ -588,9 +588,14 @@ def _generate_into(
     if manifest_path.exists():
         existing = read_manifest(folder)
         if existing["fingerprint"] != manifest["fingerprint"]:
+            version = existing.get("project_version")
+            written_by = (
+                "" if version == manifest["project_version"] else f" of rover-fdir {version}"
+            )
             raise ValueError(
-                f"{folder} holds another dataset (fingerprint {existing['fingerprint']}, this one "
-                f"{manifest['fingerprint']}); choose an empty folder"
+                f"{folder} holds another dataset{written_by} (fingerprint "
+                f"{existing['fingerprint']}, this one {manifest['fingerprint']}); choose an empty "
+                "folder"
             )
     else:
         write_text(manifest_path, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
@@ -687,6 +692,12 @@ def manifest_config(folder: str | os.PathLike[str], manifest: dict) -> DatasetCo
         config = DatasetConfig.from_mapping(manifest["config"])
     except (TypeError, ValueError, AttributeError) as error:
         raise ValueError(f"{path}: config is not a DatasetConfig ({error})") from None
+    version = manifest.get("project_version")
+    if version != rover_fdir_env.__version__:
+        raise ValueError(
+            f"{path}: written by rover-fdir {version}, this is {rover_fdir_env.__version__}, whose "
+            "residuals may differ: generate the dataset again"
+        )
     if fingerprint(config) != manifest["fingerprint"]:
         raise ValueError(f"{path}: its config does not match its fingerprint (edited by hand?)")
     names = suite_names(config)
