@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import re
 
@@ -196,15 +197,53 @@ def test_report_references_png_files_that_exist(benchmark):
     assert not re.search(r"\b(\d+)-\1\b", report)  # no "350-350": one count is one number
 
 
+def split_names(folder) -> dict[str, str]:
+    """The benchmark's split folders in ``folder/datasets``: name -> fingerprint."""
+    found = [p.name.rpartition("-") for p in (folder / "datasets").iterdir()]
+    return {name: key for name, _, key in found}
+
+
 def test_benchmark_keeps_its_datasets_and_checkpoints(benchmark):
     out, _, _ = benchmark
-    names = {p.name for p in (out / "datasets").iterdir()}
+    names = split_names(out)
     tests = {f"test-{c}" for c in CONDITIONS}
-    assert names == {"train", "validation", "validation-driving", *tests}
-    assert all((out / "datasets" / n / "manifest.json").exists() for n in names)
-    assert not (out / "datasets" / "train" / "data").exists()  # simulated on the fly
+    assert set(names) == {"train", "validation", "validation-driving", *tests}
+    for name, key in names.items():
+        manifest = json.loads((out / "datasets" / f"{name}-{key}" / "manifest.json").read_text())
+        assert manifest["fingerprint"] == key  # each folder is keyed by its dataset
+    assert not (out / "datasets" / f"train-{names['train']}" / "data").exists()  # on the fly
     assert (out / "supervised" / "classifier-gru.pt").exists()
     assert (out / "rl" / "policy" / "policy.pt").exists()
+
+
+def test_a_run_on_other_settings_generates_beside_the_splits_it_finds(tmp_path, caplog):
+    """A returning user who changes a setting (or upgrades rover-fdir) gets new splits beside
+    the old ones and is told what is kept; back on the first settings no shard is made again."""
+    first = BenchmarkConfig.quick(
+        train_episodes=4,
+        validation_episodes=4,
+        validation_driving_hours=0.02,
+        faulty_per_condition=1,
+        methods=("analytic",),
+        train_sampler=SHORT_TRAIN,
+        conditions={"in_distribution": {}},
+    )
+    data = tmp_path / "datasets"
+    run_benchmark(tmp_path, first, workers=1, progress=False)
+    first_folders = {p.name for p in data.iterdir()}
+    with caplog.at_level(logging.INFO, logger="training"):
+        run_benchmark(
+            tmp_path, dataclasses.replace(first, validation_episodes=5), workers=1, progress=False
+        )
+    new = {p.name for p in data.iterdir()} - first_folders
+    assert len(new) == 1 and new.pop().startswith("validation-")  # the one split that changed
+    (old,) = {f for f in first_folders if f.rpartition("-")[0] == "validation"}
+    (note,) = [r.getMessage() for r in caplog.records if "other settings" in r.getMessage()]
+    assert "1 dataset of other settings" in note and old in note
+    shards = {p: p.stat().st_mtime_ns for p in data.rglob("shard-*.parquet")}
+    assert any(old in str(p) for p in shards)
+    run_benchmark(tmp_path, first, workers=1, progress=False)
+    assert {p: p.stat().st_mtime_ns for p in data.rglob("shard-*.parquet")} == shards
 
 
 # --- the frozen split ----------------------------------------------------------------------------

@@ -28,6 +28,7 @@ given, they replace the default conditions and the split is named ``custom``).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import os
 import time
@@ -58,6 +59,7 @@ from training.datasets import (
     EpisodeArrays,
     LocalBackend,
     ShardBackend,
+    fingerprint,
     generate_dataset,
     load_dataset,
 )
@@ -113,6 +115,8 @@ after the first on 16,384 new ones, 163,840 in all) the validation loss fell to 
 training loss staying above it (0.259), and the GRU isolated 0.857 on the tuning split against
 0.844, the ensemble 0.881 against 0.879; simulating the new episodes takes about 150 s an
 epoch.  ``--quick`` keeps one set: its 10-minute budget has no room for the simulation."""
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -249,6 +253,21 @@ def read_scenarios_file(path: str | os.PathLike[str]) -> dict[str, Any]:
 # --- data -------------------------------------------------------------------------------------
 
 
+def split_config(
+    sampler: SamplerConfig, n_episodes: int, seed: int, scenarios_only: bool = False
+) -> DatasetConfig:
+    """One split's dataset at the decision period (``scenarios_only``: only the manifest is
+    stored, the episodes are simulated on loading)."""
+    return DatasetConfig(
+        sampler=sampler,
+        n_episodes=n_episodes,
+        seed=seed,
+        stride=10,
+        shard_size=64,
+        scenarios_only=scenarios_only,
+    )
+
+
 def dataset_split(
     folder: Path,
     sampler: SamplerConfig,
@@ -258,16 +277,8 @@ def dataset_split(
     progress: bool,
     scenarios_only: bool = False,
 ) -> EpisodeArrays:
-    """One split at the decision period: generated or resumed in ``folder``, then loaded
-    (``scenarios_only``: only the manifest is stored, the episodes are simulated on loading)."""
-    config = DatasetConfig(
-        sampler=sampler,
-        n_episodes=n_episodes,
-        seed=seed,
-        stride=10,
-        shard_size=64,
-        scenarios_only=scenarios_only,
-    )
+    """One split (:func:`split_config`) generated or resumed in ``folder``, then loaded."""
+    config = split_config(sampler, n_episodes, seed, scenarios_only)
     return stored_split(folder, config, backend, progress)
 
 
@@ -277,6 +288,34 @@ def stored_split(
     """A dataset generated or resumed in ``folder``, then loaded."""
     generate_dataset(folder, config, progress=progress, backend=backend)
     return load_dataset(folder, progress=progress)
+
+
+def split_folder(data: Path, name: str, config: DatasetConfig) -> Path:
+    """``data/<name>-<fingerprint>``: the benchmark's folder for one split.
+
+    Keyed by the dataset's fingerprint (its settings and the project's version), so a run with
+    other settings or after an upgrade generates its splits beside the ones already there instead
+    of refusing them, and a run back on the old settings finds its splits again (an hour of
+    simulation on the default settings)."""
+    return data / f"{name}-{fingerprint(config)}"
+
+
+def note_other_splits(data: Path, used: list[Path]) -> None:
+    """Log the folders under ``data`` this run did not use, with their size: splits of other
+    settings or versions (or of the layout before :func:`split_folder`), kept until deleted."""
+    others = sorted(p for p in data.iterdir() if p.is_dir() and p not in used)
+    if not others:
+        return
+    size = sum(f.stat().st_size for p in others for f in p.rglob("*") if f.is_file())
+    log.info(
+        "%s also holds %d dataset%s of other settings or versions (%.0f MB), not used by this "
+        "run: %s; delete what you no longer need",
+        data,
+        len(others),
+        "" if len(others) == 1 else "s",
+        size / 1e6,
+        ", ".join(p.name for p in others),
+    )
 
 
 def fault_to_noise_ratio(episode: dict, noise_level: float) -> float:
@@ -381,9 +420,10 @@ def run_benchmark(
 ) -> dict[str, Any]:
     """Run the whole benchmark into ``out_dir``; returns what ``metrics.json`` holds.
 
-    Stored datasets are kept under ``out_dir/datasets`` and reused (resumed) by a later run with
-    the same settings.  ``isolators`` gives ready-made isolators by name (e.g. from a notebook);
-    the others of ``config.methods`` are built (:func:`training.isolators.build_isolator`).
+    Stored datasets are kept under ``out_dir/datasets``, one folder per split and settings
+    (:func:`split_folder`), and reused (resumed) by a later run with the same settings.
+    ``isolators`` gives ready-made isolators by name (e.g. from a notebook); the others of
+    ``config.methods`` are built (:func:`training.isolators.build_isolator`).
     """
     out = Path(out_dir)
     if out.is_dir() and any(out.iterdir()) and not (out / "datasets").is_dir():
@@ -401,42 +441,29 @@ def run_benchmark(
     data = out / "datasets"
     backend = LocalBackend(workers)
     driving_sampler = dataclasses.replace(config.train_sampler, no_fault_probability=1.0)
-    validation = [
-        dataset_split(
-            data / "validation",
-            config.train_sampler,
-            config.validation_episodes,
-            config.seed + 1,
-            backend,
-            progress,
+    configs = {
+        "validation": split_config(
+            config.train_sampler, config.validation_episodes, config.seed + 1
         ),
-        dataset_split(
-            data / "validation-driving",
-            driving_sampler,
-            config.driving_episodes,
-            config.seed + 2,
-            backend,
-            progress,
+        "validation-driving": split_config(
+            driving_sampler, config.driving_episodes, config.seed + 2
         ),
-    ]
-    tests = {
-        name: stored_split(
-            data / f"test-{name}",
-            split.dataset_config(name, config.train_sampler),
-            backend,
-            progress,
-        )
-        for name in split.conditions
+        **{
+            f"test-{name}": split.dataset_config(name, config.train_sampler)
+            for name in split.conditions
+        },
+        "train": split_config(
+            config.train_sampler, config.train_episodes, config.seed, scenarios_only=True
+        ),
     }
-    train = dataset_split(
-        data / "train",
-        config.train_sampler,
-        config.train_episodes,
-        config.seed,
-        backend,
-        progress,
-        scenarios_only=True,
-    )
+    folders = {name: split_folder(data, name, c) for name, c in configs.items()}
+    loaded = {
+        name: stored_split(folders[name], c, backend, progress) for name, c in configs.items()
+    }
+    note_other_splits(data, list(folders.values()))
+    validation = [loaded["validation"], loaded["validation-driving"]]
+    tests = {name: loaded[f"test-{name}"] for name in split.conditions}
+    train = loaded["train"]
     timings["datasets"] = round(time.perf_counter() - started, 1)
     clock = time.perf_counter()
     visibility = {
