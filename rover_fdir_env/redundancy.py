@@ -24,6 +24,20 @@ its residuals; only the sensors' own noise does.  What it estimates, and from wh
   and added to the track's offset instead of moving the track.  A step, a gain change or a
   frozen reading thus stays in the residual at full size for the rest of the episode; a slow
   ramp does not jump and is followed (it shows only in the other residuals).
+
+  Tried for the ramps and not kept (2026-12-25, numpy on the training conditions: 128 fault-free
+  runs, the 98 position faults of 1,024).  A ramp of 2-15 mm over 2-10 s is a velocity of
+  0.2-7.5 mm/s, which the motion capture's velocity (this filter's rate) resolves: against the
+  true body velocity its 2-s window spread is 0.05-0.08 mm/s.  But no other source of velocity
+  is that good.  Each estimator's body velocity (forward model, encoder or IMU InvSim), rotated
+  by the measured yaw and regressed per run on speed and heading from data 2.5 s old, spreads
+  1.3-4.5 mm/s (0.3 with exact parameters and no loads); the equation error of the body's surge
+  and sway equations (motion-capture acceleration against the encoders' torques, drag,
+  friction and a load's heading terms), exact in structure (0.05 mm/s^2 in sway with exact
+  parameters and sensors), spreads 5-12 mm/s^2 with a causal per-run fit, where a ramp moves it
+  by 2-70: its coefficients are +-5 % off per rover, which seconds of data do not pin down to
+  the 0.2 % a ramp needs; the accelerometer integrated walks about 4 mm/s in 2 s.  Each left
+  the buried position ramps as they were (position_x 0.31, position_y 0.35 of these faults).
 * ``encoder_1`` .. ``encoder_4``: the twin encoder of the same side (1 with 2, 3 with 4): both
   motors of a side take one voltage and are built alike, so their speeds agree.  The simulated
   rover's motors are identical (mismatch is drawn per rover, not per motor), so in simulation the
