@@ -22,6 +22,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 
+import training.reinforcement
 from classifiers import policies
 from classifiers.policies import ObservationNormaliser, PolicyIsolator, stack_window
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
@@ -290,6 +291,24 @@ def test_cloning_from_demonstrations_imitates_their_labels(observation: str):
     assert agreement(cloned) > agreement(untrained)
     assert agreement(cloned) > 0.8
     assert cloned_faulty > 0.5
+
+
+def test_cloning_in_chunks_matches_cloning_at_once(monkeypatch):
+    """The demonstrations are observed a few episodes at a time and their normalisation
+    statistics combined (memory): the policy must be the one cloned from all at once."""
+    demonstrations = _demonstrations(12, seed=3)
+    config = dataclasses.replace(
+        TINY, total_timesteps=32, demonstration_epochs=3, observation="features"
+    )
+    assert training.reinforcement.CLONE_CHUNK > 12
+    at_once = train_policy(SAMPLER, config, progress=False, demonstrations=demonstrations)
+    monkeypatch.setattr(training.reinforcement, "CLONE_CHUNK", 5)
+    chunked = train_policy(SAMPLER, config, progress=False, demonstrations=demonstrations)
+    expected = at_once.isolator.action_probabilities(demonstrations.residuals)
+    np.testing.assert_allclose(
+        chunked.isolator.action_probabilities(demonstrations.residuals), expected, atol=1e-6
+    )
+    assert expected.std(axis=(0, 1)).max() > 1e-3  # the policy's answer depends on the steps
 
 
 def test_demonstrations_must_match_the_env(tmp_path, caplog):

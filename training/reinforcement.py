@@ -50,6 +50,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 from tqdm import tqdm
 
@@ -89,6 +90,10 @@ from training.rl_state import fingerprint, read_state, restore_state, write_stat
 
 OBSERVATION_CLIP = 10.0
 RESUMED = ("next_save", "episode_rewards", "replay", "replay_steps")  # the checkpoints' record
+
+
+CLONE_CHUNK = 128
+"""Demonstration episodes behaviour cloning observes at a time (:func:`_clone`)."""
 
 
 @dataclass(frozen=True)
@@ -444,18 +449,35 @@ def _clone(
             f"demonstrations are sampled every {period:g} s; the policy decides every "
             f"{config.decision_period:g} s"
         )
-    rows = policy_observations(
-        demonstrations.residuals,
-        config.window,
-        config.observation,
-        config.decision_period,
-        nominal_noise,
-    )
-    flat = rows.reshape(-1, rows.shape[-1]).astype(np.float64)
-    venv.obs_rms.mean = flat.mean(axis=0)
-    venv.obs_rms.var = flat.var(axis=0)
-    venv.obs_rms.count = float(len(flat))
-    observations = torch.as_tensor(venv.normalize_obs(flat), dtype=torch.float32)
+    # Observed CLONE_CHUNK episodes at a time (each episode's observations are its own), the
+    # normalisation's statistics combined over the chunks: 4,096 episodes' window features
+    # at once took 24 GB, in float32 and chunked they take 3.2 GB.
+    starts = range(0, len(demonstrations.residuals), CLONE_CHUNK)
+    chunks = [
+        policy_observations(
+            demonstrations.residuals[start : start + CLONE_CHUNK],
+            config.window,
+            config.observation,
+            config.decision_period,
+            nominal_noise,
+        )
+        for start in starts
+    ]
+    width = chunks[0].shape[-1]
+    statistics = RunningMeanStd(epsilon=0.0, shape=(width,))
+    for rows in chunks:
+        statistics.update(rows.reshape(-1, width).astype(np.float64))
+    venv.obs_rms.mean, venv.obs_rms.var = statistics.mean, statistics.var
+    venv.obs_rms.count = float(statistics.count)
+    n_rows = sum(rows.shape[0] * rows.shape[1] for rows in chunks)
+    normalised = np.empty((n_rows, width), np.float32)
+    filled = 0
+    for k, rows in enumerate(chunks):
+        flat = rows.reshape(-1, width).astype(np.float64)
+        normalised[filled : filled + len(flat)] = venv.normalize_obs(flat)
+        filled += len(flat)
+        chunks[k] = None  # freed as it is copied
+    observations = torch.from_numpy(normalised)
     # Label k is CLASSES_WITH_NO_FAULT[k]: 0 keeps watching, k declares FAULT_CLASSES[k - 1].
     actions = torch.as_tensor(demonstrations.labels.reshape(-1), dtype=torch.long)
     optimiser = torch.optim.Adam(model.policy.parameters(), lr=config.demonstration_learning_rate)
