@@ -3,8 +3,9 @@
 * ``analytic``: the structured-residual baseline (``classifiers.analytic.AnalyticBaseline``).
 * ``features``: gradient boosting on causal window features (``classifiers.features``).
 * ``supervised``: a torch classifier trained here (:class:`SupervisedIsolator`).
-* ``rl``: an SB3 policy cloned from the training episodes, then fine-tuned by PPO on
-  ``RoverFDIR-v0`` (:class:`ReinforcementIsolator`).
+* ``rl``: an SB3 policy on the residuals' window features, cloned from the training episodes,
+  then fine-tuned by PPO on ``RoverFDIR-v0`` (:class:`ReinforcementIsolator`,
+  ``training.presets.FINE_TUNING``).
 * ``rl_from_reward``: an SB3 policy that learns from the env's reward alone, no cloning.
 * ``ensemble``: the mean of the ``features`` and ``supervised`` probabilities
   (``classifiers.ensemble.EnsembleIsolator``); in a run that scores those two as well, it

@@ -38,9 +38,23 @@ TRAIN_SAMPLER = SamplerConfig(
 """The training (and validation) distribution; intermittent faults are left out on purpose."""
 
 FINE_TUNING = RLConfig(
-    total_timesteps=100_000, num_envs=32, learning_rate=3e-5, clip_range=0.1, ent_coef=0.0
+    total_timesteps=100_000,
+    num_envs=32,
+    learning_rate=3e-5,
+    clip_range=0.1,
+    ent_coef=0.0,
+    observation="features",
 )
-"""PPO after cloning the training episodes: small steps (``training.reinforcement``)."""
+"""PPO after cloning the training episodes: small steps (``training.reinforcement``).
+
+The policy observes the residuals' causal window features, as ``FROM_REWARD``'s DQN does: an MLP
+has no memory, and cloned on one step's residuals it was held by what it saw.  Measured on the
+benchmark (version 0.2.0, 2026-12-25): the default run 0.766 [0.750, 0.781] of 2,800 faulty
+episodes against 0.722 on one step's residuals, 2.3 test false alarms an hour against 3.9, the
+visible faults 0.833 against 0.784; the quick run 0.666 against 0.590 (the clone alone, before
+any PPO step, 0.650; a 256x256 net cloned for 20 epochs 0.643).  It costs time and memory: the
+default run's RL training took 594 s against 171 s on 2 cores, and the 4,096 demonstrations'
+features 3.2 GB (``training.reinforcement.CLONE_CHUNK``)."""
 
 FROM_REWARD = RLConfig(
     algorithm="dqn",

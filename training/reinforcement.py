@@ -449,34 +449,34 @@ def _clone(
             f"demonstrations are sampled every {period:g} s; the policy decides every "
             f"{config.decision_period:g} s"
         )
-    # Observed CLONE_CHUNK episodes at a time (each episode's observations are its own), the
-    # normalisation's statistics combined over the chunks: 4,096 episodes' window features
-    # at once took 24 GB, in float32 and chunked they take 3.2 GB.
-    starts = range(0, len(demonstrations.residuals), CLONE_CHUNK)
-    chunks = [
-        policy_observations(
-            demonstrations.residuals[start : start + CLONE_CHUNK],
+    # Observed CLONE_CHUNK episodes at a time (each episode's observations are its own) into one
+    # float32 array, normalised there once the statistics of all chunks are combined: the
+    # window features of 4,096 episodes at once took 24 GB, this way 3.2 GB.
+    episodes, steps = demonstrations.residuals.shape[:2]
+    bounds = [
+        (start * steps, min(start + CLONE_CHUNK, episodes) * steps)
+        for start in range(0, episodes, CLONE_CHUNK)
+    ]
+    normalised = None
+    statistics = None
+    for first, last in bounds:
+        rows = policy_observations(
+            demonstrations.residuals[first // steps : last // steps],
             config.window,
             config.observation,
             config.decision_period,
             nominal_noise,
         )
-        for start in starts
-    ]
-    width = chunks[0].shape[-1]
-    statistics = RunningMeanStd(epsilon=0.0, shape=(width,))
-    for rows in chunks:
-        statistics.update(rows.reshape(-1, width).astype(np.float64))
+        flat = rows.reshape(last - first, -1)
+        if normalised is None:
+            normalised = np.empty((episodes * steps, flat.shape[1]), np.float32)
+            statistics = RunningMeanStd(epsilon=0.0, shape=(flat.shape[1],))
+        normalised[first:last] = flat
+        statistics.update(flat.astype(np.float64))
     venv.obs_rms.mean, venv.obs_rms.var = statistics.mean, statistics.var
     venv.obs_rms.count = float(statistics.count)
-    n_rows = sum(rows.shape[0] * rows.shape[1] for rows in chunks)
-    normalised = np.empty((n_rows, width), np.float32)
-    filled = 0
-    for k, rows in enumerate(chunks):
-        flat = rows.reshape(-1, width).astype(np.float64)
-        normalised[filled : filled + len(flat)] = venv.normalize_obs(flat)
-        filled += len(flat)
-        chunks[k] = None  # freed as it is copied
+    for first, last in bounds:
+        normalised[first:last] = venv.normalize_obs(normalised[first:last].astype(np.float64))
     observations = torch.from_numpy(normalised)
     # Label k is CLASSES_WITH_NO_FAULT[k]: 0 keeps watching, k declares FAULT_CLASSES[k - 1].
     actions = torch.as_tensor(demonstrations.labels.reshape(-1), dtype=torch.long)
