@@ -53,7 +53,7 @@ benchmark (version 0.2.0, 2026-12-25): the default run 0.766 [0.750, 0.781] of 2
 episodes against 0.722 on one step's residuals, 2.3 test false alarms an hour against 3.9, the
 visible faults 0.833 against 0.784; the quick run 0.666 against 0.590 (the clone alone, before
 any PPO step, 0.650; a 256x256 net cloned for 20 epochs 0.643).  It costs time and memory: the
-default run's RL training took 594 s against 171 s on 2 cores, and the 4,096 demonstrations'
+default run's RL training took 245 s against 171 s on 2 cores, and the 4,096 demonstrations'
 features 3.2 GB (``training.reinforcement.CLONE_CHUNK``)."""
 
 FROM_REWARD = RLConfig(
