@@ -49,12 +49,13 @@ FINE_TUNING = RLConfig(
 
 The policy observes the residuals' causal window features, as ``FROM_REWARD``'s DQN does: an MLP
 has no memory, and cloned on one step's residuals it was held by what it saw.  Measured on the
-benchmark (version 0.2.0, 2026-12-25): the default run 0.766 [0.750, 0.781] of 2,800 faulty
-episodes against 0.722 on one step's residuals, 2.3 test false alarms an hour against 3.9, the
-visible faults 0.833 against 0.784; the quick run 0.666 against 0.590 (the clone alone, before
-any PPO step, 0.650; a 256x256 net cloned for 20 epochs 0.643).  It costs time and memory: the
-default run's RL training took 245 s against 171 s on 2 cores, and the 4,096 demonstrations'
-features 3.2 GB (``training.reinforcement.CLONE_CHUNK``)."""
+benchmark (version 0.2.0, 2026-12-25, isolation accuracy of 2,800 faulty episodes): the default
+run 0.722 on one step's residuals, 0.766 on the features and 0.807 [0.792, 0.821] on the
+features cloned from 8,192 demonstrations instead of 4,096 (the visible faults 0.784, 0.833,
+0.878); the quick run 0.590, 0.666 and 0.719 from 2,048 demonstrations instead of 1,024 (the
+clone alone, before any PPO step, 0.650 from 1,024; a 256x256 net cloned for 20 epochs 0.643).
+It costs time and memory: the default run's RL training took 388 s against 171 s on 2 cores,
+and the 8,192 demonstrations' features 6.4 GB (``training.reinforcement.CLONE_CHUNK``)."""
 
 FROM_REWARD = RLConfig(
     algorithm="dqn",
