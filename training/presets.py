@@ -54,7 +54,7 @@ run 0.722 on one step's residuals, 0.766 on the features and 0.807 [0.792, 0.821
 features cloned from 8,192 demonstrations instead of 4,096 (the visible faults 0.784, 0.833,
 0.878); the quick run 0.590, 0.666 and 0.719 from 2,048 demonstrations instead of 1,024 (the
 clone alone, before any PPO step, 0.650 from 1,024; a 256x256 net cloned for 20 epochs 0.643).
-It costs time and memory: the default run's RL training took 388 s against 171 s on 2 cores,
+It costs time and memory: the default run's RL training took 369-388 s against 171 s on 2 cores,
 and the 8,192 demonstrations' features 6.4 GB (``training.reinforcement.CLONE_CHUNK``)."""
 
 FROM_REWARD = RLConfig(
