@@ -640,6 +640,21 @@ def test_train_rl_picks_the_learner_that_works_for_the_task(
     assert description["config"]["observation"] == observation
 
 
+def test_train_rl_clones_a_ppo_policy_on_the_window_features(capsys, tmp_path):
+    """With ``--demonstrations`` the policy is PPO cloned on the features, as the benchmark's."""
+    config = DatasetConfig(
+        sampler=SamplerConfig(duration=4.0, onset=(1.0, 3.0)), n_episodes=2, stride=10
+    )
+    generate_dataset(tmp_path / "demos", config, progress=False)
+    argv = ["train-rl", "--timesteps", "64", "--num-envs", "2", "--demonstrations",
+            tmp_path / "demos", "--out", tmp_path / "run"]  # fmt: skip
+    code, _, err = run_main(capsys, argv)
+    assert code == 0, err
+    description = json.loads((tmp_path / "run" / "policy" / "policy.json").read_text())
+    assert description["config"]["algorithm"] == "ppo"
+    assert description["config"]["observation"] == "features"
+
+
 def test_train_rl_checkpoints_as_often_as_asked_and_a_finished_run_is_not_trained_again(
     capsys, tmp_path
 ):

@@ -310,8 +310,11 @@ def _train_rl(args: argparse.Namespace) -> None:
         # The learner that works for the task (training.presets.FROM_REWARD): DQN for a
         # diagnosis learnt from the reward alone, PPO for declare and for cloning.
         algorithm = "dqn" if alone else "ppo"
-    if observation is None and best is None and alone and args.window in (None, 1):
-        observation = "features"  # what a memoryless policy learns from (FROM_REWARD)
+    diagnose = (args.task or RLConfig.task) == "diagnose"
+    if observation is None and best is None and diagnose and args.window in (None, 1):
+        # What a memoryless policy learns from, from the reward alone (FROM_REWARD) or cloned
+        # (FINE_TUNING).
+        observation = "features"
     config = _with_flags(
         RLConfig() if best is None else best.config,
         algorithm=algorithm,
