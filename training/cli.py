@@ -305,12 +305,12 @@ def _train_rl(args: argparse.Namespace) -> None:
     # both are the defaults with --config, so the command repeats the winning trial.
     best = None if args.config is None else read_best(args.config, "rl")
     algorithm, observation = args.algorithm, args.observation
-    alone = (args.task or RLConfig.task) == "diagnose" and args.demonstrations is None
+    diagnose = (args.task or RLConfig.task) == "diagnose"
+    alone = diagnose and args.demonstrations is None
     if algorithm is None and best is None:
         # The learner that works for the task (training.presets.FROM_REWARD): DQN for a
         # diagnosis learnt from the reward alone, PPO for declare and for cloning.
         algorithm = "dqn" if alone else "ppo"
-    diagnose = (args.task or RLConfig.task) == "diagnose"
     if observation is None and best is None and diagnose and args.window in (None, 1):
         # What a memoryless policy learns from, from the reward alone (FROM_REWARD) or cloned
         # (FINE_TUNING).
