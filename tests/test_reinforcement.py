@@ -311,6 +311,28 @@ def test_cloning_in_chunks_matches_cloning_at_once(monkeypatch):
     assert expected.std(axis=(0, 1)).max() > 1e-3  # the policy's answer depends on the steps
 
 
+def test_a_cloning_stride_learns_only_every_kth_step():
+    """With ``demonstration_stride`` 2 the clone learns steps 0, 2, 4, ...: the labels of the
+    others must not matter (they do with stride 1), while every step still feeds the causal
+    window features of the steps kept."""
+    demonstrations = _demonstrations(6, seed=4)
+    scrambled = dataclasses.replace(demonstrations, labels=demonstrations.labels.copy())
+    scrambled.labels[:, 1::2] = (scrambled.labels[:, 1::2] + 7) % 21
+    config = dataclasses.replace(
+        TINY, total_timesteps=32, demonstration_epochs=3, observation="features"
+    )
+
+    def clone(stride: int, episodes) -> np.ndarray:
+        changed = dataclasses.replace(config, demonstration_stride=stride)
+        policy = train_policy(SAMPLER, changed, progress=False, demonstrations=episodes)
+        return policy.isolator.action_probabilities(demonstrations.residuals)
+
+    np.testing.assert_array_equal(clone(2, scrambled), clone(2, demonstrations))
+    assert np.abs(clone(1, scrambled) - clone(1, demonstrations)).max() > 1e-3
+    with pytest.raises(ValueError, match="demonstration_stride"):
+        dataclasses.replace(config, demonstration_stride=0)
+
+
 def test_demonstrations_must_match_the_env(tmp_path, caplog):
     demonstrations = _demonstrations(2, seed=0)
     earlier = tmp_path / "earlier"

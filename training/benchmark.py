@@ -136,7 +136,7 @@ class BenchmarkConfig:
     supervised: SupervisedConfig = field(default_factory=lambda: SUPERVISED)
     rl: RLConfig = dataclasses.replace(FINE_TUNING, total_timesteps=400_000)
     rl_reward: DiagnoseReward = field(default_factory=DiagnoseReward)  # the env's, while PPO trains
-    rl_demonstrations: int = 8192  # training episodes the policy is cloned from (FINE_TUNING)
+    rl_demonstrations: int = 16_384  # training episodes the policy is cloned from (FINE_TUNING)
     rl_from_reward: RLConfig = FROM_REWARD  # DQN from the reward alone, no cloning
     train_sampler: SamplerConfig = TRAIN_SAMPLER
     conditions: Mapping[str, Mapping[str, Any]] = field(
@@ -196,7 +196,7 @@ class BenchmarkConfig:
             faulty_per_condition=100,
             supervised=dataclasses.replace(SUPERVISED, epochs=4, fresh_episodes=False),
             rl=dataclasses.replace(FINE_TUNING, total_timesteps=50_000),
-            rl_demonstrations=2048,
+            rl_demonstrations=4096,
             rl_from_reward=dataclasses.replace(FROM_REWARD, total_timesteps=500_000),
         )
         return cls(**{**base, **changes})

@@ -44,18 +44,26 @@ FINE_TUNING = RLConfig(
     clip_range=0.1,
     ent_coef=0.0,
     observation="features",
+    demonstration_stride=4,
 )
 """PPO after cloning the training episodes: small steps (``training.reinforcement``).
 
 The policy observes the residuals' causal window features, as ``FROM_REWARD``'s DQN does: an MLP
-has no memory, and cloned on one step's residuals it was held by what it saw.  Measured on the
-benchmark (version 0.2.0, 2026-12-25, isolation accuracy of 2,800 faulty episodes): the default
-run 0.722 on one step's residuals, 0.766 on the features and 0.807 [0.792, 0.821] on the
-features cloned from 8,192 demonstrations instead of 4,096 (the visible faults 0.784, 0.833,
-0.878); the quick run 0.590, 0.666 and 0.719 from 2,048 demonstrations instead of 1,024 (the
-clone alone, before any PPO step, 0.650 from 1,024; a 256x256 net cloned for 20 epochs 0.643).
-It costs time and memory: the default run's RL training took 369-388 s against 171 s on 2 cores,
-and the 8,192 demonstrations' features 6.4 GB (``training.reinforcement.CLONE_CHUNK``)."""
+has no memory, and cloned on one step's residuals it was held by what it saw.  The clone learns
+every fourth decision step (0.4 s apart), of every training episode the benchmark has: steps
+0.1 s apart say nearly the same, and more episodes is what pays.  Measured on the benchmark
+(version 0.2.0, 2026-12-25, isolation accuracy of 2,800 faulty episodes): the default run 0.722
+on one step's residuals, 0.766 on the features from 4,096 demonstrations, 0.807 [0.792, 0.821]
+from 8,192, and **0.844 [0.830, 0.857]** from all 16,384 at stride 4 (the visible faults 0.784,
+0.833, 0.878, 0.913; in distribution 0.751, 0.811, 0.860, 0.886).  On the quick run (4,096
+training episodes) 0.590, 0.666 from 1,024 demonstrations, 0.719 from 2,048, and from all 4,096
+at stride 1, 2, 4 and 8: 0.748, 0.753, 0.774, 0.766, so a stride costs nothing measurable where
+it divides the features' memory and the clone's time (the RL training 985 s at stride 1, 480 s
+at 2 and 165-168 s at 4 and 8, 2 cores shared with other work).  The default run's RL training
+takes 358 s (369-388 s from 8,192 demonstrations at stride 1), the clone's features 3.2 GB
+(6.4 GB before; ``training.reinforcement.CLONE_CHUNK``).  Tried and not better: a 256x256 net
+cloned for 20 epochs (quick, 1,024 demonstrations: 0.643 against 0.650 for the clone alone,
+before any PPO step)."""
 
 FROM_REWARD = RLConfig(
     algorithm="dqn",
@@ -121,6 +129,19 @@ after 250k; no advantage normalisation 0.45 after 250k; clip 0.5 with 20 epochs 
 (which learnt from the residuals too, ``FROM_REWARD``) is not established; a guess: an onset
 held for the rest of the episode (the extremes of the 1-s change) makes each class's steps look
 alike, so the few steps where the policy names a class generalise to the others."""
+
+
+def rl_preset(algorithm: str, task: str, cloned: bool) -> RLConfig:
+    """The settings that learn for a set-up, as the benchmark trains it: ``FINE_TUNING`` for a
+    PPO policy cloned from demonstrations, ``FROM_REWARD`` (DQN) or ``FROM_REWARD_PPO`` for a
+    diagnosis from the reward alone; SB3's defaults (``RLConfig``) for the rest (the ``declare``
+    task, the recurrent policy), with ``algorithm`` and ``task`` set."""
+    if task == "diagnose" and cloned and algorithm == "ppo":
+        return FINE_TUNING
+    if task == "diagnose" and not cloned and algorithm in ("dqn", "ppo"):
+        return FROM_REWARD if algorithm == "dqn" else FROM_REWARD_PPO
+    return RLConfig(algorithm=algorithm, task=task)
+
 
 EASY_SAMPLER = SamplerConfig(
     profiles=("step",),

@@ -120,6 +120,7 @@ class RLConfig:
     exploration_final_eps: float = 0.05  # DQN: share of random actions from then on
     demonstration_epochs: int = 8  # behaviour-cloning passes over the demonstrations
     demonstration_learning_rate: float = 1e-3
+    demonstration_stride: int = 1  # behaviour cloning learns every k-th decision step (memory)
     net_arch: tuple[int, ...] = (128, 128)
     wait_logit: float | None = None  # initial log-odds bonus of action 0 (PPO); None: task's
     checkpoint_every: int = 50_000  # timesteps
@@ -150,6 +151,7 @@ class RLConfig:
             "n_epochs",
             "checkpoint_every",
             "demonstration_epochs",
+            "demonstration_stride",
             "buffer_size",
             "gradient_steps",
         ):
@@ -449,27 +451,29 @@ def _clone(
             f"demonstrations are sampled every {period:g} s; the policy decides every "
             f"{config.decision_period:g} s"
         )
-    # Observed CLONE_CHUNK episodes at a time (each episode's observations are its own) into one
-    # float32 array, normalised there once the statistics of all chunks are combined: the
-    # window features of 4,096 episodes at once took 24 GB, this way 3.2 GB.
-    episodes, steps = demonstrations.residuals.shape[:2]
+    # Observed CLONE_CHUNK episodes at a time (each episode's observations are its own, from all
+    # its steps) into one float32 array of the steps kept (every demonstration_stride-th),
+    # normalised there once the statistics of all chunks are combined: the window features of
+    # 4,096 episodes at once took 24 GB, this way 3.2 GB at stride 1.
+    episodes = demonstrations.residuals.shape[0]
+    kept = demonstrations.residuals[:, :: config.demonstration_stride].shape[1]
     bounds = [
-        (start * steps, min(start + CLONE_CHUNK, episodes) * steps)
+        (start * kept, min(start + CLONE_CHUNK, episodes) * kept)
         for start in range(0, episodes, CLONE_CHUNK)
     ]
     normalised = None
     statistics = None
     for first, last in bounds:
         rows = policy_observations(
-            demonstrations.residuals[first // steps : last // steps],
+            demonstrations.residuals[first // kept : last // kept],
             config.window,
             config.observation,
             config.decision_period,
             nominal_noise,
-        )
+        )[:, :: config.demonstration_stride]
         flat = rows.reshape(last - first, -1)
         if normalised is None:
-            normalised = np.empty((episodes * steps, flat.shape[1]), np.float32)
+            normalised = np.empty((episodes * kept, flat.shape[1]), np.float32)
             statistics = RunningMeanStd(epsilon=0.0, shape=(flat.shape[1],))
         normalised[first:last] = flat
         statistics.update(flat.astype(np.float64))
@@ -479,7 +483,8 @@ def _clone(
         normalised[first:last] = venv.normalize_obs(normalised[first:last].astype(np.float64))
     observations = torch.from_numpy(normalised)
     # Label k is CLASSES_WITH_NO_FAULT[k]: 0 keeps watching, k declares FAULT_CLASSES[k - 1].
-    actions = torch.as_tensor(demonstrations.labels.reshape(-1), dtype=torch.long)
+    labels = demonstrations.labels[:, :: config.demonstration_stride]
+    actions = torch.as_tensor(labels.reshape(-1), dtype=torch.long)
     optimiser = torch.optim.Adam(model.policy.parameters(), lr=config.demonstration_learning_rate)
     generator = torch.Generator().manual_seed(config.seed)
     model.policy.set_training_mode(True)
