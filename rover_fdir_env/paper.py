@@ -36,7 +36,7 @@ class Merit:
 
     def __str__(self) -> str:
         verdict = "ok  " if self.passed else "FAIL"
-        figure = f"{self.value:11.3g} <= {self.bound:g} {self.unit}"
+        figure = f"{self.value:11.3g} {self.unit} <= {self.bound:g} {self.unit}"
         return f"{verdict} {self.case:<10} {self.description:<58} {figure}"
 
 

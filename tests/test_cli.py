@@ -25,6 +25,7 @@ from rover_fdir_env.scenarios import SamplerConfig
 from training import cli
 from training.benchmark import BenchmarkConfig
 from training.datasets import DatasetConfig, generate_dataset, load_dataset, read_manifest
+from training.presets import FINE_TUNING, FROM_REWARD, FROM_REWARD_PPO
 from training.reinforcement import RLConfig
 from training.supervised import SupervisedConfig, TrainedClassifier
 
@@ -338,13 +339,27 @@ def test_generate_refuses_a_folder_of_another_dataset(capsys, tmp_path):
     assert (folder / "manifest.json").read_bytes() == before
 
 
-def test_train_supervised_on_a_non_dataset_is_one_line(capsys, tmp_path):
+@pytest.mark.parametrize(
+    ("flag", "argv"),
+    [
+        ("--train", ["train-supervised", "--train", "{bad}", "--validation", "{bad}"]),
+        ("--validation", ["train-supervised", "--train", "{good}", "--validation", "{bad}"]),
+        ("--demonstrations", ["train-rl", "--demonstrations", "{bad}"]),
+        ("--noise-reference", ["train-rl", "--noise-reference", "{bad}"]),
+    ],
+)
+@pytest.mark.parametrize("bad", ["empty", "a-file"])
+def test_a_non_dataset_is_one_line_naming_its_flag(
+    capsys, tmp_path, tiny_datasets, flag, argv, bad
+):
     (tmp_path / "empty").mkdir()
-    argv = ["train-supervised", "--train", tmp_path / "empty", "--validation",
-            tmp_path / "empty", "--out", tmp_path / "run"]  # fmt: skip
-    code, out, err = run_main(capsys, argv)
+    (tmp_path / "a-file").write_text("not a dataset")
+    paths = {"{bad}": str(tmp_path / bad), "{good}": str(tiny_datasets / "train")}
+    argv = [paths.get(arg, arg) for arg in argv]
+    code, out, err = run_main(capsys, [*argv, "--out", tmp_path / "run"])
     assert_one_line_refusal(code, out, err)
-    assert "is not a rover-fdir dataset" in err
+    assert f"error: {flag} " in err or f"error: {flag}: " in err
+    assert "not a dataset folder" in err or "is not a rover-fdir dataset" in err
     assert not (tmp_path / "run").exists()
 
 
@@ -614,38 +629,45 @@ def test_benchmark_takes_methods_and_the_operating_point(capsys, tmp_path, bench
 
 
 @pytest.mark.parametrize(
-    ("flags", "algorithm", "observation"),
+    ("flags", "algorithm", "observation", "preset", "ppo_preset"),
     [
-        ((), "dqn", "features"),
-        (("--window", "2"), "dqn", "residuals"),  # a window is a memory of its own
-        (("--task", "declare"), "ppo", "residuals"),
+        ((), "dqn", "features", FROM_REWARD, FROM_REWARD_PPO),
+        (("--window", "2"), "dqn", "residuals", FROM_REWARD, FROM_REWARD_PPO),  # a memory
+        (("--task", "declare"), "ppo", "residuals", RLConfig(), RLConfig()),
     ],
 )
 def test_train_rl_picks_the_learner_that_works_for_the_task(
-    capsys, tmp_path, flags, algorithm, observation
+    capsys, tmp_path, flags, algorithm, observation, preset, ppo_preset
 ):
     """From the reward alone, ``diagnose`` (a contextual bandit) trains DQN on the residuals'
     window features and ``declare`` PPO on the residuals, unless ``--algorithm`` says
-    otherwise."""
+    otherwise; each with the benchmark's settings for it (``training.presets``), which flags
+    override; the start is said in one line."""
     argv = ["train-rl", "--timesteps", "64", "--num-envs", "2", *flags, "--out", tmp_path]
-    code, _, err = run_main(capsys, argv)
+    code, out, err = run_main(capsys, argv)
     assert code == 0, err
+    assert f"training {algorithm} (" in out and "for 64 steps on 2 envs" in out
     description = json.loads((tmp_path / "policy" / "policy.json").read_text())
     assert description["config"]["algorithm"] == algorithm
     assert description["config"]["observation"] == observation
+    assert description["config"]["learning_rate"] == preset.learning_rate
+    assert description["config"]["num_envs"] == 2  # the flag wins over the preset's
     code, _, err = run_main(capsys, [*argv[:-2], "--algorithm", "ppo", "--out", tmp_path / "b"])
     assert code == 0, err
     description = json.loads((tmp_path / "b" / "policy" / "policy.json").read_text())
     assert description["config"]["algorithm"] == "ppo"
     assert description["config"]["observation"] == observation
+    assert description["config"]["n_epochs"] == ppo_preset.n_epochs
+    assert description["config"]["learning_rate"] == ppo_preset.learning_rate
 
 
 def test_train_rl_clones_a_ppo_policy_on_the_window_features(capsys, tmp_path):
-    """With ``--demonstrations`` the policy is PPO cloned on the features, as the benchmark's."""
-    config = DatasetConfig(
-        sampler=SamplerConfig(duration=4.0, onset=(1.0, 3.0)), n_episodes=2, stride=10
+    """With ``--demonstrations`` the policy is PPO cloned on the features with the benchmark's
+    fine-tuning settings, in an env that draws what the demonstrations were drawn from."""
+    sampler = SamplerConfig(duration=4.0, onset=(1.0, 3.0), mismatch_level=0.01)
+    generate_dataset(
+        tmp_path / "demos", DatasetConfig(sampler=sampler, n_episodes=2, stride=10), progress=False
     )
-    generate_dataset(tmp_path / "demos", config, progress=False)
     argv = ["train-rl", "--timesteps", "64", "--num-envs", "2", "--demonstrations",
             tmp_path / "demos", "--out", tmp_path / "run"]  # fmt: skip
     code, _, err = run_main(capsys, argv)
@@ -653,6 +675,9 @@ def test_train_rl_clones_a_ppo_policy_on_the_window_features(capsys, tmp_path):
     description = json.loads((tmp_path / "run" / "policy" / "policy.json").read_text())
     assert description["config"]["algorithm"] == "ppo"
     assert description["config"]["observation"] == "features"
+    assert description["config"]["learning_rate"] == FINE_TUNING.learning_rate
+    assert description["config"]["demonstration_stride"] == FINE_TUNING.demonstration_stride
+    assert SamplerConfig.from_mapping(description["sampler"]) == sampler
 
 
 def test_train_rl_checkpoints_as_often_as_asked_and_a_finished_run_is_not_trained_again(

@@ -263,7 +263,6 @@ def _naming_the_flag(error: ValueError, owner: str, fields: Iterable[str]) -> Va
 
 def _train_supervised(args: argparse.Namespace) -> None:
     _folder(args.out, "train-supervised")
-    from training.datasets import load_dataset
     from training.supervised import SupervisedConfig, train_classifier
     from training.sweep import read_best
 
@@ -278,7 +277,7 @@ def _train_supervised(args: argparse.Namespace) -> None:
         window=args.window,
         fresh_episodes=args.fresh_episodes,
     )
-    train, validation = load_dataset(args.train), load_dataset(args.validation)
+    train, validation = _dataset(args.train, "--train"), _dataset(args.validation, "--validation")
     classifier = train_classifier(
         train,
         validation,
@@ -291,12 +290,25 @@ def _train_supervised(args: argparse.Namespace) -> None:
     classifier.save(path)
     best = min(classifier.history, key=lambda h: h["validation_loss"])
     log.info(
-        f"wrote {path}: best validation loss {best['validation_loss']:.4f} at epoch {best['epoch']}"
+        f"wrote {path}: best validation loss {best['validation_loss']:.4f} at epoch "
+        f"{best['epoch'] + 1} of {len(classifier.history)}"  # history counts from 0
     )
 
 
-def _train_rl(args: argparse.Namespace) -> None:
+def _dataset(path: Path, flag: str):
+    """The dataset folder a flag names, or an error that says which flag."""
     from training.datasets import load_dataset
+
+    try:
+        return load_dataset(path)
+    except OSError as error:
+        raise ValueError(f"{flag} {path}: not a dataset folder ({error.strerror})") from None
+    except ValueError as error:
+        raise ValueError(f"{flag}: {reason(error)}") from None
+
+
+def _train_rl(args: argparse.Namespace) -> None:
+    from training.presets import rl_preset
     from training.reinforcement import RLConfig, train_policy
     from training.sweep import read_best
 
@@ -304,20 +316,26 @@ def _train_rl(args: argparse.Namespace) -> None:
     # A sweep's winner was trained on its sweep's sampler and cloned from its training episodes;
     # both are the defaults with --config, so the command repeats the winning trial.
     best = None if args.config is None else read_best(args.config, "rl")
-    algorithm, observation = args.algorithm, args.observation
-    diagnose = (args.task or RLConfig.task) == "diagnose"
-    alone = diagnose and args.demonstrations is None
-    if algorithm is None and best is None:
+    demonstrations = args.demonstrations
+    if demonstrations is None and best is not None:
+        demonstrations = best.train_dataset
+    if best is None:
+        task = args.task or RLConfig.task
         # The learner that works for the task (training.presets.FROM_REWARD): DQN for a
-        # diagnosis learnt from the reward alone, PPO for declare and for cloning.
-        algorithm = "dqn" if alone else "ppo"
-    if observation is None and best is None and diagnose and args.window in (None, 1):
-        # What a memoryless policy learns from, from the reward alone (FROM_REWARD) or cloned
-        # (FINE_TUNING).
-        observation = "features"
+        # diagnosis learnt from the reward alone, PPO for declare and for cloning; then the
+        # preset that trains it (the benchmark's).
+        algorithm = args.algorithm or (
+            "dqn" if task == "diagnose" and not demonstrations else "ppo"
+        )
+        config = rl_preset(algorithm, task, cloned=demonstrations is not None)
+    else:
+        config = best.config
+    observation = args.observation
+    if observation is None and args.window not in (None, 1):
+        observation = "residuals"  # a window is a memory of its own; features need window 1
     config = _with_flags(
-        RLConfig() if best is None else best.config,
-        algorithm=algorithm,
+        config,
+        algorithm=args.algorithm,
         total_timesteps=args.timesteps,
         num_envs=args.num_envs,
         seed=args.seed,
@@ -327,23 +345,31 @@ def _train_rl(args: argparse.Namespace) -> None:
         window=args.window,
         observation=observation,
     )
-    if args.sampler is not None or best is None or best.sampler is None:
+    episodes = None if demonstrations is None else _dataset(demonstrations, "--demonstrations")
+    if args.sampler is not None:
         sampler = _sampler(args.sampler)
-    else:
+    elif best is not None and best.sampler is not None:
         sampler = best.sampler
-    demonstrations = args.demonstrations
-    if demonstrations is None and best is not None:
-        demonstrations = best.train_dataset
+    elif episodes is not None and episodes.source is not None:
+        sampler = episodes.source.sampler  # the env draws what the demonstrations were drawn from
+    else:
+        sampler = _sampler(None)
     reference = None
     if args.noise_reference is not None:
         from training.isolators import nominal_noise
 
-        reference = nominal_noise(load_dataset(args.noise_reference))
+        reference = nominal_noise(_dataset(args.noise_reference, "--noise-reference"))
+    cloned = "" if episodes is None else f", cloned from {demonstrations} first"
+    log.info(
+        f"training {config.algorithm} ({config.task}) for {config.total_timesteps:,} steps on "
+        f"{config.num_envs} envs, observing {config.observation}{cloned}; checkpoints every "
+        f"{config.checkpoint_every:,} steps in {args.out}"
+    )
     policy = train_policy(
         sampler,
         config,
         args.out,
-        demonstrations=None if demonstrations is None else load_dataset(demonstrations),
+        demonstrations=episodes,
         reward=None if best is None else best.reward,
         progress=args.progress,
         nominal_noise=reference,
