@@ -114,11 +114,10 @@ class NominalNoise:
                 f"NominalNoise.from_runs needs fault-free runs (E, T, R) of at least {stop} "
                 f"steps, got shape {residuals.shape}"
             )
-        values = residuals.astype(np.float64)
-        changes = np.diff(values[:, start:stop], axis=1)
+        changes = np.diff(residuals[:, start:stop].astype(np.float64), axis=1)
         rms = np.sqrt(np.mean(changes**2, axis=1)) / median_gaussian_rms(stop - start - 1)
         levels = ratio_levels(np.median(rms, axis=0), residual_names)
-        centres = np.nan_to_num(np.median(values.reshape(-1, values.shape[-1]), axis=0))
+        centres = np.nan_to_num(_column_medians(residuals))
         return cls(
             tuple(residual_names),
             tuple(float(v) for v in levels),
@@ -126,6 +125,23 @@ class NominalNoise:
             float(decision_period),
             (float(reference_s[0]), float(reference_s[1])),
         )
+
+
+MEDIAN_COLUMNS = 8
+"""Residuals whose medians :func:`_column_medians` takes at a time."""
+
+
+def _column_medians(residuals: np.ndarray) -> np.ndarray:
+    """Each residual's median over every step of every run ``(E, T, R)``, in float64, a few
+    residuals at a time: all of them at once took about 4x the runs' float32 memory (9 GB of
+    the default benchmark's 16,384 training runs)."""
+    flat = np.reshape(residuals, (-1, residuals.shape[-1]))
+    return np.concatenate(
+        [
+            np.median(flat[:, first : first + MEDIAN_COLUMNS].astype(np.float64), axis=0)
+            for first in range(0, flat.shape[1], MEDIAN_COLUMNS)
+        ]
+    )
 
 
 def reference_window(reference_s: tuple[float, float], period_s: float) -> tuple[int, int]:

@@ -40,6 +40,20 @@ def test_nominal_levels_are_the_batch_levels_of_the_runs():
     np.testing.assert_allclose(nominal.levels[:3], np.sqrt(2) * scales[:3], rtol=0.05)
 
 
+def test_centres_taken_a_few_residuals_at_a_time_are_numpys_medians(monkeypatch):
+    """The medians are taken a block of residuals at a time (memory): each must be, to the bit,
+    numpy's median of all the float32 runs in float64 at once, NaN columns included."""
+    import rover_fdir_env.noise_adaptation as noise_adaptation
+
+    runs = _gaussian_runs(np.linspace(0.1, 3.0, 20), 64, 41, seed=4).astype(np.float32)
+    runs[5, 30, 7] = np.nan
+    monkeypatch.setattr(noise_adaptation, "MEDIAN_COLUMNS", 3)  # 7 blocks, the last of 2
+    nominal = NominalNoise.from_runs(runs, tuple(f"r{k}" for k in range(20)), PERIOD_S)
+    expected = np.median(runs.astype(np.float64).reshape(-1, 20), axis=0)
+    assert np.isnan(expected[7])
+    np.testing.assert_array_equal(nominal.centres, np.nan_to_num(expected))
+
+
 def test_streaming_ratio_equals_the_isolators_batch_ratio():
     """Step by step, with rows restarted at different times, against
     classifiers.noise_level.noise_ratio over the whole runs."""

@@ -138,8 +138,10 @@ class ReinforcementIsolator:
     def fit(self, train: Episodes, validation: Episodes) -> None:
         self.magnitudes.fit(train)  # first: it can refuse the set, before the costly part
         shown = None
-        if self.demonstrations > 0:
-            shown = train.subset(np.arange(min(self.demonstrations, len(train.residuals))))
+        if 0 < self.demonstrations < len(train.residuals):
+            shown = train.subset(np.arange(self.demonstrations))
+        elif self.demonstrations > 0:
+            shown = train  # all of them: no copy (1.9 GB on the default run)
         self.policy = train_policy(
             self.sampler,
             self.config,
