@@ -324,9 +324,8 @@ def _train_rl(args: argparse.Namespace) -> None:
         # The learner that works for the task (training.presets.FROM_REWARD): DQN for a
         # diagnosis learnt from the reward alone, PPO for declare and for cloning; then the
         # preset that trains it (the benchmark's).
-        algorithm = args.algorithm or (
-            "dqn" if task == "diagnose" and not demonstrations else "ppo"
-        )
+        alone = task == "diagnose" and demonstrations is None
+        algorithm = args.algorithm or ("dqn" if alone else "ppo")
         config = rl_preset(algorithm, task, cloned=demonstrations is not None)
     else:
         config = best.config
