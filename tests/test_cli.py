@@ -160,6 +160,17 @@ def test_quiet_progress_and_verbose(tmp_path):
     assert "shard" in shown.stderr and "1 of 2 shards already complete" in shown.stdout
 
 
+def test_quiet_keeps_a_commands_result(tmp_path):
+    """``signatures --quiet`` still prints the matrices' report (it printed nothing: the report
+    was a log message), and only it: the 'wrote ...' message around it is gone."""
+    command = [*ROVER_FDIR, "signatures", "--out", str(tmp_path / "signatures")]
+    plain = subprocess.run(command, capture_output=True, text=True, check=True)
+    quiet = subprocess.run([*command, "--quiet"], capture_output=True, text=True, check=True)
+    assert plain.stdout.startswith("structural: ") and "wrote the structural" in plain.stdout
+    assert quiet.stdout == plain.stdout[: plain.stdout.index("wrote the structural")]
+    assert "disagreements" in quiet.stdout and quiet.stderr == ""
+
+
 # --- simulate --------------------------------------------------------------------------------
 
 
@@ -659,6 +670,18 @@ def test_train_rl_picks_the_learner_that_works_for_the_task(
     assert description["config"]["observation"] == observation
     assert description["config"]["n_epochs"] == ppo_preset.n_epochs
     assert description["config"]["learning_rate"] == ppo_preset.learning_rate
+
+
+def test_train_rl_says_when_ppo_trains_more_steps_than_asked(capsys, tmp_path):
+    """SB3's PPO learns from whole rollouts (``FROM_REWARD_PPO``: 16 steps x 2 envs here), so 40
+    steps train 64; the start says so (``--timesteps 10`` ran a 4,096-step rollout unsaid)."""
+    argv = ["train-rl", "--algorithm", "ppo", "--timesteps", "40", "--num-envs", "2", "--out"]
+    code, out, err = run_main(capsys, [*argv, tmp_path / "a"])
+    assert code == 0, err
+    assert "whole rollouts of 32 steps (n_steps 16 x 2 envs), so it trains 64 steps, not 40" in out
+    code, out, err = run_main(capsys, [*argv[:4], "64", *argv[5:], tmp_path / "b"])
+    assert code == 0, err
+    assert "whole rollouts" not in out
 
 
 def test_train_rl_clones_a_ppo_policy_on_the_window_features(capsys, tmp_path):

@@ -4,7 +4,9 @@ It sits in the top package (``rover_fdir_env`` < ``classifiers`` < ``training``)
 module imports upward to reach it.
 
 Messages go through :mod:`logging` (loggers ``rover_fdir_env``, ``classifiers``, ``training``) to
-stdout: ``--quiet`` keeps only warnings, ``--verbose`` adds debug messages.  Progress bars go to
+stdout: ``--quiet`` keeps only warnings, ``--verbose`` adds debug messages.  What a command
+computes for the reader (the signature matrices, the paper's figures of merit) is its result, not
+a message, and goes to stdout even with ``--quiet``.  Progress bars go to
 stderr and show only on a terminal unless ``--progress`` (or ``--no-progress``) says otherwise.
 Every failure a user can cause (a bad fault, a bad path, a bad option, a missing optional extra,
 a cluster that lost work) prints one line on stderr and exits with status 2.  Refused input
@@ -104,6 +106,15 @@ class _StdoutHandler(logging.StreamHandler):
         super().handleError(record)
 
 
+def _result(text: str) -> None:
+    """A command's result on stdout, whatever the log level (``--quiet`` silences only the
+    messages around it); a reader that has gone stops the command as a log line does."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        raise _ReaderGone from None
+
+
 def _configure_output(args: argparse.Namespace) -> None:
     """Route the packages' log messages to stdout at the chosen level; decide on progress bars."""
     level = logging.WARNING if args.quiet else logging.DEBUG if args.verbose else logging.INFO
@@ -183,7 +194,7 @@ def _paper(args: argparse.Namespace) -> None:
     started = time.perf_counter()
     runs, merits = run_paper_cases()
     for merit in merits:
-        log.info(merit)
+        _result(str(merit))
     for path in paper_figures(runs, args.out):
         log.info(f"wrote {path}")
     failed = [m for m in merits if not m.passed]
@@ -359,6 +370,15 @@ def _train_rl(args: argparse.Namespace) -> None:
 
         reference = nominal_noise(_dataset(args.noise_reference, "--noise-reference"))
     cloned = "" if episodes is None else f", cloned from {demonstrations} first"
+    if config.algorithm != "dqn":  # SB3's PPO learns from whole rollouts only
+        rollout = config.n_steps * config.num_envs
+        trained = -(-config.total_timesteps // rollout) * rollout
+        if trained != config.total_timesteps:
+            log.warning(
+                f"PPO learns from whole rollouts of {rollout:,} steps (n_steps {config.n_steps} "
+                f"x {config.num_envs} envs), so it trains {trained:,} steps, not "
+                f"{config.total_timesteps:,}; --num-envs or --timesteps changes that"
+            )
     log.info(
         f"training {config.algorithm} ({config.task}) for {config.total_timesteps:,} steps on "
         f"{config.num_envs} envs, observing {config.observation}{cloned}; checkpoints every "
@@ -446,7 +466,7 @@ def _signatures(args: argparse.Namespace) -> None:
 
     empirical = empirical_signature()
     structural = structural_signature(empirical.residual_names)
-    log.info(signature_report(structural, empirical))
+    _result(signature_report(structural, empirical))
     args.out.mkdir(parents=True, exist_ok=True)
     for label, signature in (("structural", structural), ("empirical", empirical)):
         save_figure(signature_figure(signature, label), args.out / f"signature_{label}.png")
