@@ -99,7 +99,15 @@ it saw, not by the reward.  A 256x256 net on the residuals learnt no better (0.6
 nor a window of 5 decision steps (0.64 after 1M).  On the easy sampler: 0.924 [0.892, 0.947]
 after 120k steps and 1.000 [0.990, 1.000] after 250k (observing the residuals: 0.733 after 120k,
 0.888 after 500k, 1.000 after 2M).  The env's share of the training time, features included,
-was 19-22 % there."""
+was 19-22 % there.
+
+Tried and not better, on the quick benchmark's datasets (``--method rl_from_reward``, 500k steps,
+800 faulty test episodes; these settings give 0.615 [0.58, 0.65], version 0.2.0, 2026-12-25):
+a uniformly random behaviour policy (``exploration_final_eps=1``: the env's states do not depend
+on the actions, so exploring costs nothing but the greedy action's share of the replay) 0.438;
+``exploration_final_eps=0.01`` 0.584; four times the replay ratio (``gradient_steps=16``)
+0.591; ``learning_rate`` 3e-4 0.548 and 3e-3 0.158 (diverged: 0.79 of the faults missed).  The
+number of steps is what pays (0.615 after 500k, 0.683 after 2M on the default benchmark)."""
 
 FROM_REWARD_PPO = RLConfig(
     total_timesteps=1_000_000,
