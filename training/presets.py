@@ -106,8 +106,10 @@ Tried and not better, on the quick benchmark's datasets (``--method rl_from_rewa
 a uniformly random behaviour policy (``exploration_final_eps=1``: the env's states do not depend
 on the actions, so exploring costs nothing but the greedy action's share of the replay) 0.438;
 ``exploration_final_eps=0.01`` 0.584; four times the replay ratio (``gradient_steps=16``)
-0.591; ``learning_rate`` 3e-4 0.548 and 3e-3 0.158 (diverged: 0.79 of the faults missed).  The
-number of steps is what pays (0.615 after 500k, 0.683 after 2M on the default benchmark)."""
+0.591; ``learning_rate`` 3e-4 0.548 and 3e-3 0.158 (diverged: 0.79 of the faults missed).  More
+steps paid up to a point: 0.673 after 1M and 0.638 after 2M on the same quick datasets (the env
+draws new episodes, so this is no shortage of data; another training seed moves DQN by about
++-0.03), and 0.683 after 2M on the default benchmark."""
 
 FROM_REWARD_PPO = RLConfig(
     total_timesteps=1_000_000,
