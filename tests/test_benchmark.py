@@ -240,6 +240,10 @@ def test_a_run_on_other_settings_generates_beside_the_splits_it_finds(tmp_path, 
     (old,) = {f for f in first_folders if f.rpartition("-")[0] == "validation"}
     (note,) = [r.getMessage() for r in caplog.records if "other settings" in r.getMessage()]
     assert "1 dataset of other settings" in note and old in note
+    phases = [r.getMessage() for r in caplog.records]  # what a run without a terminal says
+    assert phases[0] == f"datasets: 4 splits under {data}, generating what is missing"
+    assert "method 1 of 1: analytic" in phases
+    assert any(m.startswith("analytic: fitted in ") for m in phases)
     shards = {p: p.stat().st_mtime_ns for p in data.rglob("shard-*.parquet")}
     assert any(old in str(p) for p in shards)
     run_benchmark(tmp_path, first, workers=1, progress=False)

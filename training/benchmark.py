@@ -457,6 +457,8 @@ def run_benchmark(
         ),
     }
     folders = {name: split_folder(data, name, c) for name, c in configs.items()}
+    # One line a phase, so a run without a terminal (no bars) says what it is doing.
+    log.info("datasets: %d splits under %s, generating what is missing", len(configs), data)
     loaded = {
         name: stored_split(folders[name], c, backend, progress) for name, c in configs.items()
     }
@@ -465,6 +467,7 @@ def run_benchmark(
     tests = {name: loaded[f"test-{name}"] for name in split.conditions}
     train = loaded["train"]
     timings["datasets"] = round(time.perf_counter() - started, 1)
+    log.info("datasets ready in %.0f s", timings["datasets"])
     clock = time.perf_counter()
     visibility = {
         name: fault_visibility(
@@ -479,7 +482,10 @@ def run_benchmark(
 
     built = dict(isolators or {})
     results: dict[str, MethodResult] = {}
-    for method in tqdm(config.methods, desc="methods", unit="method", disable=not progress):
+    for number, method in enumerate(
+        tqdm(config.methods, desc="methods", unit="method", disable=not progress), start=1
+    ):
+        log.info("method %d of %d: %s", number, len(config.methods), method)
         if method not in built:
             built[method] = build_isolator(method, config, out / method, progress, built)
             if method in ENSEMBLE_MEMBERS and "ensemble" in config.methods:
@@ -488,6 +494,12 @@ def run_benchmark(
         results[isolator.name] = score_method(isolator, train, validation, tests, config)
         timings[f"{isolator.name}_fit"] = round(results[isolator.name].fit_s, 1)
         timings[f"{isolator.name}_outputs"] = round(results[isolator.name].output_s, 1)
+        log.info(
+            "%s: fitted in %.0f s, scored on validation and test in %.0f s",
+            isolator.name,
+            results[isolator.name].fit_s,
+            results[isolator.name].output_s,
+        )
     clock = time.perf_counter()
     metrics = _metrics(results, tests, config, visibility)
     timings["evaluation"] = round(time.perf_counter() - clock, 1)
