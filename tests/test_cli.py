@@ -707,8 +707,10 @@ def test_train_rl_checkpoints_as_often_as_asked_and_a_finished_run_is_not_traine
     capsys, tmp_path
 ):
     argv = ["train-rl", "--timesteps", "96", "--num-envs", "2", "--checkpoint-every", "32"]
-    code, _, err = run_main(capsys, [*argv, "--out", tmp_path])
+    code, out, err = run_main(capsys, [*argv, "--out", tmp_path])
     assert code == 0, err
+    said = [line for line in out.splitlines() if "checkpoint at" in line]  # where no bar shows
+    assert said == [f"{tmp_path}: checkpoint at {n} of 96 steps" for n in (32, 64)], out
     description = json.loads((tmp_path / "policy" / "policy.json").read_text())
     assert description["config"]["checkpoint_every"] == 32
     first = (tmp_path / "policy" / "policy.pt").read_bytes()

@@ -38,6 +38,7 @@ policy bit for bit (:mod:`training.rl_state`).
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import pickle
@@ -87,6 +88,8 @@ from rover_fdir_env.scenarios import SamplerConfig
 from rover_fdir_env.timing import steps_in
 from training.datasets import EpisodeArrays
 from training.rl_state import fingerprint, read_state, restore_state, write_state
+
+log = logging.getLogger(__name__)
 
 OBSERVATION_CLIP = 10.0
 RESUMED = ("next_save", "episode_rewards", "replay", "replay_steps")  # the checkpoints' record
@@ -590,6 +593,13 @@ def train_policy(
                 out / "policy", model, normaliser, config, sampler, names, reward, nominal_noise
             )
             write_state(out, model, venv, state, finished)
+            if not finished:  # a line a checkpoint: progress where no bar shows
+                returns = callback.episode_rewards[-200:]
+                mean = f", mean return {np.mean(returns):.3f}" if returns else ""
+                log.info(
+                    f"{out}: checkpoint at {model.num_timesteps:,} of "
+                    f"{config.total_timesteps:,} steps{mean}"
+                )
 
     callback = _Progress(
         config.total_timesteps, config.checkpoint_every, save, progress, state, model.num_timesteps
