@@ -35,9 +35,14 @@ and the suite ran 1.35-1.5x slower.  But numba copies and re-runs its untyped pa
 inlined body at every call site, nested ones included: a quarter of a cold start went there.
 So a helper with a large body called once per step (the nominal fit's block update, the
 redundancy filters, the motor identification) is a ``kernel``, compiled once; its call costs
-nothing measurable beside its work.  LLVM's optimisation is not where a cold start goes: with
-``NUMBA_OPT=1`` instead of numba's 3 the first ``simulate()`` (one process) compiled in 30.0 s
-against 33.4 s (2026-12-24), so the optimisation level stays as numba sets it.  A kernel is also
+nothing measurable beside its work.  Nor is LLVM's inlining a substitute for numba's on the
+right-hand side: with every ``inline_kernel`` a ``forced_inline_kernel`` (typed once, copied by
+LLVM), residuals byte-identical, one process compiled the first ``simulate()`` in 19.4 s against
+23.0 s, but the two helpers in 18.9 s against 17.4 s, and the env-step of 1,024 envs on 2
+threads took 1.00-1.08 us against 0.90-0.98 (three alternating runs each, 2026-12-25).
+LLVM's optimisation is not where a cold start goes: with ``NUMBA_OPT=1`` instead of numba's 3
+the first ``simulate()`` (one process) compiled in 30.0 s against 33.4 s (2026-12-24), so the
+optimisation level stays as numba sets it.  A kernel is also
 compiled once per distinct argument type, and numba gives every int constant a type of its own:
 a flag or offset that callers pass as a constant is a float (one version), not an int or bool
 (one version per value).
