@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import os
 import shutil
 import signal
@@ -312,7 +313,7 @@ def test_killed_generation_resumes_to_identical_files(tmp_path):
 # --- refusals --------------------------------------------------------------------------------
 
 
-def test_corrupted_shard_is_refused_then_regenerated(reference, tmp_path):
+def test_corrupted_shard_is_refused_then_regenerated(reference, tmp_path, caplog):
     folder = copy_of(reference, tmp_path)
     path = folder / SHARDS[1]
     data = bytearray(path.read_bytes())
@@ -324,8 +325,14 @@ def test_corrupted_shard_is_refused_then_regenerated(reference, tmp_path):
     (folder / SHARDS[2]).unlink()
     with pytest.raises(ValueError, match=r"shard-00001\.parquet"):
         load_dataset(folder)
-    generate_dataset(folder, CONFIG, workers=1, progress=False)  # remakes exactly those two
+    with caplog.at_level(logging.INFO, logger="training.datasets"):
+        generate_dataset(folder, CONFIG, workers=1, progress=False)  # remakes exactly those two
     assert files(folder) == files(reference)
+    assert [r.getMessage() for r in caplog.records] == [  # what a run without a bar says
+        f"{folder}: 5 episodes in 3 shards, 1 complete, making 2",
+        f"{folder}: 2 of 3 shards",
+        f"{folder}: 3 of 3 shards",
+    ]
 
 
 def test_a_changed_label_table_or_a_lost_checksum_file_is_refused_then_restored(

@@ -609,20 +609,22 @@ def _generate_into(
         ]
     else:
         expected = fingerprint(config)
+        n_shards = config.n_shards
         missing = [
-            s for s in range(config.n_shards) if not _shard_complete(folder, s, checksums, expected)
+            s for s in range(n_shards) if not _shard_complete(folder, s, checksums, expected)
         ]
-        if len(missing) < config.n_shards:
-            log.debug(
-                "%s: %d of %d shards already complete, making the other %d",
-                folder,
-                config.n_shards - len(missing),
-                config.n_shards,
-                len(missing),
-            )
+        done = n_shards - len(missing)
+        log.info(
+            "%s: %d episodes in %d shards, %d complete, making %d",
+            folder,
+            config.n_episodes,
+            n_shards,
+            done,
+            len(missing),
+        )
         with tqdm(
-            total=config.n_shards,
-            initial=config.n_shards - len(missing),
+            total=n_shards,
+            initial=done,
             unit="shard",
             desc=f"dataset {folder.name}",
             disable=not progress,
@@ -630,7 +632,10 @@ def _generate_into(
             for shard, data in backend.make_shards(config, missing):
                 store_shard(folder, config, shard, data, checksums)
                 bar.update()
-        metadata = [_shard_metadata(shard_path(folder, s)) for s in range(config.n_shards)]
+                done += 1
+                if not progress and _tenth(done, n_shards) > _tenth(done - 1, n_shards):
+                    log.info("%s: %d of %d shards", folder, done, n_shards)  # where no bar shows
+        metadata = [_shard_metadata(shard_path(folder, s)) for s in range(n_shards)]
         diverged_set = {k for m in metadata for k in m.get("diverged", [])}
         episodes = [
             record | {"diverged": record["episode"] in diverged_set}
@@ -647,6 +652,11 @@ def _generate_into(
     for name in (MANIFEST, EPISODES, CARD):
         checksums[name] = _sha256(folder / name)
     _write_checksums(folder, checksums)
+
+
+def _tenth(done: int, total: int) -> int:
+    """How many whole tenths of ``total`` ``done`` has reached."""
+    return 10 * done // total
 
 
 def _shard_metadata(path: Path) -> dict:
