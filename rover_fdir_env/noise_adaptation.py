@@ -27,7 +27,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 REFERENCE_S = (1.0, 3.0)
 """The window [s] whose step-to-step changes measure a run's noise (the isolators' default)."""
@@ -153,7 +153,8 @@ def median_gaussian_rms(changes: np.ndarray | int) -> np.ndarray:
     """The median RMS of ``changes`` unit Gaussian changes (0.67 for one, 0.98 for 19; at least
     one change)."""
     changes = np.maximum(changes, 1)
-    return np.sqrt(chi2.median(changes) / changes)
+    chi2_median = 2.0 * gammaincinv(changes / 2.0, 0.5)  # scipy.stats.chi2.median's own formula
+    return np.sqrt(chi2_median / changes)
 
 
 class RunNoiseRatio:

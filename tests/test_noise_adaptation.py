@@ -12,7 +12,7 @@ from classifiers.noise_level import noise_ratio, nominal_noise_level, run_noise_
 from classifiers.policies import policy_observations
 from rover_fdir_env import NominalNoise, SamplerConfig
 from rover_fdir_env.envs.vector import RoverFDIRVectorEnv
-from rover_fdir_env.noise_adaptation import RunNoiseRatio
+from rover_fdir_env.noise_adaptation import RunNoiseRatio, median_gaussian_rms
 from training.reinforcement import _noise_from_record, _noise_record
 
 PERIOD_S = 0.1
@@ -24,6 +24,22 @@ def _gaussian_runs(scales: np.ndarray, n_runs: int, n_steps: int, seed: int) -> 
     rng = np.random.default_rng(seed)
     offsets = rng.normal(0.0, 5.0, scales.shape)
     return offsets + scales * rng.standard_normal((n_runs, n_steps, len(scales)))
+
+
+def test_median_gaussian_rms_is_the_chi_square_median_and_the_sampled_one():
+    """The median RMS of n unit Gaussians: scipy.stats' chi-square median to the bit, and the
+    median of sampled RMS values."""
+    from scipy.stats import chi2
+
+    changes = np.array([1, 2, 3, 7, 19, 100, 1000])
+    np.testing.assert_array_equal(
+        median_gaussian_rms(changes), np.sqrt(chi2.median(changes) / changes)
+    )
+    assert median_gaussian_rms(0) == median_gaussian_rms(1)  # at least one change
+    rng = np.random.default_rng(3)
+    for n in (1, 19):
+        sampled = np.sqrt(np.mean(rng.standard_normal((200_000, n)) ** 2, axis=1))
+        assert median_gaussian_rms(n) == pytest.approx(np.median(sampled), rel=0.01)
 
 
 def test_nominal_levels_are_the_batch_levels_of_the_runs():
