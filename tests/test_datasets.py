@@ -29,6 +29,7 @@ from rover_fdir_env.parameters import RoverParameters
 from rover_fdir_env.residuals import ResidualSuite
 from rover_fdir_env.scenarios import SamplerConfig, ScenarioSampler
 from rover_fdir_env.simulation import simulate_batch
+from training import datasets
 from training.datasets import (
     DatasetConfig,
     RegeneratedEpisodes,
@@ -313,7 +314,7 @@ def test_killed_generation_resumes_to_identical_files(tmp_path):
 # --- refusals --------------------------------------------------------------------------------
 
 
-def test_corrupted_shard_is_refused_then_regenerated(reference, tmp_path, caplog):
+def test_corrupted_shard_is_refused_then_regenerated(reference, tmp_path, caplog, monkeypatch):
     folder = copy_of(reference, tmp_path)
     path = folder / SHARDS[1]
     data = bytearray(path.read_bytes())
@@ -325,14 +326,12 @@ def test_corrupted_shard_is_refused_then_regenerated(reference, tmp_path, caplog
     (folder / SHARDS[2]).unlink()
     with pytest.raises(ValueError, match=r"shard-00001\.parquet"):
         load_dataset(folder)
+    monkeypatch.setattr(datasets, "PROGRESS_LINE_INTERVAL_S", 0.0)  # a line at every tenth
     with caplog.at_level(logging.INFO, logger="training.datasets"):
         generate_dataset(folder, CONFIG, workers=1, progress=False)  # remakes exactly those two
     assert files(folder) == files(reference)
-    assert [r.getMessage() for r in caplog.records] == [  # what a run without a bar says
-        f"{folder}: 5 episodes in 3 shards, 1 complete, making 2",
-        f"{folder}: 2 of 3 shards",
-        f"{folder}: 3 of 3 shards",
-    ]
+    said = [r.getMessage() for r in caplog.records]  # what a run without a bar says
+    assert said == [f"{folder}: 2 of 3 shards", f"{folder}: 3 of 3 shards"]
 
 
 def test_a_changed_label_table_or_a_lost_checksum_file_is_refused_then_restored(

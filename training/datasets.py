@@ -46,6 +46,7 @@ import json
 import logging
 import multiprocessing
 import os
+import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -90,6 +91,9 @@ MAX_EPISODES = 10_000_000
 """Most episodes a dataset may hold (30 s episodes at 0.1 s: about 1 TB)."""
 MAX_SHARD_BYTES = 4e9
 """Memory one shard may take to simulate: its episodes are one kernel batch."""
+PROGRESS_LINE_INTERVAL_S = 10.0
+"""Where no progress bar shows, a generation logs a line at each tenth of its shards, at most
+one in this many seconds (so a short one says nothing but its result)."""
 
 
 @dataclass(frozen=True)
@@ -614,14 +618,15 @@ def _generate_into(
             s for s in range(n_shards) if not _shard_complete(folder, s, checksums, expected)
         ]
         done = n_shards - len(missing)
-        log.info(
-            "%s: %d episodes in %d shards, %d complete, making %d",
-            folder,
-            config.n_episodes,
-            n_shards,
-            done,
-            len(missing),
-        )
+        if done:
+            log.debug(
+                "%s: %d of %d shards already complete, making the other %d",
+                folder,
+                done,
+                n_shards,
+                len(missing),
+            )
+        last_line = time.monotonic()
         with tqdm(
             total=n_shards,
             initial=done,
@@ -633,8 +638,14 @@ def _generate_into(
                 store_shard(folder, config, shard, data, checksums)
                 bar.update()
                 done += 1
-                if not progress and _tenth(done, n_shards) > _tenth(done - 1, n_shards):
-                    log.info("%s: %d of %d shards", folder, done, n_shards)  # where no bar shows
+                now = time.monotonic()
+                if (
+                    not progress
+                    and _tenth(done, n_shards) > _tenth(done - 1, n_shards)
+                    and now - last_line >= PROGRESS_LINE_INTERVAL_S
+                ):  # where no bar shows
+                    log.info("%s: %d of %d shards", folder, done, n_shards)
+                    last_line = now
         metadata = [_shard_metadata(shard_path(folder, s)) for s in range(n_shards)]
         diverged_set = {k for m in metadata for k in m.get("diverged", [])}
         episodes = [
