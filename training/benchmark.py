@@ -184,7 +184,7 @@ class BenchmarkConfig:
 
     @classmethod
     def quick(cls, **changes: Any) -> BenchmarkConfig:
-        """The small default ``make demo`` runs (under 10 minutes on 2 cores).
+        """The small default ``make demo`` runs (6-10 minutes on 2 cores).
 
         Its 4,096 training episodes are the fewest at which the best method's accuracy comes
         within 0.05 of the default run's (``features``: 0.829 from 2,048, 0.859 from 4,096,
