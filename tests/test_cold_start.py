@@ -146,3 +146,14 @@ def test_a_hung_helper_is_stopped(helpers, tmp_path) -> None:
     helpers.hang = True
     compile_closed_loop(_shell(tmp_path))
     assert len(helpers.started) == 2 and all(h.killed for h in helpers.started)
+
+
+def test_the_package_imports_without_the_heavy_libraries_it_does_not_need():
+    """``import rover_fdir_env`` (each cold-start helper's first step, and every CLI call's)
+    leaves scipy.stats (0.7 s of a 1.4 s import), torch and the training code unimported."""
+    heavy = ("scipy.stats", "torch", "stable_baselines3", "training", "classifiers")
+    code = f"import sys, rover_fdir_env; print([m for m in {heavy!r} if m in sys.modules])"
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    )
+    assert result.stdout.strip() == "[]"
