@@ -26,19 +26,28 @@ The controller is the library's compiled one in both.  They run a short stretch
 (``--baseline-seconds``) and are extrapolated linearly, to 30 s for the episode.  Library
 timings are warm (compiled first) and the best of ``repeats``.
 
+This VM's speed moves by up to 1.7x from one hour to the next (README, "Speed"), so one run
+says little about a target near its figure.  ``--rounds N`` measures everything, baselines
+included, N times one round after another and prints each figure's median over the rounds, the
+library's range beside it, and the ratios of the medians.
+
     NUMBA_NUM_THREADS=2 .venv/bin/python benchmarks/residual_suite.py [--batch N] [--quick]
+        [--rounds N]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import math
 import os
+import statistics
 import time
 
 import numpy as np
 from scipy.integrate import solve_ivp
+from tqdm import tqdm
 
 from rover_fdir_env import (
     Fault,
@@ -400,6 +409,54 @@ def run_baseline(baseline: Baseline, n_steps: int) -> tuple[np.ndarray, float]:
     return residuals, (time.perf_counter() - start) / n_steps
 
 
+BASELINES = ("numpy RK4", "solve_ivp")
+
+
+def measure_round(batch: int, steps: int, repeats: int, onset: float, n_base: int) -> dict:
+    """One round of every timing, the library's (seconds per episode or per env-step) and the
+    baselines' (``"<name>/step"`` and ``"<name>/suite"`` per step, and how closely their input
+    residuals agree with the library's, ``"<name>/agreement"`` [V])."""
+    paper = [Fault("input", "voltage_left", 1.0, onset=15.0)]
+    timings = {"single": best_of(repeats, lambda: simulate(paper, duration=EPISODE))}
+    with num_threads(1):
+        timings["single_serial"] = best_of(repeats, lambda: simulate(paper, duration=EPISODE))
+
+    # A batch of whole episodes (simulate_batch: kernels and the Run records).
+    start = time.perf_counter()
+    runs = simulate_batch(batch_scenarios(batch, EPISODE))
+    timings["batch"] = (time.perf_counter() - start) / (batch * EPISODE / KERNEL_STEP)
+    assert all(np.isfinite(r.residuals).all() for r in runs)
+    del runs
+
+    # The closed loop and its suite per env-step, and the suite alone; the robust suite over
+    # 10 s, so that its nominal fit (ready at 4.5 s) is most of the time.
+    for suffix in ("many", "one"):
+        with num_threads(1) if suffix == "one" else contextlib.nullcontext():
+            suite_envs = batch if suffix == "many" else 1
+            timings[f"env_{suffix}"] = env_step_time(batch, steps, repeats)
+            timings[f"realistic_{suffix}"] = env_step_time(batch, steps, repeats, realistic=True)
+            timings[f"suite_{suffix}"] = suite_step_time(suite_envs, steps, repeats)
+            timings[f"robust_{suffix}"] = suite_step_time(suite_envs, 1000, repeats, ROBUST)
+            timings[f"unfitted_{suffix}"] = suite_step_time(
+                suite_envs, 1000, repeats, ROBUST_UNFITTED
+            )
+
+    # Baselines: a short stretch, with the input fault halfway, checked against the library.
+    reference = simulate(
+        [Fault("input", "voltage_left", 1.0, onset=onset)], duration=n_base * KERNEL_STEP
+    )
+    names = ("input.voltage_left:invsim_imu-measured", "input.voltage_left:invsim_encoder-measured")
+    for baseline in (NumpyBaseline(fault_onset=onset), ScipyBaseline(fault_onset=onset)):
+        residuals, timings[f"{baseline.name}/step"] = run_baseline(baseline, n_base)
+        timings[f"{baseline.name}/suite"] = baseline.suite_seconds / n_base
+        timings[f"{baseline.name}/integrations"] = baseline.integrations / n_base
+        timings[f"{baseline.name}/agreement"] = max(
+            np.abs(residuals[:, m, 0] - reference.residual(name)).max()
+            for m, name in enumerate(names)
+        )
+    return timings
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
@@ -416,10 +473,19 @@ def main() -> None:
         default=None,
         help="simulated seconds of the baselines (default 2, quick 0.5)",
     )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="measure everything this many times, one round after another, and print each "
+        "figure's median and range over the rounds (default 1)",
+    )
     args = parser.parse_args()
     batch = 64 if args.quick and args.batch == 1024 else args.batch
     if batch < 1:
         parser.error("--batch must be >= 1")
+    if args.rounds < 1:
+        parser.error("--rounds must be >= 1")
     baseline_seconds = args.baseline_seconds or (0.5 if args.quick else 2.0)
     repeats = 1 if args.quick else 3
     threads = get_num_threads()
@@ -439,95 +505,56 @@ def main() -> None:
         f"load average {os.getloadavg()[0]:.2f}"
     )
 
-    # Library: one episode.
-    paper = [Fault("input", "voltage_left", 1.0, onset=15.0)]
-    single = best_of(repeats, lambda: simulate(paper, duration=EPISODE))
-    with num_threads(1):
-        single_serial = best_of(repeats, lambda: simulate(paper, duration=EPISODE))
-
-    # Library: a batch of whole episodes (simulate_batch: kernels and the Run records).
-    start = time.perf_counter()
-    runs = simulate_batch(batch_scenarios(batch, EPISODE))
-    batch_wall = time.perf_counter() - start
-    assert all(np.isfinite(r.residuals).all() for r in runs)
-    del runs
-
-    # Library: the closed loop and its suite per env-step, and the suite alone.
     steps = 200 if args.quick else 500
-    env_many = env_step_time(batch, steps, repeats)
-    realistic_many = env_step_time(batch, steps, repeats, realistic=True)
-    suite_many = suite_step_time(batch, steps, repeats)
-    # The robust suite over 10 s, so that its nominal fit (ready at 4.5 s) is most of the time.
-    robust_many = suite_step_time(batch, 1000, repeats, ROBUST)
-    unfitted_many = suite_step_time(batch, 1000, repeats, ROBUST_UNFITTED)
-    with num_threads(1):
-        env_one = env_step_time(batch, steps, repeats)
-        realistic_one = env_step_time(batch, steps, repeats, realistic=True)
-        suite_one = suite_step_time(1, steps, repeats)
-        robust_one = suite_step_time(1, 1000, repeats, ROBUST)
-        unfitted_one = suite_step_time(1, 1000, repeats, ROBUST_UNFITTED)
-    persistent_bytes, returned_bytes = batch_bytes(min(batch, 256))
-
-    # Baselines: a short stretch, with the input fault halfway, checked against the library.
     onset = round(baseline_seconds / 2, 2)
     n_base = int(round(baseline_seconds / KERNEL_STEP))
-    reference = simulate(
-        [Fault("input", "voltage_left", 1.0, onset=onset)], duration=n_base * KERNEL_STEP
-    )
-    names = ("input.voltage_left:invsim_imu-measured", "input.voltage_left:invsim_encoder-measured")
-    baselines = {}
-    for baseline in (NumpyBaseline(fault_onset=onset), ScipyBaseline(fault_onset=onset)):
-        residuals, step_wall = run_baseline(baseline, n_base)
-        agreement = max(
-            np.abs(residuals[:, m, 0] - reference.residual(name)).max()
-            for m, name in enumerate(names)
-        )
-        baselines[baseline.name] = (baseline, step_wall, baseline.suite_seconds / n_base, agreement)
+    rounds = [
+        measure_round(batch, steps, repeats, onset, n_base)
+        for _ in tqdm(range(args.rounds), desc="rounds", disable=args.rounds == 1)
+    ]
+    median = {key: statistics.median(r[key] for r in rounds) for key in rounds[0]}
+    persistent_bytes, returned_bytes = batch_bytes(min(batch, 256))
 
-    def per_step(library: float, kind: str) -> tuple[float, ...]:
-        """(library, numpy, ratio, solve_ivp, ratio) for a per-step time [us]."""
-        row = [library * 1e6]
-        for _, step_wall, suite_wall, _ in baselines.values():
-            base = step_wall if kind == "env" else suite_wall
-            row += [base * 1e6, base / library]
-        return tuple(row)
-
-    def episode(wall: float) -> tuple[float, ...]:
-        """(library, numpy, ratio, solve_ivp, ratio) for a 30 s episode [ms]; baselines are
-        extrapolated from their per-step time."""
-        row = [wall * 1e3]
-        for _, step_wall, _, _ in baselines.values():
-            base = step_wall * EPISODE / KERNEL_STEP
-            row += [base * 1e3, base / wall]
+    def figures(key: str, kind: str) -> tuple[float, ...]:
+        """(library, range, numpy, ratio, solve_ivp, ratio) over the rounds: medians; the
+        library's in us per step or ms per episode, its range over the rounds in the same unit."""
+        scale, base_scale = (1e3, EPISODE / KERNEL_STEP * 1e3) if kind == "episode" else (1e6, 1e6)
+        library = [r[key] for r in rounds]
+        row = [median[key] * scale, min(library) * scale, max(library) * scale]
+        for baseline in BASELINES:
+            base = median[f"{baseline}/{'suite' if kind == 'suite' else 'step'}"]
+            row += [base * base_scale, base * base_scale / (median[key] * scale)]
         return tuple(row)
 
     rows = [
-        (f"one 30 s episode, simulate(), {threads} thr [ms]", *episode(single)),
-        ("one 30 s episode, simulate(), 1 thread [ms]", *episode(single_serial)),
+        (f"one 30 s episode, simulate(), {threads} thr [ms]", *figures("single", "episode")),
+        ("one 30 s episode, simulate(), 1 thread [ms]", *figures("single_serial", "episode")),
+        (f"batch {batch} x 30 s, per env-step, {threads} thr [us]", *figures("batch", "env")),
+        (f"env-step, {batch} envs, {threads} threads [us]", *figures("env_many", "env")),
+        (f"env-step, {batch} envs, 1 thread [us]", *figures("env_one", "env")),
         (
-            f"batch {batch} x 30 s, per env-step, {threads} thr [us]",
-            *per_step(batch_wall / (batch * EPISODE / KERNEL_STEP), "env"),
+            f"  training sampler, robust suite, {threads} thr [us]",
+            *figures("realistic_many", "env"),
         ),
-        (f"env-step, {batch} envs, {threads} threads [us]", *per_step(env_many, "env")),
-        (f"env-step, {batch} envs, 1 thread [us]", *per_step(env_one, "env")),
-        (f"  training sampler, robust suite, {threads} thr [us]", *per_step(realistic_many, "env")),
-        ("  training sampler, robust suite, 1 thread [us]", *per_step(realistic_one, "env")),
-        ("suite step, 1 env, 1 thread [us]", *per_step(suite_one, "suite")),
-        (f"suite step, {batch} envs, {threads} threads [us]", *per_step(suite_many, "suite")),
-        ("robust suite step, 1 env, 1 thread [us]", *per_step(robust_one, "suite")),
-        (f"robust suite step, {batch} envs, {threads} thr [us]", *per_step(robust_many, "suite")),
-        ("  the same without its nominal fit, 1 env [us]", *per_step(unfitted_one, "suite")),
-        (f"  the same without the fit, {batch} envs [us]", *per_step(unfitted_many, "suite")),
+        ("  training sampler, robust suite, 1 thread [us]", *figures("realistic_one", "env")),
+        ("suite step, 1 env, 1 thread [us]", *figures("suite_one", "suite")),
+        (f"suite step, {batch} envs, {threads} threads [us]", *figures("suite_many", "suite")),
+        ("robust suite step, 1 env, 1 thread [us]", *figures("robust_one", "suite")),
+        (f"robust suite step, {batch} envs, {threads} thr [us]", *figures("robust_many", "suite")),
+        ("  the same without its nominal fit, 1 env [us]", *figures("unfitted_one", "suite")),
+        (f"  the same without the fit, {batch} envs [us]", *figures("unfitted_many", "suite")),
     ]
+    several = args.rounds > 1
     print()
     print(
-        f"  {'measure':<46} {'library':>9} {'numpy RK4':>11} {'ratio':>8} "
-        f"{'solve_ivp':>11} {'ratio':>9}"
+        f"  {'measure':<46} {'library':>9} {'range' if several else '':>15} {'numpy RK4':>11} "
+        f"{'ratio':>8} {'solve_ivp':>11} {'ratio':>9}"
     )
-    print(f"  {'-' * 46} {'-' * 9} {'-' * 11} {'-' * 8} {'-' * 11} {'-' * 9}")
-    for label, library, numpy_base, numpy_ratio, ivp_base, ivp_ratio in rows:
+    print(f"  {'-' * 46} {'-' * 9} {'-' * 15} {'-' * 11} {'-' * 8} {'-' * 11} {'-' * 9}")
+    for label, library, low, high, numpy_base, numpy_ratio, ivp_base, ivp_ratio in rows:
+        span = f"{low:.4g}-{high:.4g}" if several else ""
         print(
-            f"  {label:<46} {library:>9.4g} {numpy_base:>11.4g} {numpy_ratio:>7.3g}x "
+            f"  {label:<46} {library:>9.4g} {span:>15} {numpy_base:>11.4g} {numpy_ratio:>7.3g}x "
             f"{ivp_base:>11.4g} {ivp_ratio:>8.3g}x"
         )
     print()
@@ -548,12 +575,13 @@ def main() -> None:
         f"{noise_ahead:,} per env); 100,000 envs: "
         f"{(persistent_bytes + returned_bytes + noise_ahead) * 1e5 / 2**30:.2f} GiB"
     )
-    for name, (baseline, step_wall, suite_wall, agreement) in baselines.items():
+    for name in BASELINES:
         print(
             f"  baseline {name}: {n_base} steps ({baseline_seconds:g} simulated s, input fault at "
-            f"{onset:g} s), {step_wall * 1e3:.2f} ms per step ({suite_wall * 1e3:.2f} suite), "
-            f"{baseline.integrations / n_base:.1f} integrations per step; input residuals agree "
-            f"with the library to {agreement:.1e} V"
+            f"{onset:g} s), {median[name + '/step'] * 1e3:.2f} ms per step "
+            f"({median[name + '/suite'] * 1e3:.2f} suite), "
+            f"{median[name + '/integrations']:.1f} integrations per step; input residuals agree "
+            f"with the library to {max(r[name + '/agreement'] for r in rounds):.1e} V"
         )
     print(
         "  ratio = baseline time / library time (higher is better for the library); baseline "
