@@ -250,6 +250,12 @@ def test_declare_can_let_a_wrong_class_go_on() -> None:
     assert info["time"] == pytest.approx(3.0)
     *_, reward, terminated, _, info = env.step(declare("output.accel_x"))
     assert terminated and info["outcome"] == "correct" and reward == 2.0
+    # A wrong class declared at the last step pays its penalty beside the missed fault's.
+    env.reset(options={"scenario": FAULTY})
+    run_to(env, 5.5)
+    *_, reward, terminated, _, info = env.step(declare("input.voltage_left"))
+    assert terminated and info["outcome"] == "missed" and info["time"] == pytest.approx(6.0)
+    assert reward == pytest.approx(-0.5 - 0.5 * 0.5 - 1.0)  # wrong class, delay, missed
 
 
 def test_diagnose_pays_every_step_for_its_outcome() -> None:

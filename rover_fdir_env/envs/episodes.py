@@ -393,8 +393,10 @@ class EpisodeBatch:
         codes[declare & (outcomes == FALSE_ALARM)] = DECLARED_FALSE
         codes[horizon & faulty_at_horizon] = MISSED
         codes[horizon & ~faulty_at_horizon] = NO_ALARM
+        # The declaration pays by what it declared, also where the horizon gives the step's
+        # outcome (a wrong class that does not end the episode, declared at the last step).
         rewards = np.select(
-            [codes == DECLARED_CORRECT, codes == DECLARED_WRONG, codes == DECLARED_FALSE],
+            [declare & (outcomes == o) for o in (CORRECT, WRONG_CLASS, FALSE_ALARM)],
             [reward.correct_bonus, -reward.wrong_class_penalty, -reward.false_alarm_penalty],
             0.0,
         )
