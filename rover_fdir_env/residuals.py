@@ -83,6 +83,7 @@ from .model import (
     rigid_body_derivative_row,
 )
 from .parameters import RoverParameters
+from .plumbing import is_finite_number
 from .redundancy import redundant_estimates_row
 from .sensor_noise_level import noise_levels_row
 from .timing import KERNEL_STEP, steps_in
@@ -237,8 +238,8 @@ class SuiteConfig:
             )
         for name in ("filter_bandwidth", "redundancy_bandwidth", "fit_delay", "fit_block", "dt"):
             value = getattr(self, name)
-            if not math.isfinite(value) or value <= 0.0:
-                raise ValueError(f"SuiteConfig.{name} must be positive, got {value!r}")
+            if not is_finite_number(value) or value <= 0.0:
+                raise ValueError(f"SuiteConfig.{name} must be a positive number, got {value!r}")
         for name in ("identification_time", "fit_block"):  # the suite counts them in steps
             steps_in(getattr(self, name), self.dt, f"SuiteConfig.{name}")
         if self.compare_filtered and self.derivatives != "filter":

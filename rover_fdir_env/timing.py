@@ -11,6 +11,7 @@ KERNEL_STEP = 0.01
 def steps_in(period: float, dt: float = KERNEL_STEP, what: str = "a period") -> int:
     """Whole kernel steps in ``period`` [s]; a period that is not a whole multiple is refused,
     the error naming ``what`` the period is (``"Scenario.duration"``)."""
+    period = float(period)  # a float32 0.1 would pass the test below in float32 arithmetic
     if not math.isfinite(period) or period <= 0.0:
         raise ValueError(f"{what} must be a positive number of seconds, got {period!r}")
     steps = round(period / dt)

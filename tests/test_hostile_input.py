@@ -225,6 +225,11 @@ def test_a_number_where_a_list_belongs_names_the_field(field):
             lambda: SuiteConfig(identify_motors=True, identification_time=0.0),
             "SuiteConfig.identification_time must be a positive number of seconds",
         ),
+        (lambda: SuiteConfig(fit_block="0.5"), "SuiteConfig.fit_block must be a positive number"),
+        (  # in float32 arithmetic it would pass as 0.1 and then miss the episode's grid
+            lambda: gym.make("RoverFDIR-v0", decision_period=np.float32(0.1)),
+            "decision_period is 0.10000000149011612 s, not a whole multiple of the 0.01 s step",
+        ),
     ],
 )
 def test_an_argument_of_the_wrong_kind_is_named(call, message):
