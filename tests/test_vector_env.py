@@ -231,6 +231,55 @@ def test_ten_thousand_random_steps_stay_finite() -> None:
     assert unconverged > 0  # some steps asked the IMU InvSim for the impossible
 
 
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_max_episode_steps_truncates_as_time_limit_does(mode: AutoresetMode) -> None:
+    """``make_vec(..., max_episode_steps=)`` hands the limit to the native env, which must end
+    episodes as ``TimeLimit`` around each single env does (declarations end some earlier)."""
+    n, limit = 3, 7
+    kwargs = {**SHORT, "task": "declare"}
+    native = make_vec(n, autoreset_mode=mode, max_episode_steps=limit, **kwargs)
+    singles = SyncVectorEnv(
+        [
+            lambda: gym.wrappers.TimeLimit(gym.make("RoverFDIR-v0", **kwargs).unwrapped, limit)
+            for _ in range(n)
+        ],
+        autoreset_mode=mode,
+    )
+    assert data_equivalence(native.reset(seed=3), singles.reset(seed=3), exact=True)
+    rng = np.random.default_rng(2)
+    truncations = 0
+    for _ in range(40):
+        actions = mostly_watching(rng, n)
+        a, b = native.step(actions), singles.step(actions)
+        assert data_equivalence(a, b, exact=True)
+        truncations += int(a[3].sum())
+    assert truncations >= n * 3  # every episode that no declaration ends stops at 7 steps
+    with pytest.raises(ValueError, match="max_episode_steps must be an integer >= 1"):
+        make_vec(2, max_episode_steps=0)
+
+
+def test_the_last_frame_of_an_episode_renders_until_its_restart() -> None:
+    """Under NEXT_STEP the step that ends an episode returns its last observation; render()
+    must show that episode too, as SyncVectorEnv's does, not the next one's empty start."""
+    kwargs = {
+        "duration": 1.5,
+        "onset": (1.0, 1.2),
+        "decision_period": 0.5,
+        "render_mode": "rgb_array",
+    }
+    native = make_vec(1, **kwargs)
+    singles = SyncVectorEnv([lambda: gym.make("RoverFDIR-v0", **kwargs).unwrapped])
+    native.reset(seed=0)
+    singles.reset(seed=0)
+    watch = np.zeros(1, dtype=np.int64)
+    ends = []
+    for _ in range(4):  # 3 steps to the horizon, then the restart
+        ends.append(bool(native.step(watch)[3][0]))
+        singles.step(watch)
+        assert np.array_equal(native.render()[0], singles.render()[0])
+    assert ends == [False, False, True, False]
+
+
 def test_vector_env_pickles_and_renders() -> None:
     envs = RoverFDIRVectorEnv(2, render_mode="rgb_array", **SHORT)
     envs.reset(seed=1)

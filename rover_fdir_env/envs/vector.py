@@ -21,6 +21,11 @@ lays them out):
 
 Reset options: ``scenario`` (one Scenario for every sub-env), ``scenarios`` (one per sub-env,
 ``None`` entries sampled), ``reset_mask`` (bool ``(N,)``: reset only those sub-envs).
+
+``max_episode_steps`` truncates each episode after that many decision steps, as the
+``TimeLimit`` wrapper that ``gymnasium.make(..., max_episode_steps=)`` puts around a single env
+(``gymnasium.make_vec`` hands it to a vector entry point as a keyword, also from a registered
+spec's ``max_episode_steps``).
 """
 
 from __future__ import annotations
@@ -38,8 +43,10 @@ from gymnasium.vector.utils import batch_space
 from ..fault_classes import FAULT_CLASSES
 from ..noise_adaptation import NominalNoise
 from ..observations import OBSERVATIONS
+from ..plumbing import check_count
 from ..residuals import SuiteConfig
 from ..scenarios import SamplerConfig, Scenario
+from .episodes import StepResult
 from .rover_fdir import RENDER_MODES, EpisodeBatchView
 from .tasks import TASKS, DeclareReward, DiagnoseReward
 
@@ -66,8 +73,12 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         observation: str = OBSERVATIONS[0],
         nominal_noise: NominalNoise | None = None,
+        max_episode_steps: int | None = None,
         **fields: Any,
     ) -> None:
+        if max_episode_steps is not None:
+            check_count("max_episode_steps", max_episode_steps)
+        self.max_episode_steps = max_episode_steps
         modes = (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP)
         if autoreset_mode not in modes and autoreset_mode not in [m.value for m in modes]:
             raise ValueError(
@@ -90,6 +101,8 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
         )
         self.metadata["autoreset_mode"] = self.autoreset_mode
         self._pending_reset = np.zeros(self._batch.n_envs, dtype=bool)  # NEXT_STEP
+        self._final_frames: dict[int, np.ndarray] = {}  # the ended episodes' last frames
+        self._elapsed_steps = np.zeros(self._batch.n_envs, dtype=np.int64)  # since each start
         self.num_envs = self._batch.n_envs
         self.single_observation_space = self._observation_space()
         self.single_action_space = spaces.Discrete(1 + len(FAULT_CLASSES))
@@ -99,7 +112,8 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
 
     @property
     def scenarios(self) -> list[Scenario]:
-        """The scenario each sub-env runs."""
+        """The scenario each sub-env runs: under ``NEXT_STEP``, where an episode has just
+        ended, the next one's (drawn when it ended, as ``SyncVectorEnv`` draws it then)."""
         return self._batch.scenarios
 
     def reset(
@@ -133,7 +147,7 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
             forced[env] if forced[env] is not None else self._batch.sample(self._rngs[env])
             for env in envs
         ]
-        self._batch.start(envs, scenarios)
+        self._start(envs, scenarios)
         self._pending_reset[envs] = False
         return self._batch.observations(), _masked(self._batch.infos(np.arange(n)), mask)
 
@@ -157,8 +171,21 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
             return self._step_same_step(actions)
         return self._step_next_step(actions)
 
-    def _step_same_step(self, actions: np.ndarray):
+    def _start(self, envs: np.ndarray, scenarios: Sequence[Scenario]) -> None:
+        self._batch.start(envs, scenarios)
+        self._elapsed_steps[envs] = 0
+
+    def _batch_step(self, actions: np.ndarray) -> StepResult:
+        """The batch's step, with the episodes at ``max_episode_steps`` truncated (counted and
+        flagged as ``TimeLimit`` does: every step, also one that terminates)."""
         result = self._batch.step(actions)
+        self._elapsed_steps += 1
+        if self.max_episode_steps is not None:
+            result.truncated = result.truncated | (self._elapsed_steps >= self.max_episode_steps)
+        return result
+
+    def _step_same_step(self, actions: np.ndarray):
+        result = self._batch_step(actions)
         everyone = np.arange(self.num_envs)
         done = result.terminated | result.truncated
         infos: dict[str, Any] = {}
@@ -167,7 +194,7 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
                 everyone, result.outcomes, result.non_finite, result.clipped
             )
             ended = np.flatnonzero(done)
-            self._batch.start(ended, [self._batch.sample(self._rngs[env]) for env in ended])
+            self._start(ended, [self._batch.sample(self._rngs[env]) for env in ended])
             final_obs = np.full(self.num_envs, None, dtype=object)
             for env in ended:
                 final_obs[env] = result.observations[env]
@@ -197,10 +224,10 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
         episode was drawn when the old one ended (the draw order of ``SyncVectorEnv``'s resets),
         so the batch step moves them off its start and they are started again, bit-exact."""
         pending = self._pending_reset
-        result = self._batch.step(np.where(pending, 0, actions))
+        result = self._batch_step(np.where(pending, 0, actions))
         if pending.any():
             rows = np.flatnonzero(pending)
-            self._batch.start(rows, [self._batch.scenarios[row] for row in rows])
+            self._start(rows, [self._batch.scenarios[row] for row in rows])
         observations = result.observations.copy()
         observations[pending] = self._batch.observations(pending)
         rewards = np.where(pending, 0.0, result.rewards)
@@ -215,7 +242,9 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
         done = terminated | truncated
         if done.any():
             ended = np.flatnonzero(done)
-            self._batch.start(ended, [self._batch.sample(self._rngs[env]) for env in ended])
+            if self.render_mode is not None:  # render() until the restart shows the end
+                self._final_frames = {env: self._frame(env) for env in ended}
+            self._start(ended, [self._batch.sample(self._rngs[env]) for env in ended])
         self._pending_reset = done
         return (
             observations,
@@ -229,7 +258,10 @@ class RoverFDIRVectorEnv(EpisodeBatchView, VectorEnv):
         """One ``(H, W, 3)`` uint8 frame per sub-env with ``render_mode="rgb_array"``."""
         if self.render_mode is None:
             return None
-        return tuple(self._frame(env) for env in range(self.num_envs))
+        return tuple(
+            self._final_frames[env] if self._pending_reset[env] else self._frame(env)
+            for env in range(self.num_envs)
+        )
 
 
 def _seed_list(seed: int | Sequence[int | None] | None, n: int) -> list[int | None]:
