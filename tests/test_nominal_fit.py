@@ -198,7 +198,7 @@ def test_a_non_finite_block_is_not_learnt():
 def test_fit_needs_the_derivative_filter():
     with pytest.raises(ValueError, match="fit_nominal needs derivatives='filter'"):
         SuiteConfig(fit_nominal=True)
-    with pytest.raises(ValueError, match="fit_delay must be positive"):
+    with pytest.raises(ValueError, match="fit_delay must be a positive number"):
         dataclasses.replace(FITTED, fit_delay=0.0)
 
 
