@@ -11,6 +11,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import sys
 import types
 
@@ -702,3 +703,41 @@ def test_replay_chunks_rebuild_the_buffer_next_observations_and_all(seed, tmp_pa
     assert (restored.pos, restored.full) == (filled.pos, filled.full)
     for key in REPLAY:
         np.testing.assert_array_equal(getattr(restored, key), getattr(filled, key), err_msg=key)
+
+
+def test_a_damaged_replay_chunk_starts_afresh_and_leaves_the_model_untouched(tmp_path, caplog):
+    """A chunk cut short, one without an array and one of another shape are each refused with
+    a warning that names the chunk, before anything of the model is restored: the run that
+    starts afresh writes the policy of a run that never had a state."""
+    config = RESUMED_CONFIGS["dqn"]
+    with pytest.raises(KeyboardInterrupt):
+        train_policy(SAMPLER, config, tmp_path / "real", progress=False, callbacks=[_Steps(400)])
+    fresh = train_policy(SAMPLER, config, tmp_path / "fresh", progress=False)
+    chunk_name = load_state(tmp_path / "real" / "training-state.pt")["replay"][-1][0]
+
+    def truncated(path):
+        path.write_bytes(path.read_bytes()[:100])
+
+    def without_actions(path):
+        with np.load(path) as chunk:
+            arrays = {key: chunk[key] for key in chunk.files if key != "actions"}
+        np.savez(path, **arrays)
+
+    def reshaped(path):
+        with np.load(path) as chunk:
+            arrays = {key: chunk[key] for key in chunk.files}
+        arrays["observations"] = arrays["observations"][..., :-1]
+        np.savez(path, **arrays)
+
+    damages = {"truncated": truncated, "without": without_actions, "reshaped": reshaped}
+    for name, damage in damages.items():
+        shutil.copytree(tmp_path / "real", tmp_path / name)
+        damage(tmp_path / name / "training-state" / chunk_name)
+        steps = _Steps()
+        trained = train_policy(SAMPLER, config, tmp_path / name, progress=False, callbacks=[steps])
+        assert steps.taken == config.total_timesteps, name  # from the start
+        assert (trained.checkpoint / "policy.pt").read_bytes() == (
+            fresh.checkpoint / "policy.pt"
+        ).read_bytes(), name
+    assert caplog.text.count(f"its replay chunk {chunk_name}") == 3
+    assert "cannot be read" in caplog.text and "observations of another shape" in caplog.text

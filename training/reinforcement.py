@@ -87,7 +87,14 @@ from rover_fdir_env.plumbing import (
 from rover_fdir_env.scenarios import SamplerConfig
 from rover_fdir_env.timing import steps_in
 from training.datasets import EpisodeArrays
-from training.rl_state import fingerprint, read_state, restore_state, write_state
+from training.rl_state import (
+    STATE_FILE,
+    ReplayUnusable,
+    fingerprint,
+    read_state,
+    restore_state,
+    write_state,
+)
 
 log = logging.getLogger(__name__)
 
@@ -581,7 +588,12 @@ def train_policy(
         state["fingerprint"] = _fingerprint(config, sampler, reward, nominal_noise, demonstrations)
         saved = read_state(out, state["fingerprint"])
     if saved is not None:
-        restore_state(out, saved, model, venv)
+        try:
+            restore_state(out, saved, model, venv)
+        except ReplayUnusable as problem:  # checked before the model is touched
+            log.warning(f"{out / STATE_FILE} not resumed, training starts afresh ({problem})")
+            saved = None
+    if saved is not None:
         state.update({key: saved[key] for key in RESUMED if key in saved})
     elif demonstrations is not None:
         _clone(model, venv, demonstrations, names, config, progress, nominal_noise)

@@ -31,8 +31,9 @@ only tensors, plain containers and the globals allowed here, the project's own c
 up among the modules already imported, never imported on the file's word; their constructors
 and checks run on the file's arguments, as they do on a config read from a file) and numpy's
 arrays, dtypes, scalars and random generators and gymnasium's spaces.  A file naming any other
-global is not read, nor one that fails to build or lacks what a state holds, nor a state another
-training wrote (its :func:`fingerprint`: config, sampler, reward, noise reference,
+global is not read, nor one that fails to build or lacks what a state holds, nor one whose replay
+chunks cannot be read whole into the model's buffer (checked before anything is restored), nor a
+state another training wrote (its :func:`fingerprint`: config, sampler, reward, noise reference,
 demonstrations and this layout's version; chunk names carry it too): training then starts
 afresh and overwrites it.  CUDA's random generators are not kept: on a GPU a resumed run is a
 continuation, not a bit-for-bit replay, as GPU kernels do not promise one anyway.
@@ -285,8 +286,20 @@ def _allowed(names: list[str]) -> list[Any]:
     return objects + BUILT_TYPES
 
 
+class ReplayUnusable(ValueError):
+    """A state's replay chunks cannot fill the model's buffer (damaged, foreign or missing
+    arrays); nothing of the model has been changed yet."""
+
+
 def restore_state(out: Path, state: dict, model, venv: VecNormalize) -> None:
-    """Put the run of ``state`` back into a freshly built ``model`` and its ``venv``."""
+    """Put the run of ``state`` back into a freshly built ``model`` and its ``venv``.
+
+    The replay chunks are read and checked first: a :class:`ReplayUnusable` leaves the model
+    as it was built, so training can start afresh."""
+    if state["replay"]:
+        problem = _replay_problem(out, state, model.replay_buffer)
+        if problem:
+            raise ReplayUnusable(problem)
     monitor, base = _wrappers(venv)
     for name in COUNTERS:
         if hasattr(model, name):
@@ -316,6 +329,32 @@ def restore_state(out: Path, state: dict, model, venv: VecNormalize) -> None:
     model.action_space.np_random.bit_generator.state = generators["action_space"]
     if state["replay"]:
         _restore_replay(out, state, model.replay_buffer, model._last_original_obs)
+
+
+def _replay_problem(out: Path, state: dict, buffer) -> str | None:
+    """Why the state's replay chunks cannot fill ``buffer``, or None.  Each chunk is read whole
+    (a truncated or altered file fails here) and each array's shape and dtype checked against
+    the rows it fills."""
+    for name, first, rows in state["replay"]:
+        path = out / REPLAY_FOLDER / name
+        if not (isinstance(first, int) and isinstance(rows, int) and first >= 0):
+            return f"its replay entry for {name} has no row range"
+        if first + rows > buffer.buffer_size:
+            return f"its replay chunk {name} ends beyond the replay buffer"
+        try:
+            with np.load(path, allow_pickle=False) as chunk:
+                arrays = {key: chunk[key] for key in (*REPLAY_ARRAYS, "final_observations")}
+        except Exception as error:  # noqa: BLE001  (a damaged zip fails in many ways)
+            return f"its replay chunk {name} cannot be read ({reason(error)})"
+        for key in REPLAY_ARRAYS:
+            target = getattr(buffer, key)
+            if arrays[key].shape != (rows, *target.shape[1:]) or arrays[key].dtype != target.dtype:
+                return f"its replay chunk {name} holds {key} of another shape or type"
+        ends = int(np.count_nonzero(arrays["dones"]))
+        observation = buffer.next_observations
+        if arrays["final_observations"].shape != (ends, *observation.shape[2:]):
+            return f"its replay chunk {name} holds final_observations of another shape"
+    return None
 
 
 def _restore_replay(out: Path, state: dict, buffer, last_observation: np.ndarray) -> None:
