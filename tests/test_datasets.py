@@ -351,6 +351,25 @@ def test_a_changed_label_table_or_a_lost_checksum_file_is_refused_then_restored(
     assert files(folder) == files(reference)
 
 
+@pytest.mark.parametrize("edit", ["n_episodes", "config"])
+def test_a_manifest_edited_under_its_fingerprint_is_rewritten_not_signed(
+    reference, tmp_path, caplog, edit
+):
+    """Generating into a dataset whose manifest was edited by hand (its fingerprint kept) must
+    not stamp a checksum on the edit: it writes the dataset's own manifest again."""
+    folder = copy_of(reference, tmp_path)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    if edit == "config":
+        manifest["config"] = None
+    else:
+        manifest["config"]["n_episodes"] = 2
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    generate_dataset(folder, CONFIG, workers=1, progress=False)
+    assert "manifest.json differs from this dataset's; rewritten" in caplog.text
+    assert files(folder) == files(reference)
+    assert load_dataset(folder).residuals.shape == load_dataset(reference).residuals.shape
+
+
 @pytest.mark.parametrize(
     "content", [b"this is no parquet file", "truncated"], ids=["junk", "truncated"]
 )

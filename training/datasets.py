@@ -20,7 +20,9 @@ Layout of a dataset folder (format version 3)::
 compressed, read without pickle, every residual keeps its name as a column, and each shard's
 metadata also carries its episodes' labels.  Shards are independent files, each written
 atomically; a shard counts only when its digest in ``SHA256SUMS`` matches, so a killed run
-resumes by generating only the shards that are missing.  Folders of another format version (1:
+resumes by generating only the shards that are missing; the manifest, label table, card and
+checksums are written anew from the config (a manifest edited by hand under its fingerprint is
+replaced, never signed).  Folders of another format version (1:
 shards beside the manifest, one ``.sha256`` file each) are refused with a message naming the
 version: generate them again.
 
@@ -589,6 +591,7 @@ def _generate_into(
     folder: Path, config: DatasetConfig, manifest: dict, backend: ShardBackend, progress: bool
 ) -> None:
     manifest_path = folder / MANIFEST
+    manifest_text = json.dumps(manifest, indent=1, sort_keys=True) + "\n"
     if manifest_path.exists():
         existing = read_manifest(folder)
         if existing["fingerprint"] != manifest["fingerprint"]:
@@ -601,8 +604,14 @@ def _generate_into(
                 f"{existing['fingerprint']}, this one {manifest['fingerprint']}); choose an empty "
                 "folder"
             )
+        existing.pop("diverged_episodes", None)  # written at the end, as below
+        if json.dumps(existing, sort_keys=True) != json.dumps(manifest, sort_keys=True):
+            # Edited or damaged with its fingerprint kept: the checksums below must sign the
+            # manifest this dataset has, never one this run did not write.
+            log.warning("%s: its %s differs from this dataset's; rewritten", folder, MANIFEST)
+            write_text(manifest_path, manifest_text)
     else:
-        write_text(manifest_path, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+        write_text(manifest_path, manifest_text)
     for leftover in [*folder.glob(".*.tmp"), *(folder / DATA).glob(".*.tmp")]:
         leftover.unlink()
     checksums = read_checksums(folder)
