@@ -9,6 +9,7 @@ import dataclasses
 import hashlib
 import json
 import shutil
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -127,6 +128,14 @@ def test_simulate_out_must_name_a_file(capsys, tmp_path):
     one_line_refusal(
         capsys, ["simulate", "--duration", "1", "--out", tmp_path], "--out must name a file"
     )
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc")
+@pytest.mark.parametrize("command", [["simulate", "--duration", "1"], ["paper"]])
+def test_an_out_nobody_can_write_in_is_refused_before_the_work(capsys, command):
+    """/proc takes no new file, even from root (whom permission bits would not stop)."""
+    target = "/proc/rover-fdir.npz" if command[0] == "simulate" else "/proc/rover-fdir"
+    one_line_refusal(capsys, [*command, "--out", target], "cannot write in /proc")  # no output
 
 
 # --- files checked before they are trusted --------------------------------------------------------

@@ -22,6 +22,7 @@ import logging
 import math
 import os
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -53,13 +54,24 @@ def _folder(path: Path, command: str) -> Path:
 
 
 def _check_parents(path: Path, command: str) -> None:
-    """Refuse ``--out`` at once when the nearest existing folder above it is a file."""
-    for parent in path.parents:
-        if parent.exists():
-            if not parent.is_dir():
+    """Refuse ``--out`` at once when the nearest existing folder above it (or the folder it
+    names) is a file or one this process cannot create files in: the files are written through
+    a temporary file beside each, so the error would otherwise come after the work and name
+    that temporary file."""
+    for folder in (path, *path.parents):
+        if folder.exists():
+            if not folder.is_dir():
                 raise UsageError(
-                    f"rover-fdir {command}: error: --out {path}: {parent} is a file, not a folder"
+                    f"rover-fdir {command}: error: --out {path}: {folder} is a file, not a folder"
                 )
+            try:  # os.access says yes for root on read-only pseudo-filesystems (/sys, /proc)
+                with tempfile.NamedTemporaryFile(dir=folder, prefix=".rover-fdir-probe-"):
+                    pass
+            except OSError as error:
+                raise UsageError(
+                    f"rover-fdir {command}: error: --out {path}: cannot write in {folder} "
+                    f"({error.strerror or reason(error)})"
+                ) from None
             return
 
 
