@@ -17,10 +17,12 @@ import contextlib
 import dataclasses
 import importlib
 import json
+import logging
 import math
 import numbers
 import os
 import tempfile
+import time
 import tomllib
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -134,6 +136,27 @@ def read_json(path: str | os.PathLike[str], what: str = "JSON") -> Any:
         raise ValueError(f"{path} is not {what} (unreadable JSON)") from None
     except RecursionError:
         raise ValueError(f"{path} is nested too deeply to read") from None
+
+
+PROGRESS_LINE_INTERVAL_S = 10.0
+"""Least time [s] between two of :class:`ProgressLines`' lines."""
+
+
+class ProgressLines:
+    """Log lines in place of a progress bar where none shows (no terminal: a job's log, a
+    pipe): at most one every :data:`PROGRESS_LINE_INTERVAL_S`, so a short run prints only its
+    result, and none when ``enabled`` is False (a bar shows)."""
+
+    def __init__(self, logger: logging.Logger, enabled: bool) -> None:
+        self.logger, self.enabled = logger, enabled
+        self._last = time.monotonic()
+
+    def line(self, message: str, *args: Any) -> None:
+        """``logger.info(message, *args)``, unless the last line is too recent."""
+        now = time.monotonic()
+        if self.enabled and now - self._last >= PROGRESS_LINE_INTERVAL_S:
+            self.logger.info(message, *args)
+            self._last = now
 
 
 def reason(error: BaseException) -> str:

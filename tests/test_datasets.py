@@ -24,12 +24,12 @@ import torch
 
 import rover_fdir_env
 from classifiers.signatures import structural_signature
+from rover_fdir_env import plumbing
 from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, NO_FAULT, fault_class
 from rover_fdir_env.parameters import RoverParameters
 from rover_fdir_env.residuals import ResidualSuite
 from rover_fdir_env.scenarios import SamplerConfig, ScenarioSampler
 from rover_fdir_env.simulation import simulate_batch
-from training import datasets
 from training.datasets import (
     DatasetConfig,
     RegeneratedEpisodes,
@@ -326,7 +326,7 @@ def test_corrupted_shard_is_refused_then_regenerated(reference, tmp_path, caplog
     (folder / SHARDS[2]).unlink()
     with pytest.raises(ValueError, match=r"shard-00001\.parquet"):
         load_dataset(folder)
-    monkeypatch.setattr(datasets, "PROGRESS_LINE_INTERVAL_S", 0.0)  # a line at every tenth
+    monkeypatch.setattr(plumbing, "PROGRESS_LINE_INTERVAL_S", 0.0)  # a line at every tenth
     with caplog.at_level(logging.INFO, logger="training.datasets"):
         generate_dataset(folder, CONFIG, workers=1, progress=False)  # remakes exactly those two
     assert files(folder) == files(reference)

@@ -211,3 +211,34 @@ def test_an_rl_trial_whose_worker_is_killed_resumes_from_its_checkpoint(ray_inst
     policy = Path("policy", "policy.pt")
     assert (trial / policy).read_bytes() == (tmp_path / "plain" / policy).read_bytes()
     assert same_json(record["metrics"], metrics)
+
+
+def test_a_sweep_without_a_bar_logs_its_finished_trials(tmp_path, caplog, monkeypatch):
+    """Where no bar shows (no terminal), each finished or failed trial is a log line with the
+    best score so far (here every one: the lines' interval set to 0)."""
+    from types import SimpleNamespace
+
+    from rover_fdir_env import plumbing
+    from training.tuning import TrialProgress
+
+    monkeypatch.setattr(plumbing, "PROGRESS_LINE_INTERVAL_S", 0.0)
+    config = SweepConfig.from_mapping(SUPERVISED_SWEEP)
+    progress = TrialProgress(config, tmp_path, show=False)
+    progress.setup()
+    scores = {"classification_accuracy": 0.5, **{name: 0.0 for name in REPORTED[1:]}}
+    with caplog.at_level("INFO", logger="training.tuning"):
+        for index, accuracy in enumerate((0.5, 0.75)):
+            trial = SimpleNamespace(
+                trial_id=f"x_{index:05d}",
+                config={"learning_rate": 1e-3},
+                last_result={**scores, "classification_accuracy": accuracy},
+            )
+            progress.on_trial_complete(index, [], trial)
+        progress.on_trial_error(2, [], trial)
+    progress.on_experiment_end([])
+    metric = config.metric
+    assert [r.getMessage() for r in caplog.records] == [
+        f"sweep: 1 of 3 trials, best {metric} 0.500",
+        f"sweep: 2 of 3 trials, best {metric} 0.750",
+        f"sweep: 3 of 3 trials, best {metric} 0.750",
+    ]

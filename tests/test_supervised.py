@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import logging
 import math
 
 import numpy as np
@@ -15,6 +16,7 @@ from torch import nn
 import training.supervised
 from classifiers.networks import MODEL_KINDS, ResidualScaler, build_model
 from classifiers.noise_level import noise_ratio
+from rover_fdir_env import plumbing
 from rover_fdir_env.scenarios import SamplerConfig
 from training.datasets import DatasetConfig, EpisodeArrays, simulate_arrays
 from training.supervised import (
@@ -320,6 +322,52 @@ def test_the_state_of_another_training_is_not_resumed(tmp_path):
     fresh = train_classifier(TRAIN, VALIDATION, other, progress=False, state_path=state)
     assert fresh.history == train_classifier(TRAIN, VALIDATION, other, progress=False).history
     assert torch.load(state, weights_only=True)["history"] == fresh.history  # overwritten
+
+
+def test_a_training_without_a_bar_logs_its_epochs(caplog, monkeypatch):
+    """Where no bar shows (no terminal), an epoch is a log line (here every one: the lines'
+    interval set to 0)."""
+    monkeypatch.setattr(plumbing, "PROGRESS_LINE_INTERVAL_S", 0.0)
+    config = dataclasses.replace(CONFIG, epochs=2, patience=10)
+    with caplog.at_level(logging.INFO, logger="training.supervised"):
+        trained = train_classifier(TRAIN, VALIDATION, config, progress=False)
+    assert [r.getMessage() for r in caplog.records] == [
+        f"train {config.model}: epoch {r['epoch'] + 1} of 2, validation loss "
+        f"{r['validation_loss']:.4f}, step accuracy {r['validation_step_accuracy']:.3f}"
+        for r in trained.history
+    ]
+
+
+def test_a_damaged_state_starts_afresh_with_a_warning(tmp_path, caplog):
+    """Cut short, foreign bytes, or this training's fingerprint without the rest: each is
+    refused with a warning naming the file, and the run is the one a fresh start gives; a
+    state it can use says so."""
+    config = dataclasses.replace(CONFIG, epochs=2)
+    fresh = train_classifier(TRAIN, VALIDATION, config, progress=False)
+    state = tmp_path / "training-state.pt"
+    train_classifier(TRAIN, VALIDATION, config, progress=False, state_path=state)
+    saved = torch.load(state, weights_only=True)
+    assert set(saved) == set(training.supervised.STATE_KEYS)
+    damaged = {
+        "short": state.read_bytes()[:200],
+        "foreign": b"no zip, no pickle",
+        "partial": {"fingerprint": saved["fingerprint"], "epoch": 1},
+    }
+    for name, content in damaged.items():
+        path = tmp_path / f"{name}.pt"
+        if isinstance(content, bytes):
+            path.write_bytes(content)
+        else:
+            torch.save(content, path)
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="training.supervised"):
+            run = train_classifier(TRAIN, VALIDATION, config, progress=False, state_path=path)
+        assert run.history == fresh.history, name
+        assert f"{path} not resumed, training starts afresh" in caplog.text, name
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="training.supervised"):
+        train_classifier(TRAIN, VALIDATION, config, progress=False, state_path=state)
+    assert f"{state}: resumed after epoch 2" in caplog.text
 
 
 # --- checkpoints -----------------------------------------------------------------------------

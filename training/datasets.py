@@ -48,7 +48,6 @@ import json
 import logging
 import multiprocessing
 import os
-import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,6 +65,7 @@ from rover_fdir_env.fault_classes import CLASSES_WITH_NO_FAULT, NO_FAULT, fault_
 from rover_fdir_env.faults import Fault
 from rover_fdir_env.jit import get_num_threads, num_threads
 from rover_fdir_env.plumbing import (
+    ProgressLines,
     check_count,
     check_seed,
     json_ready,
@@ -93,9 +93,6 @@ MAX_EPISODES = 10_000_000
 """Most episodes a dataset may hold (30 s episodes at 0.1 s: about 1 TB)."""
 MAX_SHARD_BYTES = 4e9
 """Memory one shard may take to simulate: its episodes are one kernel batch."""
-PROGRESS_LINE_INTERVAL_S = 10.0
-"""Where no progress bar shows, a generation logs a line at each tenth of its shards, at most
-one in this many seconds (so a short one says nothing but its result)."""
 
 
 @dataclass(frozen=True)
@@ -635,7 +632,7 @@ def _generate_into(
                 n_shards,
                 len(missing),
             )
-        last_line = time.monotonic()
+        lines = ProgressLines(log, enabled=not progress)
         with tqdm(
             total=n_shards,
             initial=done,
@@ -647,14 +644,8 @@ def _generate_into(
                 store_shard(folder, config, shard, data, checksums)
                 bar.update()
                 done += 1
-                now = time.monotonic()
-                if (
-                    not progress
-                    and _tenth(done, n_shards) > _tenth(done - 1, n_shards)
-                    and now - last_line >= PROGRESS_LINE_INTERVAL_S
-                ):  # where no bar shows
-                    log.info("%s: %d of %d shards", folder, done, n_shards)
-                    last_line = now
+                if _tenth(done, n_shards) > _tenth(done - 1, n_shards):
+                    lines.line("%s: %d of %d shards", folder, done, n_shards)
         metadata = [_shard_metadata(shard_path(folder, s)) for s in range(n_shards)]
         diverged_set = {k for m in metadata for k in m.get("diverged", [])}
         episodes = [

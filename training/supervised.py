@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
 import os
 import pickle
@@ -37,9 +38,10 @@ from tqdm import tqdm
 
 from classifiers.networks import MODEL_KINDS, build_model
 from rover_fdir_env.noise_adaptation import REFERENCE_S
-from rover_fdir_env.plumbing import atomic_path, reason
+from rover_fdir_env.plumbing import ProgressLines, atomic_path, reason
 from training.datasets import EpisodeArrays, ResidualWindows, simulate_arrays
 
+log = logging.getLogger(__name__)
 NOISE_BUFFERS = frozenset({"scaler.nominal_noise", "scaler.reference"})
 """The scaler's noise-adaptation state; a checkpoint written before it had none and loads with
 ``noise_adaptive=False`` (a ratio of 1)."""
@@ -239,15 +241,41 @@ def training_fingerprint(
     return digest.hexdigest()
 
 
+STATE_KEYS = (
+    "fingerprint",
+    "epoch",
+    "model",
+    "optimiser",
+    "scheduler",
+    "best_loss",
+    "best_state",
+    "stale",
+    "history",
+    "numpy_generator",
+    "torch_generator",
+)
+"""What a training state holds (:func:`train_classifier` writes it after each epoch)."""
+
+
 def _read_state(path: str | os.PathLike[str] | None, fingerprint: str) -> dict | None:
-    """The training state at ``path`` if it is this training's (``fingerprint``), else None."""
+    """The training state at ``path`` if it is this training's (``fingerprint``), else None:
+    training starts afresh, and overwrites it after the first epoch."""
     if path is None or not os.path.exists(path):
         return None
     try:
         state = torch.load(path, weights_only=True)
-    except (RuntimeError, pickle.UnpicklingError, EOFError):
-        return None  # unreadable: start afresh (it is overwritten after the first epoch)
-    return state if isinstance(state, dict) and state.get("fingerprint") == fingerprint else None
+    except Exception as error:  # noqa: BLE001  (a damaged zip or pickle fails in many ways)
+        log.warning(f"{path} not resumed, training starts afresh ({reason(error)})")
+        return None
+    if not isinstance(state, dict) or state.get("fingerprint") != fingerprint:
+        log.info(f"{path} belongs to another training: training starts afresh")
+        return None
+    missing = [key for key in STATE_KEYS if key not in state]
+    if missing:
+        log.warning(f"{path} not resumed, training starts afresh (it lacks {', '.join(missing)})")
+        return None
+    log.info(f"{path}: resumed after epoch {state['epoch'] + 1}")
+    return state
 
 
 def train_classifier(
@@ -332,6 +360,7 @@ def train_classifier(
         total=config.epochs,
         disable=not progress,
     )
+    lines = ProgressLines(log, enabled=not progress)
     try:
         for epoch in epochs:
             episodes = _epoch_set(train, epoch, progress) if config.fresh_episodes else train
@@ -377,6 +406,14 @@ def train_classifier(
                     if key != "epoch":
                         writer.add_scalar(key, value, epoch)
             epochs.set_postfix(val_loss=f"{val_loss:.3f}", val_acc=f"{val_accuracy:.3f}")
+            lines.line(
+                "train %s: epoch %d of %d, validation loss %.4f, step accuracy %.3f",
+                config.model,
+                epoch + 1,
+                config.epochs,
+                val_loss,
+                val_accuracy,
+            )
             if val_loss < best_loss - 1e-6:
                 best_loss, stale = val_loss, 0
                 best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}

@@ -9,6 +9,7 @@ seed, so the same sweep file draws the same trials; each trial is named by its i
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from pathlib import Path
 from typing import Any
@@ -18,9 +19,12 @@ from ray import tune
 from tqdm import tqdm
 
 from rover_fdir_env import set_num_threads
+from rover_fdir_env.plumbing import ProgressLines
 from training.datasets import EpisodeArrays
 from training.distributed import environment
 from training.trials import REPORTED, SweepConfig, finished_trials, record_trial, run_trial
+
+log = logging.getLogger(__name__)
 
 
 def param_space(config: SweepConfig) -> dict[str, Any]:
@@ -76,13 +80,16 @@ def trial_name(trial: Any) -> str:
 
 
 class TrialProgress(tune.Callback):
-    """A tqdm bar over finished trials with the best score so far (Tune's tables are off)."""
+    """A tqdm bar over finished trials with the best score so far (Tune's tables are off), or
+    log lines where no bar shows."""
 
     def __init__(self, config: SweepConfig, out: Path, show: bool) -> None:
         self.out, self.total, self.show = out, config.n_trials, show
         self.metric, self.sign = config.metric, 1.0 if config.mode == "max" else -1.0
         self.best = -math.inf
         self.bar: tqdm | None = None
+        self.finished = 0
+        self.lines = ProgressLines(log, enabled=not show)
 
     def setup(self, **info: Any) -> None:
         # Made here, not in __init__: Tune pickles its callbacks, and a bar holds the terminal.
@@ -99,10 +106,18 @@ class TrialProgress(tune.Callback):
             self.best = self.sign * value
         if math.isfinite(self.best):
             self.bar.set_postfix({f"best {self.metric}": f"{self.sign * self.best:.3f}"})
-        self.bar.update()
+        self._finished()
 
     def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self._finished()
+
+    def _finished(self) -> None:
         self.bar.update()
+        self.finished += 1
+        best = f"{self.sign * self.best:.3f}" if math.isfinite(self.best) else "none yet"
+        self.lines.line(
+            "sweep: %d of %d trials, best %s %s", self.finished, self.total, self.metric, best
+        )
 
     def on_experiment_end(self, trials: list, **info: Any) -> None:
         self.bar.close()
