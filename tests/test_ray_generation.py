@@ -159,7 +159,11 @@ def test_cli_sweep_on_an_existing_cluster(head_node, tmp_path):
         timeout=300,
     )
     assert result.returncode == 0, result.stderr
-    said = [line for line in result.stdout.splitlines() if not line.endswith(" shards")]
+    said = [  # less the progress lines (no terminal here)
+        line
+        for line in result.stdout.splitlines()
+        if not (line.endswith(" shards") or line.startswith("sweep: "))
+    ]
     assert said[0].startswith("best of 2 trials (0 failed): classification_accuracy ")
     trials = json.loads((out / "trials.json").read_text())
     assert [t["error"] for t in trials] == [None, None]

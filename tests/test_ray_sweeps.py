@@ -109,7 +109,9 @@ def test_cli_sweep_prints_the_best_trial(supervised_sweep, tmp_path, capsys):
     sweep_file = tmp_path / "sweep.toml"
     sweep_file.write_text(TOML_OF_SUPERVISED_SWEEP)
     assert cli.main(["sweep", "--config", str(sweep_file), "--out", str(out)]) == 0
-    printed = capsys.readouterr().out.splitlines()
+    printed = [  # less the progress lines (no terminal here)
+        line for line in capsys.readouterr().out.splitlines() if not line.startswith("sweep: ")
+    ]
     best = supervised_sweep[1]
     assert printed[0] == (
         f"best of 3 trials (0 failed): classification_accuracy {best['value']:.3f} "
