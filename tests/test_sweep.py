@@ -147,3 +147,5 @@ def test_the_example_sweep_files_are_valid_and_the_readme_shows_one():
 def test_a_missing_best_json_is_named(tmp_path):
     with pytest.raises(ValueError, match=r"best.json: no such file \(a sweep's best.json\)"):
         read_best(tmp_path / "best.json", "supervised")
+    with pytest.raises(ValueError, match=r": Is a directory \(a sweep's best.json\)"):
+        read_best(tmp_path, "supervised")

@@ -178,6 +178,8 @@ def read_best(path: str | os.PathLike[str], method: str) -> BestConfig:
         best = read_json(path, "a sweep's best.json")
     except FileNotFoundError:
         raise ValueError(f"{path}: no such file (a sweep's best.json)") from None
+    except OSError as error:  # a folder, unreadable
+        raise ValueError(f"{path}: {error.strerror or error} (a sweep's best.json)") from None
     name = best.get("method") if isinstance(best, dict) else None
     if not isinstance(name, str) or name not in METHODS or not isinstance(best.get("config"), dict):
         raise ValueError(f"{path} is not a sweep's best.json (it names no method and config)")
