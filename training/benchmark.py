@@ -235,12 +235,19 @@ def read_scenarios_file(path: str | os.PathLike[str]) -> dict[str, Any]:
     if "train" in document:
         if not isinstance(document["train"], dict):
             raise ValueError(f"{path}: train must be a [train] table of SamplerConfig fields")
-        train = SamplerConfig.from_mapping({**sampler_mapping(TRAIN_SAMPLER), **document["train"]})
+        try:
+            train = SamplerConfig.from_mapping(
+                {**sampler_mapping(TRAIN_SAMPLER), **document["train"]}
+            )
+        except ValueError as error:
+            raise ValueError(f"{path}: [train]: {error}") from None
         changes["train_sampler"] = train
     if "test" in document:
         tests = document["test"]
         if not isinstance(tests, dict) or not all(isinstance(t, dict) for t in tests.values()):
             raise ValueError(f"{path}: test conditions must be [test.NAME] tables of overrides")
+        if not tests:
+            raise ValueError(f"{path}: [test] holds no [test.NAME] table; name at least one")
         for name, table in tests.items():
             try:
                 with_overrides(train, table)
