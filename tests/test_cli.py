@@ -326,6 +326,10 @@ def test_bad_generate_input_writes_nothing(capsys, tmp_path, extra, sampler_text
         (["generate", "--workers", "0"], "argument --workers: must be an integer >= 1"),
         (["train-rl", "--timesteps", "0"], "--timesteps (RLConfig.total_timesteps) must be"),
         (["train-rl", "--num-envs", "0"], "--num-envs (RLConfig.num_envs) must be"),
+        (  # before its announcement, not when the env batch is built
+            ["train-rl", "--num-envs", "100001"],
+            "--num-envs (RLConfig.num_envs) must be at most 100,000",
+        ),
         (["simulate", "--duration", "0.005"], "--duration (Scenario.duration) is 0.005 s"),
     ],
 )

@@ -64,6 +64,7 @@ from classifiers.policies import (
     policy_kind,
     policy_observations,
 )
+from rover_fdir_env.envs.episodes import MAX_ENVS
 from rover_fdir_env.envs.sb3 import RoverFDIRSB3VecEnv
 from rover_fdir_env.envs.tasks import (
     RECOMMENDED_GAMMA,
@@ -168,6 +169,11 @@ class RLConfig:
             value = getattr(self, name)
             if not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"RLConfig.{name} must be an integer >= 1, got {value!r}")
+        if self.num_envs > MAX_ENVS:  # the env batch's bound, checked before anything runs
+            raise ValueError(
+                f"RLConfig.num_envs must be at most {MAX_ENVS:,} (one env batch), "
+                f"got {self.num_envs!r}"
+            )
         for name in ("learning_rate", "ent_coef", "wait_logit", "demonstration_learning_rate"):
             value = getattr(self, name)
             if name == "wait_logit" and value is None:
