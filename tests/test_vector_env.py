@@ -33,6 +33,17 @@ def mostly_watching(rng: np.random.Generator, n: int, p_declare: float = 0.03) -
     return np.where(rng.random(n) < p_declare, rng.integers(1, 21, n), 0)
 
 
+def step_alike(native, singles, steps: int, rng: np.random.Generator) -> list[tuple]:
+    """Step both vector envs with the same mostly-watching actions, each step's results equal
+    bit for bit; returns the native env's."""
+    results = []
+    for _ in range(steps):
+        actions = mostly_watching(rng, native.num_envs)
+        results.append(native.step(actions))
+        assert data_equivalence(results[-1], singles.step(actions), exact=True)
+    return results
+
+
 def make_vec(n: int, **kwargs) -> gym.vector.VectorEnv:
     return gym.make_vec(
         "RoverFDIR-v0", num_envs=n, vectorization_mode="vector_entry_point", **kwargs
@@ -81,12 +92,7 @@ def test_equals_n_single_envs_under_the_same_seeds(
     )
     assert data_equivalence(native.reset(seed=42), singles.reset(seed=42), exact=True)
     rng = np.random.default_rng(1)
-    ended = 0
-    for _ in range(150):
-        actions = mostly_watching(rng, n)
-        a, b = native.step(actions), singles.step(actions)
-        assert data_equivalence(a, b, exact=True)
-        ended += int(np.sum(a[2] | a[3]))
+    ended = sum(int(np.sum(r[2] | r[3])) for r in step_alike(native, singles, 150, rng))
     assert ended > 2 * n  # episodes end (declarations, horizons) and autoreset along the way
     mask = np.array([True, False, True, False, False])
     assert data_equivalence(
@@ -94,9 +100,7 @@ def test_equals_n_single_envs_under_the_same_seeds(
         singles.reset(seed=7, options={"reset_mask": mask.copy()}),
         exact=True,
     )
-    for _ in range(20):
-        actions = mostly_watching(rng, n)
-        assert data_equivalence(native.step(actions), singles.step(actions), exact=True)
+    step_alike(native, singles, 20, rng)
 
 
 @pytest.mark.parametrize("task", ["diagnose", "declare"])
@@ -247,12 +251,7 @@ def test_max_episode_steps_truncates_as_time_limit_does(mode: AutoresetMode) -> 
     )
     assert data_equivalence(native.reset(seed=3), singles.reset(seed=3), exact=True)
     rng = np.random.default_rng(2)
-    truncations = 0
-    for _ in range(40):
-        actions = mostly_watching(rng, n)
-        a, b = native.step(actions), singles.step(actions)
-        assert data_equivalence(a, b, exact=True)
-        truncations += int(a[3].sum())
+    truncations = sum(int(r[3].sum()) for r in step_alike(native, singles, 40, rng))
     assert truncations >= n * 3  # every episode that no declaration ends stops at 7 steps
     with pytest.raises(ValueError, match="max_episode_steps must be an integer >= 1"):
         make_vec(2, max_episode_steps=0)
