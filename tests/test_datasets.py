@@ -13,6 +13,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -309,6 +310,43 @@ def test_killed_generation_resumes_to_identical_files(tmp_path):
     clean = generate_dataset(tmp_path / "clean", config, workers=1, progress=False)
     assert files(folder) == files(clean)  # same names (no .tmp left), same bytes
     assert len(files(clean)) == len(METADATA) + 12
+
+
+def _running(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie waiting for its reaper does not)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="the kernel's parent-death signal is Linux's")
+def test_pool_workers_die_quietly_with_a_killed_parent(tmp_path):
+    """``kill -9`` of a ``generate --workers 2`` leaves no worker running on and no
+    BrokenPipeError traceback from one handing its shard to nobody."""
+    folder = tmp_path / "killed"
+    command = [
+        *ROVER_FDIR, "generate", "--out", str(folder), "--episodes", "400", "--shard-size", "4",
+        "--workers", "2",
+    ]  # fmt: skip
+    errors = tmp_path / "stderr.txt"
+    with open(errors, "w") as stderr:
+        process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=stderr)
+        children = Path(f"/proc/{process.pid}/task/{process.pid}/children")
+        deadline = time.monotonic() + 300.0  # room for a cold numba cache
+        while process.poll() is None and time.monotonic() < deadline:
+            if len(list((folder / "data").glob("shard-*.parquet"))) >= 2:
+                break
+            time.sleep(0.01)
+        workers = [int(pid) for pid in children.read_text().split()]
+        process.send_signal(signal.SIGKILL)
+        assert process.wait() == -signal.SIGKILL, "the generation ended before it could be killed"
+        deadline = time.monotonic() + 20.0
+        while any(_running(pid) for pid in workers):
+            assert time.monotonic() < deadline, "a worker outlived its parent"
+            time.sleep(0.05)
+    assert len(workers) >= 2
+    assert "Traceback" not in errors.read_text()
 
 
 # --- refusals --------------------------------------------------------------------------------

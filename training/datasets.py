@@ -41,6 +41,7 @@ the same episodes on the fly.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
 import fcntl
 import hashlib
@@ -48,6 +49,8 @@ import json
 import logging
 import multiprocessing
 import os
+import signal
+import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -420,12 +423,27 @@ class LocalBackend:
             return
         warm_up(config)
         tasks = [(mapping, shard, 1) for shard in shards]
-        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        context = multiprocessing.get_context("spawn")
+        with context.Pool(workers, _die_with_parent, (os.getpid(),)) as pool:
             yield from pool.imap_unordered(_indexed_shard, tasks)
 
 
 def _indexed_shard(task: tuple[dict, int, int]) -> tuple[int, bytes]:
     return task[1], make_shard(*task)
+
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent(parent: int) -> None:
+    """A pool worker's initializer: on Linux the kernel kills the worker when its parent dies.
+    A parent killed with SIGKILL cannot stop its pool, and the workers then went on to the end
+    of their shard and printed a BrokenPipeError traceback each, handing it to nobody."""
+    if sys.platform != "linux":
+        return
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent:  # it died before the call
+        os._exit(1)
 
 
 def _manifest(config: DatasetConfig) -> dict:
