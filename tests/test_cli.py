@@ -330,6 +330,10 @@ def test_bad_generate_input_writes_nothing(capsys, tmp_path, extra, sampler_text
             ["train-rl", "--num-envs", "100001"],
             "--num-envs (RLConfig.num_envs) must be at most 100,000",
         ),
+        (  # before its announcement, not when the model is built
+            ["train-rl", "--device", "cuda:9999"],
+            "--device (RLConfig.device) is 'cuda:9999', but torch sees",
+        ),
         (["simulate", "--duration", "0.005"], "--duration (Scenario.duration) is 0.005 s"),
     ],
 )

@@ -332,7 +332,7 @@ def _dataset(path: Path, flag: str):
 
 def _train_rl(args: argparse.Namespace) -> None:
     from training.presets import rl_preset
-    from training.reinforcement import RLConfig, train_policy
+    from training.reinforcement import RLConfig, check_device, train_policy
     from training.sweep import read_best
 
     _folder(args.out, "train-rl")
@@ -367,6 +367,10 @@ def _train_rl(args: argparse.Namespace) -> None:
         window=args.window,
         observation=observation,
     )
+    try:  # here, not when the model is built after the announcement below
+        check_device(config.device)
+    except ValueError as error:
+        raise _naming_the_flag(error, "RLConfig", ["device"]) from None
     episodes = None if demonstrations is None else _dataset(demonstrations, "--demonstrations")
     if args.sampler is not None:
         sampler = _sampler(args.sampler)
