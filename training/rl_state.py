@@ -334,7 +334,9 @@ def restore_state(out: Path, state: dict, model, venv: VecNormalize) -> None:
 def _replay_problem(out: Path, state: dict, buffer) -> str | None:
     """Why the state's replay chunks cannot fill ``buffer``, or None.  Each chunk is read whole
     (a truncated or altered file fails here) and each array's shape and dtype checked against
-    the rows it fills."""
+    the rows it fills.  The arrays are then dropped and read again as they fill the buffer:
+    keeping them would hold the replay (2.8 GB for ``FROM_REWARD``) twice in memory, and a
+    resume is rare enough for the second read."""
     for name, first, rows in state["replay"]:
         path = out / REPLAY_FOLDER / name
         if not (isinstance(first, int) and isinstance(rows, int) and first >= 0):

@@ -42,6 +42,7 @@ from rover_fdir_env.plumbing import ProgressLines, atomic_path, reason
 from training.datasets import EpisodeArrays, ResidualWindows, simulate_arrays
 
 log = logging.getLogger(__name__)
+
 NOISE_BUFFERS = frozenset({"scaler.nominal_noise", "scaler.reference"})
 """The scaler's noise-adaptation state; a checkpoint written before it had none and loads with
 ``noise_adaptive=False`` (a ratio of 1)."""
